@@ -1,0 +1,56 @@
+"""Physics of the reflected-light microscope: pure numpy (and optional torch), no devices, no GUI.
+
+Import from here, not from the underscore modules.
+"""
+
+from napari_reflao.optics.forward import ForwardModel, PhaseStepError, max_phase_step
+from napari_reflao.optics.parameters import (
+    CameraModel,
+    Imperfections,
+    OpticalParams,
+    Registration,
+    Sample,
+)
+from napari_reflao.optics.pupil import (
+    focal_coordinates,
+    mirror_defocus_phase,
+    pupil_coordinates,
+    pupil_disk,
+    pupil_polar,
+)
+from napari_reflao.optics.zernike import (
+    fit_coefficients,
+    nm_to_noll,
+    noll_to_nm,
+    parity,
+    parity_vector,
+    phase_map,
+    zernike,
+    zernike_basis,
+    zernike_radial,
+)
+
+__all__ = [
+    "CameraModel",
+    "ForwardModel",
+    "Imperfections",
+    "OpticalParams",
+    "PhaseStepError",
+    "Registration",
+    "Sample",
+    "fit_coefficients",
+    "focal_coordinates",
+    "max_phase_step",
+    "mirror_defocus_phase",
+    "nm_to_noll",
+    "noll_to_nm",
+    "parity",
+    "parity_vector",
+    "phase_map",
+    "pupil_coordinates",
+    "pupil_disk",
+    "pupil_polar",
+    "zernike",
+    "zernike_basis",
+    "zernike_radial",
+]

@@ -1,0 +1,626 @@
+"""Reflected-focus forward model: SLM phases and a sample -> three camera images.
+
+Scalar Fourier optics on the pixel-centred grids of :mod:`napari_reflao.optics.pupil`.
+Focusing and collection both use the kernel ``exp(-2 pi i rho . x)`` (``x`` in ``lambda/NA``),
+so a mirror returns the excitation pupil point-inverted, ``P_ret(rho) = P_exc(-rho)``, without
+being told to. Every transform is a separable matrix DFT (exact for any output sampling); the
+full-period focal grid has ``2N`` samples at pitch 1/4 ``lambda/NA`` and period ``N/2``.
+
+Light path, in order:
+
+1. Excitation SLM half: Zernike pattern on the SLM, mapped onto the objective pupil through its
+   :class:`~napari_reflao.optics.pupil.Registration`; if the SLM is off-conjugate, Fresnel
+   propagation over ``exc_slm_offset_mm`` (in SLM space) before the objective aperture.
+2. Sample, excitation pass: pupil-plane sample phase, mirror defocus, and optionally a thin layer
+   at distance ``L`` above the reflector (paraxial Fresnel propagation focus <-> layer).
+3. Reflector: mirror (coherent, inverting), point guide star (a spherical wave with the
+   excitation amplitude at the star), or a bead (incoherent emission ``|E_exc|^(2p)``).
+4. Return pass through the layer and the sample, detection SLM half (its own registration).
+5. Pinhole (circ filter in the focal plane of the return path), camera planes
+   ``|F{P_ret exp(i delta_k Z_4)}|^2``, photon and read noise, 8-bit.
+
+Intensities are normalised so the unaberrated in-focus peak on the optical axis is 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from napari_reflao.optics._backend import make_backend
+from napari_reflao.optics.parameters import CameraModel, Imperfections, OpticalParams, Sample
+from napari_reflao.optics.pupil import (
+    focal_coordinates,
+    mirror_defocus_phase,
+    pupil_coordinates,
+    pupil_polar,
+)
+from napari_reflao.optics.zernike import phase_map, zernike
+
+__all__ = ["ForwardModel", "PhaseStepError", "max_phase_step"]
+
+Array = Any
+
+
+class PhaseStepError(ValueError):
+    """The pupil phase changes by more than pi between neighbouring pupil pixels."""
+
+
+def max_phase_step(phase_rad: np.ndarray, mask: np.ndarray) -> float:
+    """Largest phase difference (radians) between neighbouring pixels that are both in ``mask``."""
+    dx = np.abs(np.diff(phase_rad, axis=-1))[..., mask[:, 1:] & mask[:, :-1]]
+    dy = np.abs(np.diff(phase_rad, axis=-2))[..., mask[1:, :] & mask[:-1, :]]
+    return float(max(dx.max(initial=0.0), dy.max(initial=0.0)))
+
+
+def _dft(out_coords: np.ndarray, in_coords: np.ndarray, sign: int, step: float) -> np.ndarray:
+    """1-D DFT matrix ``step * exp(sign 2 pi i out_k in_i)`` of shape (len(out), len(in))."""
+    return step * np.exp(sign * 2j * np.pi * np.outer(out_coords, in_coords))
+
+
+def _apply(a: Array, left: Array, right_t: Array) -> Array:
+    """Separable transform ``left @ a @ right_t`` over the last two axes."""
+    return left @ (a @ right_t)
+
+
+@dataclass
+class _Plan:
+    """numpy constants of one model (converted once to the backend)."""
+
+    disk: np.ndarray  # (N, N) float aperture of the objective
+    basis_exc: np.ndarray  # (J, N*N) or (J, 4N^2) SLM excitation pattern seen on the pupil
+    basis_det: np.ndarray  # (J, N*N)
+    cam_t: np.ndarray  # (N, P*M) right factors of the camera DFTs, planes side by side
+    cam_l: np.ndarray  # (P, M, N) left factors
+    i0: float  # unaberrated on-axis focal intensity (normalisation)
+    e0: float  # unaberrated on-axis focal amplitude
+
+
+class ForwardModel:
+    """The reflected-light microscope as a batched function of SLM coefficients.
+
+    Parameters
+    ----------
+    params
+        Optics and camera sampling.
+    imperfections
+        Symmetry-breaking effects of the instrument (default: :meth:`Imperfections.typical`).
+    n_modes
+        Number of Zernike modes ``J`` per SLM half (``Z_1 .. Z_J``, radians).
+    backend
+        ``"numpy"`` (reference) or ``"torch"`` (batched, CPU or GPU).
+    precision
+        ``"double"`` or ``"single"``; defaults: numpy double, torch single.
+    device
+        torch device (``"cpu"``, ``"cuda"``...); torch only.
+    check_sampling
+        Refuse phases that change by more than pi between neighbouring pupil pixels.
+
+    Notes
+    -----
+    All coefficient arguments are ``(J,)`` or ``(B, J)`` arrays in radians; shorter vectors are
+    zero-padded to ``J``. Outputs carry a leading batch axis when the input had one.
+    """
+
+    def __init__(
+        self,
+        params: OpticalParams | None = None,
+        imperfections: Imperfections | None = None,
+        n_modes: int = 28,
+        *,
+        backend: str = "numpy",
+        precision: str | None = None,
+        device: Any = None,
+        check_sampling: bool = True,
+    ) -> None:
+        if not isinstance(n_modes, (int, np.integer)) or n_modes < 1:
+            raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+        self.params = params if params is not None else OpticalParams()
+        self.imperfections = imperfections if imperfections is not None else Imperfections.typical()
+        self.n_modes = int(n_modes)
+        self.check_sampling = check_sampling
+        self.xp = make_backend(backend, precision, device)
+        p = self.params
+        n = p.pupil_size_px
+        self._n = n
+        self._drho = 2.0 / n
+        self._r = focal_coordinates(n, self._drho)  # pupil coordinates, pupil radii
+        self._r2 = focal_coordinates(2 * n, self._drho)  # extended pupil grid, +/-2
+        self._u2 = focal_coordinates(2 * n, 0.25)  # full-period focal grid
+        self._ucam = focal_coordinates(p.camera_size_px, p.camera_pitch)
+        self._mask = pupil_polar(n)[0] <= 1.0
+        self._plan = self._make_plan()
+        xp = self.xp
+        self._disk = xp.real(self._plan.disk)
+        self._basis_exc = xp.real(self._plan.basis_exc)
+        self._basis_det = xp.real(self._plan.basis_det)
+        self._cam_t = xp.complex(self._plan.cam_t)
+        self._cam_lt = xp.complex(np.ascontiguousarray(self._plan.cam_l.transpose(0, 2, 1)))
+        self._cache: dict[Any, Any] = {}
+
+    # ------------------------------------------------------------------ constants
+    def _slm_basis(self, reg: Any, size: int, extent: float) -> np.ndarray:
+        x, y = pupil_coordinates(size, extent)
+        xs, ys = reg.to_slm(x, y)
+        # Beyond its pupil circle the SLM pattern holds its rim value (rho clamped to 1): the
+        # displayed phase is continuous, and the objective aperture selects what is used.
+        rho, theta = np.minimum(np.hypot(xs, ys), 1.0), np.arctan2(ys, xs)
+        out = np.zeros((self.n_modes, size * size))
+        for j in range(2, self.n_modes + 1):  # piston is invisible; keep it out
+            out[j - 1] = zernike(j, rho, theta).ravel()
+        return out
+
+    def _make_plan(self) -> _Plan:
+        p, imp, n = self.params, self.imperfections, self._n
+        disk = self._mask.astype(float)
+        if imp.exc_slm_offset_mm != 0.0:
+            basis_exc = self._slm_basis(imp.exc_registration, 2 * n, 2.0)
+        else:
+            basis_exc = self._slm_basis(imp.exc_registration, n, 1.0) * disk.ravel()
+        basis_det = self._slm_basis(imp.det_registration, n, 1.0) * disk.ravel()
+        # Z4 = sqrt(3) (2 x^2 + 2 y^2 - 1) is separable: fold each camera plane's defocus into
+        # its DFT matrices (exp(i d sqrt3 (2 r^2 - 1/2)) per axis).
+        d = _dft(self._ucam, self._r, -1, self._drho)
+        lefts, rights = [], []
+        for delta in p.defocus_planes_rad:
+            f = np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
+            dk = d * f[None, :]
+            lefts.append(dk)
+            rights.append(dk.T)
+        cam_t = np.concatenate(rights, axis=1)
+        cam_l = np.stack(lefts)
+        e0 = float(disk.sum() * self._drho**2)
+        return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0)
+
+    def _const(self, key: Any, make: Any) -> Any:
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
+
+    def _chirp_coefficient(self, distance_um: float) -> float:
+        """Quadratic phase (rad per (lambda/NA)^2) of propagating a focus by ``distance_um``."""
+        p = self.params
+        return math.pi * p.n_immersion * p.wavelength_um / (p.na**2 * distance_um)
+
+    def _check_chirp(self, alpha: float, what: str) -> None:
+        # local spatial frequency of the chirp at the edge of the focal period, in pupil radii
+        spread = alpha * (self.params.focal_period / 2) / math.pi
+        if spread > 0.9:
+            raise ValueError(
+                f"{what} is too short for pupil_size_px={self._n}: the Fresnel chirp spreads the "
+                f"pupil by {spread:.2f} pupil radii (limit 0.9); increase the distance or "
+                "reduce pupil_size_px"
+            )
+
+    def _layer_ops(self, distance_um: float) -> tuple[Array, Array, Array]:
+        """Matrices of the paraxial focus <-> layer propagation (see module notes)."""
+
+        def make() -> tuple[Array, Array, Array]:
+            alpha = self._chirp_coefficient(distance_um)
+            self._check_chirp(alpha, f"layer_distance_um={distance_um}")
+            c = np.exp(1j * alpha * self._u2**2)
+            g = _dft(self._u2, self._r, -1, self._drho)  # pupil N -> focal 2N
+            h = _dft(self._r2, self._u2, +1, 0.25)  # focal -> ext pupil (inverse)
+            k = _dft(self._u2, self._r2, -1, self._drho)  # ext pupil -> focal
+            coll_ext = _dft(self._r2, self._u2, -1, 0.25)  # focal -> ext pupil (collection)
+            coll_ext_inv = _dft(self._u2, self._r2, +1, self._drho)
+            coll_n = _dft(self._r, self._u2, -1, 0.25)
+            to_layer = h @ (np.conj(c)[:, None] * g)  # (2N, N)
+            bounce = coll_ext @ ((c**2)[:, None] * k)  # (2N, 2N): layer -> mirror -> layer
+            from_layer = coll_n @ (np.conj(c)[:, None] * coll_ext_inv)  # (N, 2N)
+            xp = self.xp
+            return xp.complex(to_layer), xp.complex(bounce), xp.complex(from_layer)
+
+        return self._const(("layer", distance_um), make)
+
+    def _layer_phase_ext(self, coeffs: np.ndarray) -> Array:
+        """Layer phase on the extended pupil grid; beyond the pupil edge held at its rim value."""
+
+        def make() -> Array:
+            rho, theta = pupil_polar(2 * self._n, 2.0)
+            rho = np.minimum(rho, 1.0)
+            phi = np.zeros_like(rho)
+            for j, cj in enumerate(coeffs, start=1):
+                if cj != 0.0 and j > 1:
+                    phi += cj * zernike(j, rho, theta)
+            return self.xp.real(phi)
+
+        return self._const(("layer_phase", coeffs.tobytes()), make)
+
+    def _exc_propagator(self) -> tuple[Array, Array, Array]:
+        """Fresnel propagation of the off-conjugate excitation SLM field (ext grid -> pupil)."""
+
+        def make() -> tuple[Array, Array, Array]:
+            imp = self.imperfections
+            lam_mm = self.params.wavelength_um * 1e-3
+            alpha = math.pi * lam_mm * imp.exc_slm_offset_mm / imp.slm_pupil_radius_mm**2
+            self._check_chirp(abs(alpha), f"exc_slm_offset_mm={imp.exc_slm_offset_mm}")
+            q = np.exp(-1j * alpha * self._u2**2)
+            k = _dft(self._u2, self._r2, -1, self._drho)
+            h = _dft(self._r, self._u2, +1, 0.25)  # back onto the N pupil grid
+            prop = h @ (q[:, None] * k)  # (N, 2N)
+            rho = pupil_polar(2 * self._n, 2.0)[0]
+            beam = (rho <= imp.beam_fill).astype(float)
+            xp = self.xp
+            return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(beam)
+
+        return self._const("exc_prop", make)
+
+    # ------------------------------------------------------------------ inputs
+    def _coeffs(self, c: Any, name: str) -> tuple[Array, bool]:
+        if c is None:
+            c = np.zeros(self.n_modes)
+        xp = self.xp
+        a = xp.from_user(c)
+        batched = a.ndim == 2
+        if a.ndim == 1:
+            a = a[None, :]
+        if a.ndim != 2:
+            raise ValueError(f"{name} must have shape (J,) or (B, J), got {tuple(a.shape)}")
+        j = a.shape[-1]
+        if j > self.n_modes:
+            raise ValueError(
+                f"{name} has {j} modes but the model has n_modes={self.n_modes}; "
+                "build the ForwardModel with more modes"
+            )
+        if not xp.isfinite_all(a):
+            raise ValueError(f"{name} contains NaN or inf; coefficients must be finite radians")
+        if j < self.n_modes:
+            pad = xp.real(np.zeros((a.shape[0], self.n_modes - j)))
+            a = xp.concat([a, pad], axis=1)
+        return a, batched
+
+    def _sample_phase(self, coeffs: np.ndarray | None) -> np.ndarray:
+        if coeffs is None:
+            return np.zeros((self._n, self._n))
+        c = np.asarray(coeffs, dtype=float).copy()
+        c[0] = 0.0
+        return np.asarray(phase_map(c, self._n))
+
+    def _pupil_phases(self, sample: Sample) -> tuple[Array, Array]:
+        """Pupil-plane sample phases (exc pass, return pass) incl. mirror defocus and pupil layer."""
+        key = (
+            "sample_phase",
+            sample.mirror_z_um,
+            None if sample.exc_rad is None else sample.exc_rad.tobytes(),
+            None if sample.det_rad is None else sample.det_rad.tobytes(),
+            None if sample.layer_rad is None else sample.layer_rad.tobytes(),
+            sample.has_finite_layer,
+        )
+
+        def make() -> tuple[Array, Array]:
+            p = self.params
+            rho = pupil_polar(self._n)[0]
+            z = mirror_defocus_phase(rho, sample.mirror_z_um, p.wavelength_um, p.na, p.n_immersion)
+            z = z * self._mask
+            pe = self._sample_phase(sample.exc_rad) + z
+            pd = self._sample_phase(sample.det_rad) + z
+            if sample.layer_rad is not None and not sample.has_finite_layer:
+                lay = self._sample_phase(sample.layer_rad)
+                pe, pd = pe + lay, pd + lay
+            if self.check_sampling:
+                for what, ph in (("sample excitation phase", pe), ("sample return phase", pd)):
+                    step = max_phase_step(ph, self._mask)
+                    if step >= math.pi:
+                        raise PhaseStepError(
+                            f"{what} changes by {step:.2f} rad between pupil pixels (limit pi); "
+                            f"increase pupil_size_px above {self._n} or reduce the aberration"
+                        )
+            return self.xp.real(pe), self.xp.real(pd)
+
+        return self._const(key, make)
+
+    def _check_step(self, phi: Array, size: int, what: str) -> None:
+        if not self.check_sampling:
+            return
+        xp = self.xp
+        ph = phi.reshape(phi.shape[0], size, size)
+        mask = self._mask if size == self._n else (pupil_polar(size, 2.0)[0] <= 1.0)
+        mx = xp.real(mask[:, 1:] & mask[:, :-1])
+        my = xp.real(mask[1:, :] & mask[:-1, :])
+        sx = xp.amax(abs(ph[..., :, 1:] - ph[..., :, :-1]) * mx, axis=(-2, -1))
+        sy = xp.amax(abs(ph[..., 1:, :] - ph[..., :-1, :]) * my, axis=(-2, -1))
+        worst = float(max(xp.to_numpy(sx).max(), xp.to_numpy(sy).max()))
+        if worst >= math.pi:
+            raise PhaseStepError(
+                f"{what} changes by {worst:.2f} rad between neighbouring pupil pixels (limit pi): "
+                f"increase pupil_size_px above {self._n} or reduce the coefficients"
+            )
+
+    # ------------------------------------------------------------------ physics
+    def slm_phase(self, coefficients: Any, half: str = "exc") -> Array:
+        """SLM pattern of one half as seen on the objective pupil (radians, (B, N, N)).
+
+        For an off-conjugate excitation SLM this is the pattern on the SLM plane, on the
+        extended ``2N`` grid (+/-2 pupil radii).
+        """
+        if half not in ("exc", "det"):
+            raise ValueError(f"half must be 'exc' or 'det', got {half!r}")
+        c, _ = self._coeffs(coefficients, f"{half}_rad")
+        basis = self._basis_exc if half == "exc" else self._basis_det
+        size = int(round(math.sqrt(basis.shape[1])))
+        phi = (c @ basis).reshape(c.shape[0], size, size)
+        return phi
+
+    def excitation_pupil(self, exc_rad: Any, sample: Sample | None = None) -> Array:
+        """Complex excitation field in the objective pupil, ``(B, N, N)``.
+
+        Includes the excitation SLM half (registration, off-conjugate propagation), the
+        objective aperture, the pupil-plane sample phase of the excitation pass and the
+        mirror defocus. A finite-distance layer is not included (it is not in the pupil).
+        """
+        sample = sample if sample is not None else Sample()
+        xp = self.xp
+        c, _ = self._coeffs(exc_rad, "exc_rad")
+        phi = c @ self._basis_exc
+        if self.imperfections.exc_slm_offset_mm != 0.0:
+            self._check_step(phi, 2 * self._n, "excitation SLM phase")
+            prop, prop_t, beam = self._exc_propagator()
+            m = 2 * self._n
+            field = xp.exp_i(phi.reshape(-1, m, m)) * beam
+            pupil = _apply(field, prop, prop_t) * self._disk
+        else:
+            self._check_step(phi, self._n, "excitation SLM phase")
+            pupil = xp.exp_i(phi.reshape(-1, self._n, self._n)) * self._disk
+        pe, _ = self._pupil_phases(sample)
+        return pupil * xp.exp_i(pe)
+
+    def _to_layer(self, pupil: Array, sample: Sample) -> Array:
+        """Excitation field at the layer (extended pupil coordinates) after crossing it."""
+        assert sample.layer_distance_um is not None and sample.layer_rad is not None
+        to_layer, _, _ = self._layer_ops(sample.layer_distance_um)
+        p2 = _apply(pupil, to_layer, to_layer.T)
+        return p2 * self.xp.exp_i(self._layer_phase_ext(sample.layer_rad))
+
+    def excitation_field(
+        self, exc_rad: Any, sample: Sample | None = None, coords: np.ndarray | None = None
+    ) -> Array:
+        """Complex excitation field at the reflector plane, normalised to the unaberrated peak.
+
+        Parameters
+        ----------
+        exc_rad
+            Excitation SLM coefficients, radians, ``(J,)`` or ``(B, J)``.
+        sample
+            The sample (a finite-distance layer is propagated through).
+        coords
+            1-D focal coordinates (``lambda/NA``) of a square output grid; default the
+            full-period grid (``2N`` samples at pitch 1/4, period ``N/2``).
+
+        Returns
+        -------
+        (B, M, M) complex; ``|E|^2 = 1`` at the unaberrated focus.
+        """
+        sample = sample if sample is not None else Sample()
+        xp = self.xp
+        u = self._u2 if coords is None else np.asarray(coords, dtype=float)
+        pupil = self.excitation_pupil(exc_rad, sample)
+        e0 = self._plan.e0
+        if sample.has_finite_layer:
+            assert sample.layer_distance_um is not None
+            p2 = self._to_layer(pupil, sample)
+
+            def make() -> tuple[Array, Array]:
+                alpha = self._chirp_coefficient(float(sample.layer_distance_um))  # type: ignore[arg-type]
+                k = np.exp(1j * alpha * u**2)[:, None] * _dft(u, self._r2, -1, self._drho)
+                return xp.complex(k), xp.complex(k.T.copy())
+
+            kl, kr = self._const(("exc_field_layer", sample.layer_distance_um, u.tobytes()), make)
+            return _apply(p2, kl, kr) / e0
+
+        def make_plain() -> tuple[Array, Array]:
+            d = _dft(u, self._r, -1, self._drho)
+            return xp.complex(d), xp.complex(d.T.copy())
+
+        dl, dr = self._const(("exc_field", u.tobytes()), make_plain)
+        return _apply(pupil, dl, dr) / e0
+
+    def excitation_on_axis(self, exc_rad: Any, sample: Sample | None = None, at_um: tuple[float, float] = (0.0, 0.0)) -> Array:
+        """Excitation field at one point of the reflector plane (normalised), shape ``(B,)``."""
+        sample = sample if sample is not None else Sample()
+        lam = self.params.lambda_over_na_um
+        xs = np.array([at_um[0] / lam])
+        ys = np.array([at_um[1] / lam])
+        pupil = self.excitation_pupil(exc_rad, sample)
+        xp = self.xp
+        if sample.has_finite_layer:
+            assert sample.layer_distance_um is not None
+            p2 = self._to_layer(pupil, sample)
+            alpha = self._chirp_coefficient(sample.layer_distance_um)
+            cx = _dft(xs, self._r2, -1, self._drho) * np.exp(1j * alpha * xs[:, None] ** 2)
+            cy = _dft(ys, self._r2, -1, self._drho) * np.exp(1j * alpha * ys[:, None] ** 2)
+            field = _apply(p2, xp.complex(cy), xp.complex(cx.T.copy()))
+        else:
+            cx = _dft(xs, self._r, -1, self._drho)
+            cy = _dft(ys, self._r, -1, self._drho)
+            field = _apply(pupil, xp.complex(cy), xp.complex(cx.T.copy()))
+        return field[..., 0, 0] / self._plan.e0
+
+    def return_pupil(self, exc_rad: Any, det_rad: Any, sample: Sample | None = None) -> Array:
+        """Complex return field in the objective pupil after the detection SLM, ``(B, N, N)``.
+
+        For a mirror, ``P_exc(-rho)`` (through the layer when there is one); for a point guide
+        star, a spherical wave carrying the excitation amplitude at the star. Not defined for
+        an incoherent bead (use :meth:`intensity_stack`).
+        """
+        sample = sample if sample is not None else Sample()
+        xp = self.xp
+        if sample.reflector == "bead":
+            raise ValueError("an incoherent bead has no return pupil field; use intensity_stack")
+        cd, _ = self._coeffs(det_rad, "det_rad")
+        phi_det = cd @ self._basis_det
+        self._check_step(phi_det, self._n, "detection SLM phase")
+        n = self._n
+        _, pd = self._pupil_phases(sample)
+        if sample.reflector == "mirror":
+            pupil = self.excitation_pupil(exc_rad, sample)
+            if sample.has_finite_layer:
+                assert sample.layer_distance_um is not None and sample.layer_rad is not None
+                _, bounce, from_layer = self._layer_ops(sample.layer_distance_um)
+                p2 = self._to_layer(pupil, sample)
+                q2 = _apply(p2, bounce, bounce.T) * xp.exp_i(self._layer_phase_ext(sample.layer_rad))
+                ret = _apply(q2, from_layer, from_layer.T)
+            else:
+                ret = xp.flip2(pupil)
+        else:  # point guide star
+            amp = self.excitation_on_axis(exc_rad, sample, sample.guide_star_um)
+            lam = self.params.lambda_over_na_um
+            x0, y0 = sample.guide_star_um[0] / lam, sample.guide_star_um[1] / lam
+            if sample.has_finite_layer:
+                assert sample.layer_distance_um is not None and sample.layer_rad is not None
+                _, _, from_layer = self._layer_ops(sample.layer_distance_um)
+                alpha = self._chirp_coefficient(sample.layer_distance_um)
+                x2, y2 = pupil_coordinates(2 * n, 2.0)
+                wave = np.exp(1j * alpha * (x0**2 + y0**2)) * np.exp(-2j * np.pi * (x2 * x0 + y2 * y0))
+                q2 = xp.complex(wave) * xp.exp_i(self._layer_phase_ext(sample.layer_rad))
+                ret = _apply(q2, from_layer, from_layer.T)[None] * amp[:, None, None]
+            else:
+                x, y = pupil_coordinates(n)
+                wave = xp.complex(np.exp(-2j * np.pi * (x * x0 + y * y0)))
+                ret = wave[None] * amp[:, None, None]
+        return ret * self._disk * xp.exp_i(pd + phi_det.reshape(-1, n, n))
+
+    def _pinhole(self, pupil: Array) -> Array:
+        d = self.params.pinhole_diameter
+        if d is None:
+            return pupil
+        xp = self.xp
+
+        def make() -> tuple[Array, Array, Array, Array]:
+            g = _dft(self._u2, self._r, -1, self._drho)
+            h = _dft(self._r, self._u2, +1, 0.25)
+            uu = np.hypot(*np.meshgrid(self._u2, self._u2))
+            circ = (uu <= d / 2.0).astype(float)
+            return xp.complex(g), xp.complex(g.T.copy()), xp.complex(h), xp.real(circ)
+
+        g, gt, h, circ = self._const("pinhole", make)
+        focal = _apply(pupil, g, gt) * circ
+        return _apply(focal, h, h.T) * self._disk  # relay optics after the pinhole: same NA
+
+    def camera_fields(self, pupil: Array) -> Array:
+        """Complex fields at the camera planes, ``(B, P, M, M)``, from a return pupil field."""
+        p = self.params
+        m = p.camera_size_px
+        pupil = self._pinhole(pupil)
+        xp = self.xp
+        b, n = pupil.shape[0], self._n
+        # Two large GEMMs instead of B small ones: X_k = P D_k^T, then (X_k^T D_k^T) = E_k^T.
+        x = (pupil.reshape(b * n, n) @ self._cam_t).reshape(b, n, -1)  # (B, N, P*M)
+        planes = []
+        for k in range(p.n_planes):
+            xk = xp.swap_last(x[..., k * m : (k + 1) * m]).reshape(b * m, n)
+            planes.append((xk @ self._cam_lt[k]).reshape(b, m, m))
+        return xp.stack(planes, axis=1).swapaxes(-1, -2)
+
+    def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
+        """Incoherent detection PSF at each camera plane (normalised), ``(B, P, M, M)``.
+
+        The PSF of a point emitter on the axis, through the return-pass sample aberration (a
+        layer acts as its pupil-plane phase here: isoplanatic approximation) and the detection
+        SLM half.
+        """
+        sample = sample if sample is not None else Sample()
+        xp = self.xp
+        cd, _ = self._coeffs(det_rad, "det_rad")
+        phi_det = (cd @ self._basis_det).reshape(-1, self._n, self._n)
+        _, pd = self._pupil_phases(sample)
+        extra = 0.0
+        if sample.has_finite_layer:
+            assert sample.layer_rad is not None
+            extra = xp.real(self._sample_phase(sample.layer_rad))
+        pupil = self._disk * xp.exp_i(pd + phi_det + extra)
+        return xp.abs2(self.camera_fields(pupil)) / self._plan.i0
+
+    def intensity_stack(self, exc_rad: Any, det_rad: Any, sample: Sample | None = None) -> Array:
+        """Noise-free camera intensities ``(B, P, M, M)`` (or ``(P, M, M)`` for 1-D inputs).
+
+        Normalised so the unaberrated in-focus reflected peak is 1.
+        """
+        sample = sample if sample is not None else Sample()
+        xp = self.xp
+        _, batched_e = self._coeffs(exc_rad, "exc_rad")
+        _, batched_d = self._coeffs(det_rad, "det_rad")
+        if sample.reflector == "bead":
+            out = self._bead_stack(exc_rad, det_rad, sample)
+        else:
+            out = xp.abs2(self.camera_fields(self.return_pupil(exc_rad, det_rad, sample)))
+            out = out / self._plan.i0
+        return out if (batched_e or batched_d) else out[0]
+
+    def _bead_stack(self, exc_rad: Any, det_rad: Any, sample: Sample) -> Array:
+        xp = self.xp
+        p = self.params
+        lam = p.lambda_over_na_um
+        e = self.excitation_field(exc_rad, sample, coords=self._ucam)
+        x, y = np.meshgrid(self._ucam * lam, self._ucam * lam)
+        gx, gy = sample.guide_star_um
+        disk = (np.hypot(x - gx, y - gy) <= sample.bead_diameter_um / 2.0).astype(float)
+        if disk.sum() == 0:  # bead smaller than a pixel: the nearest pixel
+            disk[np.unravel_index(np.argmin(np.hypot(x - gx, y - gy)), disk.shape)] = 1.0
+        disk /= disk.sum()
+        emission = xp.real(disk) * xp.abs2(e) ** sample.emission_order  # (B, M, M)
+        psf = self.detection_psf(det_rad, sample)  # (B, P, M, M)
+        return xp.fftconv_same(emission[:, None], psf)
+
+    # ------------------------------------------------------------------ cameras
+    def render(self, intensity: Array, camera: CameraModel | None = None, rng: Any = None) -> Array:
+        """8-bit camera images from normalised intensities (any leading shape, last three (P, M, M)).
+
+        Auto-exposure scales each stack (all planes together) so its brightest pixel reaches
+        ``camera.auto_level_counts``; a fixed exposure multiplies by ``camera.exposure``.
+        """
+        camera = camera if camera is not None else CameraModel()
+        xp = self.xp
+        if camera.exposure is None:
+            peak = xp.amax(intensity, axis=(-3, -2, -1))
+            scale = camera.auto_level_counts / (peak + 1e-30)
+            scale = scale[..., None, None, None]
+        else:
+            scale = camera.exposure
+        return xp.quantise(intensity, scale, camera, xp.rng(rng))
+
+    def stacks(
+        self,
+        exc_rad: Any,
+        det_rad: Any,
+        sample: Sample | None = None,
+        camera: CameraModel | None = None,
+        rng: Any = None,
+    ) -> Array:
+        """8-bit focus stacks ``(B, P, M, M)`` (``(P, M, M)`` for 1-D inputs) for SLM coefficients."""
+        return self.render(self.intensity_stack(exc_rad, det_rad, sample), camera, rng)
+
+    def to_numpy(self, a: Array) -> np.ndarray:
+        """Backend array -> numpy array."""
+        return self.xp.to_numpy(a)
+
+    @property
+    def pupil_mask(self) -> np.ndarray:
+        """Boolean unit-disk aperture on the ``N x N`` pupil grid."""
+        return self._mask.copy()
+
+    @property
+    def full_focal_coords(self) -> np.ndarray:
+        """1-D coordinates (``lambda/NA``) of the full-period focal grid."""
+        return self._u2.copy()
+
+    @property
+    def camera_coords(self) -> np.ndarray:
+        """1-D coordinates (``lambda/NA``) of the camera grid at the sample-conjugate plane."""
+        return self._ucam.copy()
+
+    def describe(self) -> dict[str, Any]:
+        """Plain-data summary of the model (for metadata and reports)."""
+        from dataclasses import asdict
+
+        return {
+            "params": asdict(self.params),
+            "imperfections": asdict(self.imperfections),
+            "n_modes": self.n_modes,
+            "backend": self.xp.name,
+            "precision": self.xp.precision,
+        }
+

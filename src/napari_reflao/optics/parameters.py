@@ -1,0 +1,307 @@
+"""Plain-data descriptions of the optics, its imperfections, the camera and the sample.
+
+Everything the forward model needs lives in four frozen dataclasses:
+
+- :class:`OpticalParams` -- wavelength, NA, immersion, grids, camera planes, pinhole.
+- :class:`Imperfections` -- the effects that break the excitation/detection symmetry of an
+  ideal pupil-plane reflection (SLM-half mis-registration, an off-conjugate excitation SLM).
+- :class:`CameraModel` -- exposure, photon and read noise, 8-bit output.
+- :class:`Sample` -- the reflector (mirror, point guide star, bead) and the sample aberration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from napari_reflao.optics.pupil import Registration
+
+__all__ = ["CameraModel", "Imperfections", "OpticalParams", "Registration", "Sample"]
+
+Reflector = Literal["mirror", "point", "bead"]
+
+
+def _finite_positive(obj: object, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class OpticalParams:
+    """Optical parameters of the reflected-light path (defaults: the paper's rig).
+
+    Attributes
+    ----------
+    wavelength_um
+        Vacuum wavelength in micrometres (two-photon excitation, 920 nm).
+    na
+        Numerical aperture of the objective (Nikon 16x, NA 0.8, water).
+    n_immersion
+        Refractive index of the immersion medium (water 1.333).
+    pupil_size_px
+        Pupil grid ``N`` (pixels across the pupil diameter). 128 for moderate aberrations,
+        256 for the paper's full recipe strength (phase step < pi per pixel).
+    camera_size_px
+        Camera crop ``M x M`` around the optical axis (the network input is 192 x 192).
+    camera_pitch
+        Camera sampling in units of ``lambda / NA`` at the sample-conjugate plane; 0.25 samples
+        the intensity at Nyquist. ``camera_size_px * camera_pitch`` must stay inside the
+        focal-field period ``N / 2`` (``lambda / NA``).
+    defocus_planes_rad
+        Camera planes as ``Z_4`` coefficients in radians (before, at, behind focus).
+    pinhole_diameter
+        Diameter of the pinhole in ``lambda / NA`` at the sample-conjugate plane (circ filter in
+        the focal plane of the return path); ``None`` for an open pinhole.
+    """
+
+    wavelength_um: float = 0.92
+    na: float = 0.8
+    n_immersion: float = 1.333
+    pupil_size_px: int = 128
+    camera_size_px: int = 192
+    camera_pitch: float = 0.25
+    defocus_planes_rad: tuple[float, ...] = (-2.0, 0.0, 2.0)
+    pinhole_diameter: float | None = None
+
+    def __post_init__(self) -> None:
+        _finite_positive(self, "wavelength_um", "na", "n_immersion", "camera_pitch")
+        if self.na >= self.n_immersion:
+            raise ValueError(
+                f"na ({self.na}) must be smaller than n_immersion ({self.n_immersion})"
+            )
+        for name in ("pupil_size_px", "camera_size_px"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 16 or v % 2:
+                raise ValueError(f"OpticalParams.{name} must be an even integer >= 16, got {v!r}")
+        fov = self.camera_size_px * self.camera_pitch
+        period = self.focal_period
+        if fov > period:
+            raise ValueError(
+                f"camera field of view {fov:g} lambda/NA (camera_size_px * camera_pitch) exceeds "
+                f"the focal-field period {period:g} lambda/NA (pupil_size_px / 2): increase "
+                f"pupil_size_px to at least {math.ceil(2 * fov / 2) * 2} or reduce the camera field"
+            )
+        planes = tuple(float(d) for d in self.defocus_planes_rad)
+        if len(planes) < 1 or not all(math.isfinite(d) for d in planes):
+            raise ValueError(f"defocus_planes_rad must be finite numbers, got {planes}")
+        object.__setattr__(self, "defocus_planes_rad", planes)
+        if self.pinhole_diameter is not None:
+            _finite_positive(self, "pinhole_diameter")
+
+    @property
+    def focal_period(self) -> float:
+        """Period of the sampled focal field in ``lambda / NA`` (``N / 2``)."""
+        return self.pupil_size_px / 2.0
+
+    @property
+    def lambda_over_na_um(self) -> float:
+        """One focal unit (``lambda / NA``) in micrometres."""
+        return self.wavelength_um / self.na
+
+    @property
+    def camera_pixel_um(self) -> float:
+        """Camera pixel size referred to the sample plane, micrometres."""
+        return self.camera_pitch * self.lambda_over_na_um
+
+    @property
+    def n_planes(self) -> int:
+        """Number of camera planes."""
+        return len(self.defocus_planes_rad)
+
+    def with_(self, **changes: object) -> OpticalParams:
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Imperfections:
+    """Effects that break the excitation/detection symmetry of an ideal reflection.
+
+    With all of them off (:meth:`none`), a mirror at focus shows the cameras only the combined
+    return phase ``(-1)^m (c_exc + s_exc) + s_det + c_det``: excitation and detection cannot
+    be told apart. Each effect here is physical and switchable.
+
+    Attributes
+    ----------
+    exc_registration, det_registration
+        Where each SLM half's pattern lands on the objective pupil.
+    exc_slm_offset_mm
+        Axial distance of the excitation SLM from the plane conjugate to the objective's back
+        focal plane, in SLM space (millimetres); ``0`` is perfectly conjugate.
+    slm_pupil_radius_mm
+        Radius of the pupil image on the SLM (millimetres); sets the Fresnel scale of
+        ``exc_slm_offset_mm``.
+    beam_fill
+        Radius (pupil radii) of the flat-top excitation beam on the SLM; the objective aperture
+        truncates it at 1. Only matters when the SLM is off-conjugate.
+    """
+
+    exc_registration: Registration = field(default_factory=Registration)
+    det_registration: Registration = field(default_factory=Registration)
+    exc_slm_offset_mm: float = 0.0
+    slm_pupil_radius_mm: float = 4.0
+    beam_fill: float = 1.25
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.exc_slm_offset_mm):
+            raise ValueError("Imperfections.exc_slm_offset_mm must be finite")
+        _finite_positive(self, "slm_pupil_radius_mm", "beam_fill")
+        if self.beam_fill < 1.0:
+            raise ValueError(f"Imperfections.beam_fill must be >= 1 pupil radius, got {self.beam_fill}")
+
+    @classmethod
+    def none(cls) -> Imperfections:
+        """The ideal instrument: perfectly registered, conjugate SLM halves."""
+        return cls()
+
+    @classmethod
+    def typical(cls) -> Imperfections:
+        """A carefully aligned but real rig (the simulator's default for datasets).
+
+        2-3 % of the pupil radius residual centring error and 1 % magnification mismatch
+        between the halves, half a degree of rotation, and an excitation SLM 25 mm from
+        the conjugate plane.
+        """
+        return cls(
+            exc_registration=Registration(shift_x=0.02, shift_y=-0.015, scale=1.0, rotation_deg=0.5),
+            det_registration=Registration(shift_x=-0.01, shift_y=0.025, scale=1.01, rotation_deg=-0.5),
+            exc_slm_offset_mm=25.0,
+        )
+
+    @property
+    def is_ideal(self) -> bool:
+        """True when no symmetry-breaking effect is switched on."""
+        return (
+            self.exc_registration.is_identity
+            and self.det_registration.is_identity
+            and self.exc_slm_offset_mm == 0.0
+        )
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Camera exposure, noise and digitisation (8-bit, as the rig's Basler acA640-750um).
+
+    Attributes
+    ----------
+    noise
+        Whether photon (shot) and read noise are added. Off: exact rounding of the mean signal.
+    exposure
+        Counts per unit of normalised intensity (the unaberrated in-focus reflected peak is 1);
+        ``None`` for auto-exposure, which scales each stack so its brightest pixel is
+        ``auto_level_counts`` (as a user sets exposure on the rig).
+    auto_level_counts
+        Target brightest pixel under auto-exposure (counts, below 255 to avoid saturation).
+    photons_per_count
+        Detected photoelectrons per count: sets the shot-noise level.
+    read_noise_counts
+        Gaussian read noise, standard deviation in counts.
+    background_counts
+        Mean dark/background offset in counts.
+    """
+
+    noise: bool = True
+    exposure: float | None = None
+    auto_level_counts: float = 240.0
+    photons_per_count: float = 10.0
+    read_noise_counts: float = 0.6
+    background_counts: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.exposure is not None:
+            _finite_positive(self, "exposure")
+        _finite_positive(self, "auto_level_counts", "photons_per_count")
+        if not (0 < self.auto_level_counts <= 255):
+            raise ValueError(f"auto_level_counts must be in (0, 255], got {self.auto_level_counts}")
+        for name in ("read_noise_counts", "background_counts"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"CameraModel.{name} must be finite and >= 0, got {v}")
+
+    @classmethod
+    def noiseless(cls) -> CameraModel:
+        """Auto-exposure, no noise, no background: deterministic 8-bit images."""
+        return cls(noise=False, background_counts=0.0)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """What the light meets below the objective.
+
+    Attributes
+    ----------
+    reflector
+        ``"mirror"`` (a planar reflector at the focal plane), ``"point"`` (a point-like
+        scattering guide star) or ``"bead"`` (an extended incoherent emitter, e.g. a fluorescent
+        or scattering bead, imaged with linear or two-photon emission).
+    mirror_z_um
+        Axial offset of the reflector from the focal plane (micrometres, positive away from the
+        objective).
+    exc_rad, det_rad
+        Pupil-plane sample aberration of the excitation pass and of the return pass
+        (Zernike coefficients, radians, shape ``(J,)``); ``None`` for none.
+    layer_rad
+        A thin aberrating layer at ``layer_distance_um`` above the reflector, given by its phase
+        in the pupil coordinates of the on-axis focus (Zernike coefficients, radians). Both
+        passes cross it. ``None`` for no layer.
+    layer_distance_um
+        Distance of the layer from the reflector (micrometres). ``None`` or ``inf`` applies the
+        layer as a pupil-plane phase on both passes (the pupil model).
+    guide_star_um
+        Lateral position ``(x, y)`` of a point guide star or bead centre (micrometres).
+    bead_diameter_um
+        Diameter of a bead (micrometres).
+    emission_order
+        1 for linear (scattering, one-photon fluorescence), 2 for two-photon emission.
+    """
+
+    reflector: Reflector = "mirror"
+    mirror_z_um: float = 0.0
+    exc_rad: np.ndarray | None = None
+    det_rad: np.ndarray | None = None
+    layer_rad: np.ndarray | None = None
+    layer_distance_um: float | None = None
+    guide_star_um: tuple[float, float] = (0.0, 0.0)
+    bead_diameter_um: float = 1.0
+    emission_order: int = 1
+
+    def __post_init__(self) -> None:
+        if self.reflector not in ("mirror", "point", "bead"):
+            raise ValueError(
+                f"Sample.reflector must be 'mirror', 'point' or 'bead', got {self.reflector!r}"
+            )
+        if not math.isfinite(self.mirror_z_um):
+            raise ValueError("Sample.mirror_z_um must be finite")
+        for name in ("exc_rad", "det_rad", "layer_rad"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            a = np.asarray(v, dtype=float)
+            if a.ndim != 1 or a.size < 1:
+                raise ValueError(f"Sample.{name} must be a 1-D coefficient vector, got shape {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"Sample.{name} contains NaN or inf")
+            object.__setattr__(self, name, a)
+        d = self.layer_distance_um
+        if d is not None and not (d > 0):
+            raise ValueError(f"Sample.layer_distance_um must be > 0 (or None), got {d}")
+        if self.emission_order not in (1, 2):
+            raise ValueError(f"Sample.emission_order must be 1 or 2, got {self.emission_order}")
+        _finite_positive(self, "bead_diameter_um")
+        gx, gy = self.guide_star_um
+        if not (math.isfinite(gx) and math.isfinite(gy)):
+            raise ValueError("Sample.guide_star_um must be finite")
+
+    @property
+    def has_finite_layer(self) -> bool:
+        """True when a layer is present at a finite distance (the non-pupil layer model)."""
+        return (
+            self.layer_rad is not None
+            and self.layer_distance_um is not None
+            and math.isfinite(self.layer_distance_um)
+        )
