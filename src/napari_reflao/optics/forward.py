@@ -77,6 +77,8 @@ class _Plan:
     cam_l: np.ndarray  # (P, M, N) left factors
     i0: float  # unaberrated on-axis focal intensity (normalisation)
     e0: float  # unaberrated on-axis focal amplitude
+    step_exc: np.ndarray  # (J,) largest neighbour-pixel step of each excitation SLM mode
+    step_det: np.ndarray  # (J,) same for the detection half
 
 
 class ForwardModel:
@@ -132,6 +134,8 @@ class ForwardModel:
         self._u2 = focal_coordinates(2 * n, 0.25)  # full-period focal grid
         self._ucam = focal_coordinates(p.camera_size_px, p.camera_pitch)
         self._mask = pupil_polar(n)[0] <= 1.0
+        # excitation-SLM grid when it is off-conjugate: the extended grid cropped to the beam
+        self._rs = self._r2[np.abs(self._r2) <= self.imperfections.beam_fill + 1e-9]
         self._plan = self._make_plan()
         xp = self.xp
         self._disk = xp.real(self._plan.disk)
@@ -142,8 +146,9 @@ class ForwardModel:
         self._cache: dict[Any, Any] = {}
 
     # ------------------------------------------------------------------ constants
-    def _slm_basis(self, reg: Any, size: int, extent: float) -> np.ndarray:
-        x, y = pupil_coordinates(size, extent)
+    def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:
+        x, y = np.meshgrid(coords, coords)
+        size = coords.size
         xs, ys = reg.to_slm(x, y)
         # Beyond its pupil circle the SLM pattern holds its rim value (rho clamped to 1): the
         # displayed phase is continuous, and the objective aperture selects what is used.
@@ -157,10 +162,10 @@ class ForwardModel:
         p, imp, n = self.params, self.imperfections, self._n
         disk = self._mask.astype(float)
         if imp.exc_slm_offset_mm != 0.0:
-            basis_exc = self._slm_basis(imp.exc_registration, 2 * n, 2.0)
+            basis_exc = self._slm_basis(imp.exc_registration, self._rs)
         else:
-            basis_exc = self._slm_basis(imp.exc_registration, n, 1.0) * disk.ravel()
-        basis_det = self._slm_basis(imp.det_registration, n, 1.0) * disk.ravel()
+            basis_exc = self._slm_basis(imp.exc_registration, self._r) * disk.ravel()
+        basis_det = self._slm_basis(imp.det_registration, self._r) * disk.ravel()
         # Z4 = sqrt(3) (2 x^2 + 2 y^2 - 1) is separable: fold each camera plane's defocus into
         # its DFT matrices (exp(i d sqrt3 (2 r^2 - 1/2)) per axis).
         d = _dft(self._ucam, self._r, -1, self._drho)
@@ -170,10 +175,18 @@ class ForwardModel:
             dk = d * f[None, :]
             lefts.append(dk)
             rights.append(dk.T)
-        cam_t = np.concatenate(rights, axis=1)
-        cam_l = np.stack(lefts)
         e0 = float(disk.sum() * self._drho**2)
-        return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0)
+        # each side carries 1/sqrt(e0): camera fields come out normalised to the unaberrated focus
+        cam_t = np.concatenate(rights, axis=1) / math.sqrt(e0)
+        cam_l = np.stack(lefts) / math.sqrt(e0)
+        steps = np.array([max_phase_step(b.reshape(n, n), self._mask) for b in basis_det])
+        if basis_exc.shape[1] == n * n:
+            steps_exc = np.array([max_phase_step(b.reshape(n, n), self._mask) for b in basis_exc])
+        else:
+            s = self._rs.size
+            m2 = np.hypot(*np.meshgrid(self._rs, self._rs)) <= imp.beam_fill
+            steps_exc = np.array([max_phase_step(b.reshape(s, s), m2) for b in basis_exc])
+        return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0, steps_exc, steps)
 
     def _const(self, key: Any, make: Any) -> Any:
         if key not in self._cache:
@@ -239,10 +252,10 @@ class ForwardModel:
             alpha = math.pi * lam_mm * imp.exc_slm_offset_mm / imp.slm_pupil_radius_mm**2
             self._check_chirp(abs(alpha), f"exc_slm_offset_mm={imp.exc_slm_offset_mm}")
             q = np.exp(-1j * alpha * self._u2**2)
-            k = _dft(self._u2, self._r2, -1, self._drho)
+            k = _dft(self._u2, self._rs, -1, self._drho)
             h = _dft(self._r, self._u2, +1, 0.25)  # back onto the N pupil grid
-            prop = h @ (q[:, None] * k)  # (N, 2N)
-            rho = pupil_polar(2 * self._n, 2.0)[0]
+            prop = h @ (q[:, None] * k)  # (N, S)
+            rho = np.hypot(*np.meshgrid(self._rs, self._rs))
             beam = (rho <= imp.beam_fill).astype(float)
             xp = self.xp
             return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(beam)
@@ -313,12 +326,22 @@ class ForwardModel:
 
         return self._const(key, make)
 
-    def _check_step(self, phi: Array, size: int, what: str) -> None:
+    def _check_step(
+        self, phi: Array, size: int, what: str, coeffs: Array | None = None, steps: Any = None
+    ) -> None:
         if not self.check_sampling:
             return
         xp = self.xp
+        if coeffs is not None:
+            # sum_j |c_j| max|dZ_j| bounds the step from above: most batches pass on this alone
+            bound = float(xp.to_numpy(abs(coeffs)).max(axis=0) @ steps)
+            if bound < math.pi:
+                return
         ph = phi.reshape(phi.shape[0], size, size)
-        mask = self._mask if size == self._n else (pupil_polar(size, 2.0)[0] <= 1.0)
+        if size == self._n:
+            mask = self._mask
+        else:
+            mask = np.hypot(*np.meshgrid(self._rs, self._rs)) <= self.imperfections.beam_fill
         mx = xp.real(mask[:, 1:] & mask[:, :-1])
         my = xp.real(mask[1:, :] & mask[:-1, :])
         sx = xp.amax(abs(ph[..., :, 1:] - ph[..., :, :-1]) * mx, axis=(-2, -1))
@@ -357,13 +380,13 @@ class ForwardModel:
         c, _ = self._coeffs(exc_rad, "exc_rad")
         phi = c @ self._basis_exc
         if self.imperfections.exc_slm_offset_mm != 0.0:
-            self._check_step(phi, 2 * self._n, "excitation SLM phase")
+            m = self._rs.size
+            self._check_step(phi, m, "excitation SLM phase", c, self._plan.step_exc)
             prop, prop_t, beam = self._exc_propagator()
-            m = 2 * self._n
             field = xp.exp_i(phi.reshape(-1, m, m)) * beam
             pupil = _apply(field, prop, prop_t) * self._disk
         else:
-            self._check_step(phi, self._n, "excitation SLM phase")
+            self._check_step(phi, self._n, "excitation SLM phase", c, self._plan.step_exc)
             pupil = xp.exp_i(phi.reshape(-1, self._n, self._n)) * self._disk
         pe, _ = self._pupil_phases(sample)
         return pupil * xp.exp_i(pe)
@@ -452,7 +475,7 @@ class ForwardModel:
             raise ValueError("an incoherent bead has no return pupil field; use intensity_stack")
         cd, _ = self._coeffs(det_rad, "det_rad")
         phi_det = cd @ self._basis_det
-        self._check_step(phi_det, self._n, "detection SLM phase")
+        self._check_step(phi_det, self._n, "detection SLM phase", cd, self._plan.step_det)
         n = self._n
         _, pd = self._pupil_phases(sample)
         if sample.reflector == "mirror":
@@ -501,19 +524,27 @@ class ForwardModel:
         return _apply(focal, h, h.T) * self._disk  # relay optics after the pinhole: same NA
 
     def camera_fields(self, pupil: Array) -> Array:
-        """Complex fields at the camera planes, ``(B, P, M, M)``, from a return pupil field."""
-        p = self.params
-        m = p.camera_size_px
+        """Complex camera fields ``(B, P, M, M)`` from a return pupil field (normalised to the
+        unaberrated in-focus field)."""
         pupil = self._pinhole(pupil)
+        return self.xp.stack(list(self._camera_planes(pupil)), axis=1)
+
+    def _camera_planes(self, pupil: Array) -> Any:
+        """Yield the normalised camera field of each plane, ``(B, M, M)``."""
         xp = self.xp
+        m = self.params.camera_size_px
         b, n = pupil.shape[0], self._n
-        # Two large GEMMs instead of B small ones: X_k = P D_k^T, then (X_k^T D_k^T) = E_k^T.
-        x = (pupil.reshape(b * n, n) @ self._cam_t).reshape(b, n, -1)  # (B, N, P*M)
-        planes = []
-        for k in range(p.n_planes):
+        # Two large GEMMs per plane instead of B small ones: with P^T, X = P^T [D_k^T ...] holds
+        # (D_k P)^T side by side; transposing each block back gives (D_k P), then (D_k P) D_k^T.
+        x = (xp.swap_last(pupil).reshape(b * n, n) @ self._cam_t).reshape(b, n, -1)
+        for k in range(self.params.n_planes):
             xk = xp.swap_last(x[..., k * m : (k + 1) * m]).reshape(b * m, n)
-            planes.append((xk @ self._cam_lt[k]).reshape(b, m, m))
-        return xp.stack(planes, axis=1).swapaxes(-1, -2)
+            yield (xk @ self._cam_lt[k]).reshape(b, m, m)
+
+    def _camera_intensity(self, pupil: Array) -> Array:
+        """Normalised camera intensities ``(B, P, M, M)`` from a return pupil field."""
+        pupil = self._pinhole(pupil)
+        return self.xp.stack([self.xp.abs2(e) for e in self._camera_planes(pupil)], axis=1)
 
     def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
         """Incoherent detection PSF at each camera plane (normalised), ``(B, P, M, M)``.
@@ -532,7 +563,7 @@ class ForwardModel:
             assert sample.layer_rad is not None
             extra = xp.real(self._sample_phase(sample.layer_rad))
         pupil = self._disk * xp.exp_i(pd + phi_det + extra)
-        return xp.abs2(self.camera_fields(pupil)) / self._plan.i0
+        return self._camera_intensity(pupil)
 
     def intensity_stack(self, exc_rad: Any, det_rad: Any, sample: Sample | None = None) -> Array:
         """Noise-free camera intensities ``(B, P, M, M)`` (or ``(P, M, M)`` for 1-D inputs).
@@ -546,8 +577,7 @@ class ForwardModel:
         if sample.reflector == "bead":
             out = self._bead_stack(exc_rad, det_rad, sample)
         else:
-            out = xp.abs2(self.camera_fields(self.return_pupil(exc_rad, det_rad, sample)))
-            out = out / self._plan.i0
+            out = self._camera_intensity(self.return_pupil(exc_rad, det_rad, sample))
         return out if (batched_e or batched_d) else out[0]
 
     def _bead_stack(self, exc_rad: Any, det_rad: Any, sample: Sample) -> Array:
