@@ -4,6 +4,15 @@ Import from here, not from the underscore modules.
 """
 
 from napari_reflao.optics.forward import ForwardModel, PhaseStepError, max_phase_step
+from napari_reflao.optics.metrics import (
+    bead_image,
+    bead_peak_signal,
+    excitation_psf,
+    excitation_strehl,
+    rms_wavefront,
+    strehl_ratio,
+    two_photon_signal,
+)
 from napari_reflao.optics.parameters import (
     CameraModel,
     Imperfections,
@@ -38,6 +47,10 @@ __all__ = [
     "PhaseStepError",
     "Registration",
     "Sample",
+    "bead_image",
+    "bead_peak_signal",
+    "excitation_psf",
+    "excitation_strehl",
     "fit_coefficients",
     "focal_coordinates",
     "max_phase_step",
@@ -50,6 +63,9 @@ __all__ = [
     "pupil_coordinates",
     "pupil_disk",
     "pupil_polar",
+    "rms_wavefront",
+    "strehl_ratio",
+    "two_photon_signal",
     "zernike",
     "zernike_basis",
     "zernike_radial",

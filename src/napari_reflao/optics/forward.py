@@ -25,6 +25,7 @@ Intensities are normalised so the unaberrated in-focus peak on the optical axis 
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -143,7 +144,7 @@ class ForwardModel:
         self._basis_det = xp.real(self._plan.basis_det)
         self._cam_t = xp.complex(self._plan.cam_t)
         self._cam_lt = xp.complex(np.ascontiguousarray(self._plan.cam_l.transpose(0, 2, 1)))
-        self._cache: dict[Any, Any] = {}
+        self._cache: OrderedDict[Any, Any] = OrderedDict()
 
     # ------------------------------------------------------------------ constants
     def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:
@@ -189,9 +190,14 @@ class ForwardModel:
         return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0, steps_exc, steps)
 
     def _const(self, key: Any, make: Any) -> Any:
-        if key not in self._cache:
-            self._cache[key] = make()
-        return self._cache[key]
+        """Memoised constant; least recently used entries beyond 32 are dropped."""
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        value = self._cache[key] = make()
+        while len(self._cache) > 32:
+            self._cache.popitem(last=False)
+        return value
 
     def _chirp_coefficient(self, distance_um: float) -> float:
         """Quadratic phase (rad per (lambda/NA)^2) of propagating a focus by ``distance_um``."""
