@@ -139,7 +139,9 @@ def test_strong_odd_layer_aberration_fails_to_cancel_near_the_reflector(ideal):
     # The paper's Fig. 1e: odd modes cancel when weak, not when strong and the layer is close.
     clean = ideal.intensity_stack(None, None)
     weak = ideal.intensity_stack(None, None, Sample(layer_rad=mode(7, 0.3), layer_distance_um=500))
-    strong = ideal.intensity_stack(None, None, Sample(layer_rad=mode(7, 4.0), layer_distance_um=500))
+    strong = ideal.intensity_stack(
+        None, None, Sample(layer_rad=mode(7, 4.0), layer_distance_um=500)
+    )
     assert np.abs(weak - clean).max() < 0.02
     assert np.abs(strong - clean).max() > 0.1
 
@@ -234,13 +236,17 @@ def test_torch_equals_numpy_within_float32_tolerance():
         assert b.dtype == np.float32
         assert np.abs(a - b).max() < 2e-5 * max(1.0, a.max())
     cam = CameraModel.noiseless()
-    assert np.array_equal(
-        ref.render(ref.intensity_stack(exc, det), cam),
-        fast.render(fast.intensity_stack(exc, det), cam).numpy(),
-    ) or np.abs(
-        ref.render(ref.intensity_stack(exc, det), cam).astype(int)
-        - fast.render(fast.intensity_stack(exc, det), cam).numpy().astype(int)
-    ).max() <= 1
+    assert (
+        np.array_equal(
+            ref.render(ref.intensity_stack(exc, det), cam),
+            fast.render(fast.intensity_stack(exc, det), cam).numpy(),
+        )
+        or np.abs(
+            ref.render(ref.intensity_stack(exc, det), cam).astype(int)
+            - fast.render(fast.intensity_stack(exc, det), cam).numpy().astype(int)
+        ).max()
+        <= 1
+    )
 
 
 def test_camera_is_8_bit_with_auto_exposure_and_seeded_noise(ideal):
@@ -270,3 +276,17 @@ def test_bad_inputs_name_the_problem(ideal):
         Sample(reflector="glass")
     with pytest.raises(ValueError, match="layer_distance_um"):
         ideal.intensity_stack(None, None, Sample(layer_rad=mode(7, 1.0), layer_distance_um=1.0))
+
+
+def test_slm_fields_and_coefficients_give_the_same_images():
+    rng = np.random.default_rng(5)
+    c, d = rng.normal(0, 0.4, (2, 3, J))
+    for imp in (Imperfections.none(), Imperfections.typical()):
+        model = ForwardModel(SMALL, imp, n_modes=J)
+        direct = model.intensity_stack(c, d)
+        via_fields = model.intensity_stack_from_fields(
+            model.slm_field(c, "exc"), model.slm_field(d, "det")
+        )
+        assert np.allclose(direct, via_fields, atol=1e-12)
+    with pytest.raises(ValueError, match="det_field must have shape"):
+        model.intensity_stack_from_fields(model.slm_field(c, "exc"), np.ones((5, 5)))

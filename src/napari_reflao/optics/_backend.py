@@ -105,7 +105,9 @@ def _parallel_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.nda
     half = flat.size // 2
     children = rng.spawn(2)
     parts = (flat[:half], flat[half:])
-    t = threading.Thread(target=children[0].standard_normal, kwargs={"out": parts[0], "dtype": np.float32})
+    t = threading.Thread(
+        target=children[0].standard_normal, kwargs={"out": parts[0], "dtype": np.float32}
+    )
     t.start()
     children[1].standard_normal(out=parts[1], dtype=np.float32)
     t.join()

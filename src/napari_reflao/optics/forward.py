@@ -300,7 +300,7 @@ class ForwardModel:
         return np.asarray(phase_map(c, self._n))
 
     def _pupil_phases(self, sample: Sample) -> tuple[Array, Array]:
-        """Pupil-plane sample phases (exc pass, return pass) incl. mirror defocus and pupil layer."""
+        """Pupil-plane sample phases (exc, return pass): sample, mirror defocus, pupil layer."""
         key = (
             "sample_phase",
             sample.mirror_z_um,
@@ -361,18 +361,54 @@ class ForwardModel:
 
     # ------------------------------------------------------------------ physics
     def slm_phase(self, coefficients: Any, half: str = "exc") -> Array:
-        """SLM pattern of one half as seen on the objective pupil (radians, (B, N, N)).
+        """SLM pattern of one half on the grid where it acts (radians, ``(B, S, S)``).
 
-        For an off-conjugate excitation SLM this is the pattern on the SLM plane, on the
-        extended ``2N`` grid (+/-2 pupil radii).
+        The detection half and a conjugate excitation half: the ``N x N`` objective pupil grid.
+        An off-conjugate excitation half: the SLM-plane grid :attr:`exc_slm_coords` (the beam).
+        The half's registration on the pupil is included.
         """
         if half not in ("exc", "det"):
             raise ValueError(f"half must be 'exc' or 'det', got {half!r}")
         c, _ = self._coeffs(coefficients, f"{half}_rad")
         basis = self._basis_exc if half == "exc" else self._basis_det
-        size = int(round(math.sqrt(basis.shape[1])))
-        phi = (c @ basis).reshape(c.shape[0], size, size)
-        return phi
+        size = round(math.sqrt(basis.shape[1]))
+        phi = c @ basis
+        steps = self._plan.step_exc if half == "exc" else self._plan.step_det
+        self._check_step(
+            phi, size, f"{'excitation' if half == 'exc' else 'detection'} SLM phase", c, steps
+        )
+        return phi.reshape(c.shape[0], size, size)
+
+    def slm_field(self, coefficients: Any, half: str = "exc") -> Array:
+        """Complex reflectance ``exp(i phi)`` of an SLM half on its grid (see :meth:`slm_phase`)."""
+        return self.xp.exp_i(self.slm_phase(coefficients, half))
+
+    @property
+    def exc_slm_coords(self) -> np.ndarray:
+        """1-D coordinates (objective pupil radii) of the grid the excitation SLM field lives on."""
+        return (self._rs if self.imperfections.exc_slm_offset_mm != 0.0 else self._r).copy()
+
+    @property
+    def pupil_coords(self) -> np.ndarray:
+        """1-D coordinates (pupil radii) of the ``N x N`` objective pupil grid."""
+        return self._r.copy()
+
+    def _field_input(self, field: Any, size: int, name: str) -> Array:
+        xp = self.xp
+        if xp.name == "torch" and isinstance(field, xp.torch.Tensor):
+            a = field.to(dtype=xp.cdtype, device=xp.device)
+        else:
+            a = xp.complex(np.asarray(field))
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim != 3 or tuple(a.shape[-2:]) != (size, size):
+            raise ValueError(
+                f"{name} must have shape ({size}, {size}) or (B, {size}, {size}), "
+                f"got {tuple(a.shape)}"
+            )
+        if not xp.isfinite_all(a.real) or not xp.isfinite_all(a.imag):
+            raise ValueError(f"{name} contains NaN or inf")
+        return a
 
     def excitation_pupil(self, exc_rad: Any, sample: Sample | None = None) -> Array:
         """Complex excitation field in the objective pupil, ``(B, N, N)``.
@@ -381,19 +417,24 @@ class ForwardModel:
         objective aperture, the pupil-plane sample phase of the excitation pass and the
         mirror defocus. A finite-distance layer is not included (it is not in the pupil).
         """
+        return self._exc_pupil(self.slm_field(exc_rad, "exc"), sample)
+
+    def excitation_pupil_from_field(self, exc_field: Any, sample: Sample | None = None) -> Array:
+        """Like :meth:`excitation_pupil`, from the excitation SLM field on :attr:`exc_slm_coords`.
+
+        This is how a simulated bench feeds the pixels actually displayed on an SLM.
+        """
+        size = self.exc_slm_coords.size
+        return self._exc_pupil(self._field_input(exc_field, size, "exc_field"), sample)
+
+    def _exc_pupil(self, slm_field: Array, sample: Sample | None) -> Array:
         sample = sample if sample is not None else Sample()
         xp = self.xp
-        c, _ = self._coeffs(exc_rad, "exc_rad")
-        phi = c @ self._basis_exc
         if self.imperfections.exc_slm_offset_mm != 0.0:
-            m = self._rs.size
-            self._check_step(phi, m, "excitation SLM phase", c, self._plan.step_exc)
             prop, prop_t, beam = self._exc_propagator()
-            field = xp.exp_i(phi.reshape(-1, m, m)) * beam
-            pupil = _apply(field, prop, prop_t) * self._disk
+            pupil = _apply(slm_field * beam, prop, prop_t) * self._disk
         else:
-            self._check_step(phi, self._n, "excitation SLM phase", c, self._plan.step_exc)
-            pupil = xp.exp_i(phi.reshape(-1, self._n, self._n)) * self._disk
+            pupil = slm_field * self._disk
         pe, _ = self._pupil_phases(sample)
         return pupil * xp.exp_i(pe)
 
@@ -424,20 +465,23 @@ class ForwardModel:
         (B, M, M) complex; ``|E|^2 = 1`` at the unaberrated focus.
         """
         sample = sample if sample is not None else Sample()
+        return self._focus_from_pupil(self.excitation_pupil(exc_rad, sample), sample, coords)
+
+    def _focus_from_pupil(self, pupil: Array, sample: Sample, coords: np.ndarray | None) -> Array:
         xp = self.xp
         u = self._u2 if coords is None else np.asarray(coords, dtype=float)
-        pupil = self.excitation_pupil(exc_rad, sample)
         e0 = self._plan.e0
         if sample.has_finite_layer:
             assert sample.layer_distance_um is not None
             p2 = self._to_layer(pupil, sample)
+            dist = float(sample.layer_distance_um)
 
             def make() -> tuple[Array, Array]:
-                alpha = self._chirp_coefficient(float(sample.layer_distance_um))  # type: ignore[arg-type]
+                alpha = self._chirp_coefficient(dist)
                 k = np.exp(1j * alpha * u**2)[:, None] * _dft(u, self._r2, -1, self._drho)
                 return xp.complex(k), xp.complex(k.T.copy())
 
-            kl, kr = self._const(("exc_field_layer", sample.layer_distance_um, u.tobytes()), make)
+            kl, kr = self._const(("exc_field_layer", dist, u.tobytes()), make)
             return _apply(p2, kl, kr) / e0
 
         def make_plain() -> tuple[Array, Array]:
@@ -447,13 +491,17 @@ class ForwardModel:
         dl, dr = self._const(("exc_field", u.tobytes()), make_plain)
         return _apply(pupil, dl, dr) / e0
 
-    def excitation_on_axis(self, exc_rad: Any, sample: Sample | None = None, at_um: tuple[float, float] = (0.0, 0.0)) -> Array:
-        """Excitation field at one point of the reflector plane (normalised), shape ``(B,)``."""
+    def excitation_on_axis(
+        self, exc_rad: Any, sample: Sample | None = None, at_um: tuple[float, float] = (0.0, 0.0)
+    ) -> Array:
+        """Excitation field (normalised) at one point ``at_um`` (micrometres), shape ``(B,)``."""
         sample = sample if sample is not None else Sample()
+        return self._field_at(self.excitation_pupil(exc_rad, sample), sample, at_um)
+
+    def _field_at(self, pupil: Array, sample: Sample, at_um: tuple[float, float]) -> Array:
         lam = self.params.lambda_over_na_um
         xs = np.array([at_um[0] / lam])
         ys = np.array([at_um[1] / lam])
-        pupil = self.excitation_pupil(exc_rad, sample)
         xp = self.xp
         if sample.has_finite_layer:
             assert sample.layer_distance_um is not None
@@ -476,26 +524,29 @@ class ForwardModel:
         an incoherent bead (use :meth:`intensity_stack`).
         """
         sample = sample if sample is not None else Sample()
-        xp = self.xp
         if sample.reflector == "bead":
             raise ValueError("an incoherent bead has no return pupil field; use intensity_stack")
-        cd, _ = self._coeffs(det_rad, "det_rad")
-        phi_det = cd @ self._basis_det
-        self._check_step(phi_det, self._n, "detection SLM phase", cd, self._plan.step_det)
+        return self._return_pupil(
+            self.excitation_pupil(exc_rad, sample), self.slm_field(det_rad, "det"), sample
+        )
+
+    def _return_pupil(self, pupil: Array, det_field: Array, sample: Sample) -> Array:
+        xp = self.xp
         n = self._n
         _, pd = self._pupil_phases(sample)
         if sample.reflector == "mirror":
-            pupil = self.excitation_pupil(exc_rad, sample)
             if sample.has_finite_layer:
                 assert sample.layer_distance_um is not None and sample.layer_rad is not None
                 _, bounce, from_layer = self._layer_ops(sample.layer_distance_um)
                 p2 = self._to_layer(pupil, sample)
-                q2 = _apply(p2, bounce, bounce.T) * xp.exp_i(self._layer_phase_ext(sample.layer_rad))
+                q2 = _apply(p2, bounce, bounce.T) * xp.exp_i(
+                    self._layer_phase_ext(sample.layer_rad)
+                )
                 ret = _apply(q2, from_layer, from_layer.T)
             else:
                 ret = xp.flip2(pupil)
         else:  # point guide star
-            amp = self.excitation_on_axis(exc_rad, sample, sample.guide_star_um)
+            amp = self._field_at(pupil, sample, sample.guide_star_um)
             lam = self.params.lambda_over_na_um
             x0, y0 = sample.guide_star_um[0] / lam, sample.guide_star_um[1] / lam
             if sample.has_finite_layer:
@@ -503,14 +554,16 @@ class ForwardModel:
                 _, _, from_layer = self._layer_ops(sample.layer_distance_um)
                 alpha = self._chirp_coefficient(sample.layer_distance_um)
                 x2, y2 = pupil_coordinates(2 * n, 2.0)
-                wave = np.exp(1j * alpha * (x0**2 + y0**2)) * np.exp(-2j * np.pi * (x2 * x0 + y2 * y0))
+                wave = np.exp(1j * alpha * (x0**2 + y0**2)) * np.exp(
+                    -2j * np.pi * (x2 * x0 + y2 * y0)
+                )
                 q2 = xp.complex(wave) * xp.exp_i(self._layer_phase_ext(sample.layer_rad))
                 ret = _apply(q2, from_layer, from_layer.T)[None] * amp[:, None, None]
             else:
                 x, y = pupil_coordinates(n)
                 wave = xp.complex(np.exp(-2j * np.pi * (x * x0 + y * y0)))
                 ret = wave[None] * amp[:, None, None]
-        return ret * self._disk * xp.exp_i(pd + phi_det.reshape(-1, n, n))
+        return ret * self._disk * xp.exp_i(pd) * det_field
 
     def _pinhole(self, pupil: Array) -> Array:
         d = self.params.pinhole_diameter
@@ -530,8 +583,10 @@ class ForwardModel:
         return _apply(focal, h, h.T) * self._disk  # relay optics after the pinhole: same NA
 
     def camera_fields(self, pupil: Array) -> Array:
-        """Complex camera fields ``(B, P, M, M)`` from a return pupil field (normalised to the
-        unaberrated in-focus field)."""
+        """Complex camera fields ``(B, P, M, M)`` from a return pupil field.
+
+        Normalised to the unaberrated in-focus field.
+        """
         pupil = self._pinhole(pupil)
         return self.xp.stack(list(self._camera_planes(pupil)), axis=1)
 
@@ -560,37 +615,54 @@ class ForwardModel:
         SLM half.
         """
         sample = sample if sample is not None else Sample()
+        return self._detection_psf(self.slm_field(det_rad, "det"), sample)
+
+    def _detection_psf(self, det_field: Array, sample: Sample) -> Array:
         xp = self.xp
-        cd, _ = self._coeffs(det_rad, "det_rad")
-        phi_det = (cd @ self._basis_det).reshape(-1, self._n, self._n)
         _, pd = self._pupil_phases(sample)
-        extra = 0.0
         if sample.has_finite_layer:
             assert sample.layer_rad is not None
-            extra = xp.real(self._sample_phase(sample.layer_rad))
-        pupil = self._disk * xp.exp_i(pd + phi_det + extra)
-        return self._camera_intensity(pupil)
+            pd = pd + xp.real(self._sample_phase(sample.layer_rad))
+        return self._camera_intensity(self._disk * xp.exp_i(pd) * det_field)
 
     def intensity_stack(self, exc_rad: Any, det_rad: Any, sample: Sample | None = None) -> Array:
         """Noise-free camera intensities ``(B, P, M, M)`` (or ``(P, M, M)`` for 1-D inputs).
 
         Normalised so the unaberrated in-focus reflected peak is 1.
         """
-        sample = sample if sample is not None else Sample()
-        xp = self.xp
         _, batched_e = self._coeffs(exc_rad, "exc_rad")
         _, batched_d = self._coeffs(det_rad, "det_rad")
-        if sample.reflector == "bead":
-            out = self._bead_stack(exc_rad, det_rad, sample)
-        else:
-            out = self._camera_intensity(self.return_pupil(exc_rad, det_rad, sample))
+        out = self._intensity(
+            self.excitation_pupil(exc_rad, sample), self.slm_field(det_rad, "det"), sample
+        )
         return out if (batched_e or batched_d) else out[0]
 
-    def _bead_stack(self, exc_rad: Any, det_rad: Any, sample: Sample) -> Array:
+    def intensity_stack_from_fields(
+        self, exc_field: Any, det_field: Any, sample: Sample | None = None
+    ) -> Array:
+        """Camera intensities ``(B, P, M, M)`` from SLM fields rather than coefficients.
+
+        ``exc_field`` lives on :attr:`exc_slm_coords`, ``det_field`` on the ``N x N`` pupil grid
+        (complex reflectances ``exp(i phi)`` sampled from the displayed SLM pixels).
+        """
+        exc = self.excitation_pupil_from_field(exc_field, sample)
+        det = self._field_input(det_field, self._n, "det_field")
+        return self._intensity(exc, det, sample)
+
+    def _intensity(self, exc_pupil: Array, det_field: Array, sample: Sample | None) -> Array:
+        sample = sample if sample is not None else Sample()
+        b_exc, b_det = exc_pupil.shape[0], det_field.shape[0]
+        if b_exc != b_det and 1 not in (b_exc, b_det):
+            raise ValueError(f"excitation and detection batch sizes differ: {b_exc} vs {b_det}")
+        if sample.reflector == "bead":
+            return self._bead_stack(exc_pupil, det_field, sample)
+        return self._camera_intensity(self._return_pupil(exc_pupil, det_field, sample))
+
+    def _bead_stack(self, exc_pupil: Array, det_field: Array, sample: Sample) -> Array:
         xp = self.xp
         p = self.params
         lam = p.lambda_over_na_um
-        e = self.excitation_field(exc_rad, sample, coords=self._ucam)
+        e = self._focus_from_pupil(exc_pupil, sample, self._ucam)
         x, y = np.meshgrid(self._ucam * lam, self._ucam * lam)
         gx, gy = sample.guide_star_um
         disk = (np.hypot(x - gx, y - gy) <= sample.bead_diameter_um / 2.0).astype(float)
@@ -598,12 +670,12 @@ class ForwardModel:
             disk[np.unravel_index(np.argmin(np.hypot(x - gx, y - gy)), disk.shape)] = 1.0
         disk /= disk.sum()
         emission = xp.real(disk) * xp.abs2(e) ** sample.emission_order  # (B, M, M)
-        psf = self.detection_psf(det_rad, sample)  # (B, P, M, M)
+        psf = self._detection_psf(det_field, sample)  # (B, P, M, M)
         return xp.fftconv_same(emission[:, None], psf)
 
     # ------------------------------------------------------------------ cameras
     def render(self, intensity: Array, camera: CameraModel | None = None, rng: Any = None) -> Array:
-        """8-bit camera images from normalised intensities (any leading shape, last three (P, M, M)).
+        """8-bit camera images from normalised intensities (``(..., P, M, M)``).
 
         Auto-exposure scales each stack (all planes together) so its brightest pixel reaches
         ``camera.auto_level_counts``; a fixed exposure multiplies by ``camera.exposure``.
@@ -626,7 +698,7 @@ class ForwardModel:
         camera: CameraModel | None = None,
         rng: Any = None,
     ) -> Array:
-        """8-bit focus stacks ``(B, P, M, M)`` (``(P, M, M)`` for 1-D inputs) for SLM coefficients."""
+        """8-bit focus stacks ``(B, P, M, M)`` (``(P, M, M)`` for 1-D inputs) from coefficients."""
         return self.render(self.intensity_stack(exc_rad, det_rad, sample), camera, rng)
 
     def to_numpy(self, a: Array) -> np.ndarray:
@@ -659,4 +731,3 @@ class ForwardModel:
             "backend": self.xp.name,
             "precision": self.xp.precision,
         }
-

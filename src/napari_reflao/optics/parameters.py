@@ -152,7 +152,9 @@ class Imperfections:
             raise ValueError("Imperfections.exc_slm_offset_mm must be finite")
         _finite_positive(self, "slm_pupil_radius_mm", "beam_fill")
         if self.beam_fill < 1.0:
-            raise ValueError(f"Imperfections.beam_fill must be >= 1 pupil radius, got {self.beam_fill}")
+            raise ValueError(
+                f"Imperfections.beam_fill must be >= 1 pupil radius, got {self.beam_fill}"
+            )
 
     @classmethod
     def none(cls) -> Imperfections:
@@ -168,8 +170,12 @@ class Imperfections:
         the conjugate plane.
         """
         return cls(
-            exc_registration=Registration(shift_x=0.02, shift_y=-0.015, scale=1.0, rotation_deg=0.5),
-            det_registration=Registration(shift_x=-0.01, shift_y=0.025, scale=1.01, rotation_deg=-0.5),
+            exc_registration=Registration(
+                shift_x=0.02, shift_y=-0.015, scale=1.0, rotation_deg=0.5
+            ),
+            det_registration=Registration(
+                shift_x=-0.01, shift_y=0.025, scale=1.01, rotation_deg=-0.5
+            ),
             exc_slm_offset_mm=25.0,
         )
 
@@ -283,7 +289,9 @@ class Sample:
                 continue
             a = np.asarray(v, dtype=float)
             if a.ndim != 1 or a.size < 1:
-                raise ValueError(f"Sample.{name} must be a 1-D coefficient vector, got shape {a.shape}")
+                raise ValueError(
+                    f"Sample.{name} must be a 1-D coefficient vector, got shape {a.shape}"
+                )
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"Sample.{name} contains NaN or inf")
             object.__setattr__(self, name, a)

@@ -94,26 +94,28 @@ def nm_to_noll(n: int, m: int) -> int:
 
 
 def parity(j: int) -> int:
-    """Inversion parity of Noll mode ``j``: ``+1`` if ``Z_j(-rho) = Z_j(rho)`` (even ``m``), else ``-1``."""
+    """Inversion parity of Noll mode ``j``: ``+1`` if ``Z_j(-rho) = Z_j(rho)`` (even m), else -1."""
     _, m = noll_to_nm(j)
     return 1 if m % 2 == 0 else -1
 
 
 def parity_vector(n_modes: int) -> np.ndarray:
-    """Parities ``(-1)^m`` of modes ``j = 1 .. n_modes`` as a float array of shape ``(n_modes,)``."""
+    """Parities ``(-1)^m`` of modes ``j = 1 .. n_modes``, float array of shape ``(n_modes,)``."""
     if n_modes < 1:
         raise ValueError(f"n_modes must be >= 1, got {n_modes}")
     return np.array([parity(j) for j in range(1, n_modes + 1)], dtype=float)
 
 
 def zernike_radial(n: int, m: int, rho: np.ndarray) -> np.ndarray:
-    """Radial polynomial ``R_n^|m|(rho)`` (unnormalised, ``R(1) = 1``) at radii ``rho`` (pupil radii)."""
+    """Radial polynomial ``R_n^|m|(rho)`` (unnormalised, ``R(1) = 1``); ``rho`` in pupil radii."""
     am = abs(m)
     rho = np.asarray(rho, dtype=float)
     out = np.zeros_like(rho)
     for s in range((n - am) // 2 + 1):
-        c = (-1) ** s * factorial(n - s) / (
-            factorial(s) * factorial((n + am) // 2 - s) * factorial((n - am) // 2 - s)
+        c = (
+            (-1) ** s
+            * factorial(n - s)
+            / (factorial(s) * factorial((n + am) // 2 - s) * factorial((n - am) // 2 - s))
         )
         out = out + c * rho ** (n - 2 * s)
     return out

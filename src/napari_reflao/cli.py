@@ -1,0 +1,214 @@
+"""The ``reflao`` command line.
+
+One subcommand per task. Each lives in two small functions, so others can be added in the same
+style (``simulate``, ``train``, ``evaluate``, ``correct``, ``calibrate``, ``demo``, ``stack``):
+
+- ``_add_<name>(subparsers)`` registers the subcommand and its options and sets
+  ``func=_cmd_<name>``; append it to :data:`_SUBCOMMANDS`.
+- ``_cmd_<name>(args) -> int`` does the work and returns the exit code. Heavy imports (numpy,
+  the optics, torch) go inside it, so ``reflao --help`` stays fast.
+
+Errors from bad input (``ValueError`` raised anywhere below a command) print one line
+``reflao <cmd>: error: <message>`` on stderr and exit with code 2, as argparse does for bad
+options; no traceback.
+
+Examples
+--------
+>>> main(["sensing", "--ideal", "--modes", "6", "--pupil-size", "32", "--camera-size", "32"])
+... # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import TYPE_CHECKING, Any
+
+from napari_reflao import __version__
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Sequence
+
+__all__ = ["main"]
+
+EXIT_OK = 0
+EXIT_USAGE = 2  # bad input, as argparse
+
+
+# ----------------------------------------------------------------------------- shared helpers
+def _positive_float(text: str) -> float:
+    """Parse an option value: a finite number > 0."""
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def _nonnegative_float(text: str) -> float:
+    """Parse an option value: a finite number >= 0."""
+    v = _finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def _finite_float(text: str) -> float:
+    """Parse an option value: a finite number."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return v
+
+
+def _random_coefficients(rng: Any, n_modes: int, rms_rad: float) -> Any:
+    """Gaussian draw over modes 2..J scaled to ``rms_rad`` radians RMS (piston 0)."""
+    import numpy as np
+
+    c = np.zeros(n_modes)
+    if rms_rad > 0 and n_modes > 1:
+        c[1:] = rng.standard_normal(n_modes - 1)
+        c *= rms_rad / np.linalg.norm(c)
+    return c
+
+
+def _print_json(obj: Any) -> None:
+    print(json.dumps(obj, allow_nan=False))
+
+
+# ----------------------------------------------------------------------------- sensing
+def _add_sensing(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "sensing",
+        help="which excitation/detection modes a setup can separate (Jacobian analysis)",
+        description=(
+            "Jacobian of the noise-free camera stack with respect to the excitation and detection "
+            "SLM coefficients, at one operating point: singular values, null space, and per mode "
+            "its sensitivity, separability and Cramer-Rao bound, per inversion parity. "
+            "Larger grids and more modes are slower: the default (64 px pupil, 96 px camera, "
+            "15 modes) takes about a second; --pupil-size 128 --camera-size 192 --modes 28 a few "
+            "seconds."
+        ),
+    )
+    p.add_argument("--modes", type=int, default=15, metavar="J",
+                   help="Zernike modes per SLM half, Z1..ZJ (default 15)")
+    p.add_argument("--pupil-size", type=int, default=64, metavar="N",
+                   help="pupil grid in pixels (even, >= 16; default 64)")
+    p.add_argument("--camera-size", type=int, default=96, metavar="M",
+                   help="camera crop in pixels, at 1/4 lambda/NA (even; <= 2 N; default 96)")
+    imp = p.add_mutually_exclusive_group()
+    imp.add_argument("--ideal", dest="imperfections", action="store_const", const="ideal",
+                     help="no imperfections: registered halves, conjugate SLM")
+    imp.add_argument("--typical", dest="imperfections", action="store_const", const="typical",
+                     help="a real rig's imperfections (default)")
+    p.set_defaults(imperfections="typical")
+    p.add_argument("--layer-distance-um", type=_positive_float, default=None, metavar="L",
+                   help="add a random aberrating layer L micrometres above the mirror")
+    p.add_argument("--layer-scale", type=_nonnegative_float, default=None, metavar="S",
+                   help="layer strength, radians RMS (default 2 with --layer-distance-um; "
+                        "alone: a pupil-plane layer)")
+    p.add_argument("--seed", type=int, default=0, metavar="K",
+                   help="seed of the operating point and the layer (default 0)")
+    p.add_argument("--scale", type=_nonnegative_float, default=0.0, metavar="S",
+                   help="operating point: random exc and det aberrations of S radians RMS each "
+                        "(default 0: the corrected state)")
+    p.add_argument("--threshold", type=_finite_float, default=None, metavar="T",
+                   help="separability from which a mode counts as separable (default 0.1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.set_defaults(func=_cmd_sensing)
+
+
+def _cmd_sensing(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from napari_reflao.optics import ForwardModel, Imperfections, OpticalParams, Sample
+    from napari_reflao.optics.sensing import DEFAULT_THRESHOLD, sensing_analysis
+
+    if args.modes < 2:
+        raise ValueError(f"--modes must be >= 2 (piston alone is invisible), got {args.modes}")
+    params = OpticalParams(pupil_size_px=args.pupil_size, camera_size_px=args.camera_size)
+    ideal = args.imperfections == "ideal"
+    imperfections = Imperfections.none() if ideal else Imperfections.typical()
+    model = ForwardModel(params, imperfections, args.modes)
+    # independent streams: the layer does not change with --scale, nor exc/det with the layer
+    rng_exc, rng_det, rng_layer = np.random.default_rng(args.seed).spawn(3)
+    exc = _random_coefficients(rng_exc, args.modes, args.scale)
+    det = _random_coefficients(rng_det, args.modes, args.scale)
+    sample = Sample()
+    if args.layer_distance_um is not None or args.layer_scale is not None:
+        scale = 2.0 if args.layer_scale is None else args.layer_scale
+        layer = _random_coefficients(rng_layer, args.modes, scale)
+        sample = Sample(layer_rad=layer, layer_distance_um=args.layer_distance_um)
+    threshold = DEFAULT_THRESHOLD if args.threshold is None else args.threshold
+    report = sensing_analysis(model, exc, det, sample, threshold=threshold)
+    if args.json:
+        out = report.to_dict()
+        out["command"] = {
+            "name": "sensing",
+            "argv": {k: v for k, v in vars(args).items() if k not in ("func",)},
+            "version": __version__,
+        }
+        _print_json(out)
+    else:
+        print(report.to_text())
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- main
+_SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (_add_sensing,)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="reflao",
+        description="napari-reflao: adaptive optics from reflected light (simulation, analysis).",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="<command>")
+    for add in _SUBCOMMANDS:
+        add(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``reflao`` command line; returns the exit code.
+
+    Parameters
+    ----------
+    argv
+        Arguments without the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 on success, 2 for bad input (one ``reflao <cmd>: error: ...`` line on stderr),
+        130 when interrupted.
+    """
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(None if argv is None else list(argv))
+    except SystemExit as exc:  # --help, --version, or an argparse usage error (already printed)
+        if isinstance(exc.code, int):
+            return exc.code
+        return EXIT_OK if exc.code is None else EXIT_USAGE
+    if args.command is None:
+        parser.print_usage(sys.stderr)
+        print("reflao: error: a command is required (see reflao --help)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return int(args.func(args))
+    except ValueError as exc:
+        message = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"reflao {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"reflao {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

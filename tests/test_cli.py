@@ -1,0 +1,125 @@
+"""The ``reflao`` command line, run in-process."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from napari_reflao.cli import main
+
+TINY = ["--modes", "6", "--pupil-size", "32", "--camera-size", "32"]
+
+
+def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1  # exactly one JSON object on one line
+    return json.loads(out)
+
+
+def test_sensing_json_reports_the_analysis(capsys: pytest.CaptureFixture[str]) -> None:
+    d = _json(capsys, ["sensing", *TINY, "--json"])
+    for key in (
+        "n_modes",
+        "columns",
+        "singular_values",
+        "rank",
+        "null_space_dim",
+        "rank_exc",
+        "rank_det",
+        "null_space",
+        "modes",
+        "parity_summary",
+        "rtol",
+        "threshold",
+        "exc_rad",
+        "det_rad",
+        "config",
+        "command",
+    ):
+        assert key in d, key
+    assert d["n_modes"] == 6
+    assert len(d["modes"]) == 10
+    assert set(d["modes"][0]) >= {
+        "j", "path", "parity", "sensitivity", "separability", "pairwise_separability",
+        "crb_rad", "crb_one_path_rad", "separable",
+    }
+    assert d["config"]["params"]["pupil_size_px"] == 32
+    assert d["config"]["imperfections_ideal"] is False  # --typical is the default
+    assert d["command"]["name"] == "sensing"
+    assert all(c == 0.0 for c in d["exc_rad"])  # default operating point: zero
+
+
+def test_sensing_ideal_json_finds_the_parity_null_space(capsys: pytest.CaptureFixture[str]) -> None:
+    d = _json(capsys, ["sensing", *TINY, "--ideal", "--scale", "0.3", "--seed", "2", "--json"])
+    assert d["config"]["imperfections_ideal"] is True
+    assert d["null_space_dim"] == 5
+    assert abs(sum(c * c for c in d["exc_rad"]) ** 0.5 - 0.3) < 1e-12
+
+
+def test_sensing_with_a_layer(capsys: pytest.CaptureFixture[str]) -> None:
+    d = _json(capsys, ["sensing", *TINY, "--ideal", "--layer-distance-um", "500", "--json"])
+    sample = d["config"]["sample"]
+    assert sample["layer_distance_um"] == 500.0
+    assert abs(sum(c * c for c in sample["layer_rad"]) ** 0.5 - 2.0) < 1e-12  # default 2 rad RMS
+    assert d["null_space_dim"] < 5
+
+
+def test_sensing_prints_a_table_by_default(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sensing", *TINY]) == 0
+    out = capsys.readouterr().out
+    assert "Sensing analysis" in out and "separ" in out and "median" in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sensing", "--pupil-size", "15"],  # OpticalParams refuses: ValueError
+        ["sensing", *TINY, "--modes", "1"],
+        ["sensing", "--pupil-size", "32", "--camera-size", "96"],  # field beyond the period
+    ],
+)
+def test_bad_values_exit_2_with_one_error_line(
+    capsys: pytest.CaptureFixture[str], argv: list[str]
+) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert err[0].startswith("reflao sensing: error: ")
+    assert "Traceback" not in err[0]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sensing", "--scale", "-1"],
+        ["sensing", "--modes", "many"],
+        ["sensing", "--ideal", "--typical"],
+        ["sensing", "--no-such-option"],
+        ["no-such-command"],
+        [],
+    ],
+)
+def test_bad_arguments_exit_2(capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    assert main(argv) == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_help_and_version_exit_0(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--help"]) == 0
+    assert "sensing" in capsys.readouterr().out
+    assert main(["sensing", "--help"]) == 0
+    assert "--layer-distance-um" in capsys.readouterr().out
+    assert main(["--version"]) == 0
+    assert "reflao" in capsys.readouterr().out
+
+
+def test_operating_point_and_layer_draws_are_independent(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    base = ["sensing", *TINY, "--ideal", "--layer-distance-um", "500", "--json"]
+    a = _json(capsys, base)
+    b = _json(capsys, [*base, "--scale", "0.3"])
+    assert a["config"]["sample"]["layer_rad"] == b["config"]["sample"]["layer_rad"]
+    assert a["exc_rad"] != b["exc_rad"]
