@@ -329,9 +329,10 @@ def coefficients_from_frame(
 ) -> np.ndarray:
     """Zernike coefficients ``(2, n_modes)`` (exc, det; radians) displayed in an SLM frame.
 
-    Fits the *wrapped-phase gradients* inside each pupil circle: wrapped neighbour differences
-    equal the true ones while the pattern changes by less than pi per SLM pixel, so no phase
-    unwrapping is needed. The round trip recovers coefficients to within grey-level quantisation.
+    First fits the *wrapped-phase gradients* inside each pupil circle (wrapped neighbour
+    differences equal the true ones while the pattern changes by less than pi per SLM pixel, so
+    no phase unwrapping is needed), then refines on the wrapped residual phase. The round trip
+    recovers coefficients to within grey-level quantisation.
     """
     layout = layout if layout is not None else SLMLayout()
     if n_modes < 2:
@@ -353,18 +354,22 @@ def coefficients_from_frame(
         iy, ix = yy[inside].astype(int), xx[inside].astype(int)
         dphx = np.angle(np.exp(1j * (phase[iy, ix + 1] - phase[iy, ix])))
         dphy = np.angle(np.exp(1j * (phase[iy + 1, ix] - phase[iy, ix])))
+        def z(a: np.ndarray, b: np.ndarray, j: int) -> np.ndarray:
+            return zernike(j, np.hypot(a, b), np.arctan2(b, a))
+
         cols_ = []
         for j in range(2, n_modes + 1):
-
-            def z(a: np.ndarray, b: np.ndarray, j: int = j) -> np.ndarray:
-                return zernike(j, np.hypot(a, b), np.arctan2(b, a))
-
-            z0 = z(x[inside], y[inside])
-            cols_.append(
-                np.concatenate([z(xr[inside], yr[inside]) - z0, z(xd[inside], yd[inside]) - z0])
-            )
-        a = np.stack(cols_, axis=1)
-        b = np.concatenate([dphx, dphy])
-        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-        out[k, 1:] = sol
+            z0 = z(x[inside], y[inside], j)
+            dzx = z(xr[inside], yr[inside], j) - z0
+            dzy = z(xd[inside], yd[inside], j) - z0
+            cols_.append(np.concatenate([dzx, dzy]))
+        coarse, *_ = np.linalg.lstsq(
+            np.stack(cols_, axis=1), np.concatenate([dphx, dphy]), rcond=None
+        )
+        # refine on the phase itself: the residual against the coarse fit is small, so wrapping
+        # it is harmless, and fitting values (not 1-px steps) averages the grey-level staircase
+        zs = np.stack([z(x[inside], y[inside], j) for j in range(2, n_modes + 1)], axis=1)
+        resid = np.angle(np.exp(1j * (phase[iy, ix] - zs @ coarse)))
+        fine, *_ = np.linalg.lstsq(np.column_stack([np.ones(len(resid)), zs]), resid, rcond=None)
+        out[k, 1:] = coarse + fine[1:]
     return out
