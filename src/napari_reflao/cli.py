@@ -158,8 +158,113 @@ def _cmd_sensing(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------------------- stack
+def _add_stack(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "stack",
+        help="simulate one reflected focus stack through a random aberrating layer",
+        description=(
+            "The simulated microscope on its own: a seeded random sample aberration (the paper's "
+            "planar-sample experiment: a mirror under an aberrating layer, default 0.5 mm above "
+            "it, the paper's recipe at --scale) is rendered into the three camera images; prints "
+            "the excitation Strehl ratio and two-photon signal and writes a figure."
+        ),
+    )
+    p.add_argument("--seed", type=int, default=0, metavar="K", help="sample seed (default 0)")
+    p.add_argument("--scale", type=_nonnegative_float, default=0.25, metavar="S",
+                   help="strength of the paper's recipe for the layer (default 0.25)")
+    p.add_argument("--layer-distance-um", type=_positive_float, default=500.0, metavar="L",
+                   help="layer distance above the mirror, micrometres (default 500)")
+    p.add_argument("--pupil-size", type=int, default=128, metavar="N",
+                   help="pupil grid in pixels (default 128; 256 for --scale 1)")
+    p.add_argument("--ideal", action="store_true",
+                   help="an ideal instrument (default: a real rig's imperfections)")
+    p.add_argument("--out", default="out/stack", metavar="DIR",
+                   help="output folder for stack.png and stack.npy (default out/stack)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_stack)
+
+
+def _cmd_stack(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from napari_reflao.datasets import recipe_coefficients
+    from napari_reflao.figures import focus_stack_figure
+    from napari_reflao.optics import (
+        ForwardModel,
+        Imperfections,
+        OpticalParams,
+        Sample,
+        excitation_psf,
+        excitation_strehl,
+        phase_map,
+        rms_wavefront,
+        two_photon_signal,
+    )
+
+    t0 = time.perf_counter()
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    params = OpticalParams(pupil_size_px=args.pupil_size)
+    imperfections = Imperfections.none() if args.ideal else Imperfections.typical()
+    model = ForwardModel(params, imperfections)
+    layer = recipe_coefficients(np.random.default_rng(args.seed), n_modes=28, scale=args.scale)
+    sample = Sample(layer_rad=layer, layer_distance_um=args.layer_distance_um)
+    flat = np.zeros(28)
+    stack = model.stacks(flat, flat, sample, rng=args.seed)
+    clean = model.stacks(flat, flat, Sample(), rng=args.seed)
+    strehl = float(excitation_strehl(model, flat, sample))
+    tp = float(two_photon_signal(model, flat, sample))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    np.save(out / "stack.npy", stack)
+    u = model.camera_coords
+    focus = excitation_psf(model, flat, sample, coords=u[np.abs(u) <= 8])
+    focus_stack_figure(
+        stack,
+        {"layer phase (pupil)": phase_map(layer, params.pupil_size_px)},
+        out / "stack.png",
+        title=(
+            f"layer {args.layer_distance_um:g} um above a mirror, recipe x {args.scale:g} "
+            f"(seed {args.seed}): Strehl {strehl:.3f}, two-photon signal {tp:.3f}"
+        ),
+        focus_intensity=focus,
+    )
+    summary = {
+        "seed": args.seed,
+        "scale": args.scale,
+        "layer_distance_um": args.layer_distance_um,
+        "layer_rms_rad": float(rms_wavefront(layer)),
+        "strehl": strehl,
+        "two_photon_signal": tp,
+        "stack_shape": list(stack.shape),
+        "stack_max_counts": int(stack.max()),
+        "unaberrated_in_focus_peak_fraction": float(stack[1].max() / max(1, clean[1].max())),
+        "figure": str(out / "stack.png"),
+        "stack": str(out / "stack.npy"),
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    if args.json:
+        _print_json(summary)
+    else:
+        print(
+            f"simulated reflected focus stack {tuple(stack.shape)} uint8 through a layer "
+            f"{args.layer_distance_um:g} um above a mirror (recipe x {args.scale:g}, seed "
+            f"{args.seed}, layer RMS {summary['layer_rms_rad']:.2f} rad)\n"
+            f"  excitation Strehl ratio  {strehl:.3f}\n"
+            f"  two-photon signal        {tp:.3f} (of diffraction-limited)\n"
+            f"  figure                   {summary['figure']}\n"
+            f"  stack                    {summary['stack']}\n"
+            f"  elapsed                  {summary['elapsed_s']:.1f} s"
+        )
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------- main
-_SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (_add_sensing,)
+_SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (_add_sensing, _add_stack)
 
 
 def _build_parser() -> argparse.ArgumentParser:
