@@ -290,3 +290,16 @@ def test_slm_fields_and_coefficients_give_the_same_images():
         assert np.allclose(direct, via_fields, atol=1e-12)
     with pytest.raises(ValueError, match="det_field must have shape"):
         model.intensity_stack_from_fields(model.slm_field(c, "exc"), np.ones((5, 5)))
+
+
+def test_fast_fft_camera_path_equals_the_matrix_dft():
+    model = ForwardModel(SMALL, Imperfections.typical(), n_modes=J)
+    assert model._fft_factors() is not None  # pitch 1/4 on N=64: the FFT path applies
+    rng = np.random.default_rng(9)
+    pupil = model.excitation_pupil(rng.normal(0, 0.5, (2, J)))
+    fast = model.camera_fields(pupil)
+    model._cache["fft_factors"] = None  # force the matrix DFT
+    exact = model.camera_fields(pupil)
+    assert np.allclose(fast, exact, atol=1e-10)
+    odd_pitch = ForwardModel(SMALL.with_(camera_pitch=0.3), Imperfections.none(), n_modes=J)
+    assert odd_pitch._fft_factors() is None

@@ -590,9 +590,52 @@ class ForwardModel:
         pupil = self._pinhole(pupil)
         return self.xp.stack(list(self._camera_planes(pupil)), axis=1)
 
-    def _camera_planes(self, pupil: Array) -> Any:
-        """Yield the normalised camera field of each plane, ``(B, M, M)``."""
+    def _fft_factors(self) -> tuple[int, list[np.ndarray], np.ndarray] | None:
+        """Pre/post factors of the pruned-FFT camera transform, or None when it does not apply.
+
+        With ``u_k r_i = (k - b)(i - a) / N_fft`` (``N_fft = N / (2 pitch)``, ``a = (N-1)/2``,
+        ``b = (M-1)/2``) the pixel-centred DFT is an ordinary FFT between a pre-multiplication
+        (which also carries each plane's defocus and the normalisation) and a unit-modulus
+        post-multiplication; only the first ``M`` outputs of each 1-D FFT are kept.
+        """
+
+        def make() -> tuple[int, list[np.ndarray], np.ndarray] | None:
+            p, n = self.params, self._n
+            nf = n / (2.0 * p.camera_pitch)
+            m = p.camera_size_px
+            if self.xp.name != "numpy" or abs(nf - round(nf)) > 1e-9 or round(nf) < max(n, m):
+                return None
+            nf_i = round(nf)
+            a, b = (n - 1) / 2.0, (m - 1) / 2.0
+            i = np.arange(n)
+            base = np.exp(2j * np.pi * b * i / nf_i) * self._drho / math.sqrt(self._plan.e0)
+            pres = []
+            for delta in p.defocus_planes_rad:
+                f = base * np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
+                pres.append(np.outer(f, f).astype(self.xp.cdtype))
+            k = np.arange(m)
+            post1 = np.exp(2j * np.pi * k * a / nf_i) * np.exp(-2j * np.pi * a * b / nf_i)
+            return nf_i, pres, np.outer(post1, post1).astype(self.xp.cdtype)
+
+        return self._const("fft_factors", make)
+
+    def _camera_planes(self, pupil: Array, phase_exact: bool = True) -> Any:
+        """Yield the normalised camera field of each plane, ``(B, M, M)``.
+
+        ``phase_exact=False`` lets the FFT path skip the unit-modulus output phase (intensity).
+        """
         xp = self.xp
+        fft = self._fft_factors()
+        if fft is not None:
+            import scipy.fft
+
+            nf, pres, post = fft
+            m = self.params.camera_size_px
+            for pre in pres:
+                x = scipy.fft.fft(pupil * pre, n=nf, axis=-1, workers=2, overwrite_x=True)
+                y = scipy.fft.fft(x[..., :m], n=nf, axis=-2, workers=2, overwrite_x=True)
+                yield y[..., :m, :] * post if phase_exact else y[..., :m, :]
+            return
         m = self.params.camera_size_px
         b, n = pupil.shape[0], self._n
         # Two large GEMMs per plane instead of B small ones: with P^T, X = P^T [D_k^T ...] holds
@@ -605,7 +648,8 @@ class ForwardModel:
     def _camera_intensity(self, pupil: Array) -> Array:
         """Normalised camera intensities ``(B, P, M, M)`` from a return pupil field."""
         pupil = self._pinhole(pupil)
-        return self.xp.stack([self.xp.abs2(e) for e in self._camera_planes(pupil)], axis=1)
+        planes = self._camera_planes(pupil, phase_exact=False)
+        return self.xp.stack([self.xp.abs2(e) for e in planes], axis=1)
 
     def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
         """Incoherent detection PSF at each camera plane (normalised), ``(B, P, M, M)``.
