@@ -121,8 +121,10 @@ def add_noise(counts: Array, camera: Any, normal: Array, lib: Any) -> None:
     ~10 photoelectrons, one count by default); below that the read noise dominates. Both are
     drawn as one Gaussian of variance ``counts / photons_per_count + read_noise^2`` (counts^2).
     """
-    var = counts / camera.photons_per_count + camera.read_noise_counts**2
-    counts += lib.sqrt(lib.clip(var, 0, None)) * normal
+    var = counts * (1.0 / camera.photons_per_count)
+    var += camera.read_noise_counts**2  # counts >= 0, so var > 0
+    normal *= lib.sqrt(var)
+    counts += normal
 
 
 class TorchBackend:

@@ -630,11 +630,17 @@ class ForwardModel:
             import scipy.fft
 
             nf, pres, post = fft
-            m = self.params.camera_size_px
+            m, n = self.params.camera_size_px, self._n
+            b = pupil.shape[0]
+            # zero-padded work buffers, reused: only their leading blocks are ever written
+            buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
+            buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
             for pre in pres:
-                x = scipy.fft.fft(pupil * pre, n=nf, axis=-1, workers=2, overwrite_x=True)
-                y = scipy.fft.fft(x[..., :m], n=nf, axis=-2, workers=2, overwrite_x=True)
-                yield y[..., :m, :] * post if phase_exact else y[..., :m, :]
+                np.multiply(pupil, pre, out=buf_x[..., :n])
+                x = scipy.fft.fft(buf_x, axis=-1, workers=2)
+                buf_y[:, :n, :] = x[..., :m]
+                y = scipy.fft.fft(buf_y, axis=-2, workers=2)[..., :m, :]
+                yield y * post if phase_exact else y
             return
         m = self.params.camera_size_px
         b, n = pupil.shape[0], self._n
