@@ -18,7 +18,7 @@ def test_gaussian_metric_is_corrected_in_one_round_with_2n_plus_1_measurements()
     assert res.metric == pytest.approx(1.0)
 
 
-def test_sensorless_ao_raises_the_two_photon_signal_through_a_layer():
+def test_sensorless_ao_raises_the_two_photon_signal_through_a_sample_aberration():
     params = OpticalParams(pupil_size_px=64, camera_size_px=64)
     model = ForwardModel(params, Imperfections.none(), J)
     layer = np.zeros(J)
