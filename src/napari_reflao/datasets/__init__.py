@@ -1,8 +1,21 @@
-"""Training data: random modulation recipes (and, later, dataset generation and storage).
+"""Training data: random modulation recipes, dataset generation and storage.
 
-Import from here, not from the underscore modules.
+Import from here, not from the underscore modules. :class:`FocusStackDataset` (a torch
+``Dataset``) is imported on first use, so that importing this package does not import torch.
 """
 
+from __future__ import annotations
+
+from typing import Any
+
+from napari_reflao.datasets._generate import (
+    BACKENDS,
+    Acquisition,
+    GenerationReport,
+    generate_dataset,
+    iter_generate,
+    noise_rng,
+)
 from napari_reflao.datasets._recipes import (
     DATASET_KINDS,
     draw_modulation,
@@ -10,11 +23,44 @@ from napari_reflao.datasets._recipes import (
     recipe_coefficients,
     recipe_rms,
 )
+from napari_reflao.datasets._store import (
+    DEFAULT_CHUNK_SIZE,
+    DatasetStore,
+    NotADatasetStoreError,
+    StoreExistsError,
+    create_store,
+    iter_batches,
+    open_store,
+    split_indices,
+)
 
 __all__ = [
+    "BACKENDS",
     "DATASET_KINDS",
+    "DEFAULT_CHUNK_SIZE",
+    "Acquisition",
+    "DatasetStore",
+    "FocusStackDataset",
+    "GenerationReport",
+    "NotADatasetStoreError",
+    "StoreExistsError",
+    "create_store",
     "draw_modulation",
     "draw_modulations",
+    "generate_dataset",
+    "iter_batches",
+    "iter_generate",
+    "noise_rng",
+    "open_store",
     "recipe_coefficients",
     "recipe_rms",
+    "split_indices",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "FocusStackDataset":
+        from napari_reflao.datasets._torch_dataset import FocusStackDataset
+
+        return FocusStackDataset
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,601 @@
+"""Dataset generation: random modulations -> focus stacks -> a resumable dataset store.
+
+Two backends write the same store:
+
+``"direct"``
+    Renders with :class:`~napari_reflao.optics.ForwardModel` (numpy, single precision) in
+    batches, chunk by chunk.
+``"devices"``
+    Drives a microscope (simulated or real) through an acquisition object, one sample at a
+    time: ``acquisition.display(exc_rad, det_rad)`` then ``acquisition.snap_stack()``, flushing
+    to the store once per chunk. :mod:`napari_reflao.acquisition` builds such an object from a
+    Micro-Manager config file; anything with these two methods works (see :class:`Acquisition`).
+
+Reproducibility: sample ``i`` depends only on ``(seed, i)``. Its coefficients are
+``draw_modulation(kind, seed, i, ...)``; with the direct backend its camera noise is drawn from
+its own generator, ``SeedSequence(seed, spawn_key=(i, NOISE_STREAM))``. So neither the chunk
+size nor the batch size nor an interruption changes a sample, and a resumed dataset is
+byte-identical to one generated in one go.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from napari_reflao import __version__
+from napari_reflao.datasets._recipes import draw_modulations
+from napari_reflao.datasets._store import (
+    DEFAULT_CHUNK_SIZE,
+    RECIPE,
+    DatasetStore,
+    _looks_like_our_store,
+    _now,
+    check_target,
+    create_store,
+    first_difference,
+    lookup,
+    open_store,
+    to_plain,
+)
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Generator
+
+    from napari_reflao.optics import CameraModel, Imperfections, OpticalParams, Sample
+
+__all__ = [
+    "BACKENDS",
+    "NOISE_STREAM",
+    "Acquisition",
+    "GenerationReport",
+    "generate_dataset",
+    "iter_generate",
+    "noise_rng",
+]
+
+BACKENDS: tuple[str, ...] = ("direct", "devices")
+"""Generation backends: direct simulation, or a microscope through an acquisition object."""
+
+NOISE_STREAM = 0x6E6F6973
+"""Second spawn-key word of the camera-noise generators (keeps them apart from the recipe's)."""
+
+DEFAULT_SCALE = 0.25
+"""Default recipe scale: the largest round value the default 128-pixel pupil grid samples
+(the literal recipe, ``scale = 1``, needs ``pupil_size_px = 256``)."""
+
+# attributes that must agree between a store and a request to resume it
+_IDENTITY = (
+    "kind",
+    "recipe",
+    "scale",
+    "coupling",
+    "seed",
+    "n_modes",
+    "image_shape",
+    "backend",
+    "optics",
+    "camera",
+    "sample",
+    "config_sha256",
+)
+
+
+@runtime_checkable
+class Acquisition(Protocol):
+    """What the ``devices`` backend needs from a microscope.
+
+    :mod:`napari_reflao.acquisition` provides the real implementation (UniMMCore devices from a
+    config file); tests use a small stand-in that renders with the forward model.
+    """
+
+    def display(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
+        """Show excitation and detection coefficients (``(J,)``, radians) on the SLM halves."""
+
+    def snap_stack(self) -> np.ndarray:
+        """Snap the cameras: one focus stack ``(P, M, M)`` uint8."""
+
+
+@dataclass
+class GenerationReport:
+    """What one generation run did.
+
+    Attributes
+    ----------
+    path
+        The store.
+    kind, backend
+        Dataset kind and backend.
+    n_samples
+        Samples the store is allocated for (``n_target``).
+    n_completed
+        Completed samples after this run.
+    start
+        First sample written by this run (``> 0`` when resuming).
+    n_generated
+        Samples rendered / acquired and written by this run.
+    elapsed_s, render_s, write_s
+        Wall time of the run, of rendering (or acquiring) and of writing to the store
+        (compression and file writes, on the writer thread), seconds.
+    write_wait_s
+        Seconds generation was blocked waiting for writes (the part of ``write_s`` that
+        rendering did not hide).
+    resumed
+        Whether an existing store was continued.
+    """
+
+    path: Path
+    kind: str
+    backend: str
+    n_samples: int
+    n_completed: int
+    start: int
+    n_generated: int = 0
+    elapsed_s: float = 0.0
+    render_s: float = 0.0
+    write_s: float = 0.0
+    write_wait_s: float = 0.0
+    resumed: bool = False
+
+    @property
+    def samples_per_s(self) -> float:
+        """Samples written per second of wall time (0 when nothing was generated)."""
+        return self.n_generated / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON summary (adds ``samples_per_s``)."""
+        d = asdict(self)
+        d["path"] = str(self.path)
+        d["samples_per_s"] = self.samples_per_s
+        plain: dict[str, Any] = to_plain(d)
+        return plain
+
+
+def noise_rng(seed: int, index: int) -> np.random.Generator:
+    """Camera-noise generator of sample ``index`` of a dataset with ``seed``.
+
+    ``SeedSequence(seed, spawn_key=(index, NOISE_STREAM))``: independent of the recipe's
+    generator of the same sample and of every other sample.
+    """
+    seq = np.random.SeedSequence(int(seed), spawn_key=(int(index), NOISE_STREAM))
+    return np.random.default_rng(seq)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_int(value: Any, name: str, low: int) -> int:
+    integer = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not integer or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def _check_resume(store: DatasetStore, wanted: dict[str, Any]) -> None:
+    have = {k: store.attrs.get(k) for k in _IDENTITY}
+    name = first_difference(have, to_plain(wanted))
+    if name is not None:
+        raise ValueError(
+            f"cannot resume {store.path}: its {name} is {lookup(have, name)!r} but "
+            f"{lookup(to_plain(wanted), name)!r} was asked (a resumed dataset must be made the "
+            "same way); pass overwrite=True to start a new dataset there"
+        )
+
+
+def iter_generate(
+    path: str | Path,
+    *,
+    kind: str,
+    n_samples: int,
+    scale: float = DEFAULT_SCALE,
+    seed: int = 0,
+    n_modes: int = 28,
+    coupling: float = 0.3,
+    params: OpticalParams | None = None,
+    imperfections: Imperfections | None = None,
+    camera: CameraModel | None = None,
+    sample: Sample | None = None,
+    batch_size: int = 64,
+    chunk_size: int | None = None,
+    backend: str | None = None,
+    acquisition: Acquisition | None = None,
+    config: str | Path | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    background_writes: bool = True,
+) -> Generator[tuple[int, int], None, GenerationReport]:
+    """Generate a dataset, yielding ``(n_done, n_total)`` after each chunk written.
+
+    Same arguments as :func:`generate_dataset` (without ``progress``). The generator's return
+    value (``StopIteration.value``) is the :class:`GenerationReport`. Closing it early (or an
+    exception in the consumer) stops between chunks: everything yielded is on disk.
+    """
+    if backend is None:
+        backend = "direct" if acquisition is None else "devices"
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; allowed backends are {BACKENDS}")
+    if backend == "direct" and acquisition is not None:
+        raise ValueError("acquisition= is only used by backend='devices'")
+    if backend == "devices" and acquisition is None:
+        raise ValueError(
+            "backend='devices' needs acquisition= (an object with display(exc_rad, det_rad) and "
+            "snap_stack(), e.g. built from a config file by napari_reflao.acquisition)"
+        )
+    if backend == "devices" and any(x is not None for x in (params, imperfections, camera, sample)):
+        raise ValueError(
+            "params, imperfections, camera and sample describe the direct simulation; with "
+            "backend='devices' the microscope (its config file) defines them"
+        )
+    if backend == "direct" and config is not None:
+        raise ValueError("config= describes the devices of backend='devices'; not used by 'direct'")
+    if resume and overwrite:
+        raise ValueError("choose resume=True (continue the store) or overwrite=True (replace it)")
+    n_samples = _check_int(n_samples, "n_samples", 1)
+    n_modes = _check_int(n_modes, "n_modes", 2)
+    batch_size = _check_int(batch_size, "batch_size", 1)
+    if chunk_size is not None:
+        chunk_size = _check_int(chunk_size, "chunk_size", 1)
+    draw_modulations(kind, seed, 0, 0, n_modes, scale, coupling)  # validates kind, seed, scale...
+    path = Path(path)
+
+    model = None
+    metadata: dict[str, Any] = {"backend": backend}
+    if backend == "direct":
+        from napari_reflao.optics import CameraModel, ForwardModel, Imperfections, Sample
+
+        model = ForwardModel(
+            params,
+            imperfections if imperfections is not None else Imperfections.typical(),
+            n_modes,
+            precision="single",
+        )
+        camera = camera if camera is not None else CameraModel()
+        sample = sample if sample is not None else Sample()
+        p = model.params
+        image_shape: tuple[int, ...] | None = (p.n_planes, p.camera_size_px, p.camera_size_px)
+        metadata.update(
+            optics=model.describe(),
+            camera=camera,
+            sample=sample,
+            config=None,
+            config_sha256=None,
+            noise="per sample: SeedSequence(seed, spawn_key=(index, NOISE_STREAM=0x6E6F6973))",
+            render_batch_size=batch_size,
+        )
+    else:
+        cfg = None if config is None else Path(config)
+        if cfg is not None and not cfg.is_file():
+            raise ValueError(f"config file {cfg} does not exist")
+        shape = getattr(acquisition, "stack_shape", None)
+        image_shape = None if shape is None else tuple(int(s) for s in shape)
+        describe = getattr(acquisition, "describe", None)
+        metadata.update(
+            optics=None,
+            camera=None,
+            sample=None,
+            config=None if cfg is None else str(cfg.resolve()),
+            config_sha256=None if cfg is None else _sha256(cfg),
+            acquisition=describe() if callable(describe) else type(acquisition).__name__,
+        )
+
+    t_start = time.perf_counter()
+    resumed = resume and path.exists() and _looks_like_our_store(path)
+    pending: dict[int, np.ndarray] = {}
+    if resumed:
+        store = open_store(path, writable=True)
+        wanted = {
+            "kind": kind,
+            "recipe": RECIPE,
+            "scale": float(scale),
+            "coupling": float(coupling),
+            "seed": int(seed),
+            "n_modes": n_modes,
+            "image_shape": store.attrs["image_shape"] if image_shape is None else list(image_shape),
+            **{k: metadata[k] for k in ("backend", "optics", "camera", "sample", "config_sha256")},
+        }
+        _check_resume(store, wanted)
+        if chunk_size is not None and chunk_size != store.chunk_size:
+            raise ValueError(
+                f"cannot resume {path}: its chunk_size is {store.chunk_size} but {chunk_size} "
+                "was asked"
+            )
+        store._grow(n_samples)
+        event = {"event": "resumed", "time": _now(), "version": __version__,
+                 "n_completed": len(store), "n_target": n_samples}
+        history = [*store.attrs.get("history", []), event]
+        store._set_attrs(history=history)
+        created_here = False
+    else:
+        if resume and path.exists() and not (path.is_dir() and not any(path.iterdir())):
+            raise ValueError(f"cannot resume {path}: it is not a napari-reflao dataset store")
+        check_target(path, overwrite=overwrite)  # before the devices move
+        if image_shape is None:  # learn the stack shape from the first sample
+            assert acquisition is not None
+            c0 = draw_modulations(kind, seed, 0, 1, n_modes, scale, coupling).astype(np.float32)
+            pending[0] = _snap(acquisition, c0[0], None)
+            image_shape = pending[0].shape
+        store = create_store(
+            path,
+            kind=kind,
+            n_samples=n_samples,
+            n_modes=n_modes,
+            image_shape=image_shape,
+            seed=seed,
+            scale=scale,
+            coupling=coupling,
+            chunk_size=chunk_size if chunk_size is not None else DEFAULT_CHUNK_SIZE,
+            metadata=metadata,
+            overwrite=overwrite,
+        )
+        created_here = True
+
+    start = len(store) if store.is_complete else store.next_chunk_start
+    report = GenerationReport(
+        path=path, kind=kind, backend=backend, n_samples=store.n_target,
+        n_completed=len(store), start=start, resumed=resumed,
+    )
+    total = store.n_target
+    writer = _ChunkWriter(store, background=background_writes)
+
+    def counted() -> tuple[int, int]:
+        report.n_completed = len(store)
+        report.n_generated = writer.samples
+        report.write_s = writer.busy_s
+        report.write_wait_s = writer.wait_s
+        report.elapsed_s = time.perf_counter() - t_start
+        return len(store), total
+
+    try:
+        yield len(store), total
+        for lo in range(start, total, store.chunk_size):
+            hi = min(lo + store.chunk_size, total)
+            coeffs = draw_modulations(kind, seed, lo, hi - lo, n_modes, scale, coupling)
+            coeffs = coeffs.astype(np.float32)  # what is stored is exactly what is shown
+            t0 = time.perf_counter()
+            if model is not None:
+                images = _render_chunk(model, coeffs, lo, seed, batch_size, camera, sample)
+            else:
+                assert acquisition is not None
+                images = np.empty((hi - lo, *store.image_shape), dtype=np.uint8)
+                for k in range(hi - lo):
+                    if lo + k in pending:  # snapped already, to learn the stack shape
+                        images[k] = pending.pop(lo + k)
+                    else:
+                        images[k] = _snap(acquisition, coeffs[k], store.image_shape)
+            report.render_s += time.perf_counter() - t0
+            # the previous chunk was written while this one rendered; report it, then hand
+            # this one over (a consumer that stops us at the yield keeps exactly what it saw)
+            if writer.wait():
+                yield counted()
+            writer.submit(images, coeffs)
+        if writer.wait():
+            yield counted()
+    except BaseException:
+        writer.close(raise_errors=False)  # the chunk in flight is now complete or uncounted
+        if created_here and len(store) == 0:  # nothing kept: leave no empty store behind
+            shutil.rmtree(path, ignore_errors=True)
+        raise
+    writer.close()
+    counted()
+    return report
+
+
+class _ChunkWriter:
+    """Appends chunks to a store in order, one at a time, on a background thread or inline."""
+
+    def __init__(self, store: DatasetStore, background: bool) -> None:
+        self._store = store
+        self._pool = ThreadPoolExecutor(1, "reflao-dataset-writer") if background else None
+        self._future: Future[None] | None = None
+        self._written_inline = False
+        self.samples = 0  # samples written
+        self.busy_s = 0.0  # seconds spent writing
+        self.wait_s = 0.0  # seconds the producer was blocked by writes
+
+    def _write(self, images: np.ndarray, coeffs: np.ndarray) -> None:
+        t = time.perf_counter()
+        self._store.append(images, coeffs)
+        self.samples += len(images)
+        self.busy_s += time.perf_counter() - t
+
+    def submit(self, images: np.ndarray, coeffs: np.ndarray) -> None:
+        """Write a chunk, in the background (returning at once) or inline; then :meth:`wait`."""
+        self.wait()
+        if self._pool is not None:
+            self._future = self._pool.submit(self._write, images, coeffs)
+            return
+        t = time.perf_counter()
+        self._write(images, coeffs)
+        self.wait_s += time.perf_counter() - t
+        self._written_inline = True
+
+    def wait(self) -> bool:
+        """Block until the last submitted chunk is counted; True if one was waiting."""
+        future, self._future = self._future, None
+        if future is None:
+            inline, self._written_inline = self._written_inline, False
+            return inline
+        t = time.perf_counter()
+        try:
+            future.result()
+        finally:
+            self.wait_s += time.perf_counter() - t
+        return True
+
+    def close(self, raise_errors: bool = True) -> None:
+        """Wait for the chunk in flight, then stop the thread."""
+        try:
+            self.wait()
+        except Exception:
+            if raise_errors:
+                raise
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+
+
+def _render_chunk(
+    model: Any,
+    coeffs: np.ndarray,
+    first_index: int,
+    seed: int,
+    batch_size: int,
+    camera: Any,
+    sample: Any,
+) -> np.ndarray:
+    """Direct backend: one chunk of stacks; sample ``i`` has noise ``noise_rng(seed, i)``."""
+    p = model.params
+    n = coeffs.shape[0]
+    images = np.empty((n, p.n_planes, p.camera_size_px, p.camera_size_px), dtype=np.uint8)
+    for b in range(0, n, batch_size):
+        c = coeffs[b : b + batch_size]
+        intensity = model.intensity_stack(c[:, 0], c[:, 1], sample)
+        for k in range(c.shape[0]):
+            # camera noise and 8 bits per sample: each sample has its own noise generator (so
+            # the batching cannot change it), and a 3-plane stack stays in cache (measured
+            # faster than rendering the whole batch at once)
+            rng = noise_rng(seed, first_index + b + k)
+            images[b + k] = model.render(intensity[k], camera, rng)
+    return images
+
+
+def _snap(
+    acquisition: Acquisition, coeffs: np.ndarray, shape: tuple[int, ...] | None
+) -> np.ndarray:
+    """Devices backend: display one sample's coefficients and snap its focus stack."""
+    acquisition.display(coeffs[0].astype(np.float64), coeffs[1].astype(np.float64))
+    image = np.asarray(acquisition.snap_stack())
+    wrong_shape = image.ndim != 3 or (shape is not None and image.shape != tuple(shape))
+    if image.dtype != np.uint8 or wrong_shape:
+        want = "(P, M, M)" if shape is None else str(tuple(shape))
+        raise ValueError(
+            f"acquisition.snap_stack() must return a {want} uint8 focus stack, "
+            f"got {image.shape} {image.dtype}"
+        )
+    return image
+
+
+def generate_dataset(
+    path: str | Path,
+    *,
+    kind: str,
+    n_samples: int,
+    scale: float = DEFAULT_SCALE,
+    seed: int = 0,
+    n_modes: int = 28,
+    coupling: float = 0.3,
+    params: OpticalParams | None = None,
+    imperfections: Imperfections | None = None,
+    camera: CameraModel | None = None,
+    sample: Sample | None = None,
+    batch_size: int = 64,
+    chunk_size: int | None = None,
+    backend: str | None = None,
+    acquisition: Acquisition | None = None,
+    config: str | Path | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    background_writes: bool = True,
+    progress: Callable[[int, int], Any] | None = None,
+) -> GenerationReport:
+    """Generate (or resume) a dataset of focus stacks and their SLM coefficients.
+
+    Parameters
+    ----------
+    path
+        Directory of the zarr store.
+    kind
+        Dataset kind, one of :data:`~napari_reflao.datasets.DATASET_KINDS`.
+    n_samples
+        Samples in the dataset (``>= 1``). Resuming with a larger number grows the store.
+    scale
+        Recipe scale factor (dimensionless); 1 is the paper's literal recipe (5.98 rad RMS per
+        path for 28 modes), which needs ``pupil_size_px = 256``. Default 0.25.
+    seed
+        Dataset seed (integer ``>= 0``); sample ``i`` depends only on ``(seed, i)``.
+    n_modes
+        Zernike modes per path ``J`` (``Z_1 .. Z_J``).
+    coupling
+        Relative excitation/detection variation of ``kind="coupled"`` (0.3 = +/-30 %).
+    params, imperfections, camera, sample
+        Direct backend: optics (default :class:`~napari_reflao.optics.OpticalParams`),
+        imperfections (default ``Imperfections.typical()``), camera (default
+        ``CameraModel()``, noise on) and sample (default a mirror at focus, ``Sample()``).
+    batch_size
+        Direct backend: samples rendered per forward-model call (memory vs speed).
+    chunk_size
+        Samples per store chunk (one atomic append); default 128 for a new store, the
+        store's own when resuming.
+    backend
+        ``"direct"`` (forward model) or ``"devices"`` (``acquisition``); default
+        ``"devices"`` when ``acquisition`` is given, else ``"direct"``.
+    acquisition
+        Devices backend: an object with ``display(exc_rad, det_rad)`` and
+        ``snap_stack() -> (P, M, M) uint8`` (see :class:`Acquisition`); optional
+        ``stack_shape`` and ``describe()`` are used when present.
+    config
+        Devices backend: the Micro-Manager config file the acquisition was built from; its
+        path and sha256 go into the store's attributes.
+    resume
+        Continue the store at ``path`` from its ``n_completed`` samples (start a new one if
+        there is none). Every identity attribute (kind, recipe, scale, coupling, seed, modes,
+        image shape, backend, optics, camera, sample, config hash) must match.
+    overwrite
+        Replace an existing store at ``path``.
+    background_writes
+        Compress and write each chunk on a background thread while the next one renders
+        (chunks are still written and counted strictly in order).
+    progress
+        Called as ``progress(n_done, n_total)`` at the start and after every chunk (samples).
+
+    Returns
+    -------
+    GenerationReport
+        Counts and timings (seconds) of this run.
+
+    Raises
+    ------
+    StoreExistsError
+        ``path`` exists and neither ``resume`` nor ``overwrite`` is set.
+    ValueError
+        Bad arguments, a resume that does not match the store (naming the attribute), or
+        phases the pupil grid cannot sample.
+
+    Notes
+    -----
+    Interrupting (``KeyboardInterrupt``, an exception, a killed process) keeps every chunk
+    written before; the chunk in flight is either complete or not counted. Run again with
+    ``resume=True`` to finish: the result is byte-identical to an uninterrupted run (direct
+    backend).
+    """
+    gen = iter_generate(
+        path, kind=kind, n_samples=n_samples, scale=scale, seed=seed, n_modes=n_modes,
+        coupling=coupling, params=params, imperfections=imperfections, camera=camera,
+        sample=sample, batch_size=batch_size, chunk_size=chunk_size, backend=backend,
+        acquisition=acquisition, config=config, resume=resume, overwrite=overwrite,
+        background_writes=background_writes,
+    )
+    while True:
+        try:
+            done, total = next(gen)
+        except StopIteration as stop:
+            report: GenerationReport = stop.value
+            return report
+        if progress is not None:
+            try:
+                progress(done, total)
+            except BaseException:
+                gen.close()
+                raise
