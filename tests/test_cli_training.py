@@ -1,0 +1,87 @@
+"""``reflao train`` and ``reflao evaluate``, run in-process on tiny problems."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from napari_reflao.cli import main
+
+TINY = ["--camera-size", "32", "--pupil-size", "32", "--modes", "5", "--scale", "0.1",
+        "--padding", "same", "--batch-size", "8", "--device", "cpu"]
+
+
+def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1  # exactly one JSON object on one line
+    return json.loads(out)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> str:
+    out = tmp_path_factory.mktemp("run") / "net1"
+    argv = ["train", "--preset", "network1", "--on-the-fly", *TINY, "--epochs", "1",
+            "--steps-per-epoch", "2", "--val-size", "8", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    return str(out)
+
+
+def test_train_on_the_fly_prints_one_json_summary(capsys, tmp_path):
+    d = _json(capsys, ["train", "--preset", "network3", "--on-the-fly", *TINY, "--epochs", "2",
+                       "--steps-per-epoch", "1", "--val-size", "8", "--out", str(tmp_path / "r"),
+                       "--json"])
+    assert d["preset"] == "network3" and d["kind"] == "detection"
+    assert d["epochs_completed"] == 2 and d["global_step"] == 2 and len(d["history"]) == 2
+    assert d["best_val_mae_rad"] > 0
+    assert (tmp_path / "r" / "model" / "model.json").is_file()
+    # --resume with more epochs continues the same run
+    d = _json(capsys, ["train", "--preset", "network3", "--on-the-fly", *TINY, "--epochs", "3",
+                       "--steps-per-epoch", "1", "--val-size", "8", "--out", str(tmp_path / "r"),
+                       "--resume", "--json"])
+    assert d["epochs_completed"] == 3 and d["global_step"] == 3
+
+
+def test_train_without_json_reports_each_epoch(capsys, tmp_path):
+    assert main(["train", "--preset", "network2", "--on-the-fly", *TINY, "--epochs", "1",
+                 "--steps-per-epoch", "1", "--val-size", "4", "--out", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr().out
+    assert "epoch 1/1: train" in out and "val MAE" in out and "best validation MAE" in out
+
+
+def test_evaluate_prints_the_headline_errors_as_json(capsys, trained, tmp_path):
+    fig = tmp_path / "h.png"
+    d = _json(capsys, ["evaluate", "--model", f"{trained}/model", "--simulate", "12",
+                       "--figure", str(fig), "--json"])
+    assert d["n_samples"] == 12 and d["n_modes"] == 5
+    for key in ("mae_exc", "mae_det", "random_pairing_mae_exc", "random_pairing_mae_det",
+                "mae_even_exc", "mae_odd_exc", "mae_even_det", "mae_odd_det"):
+        assert isinstance(d[key], float), key
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_evaluate_reads_a_dataset_store(capsys, trained, tmp_path):
+    from napari_reflao.datasets import generate_dataset
+    from napari_reflao.optics import OpticalParams
+
+    store = tmp_path / "d.zarr"
+    generate_dataset(store, kind="independent", n_samples=10, scale=0.1, seed=5, n_modes=5,
+                     params=OpticalParams(pupil_size_px=32, camera_size_px=32), chunk_size=4)
+    d = _json(capsys, ["evaluate", "--model", f"{trained}/model", "--data", str(store),
+                       "--limit", "6", "--json"])
+    assert d["n_samples"] == 6 and d["data_kind"] == "independent"
+    assert main(["evaluate", "--model", f"{trained}/model", "--data", str(store)]) == 0
+    assert "random" in capsys.readouterr().out
+
+
+def test_bad_input_is_one_line_and_exit_code_2(capsys, tmp_path):
+    assert main(["evaluate", "--model", "network3", "--simulate", "4"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "shipped model 'network3' is not installed" in err
+    assert main(["train", "--preset", "network1", "--data", str(tmp_path / "nope.zarr"),
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["train", "--preset", "network1", "--on-the-fly", "--arch", "resnet",
+                 "--padding", "same"]) == 2
+    assert "--padding applies to --arch paper only" in capsys.readouterr().err
