@@ -1,0 +1,389 @@
+"""Estimate aberrations from reflected focus stacks, correct the excitation focus, close the loop.
+
+The network sees the *total* phase the light meets: the sample's aberration plus what the SLM
+displays. With a correction ``c`` on the excitation half, a stack predicts ``p ~ s + c`` and the
+next correction is ``c - p`` (the negated prediction, i.e. the conjugate phase, on top of what is
+displayed). A closed loop repeats this until the predicted residual stops falling.
+
+Two modes:
+
+- ``"mirror"`` (Network 1 / 2): the excitation prediction is used directly.
+- ``"guide_star"`` (Network 3): the network predicts the *detection* path; the excitation
+  aberration follows from it through a mapping that depends on the reflector
+  (:func:`excitation_from_detection`, ``docs/correction.md``):
+
+  * ``"point"`` -- a point-like scatterer re-emits a spherical wave: the return ray at pupil
+    position ``rho`` crosses the sample where the excitation ray at ``rho`` did, so the
+    excitation aberration equals the detection aberration (no inversion, identity mapping).
+  * ``"matrix"`` -- the paper's calibrated excitation<->detection correspondence matrix ``M``
+    (``d = M e`` for excitation modulations seen on a mirror, ``M ~ diag((-1)^m)``): the
+    excitation estimate is ``M^-1 d``. Right for modulations of the excitation pass seen through
+    a mirror-like (inverting) reflector.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+__all__ = [
+    "GUIDE_STAR_MAPPINGS",
+    "Corrector",
+    "Estimate",
+    "LoopResult",
+    "Predictor",
+    "StackMicroscope",
+    "check_stack",
+    "excitation_from_detection",
+]
+
+GUIDE_STAR_MAPPINGS = ("point", "matrix")
+
+
+class StackMicroscope(Protocol):
+    """What the correction needs of a microscope (``napari_reflao.acquisition.Microscope``)."""
+
+    def display(self, exc_rad: Any, det_rad: Any) -> None: ...  # noqa: D102
+
+    def snap_stack(self) -> np.ndarray: ...  # noqa: D102
+
+
+class Predictor(Protocol):
+    """Maps focus stacks ``(B, P, M, M)`` uint8 to ``{"exc": (B, J) | None, "det": ...}``."""
+
+    def __call__(self, stacks: np.ndarray) -> dict[str, np.ndarray | None]: ...  # noqa: D102
+
+
+def check_stack(stack: np.ndarray, *, saturation_fraction: float = 0.01) -> list[str]:
+    """Problems that make a focus stack unusable for prediction (empty list: fine).
+
+    Parameters
+    ----------
+    stack
+        ``(P, M, M)`` uint8 camera counts.
+    saturation_fraction
+        Largest tolerated fraction of pixels at 255 in any plane.
+
+    Returns
+    -------
+    list of str
+        Human-readable problems: an empty (dark) plane, a saturated plane.
+    """
+    s = np.asarray(stack)
+    problems = []
+    if s.ndim != 3:
+        return [f"a focus stack must have shape (P, M, M), got {s.shape}"]
+    for k, plane in enumerate(s):
+        if plane.max() <= int(np.median(plane)) + 3:
+            problems.append(
+                f"camera plane {k} is empty (max {int(plane.max())} counts, no reflected focus): "
+                "check the reflector is at focus and the light path is open"
+            )
+        sat = float(np.mean(plane >= 255))
+        if sat > saturation_fraction:
+            problems.append(
+                f"camera plane {k} is saturated ({100 * sat:.1f} % of pixels at 255): "
+                "reduce the exposure or gain"
+            )
+    return problems
+
+
+def excitation_from_detection(
+    det_rad: np.ndarray, mapping: str = "point", matrix: np.ndarray | None = None
+) -> np.ndarray:
+    """Excitation-path aberration (radians) implied by a detection-path estimate.
+
+    Parameters
+    ----------
+    det_rad
+        Detection aberration ``(J,)`` (Noll ``Z_1 .. Z_J``, radians), e.g. Network 3's output.
+    mapping
+        ``"point"`` (point-like guide star: identity) or ``"matrix"`` (the calibrated
+        correspondence matrix, ``M^-1 d``).
+    matrix
+        ``(J, J)`` correspondence matrix with ``d = M e`` (for ``"matrix"``).
+    """
+    d = np.asarray(det_rad, dtype=float)
+    if d.ndim != 1 or not np.all(np.isfinite(d)):
+        raise ValueError(f"det_rad must be a finite 1-D coefficient vector, got shape {d.shape}")
+    if mapping == "point":
+        return d.copy()
+    if mapping != "matrix":
+        raise ValueError(f"mapping must be one of {GUIDE_STAR_MAPPINGS}, got {mapping!r}")
+    if matrix is None:
+        raise ValueError(
+            "mapping='matrix' needs the correspondence matrix: run `reflao calibrate` "
+            "(napari_reflao.calibration.correspondence_matrix) and pass it"
+        )
+    m = np.asarray(matrix, dtype=float)
+    if m.shape != (d.size, d.size):
+        raise ValueError(
+            f"the correspondence matrix is {m.shape} but the prediction has J={d.size} modes; "
+            "calibrate with the same number of modes as the network"
+        )
+    # piston is not observable: solve for Z2..ZJ
+    e = np.zeros_like(d)
+    e[1:] = np.linalg.lstsq(m[1:, 1:], d[1:], rcond=None)[0]
+    return e
+
+
+@dataclass
+class Estimate:
+    """Aberrations estimated from one or more stacks (radians, Noll ``Z_1 .. Z_J``).
+
+    Attributes
+    ----------
+    exc_rad
+        Excitation-path total aberration (what the excitation light meets, SLM included).
+    det_rad
+        Detection-path total aberration, or ``None`` when the network has no such output.
+    per_stack
+        The prediction of each stack, ``{"exc": (K, J) | None, "det": (K, J) | None}``.
+    """
+
+    exc_rad: np.ndarray
+    det_rad: np.ndarray | None
+    per_stack: dict[str, np.ndarray | None] = field(default_factory=dict)
+
+    @property
+    def n_stacks(self) -> int:
+        """How many stacks were averaged."""
+        v = self.per_stack.get("exc")
+        if v is None:
+            v = self.per_stack.get("det")
+        return 0 if v is None else len(v)
+
+
+@dataclass
+class LoopResult:
+    """Outcome of :meth:`Corrector.closed_loop`.
+
+    Attributes
+    ----------
+    correction_rad
+        Excitation correction left displayed (radians).
+    residual_rms_rad
+        Predicted residual RMS (radians, Z2..ZJ) before each iteration's update.
+    iterations
+        Updates applied.
+    stacks_used
+        Focus stacks acquired.
+    elapsed_s
+        Wall time.
+    """
+
+    correction_rad: np.ndarray
+    residual_rms_rad: list[float]
+    iterations: int
+    stacks_used: int
+    elapsed_s: float
+
+
+def _rms(c: np.ndarray) -> float:
+    return float(np.sqrt(np.sum(np.asarray(c)[1:] ** 2)))
+
+
+class Corrector:
+    """Aberration correction on any microscope that can display SLM patterns and snap stacks.
+
+    Parameters
+    ----------
+    microscope
+        Has ``display(exc_rad, det_rad)`` and ``snap_stack()`` (and ``snap_stacks(z_um)`` for
+        multi-plane estimates), e.g. :class:`napari_reflao.acquisition.Microscope`.
+    predictor
+        Stacks -> predictions; build one from a model file with :meth:`from_model`.
+    mode
+        ``"mirror"`` (use the excitation prediction) or ``"guide_star"`` (map the detection
+        prediction to the excitation path with ``mapping``).
+    mapping, matrix
+        Guide-star mapping, see :func:`excitation_from_detection`.
+    n_modes
+        Length ``J`` of the coefficient vectors.
+    """
+
+    def __init__(
+        self,
+        microscope: StackMicroscope,
+        predictor: Predictor,
+        *,
+        mode: str = "mirror",
+        mapping: str = "point",
+        matrix: np.ndarray | None = None,
+        n_modes: int = 28,
+        outputs: Sequence[str] = ("exc", "det"),
+    ) -> None:
+        if mode not in ("mirror", "guide_star"):
+            raise ValueError(f"mode must be 'mirror' or 'guide_star', got {mode!r}")
+        if mode == "mirror" and "exc" not in outputs:
+            raise ValueError(
+                "this network predicts the detection path only (Network 3): use "
+                "mode='guide_star', or a mirror network (network1/network2) for mirror mode"
+            )
+        if mode == "guide_star":
+            if "det" not in outputs:
+                raise ValueError("guide-star mode needs a network with a detection output")
+            excitation_from_detection(np.zeros(n_modes), mapping, matrix)  # validate early
+        self.microscope = microscope
+        self.predictor = predictor
+        self.mode = mode
+        self.mapping = mapping
+        self.matrix = matrix
+        self.n_modes = n_modes
+        self.exc_rad = np.zeros(n_modes)  # what this corrector has displayed
+        self.det_rad = np.zeros(n_modes)
+        self._undo: list[tuple[np.ndarray, np.ndarray]] = []
+
+    @classmethod
+    def from_model(cls, microscope: StackMicroscope, model: str = "network2", **kwargs: Any) -> Corrector:
+        """A corrector with a model file or shipped model name (``network2``, ``network3``)."""
+        from napari_reflao.network import load_model, predict, resolve_model_path
+
+        net, spec = load_model(resolve_model_path(model))
+        outputs = tuple(k for k in ("exc", "det") if k in spec.outputs)
+
+        def predictor(stacks: np.ndarray) -> dict[str, np.ndarray | None]:
+            return predict(net, spec, stacks)
+
+        kwargs.setdefault("n_modes", spec.n_modes)
+        if "mode" not in kwargs:
+            kwargs["mode"] = "mirror" if "exc" in outputs else "guide_star"
+        corr = cls(microscope, predictor, outputs=outputs, **kwargs)
+        corr.spec = spec  # type: ignore[attr-defined]
+        return corr
+
+    # ------------------------------------------------------------------ estimate
+    def acquire(self, z_offsets_um: Sequence[float] | None = None) -> np.ndarray:
+        """Snap one stack ``(1, P, M, M)`` or one per axial offset ``(K, P, M, M)``."""
+        if z_offsets_um is None:
+            return np.asarray(self.microscope.snap_stack())[None]
+        snap_stacks = getattr(self.microscope, "snap_stacks", None)
+        if snap_stacks is None:
+            raise ValueError("this microscope cannot snap stacks at several z positions")
+        return np.asarray(snap_stacks(list(z_offsets_um)))
+
+    def estimate(self, stacks: np.ndarray) -> Estimate:
+        """Average the predictions of ``stacks`` ``(K, P, M, M)`` (the paper averages 3-5 planes).
+
+        Raises ``ValueError`` for an empty or saturated stack (nothing is displayed).
+        """
+        s = np.asarray(stacks)
+        if s.ndim == 3:
+            s = s[None]
+        for k, stack in enumerate(s):
+            problems = check_stack(stack)
+            if problems:
+                raise ValueError(f"stack {k}: " + "; ".join(problems))
+        pred = self.predictor(s)
+        exc = pred.get("exc")
+        det = pred.get("det")
+        det_mean = None if det is None else np.asarray(det, dtype=float).mean(axis=0)
+        if self.mode == "mirror":
+            assert exc is not None
+            exc_mean = np.asarray(exc, dtype=float).mean(axis=0)
+        else:
+            assert det_mean is not None
+            # the detection prediction includes what the detection half displays; the sample's
+            # share is what maps onto the excitation path
+            exc_mean = excitation_from_detection(
+                det_mean - self.det_rad[: det_mean.size], self.mapping, self.matrix
+            ) + self.exc_rad[: det_mean.size]
+        exc_mean = np.asarray(exc_mean, dtype=float).copy()
+        exc_mean[0] = 0.0
+        return Estimate(exc_mean, det_mean, {"exc": exc, "det": det})
+
+    # ------------------------------------------------------------------ correct
+    def _display(self, exc: np.ndarray, det: np.ndarray) -> None:
+        self.microscope.display(exc, det)
+        self.exc_rad, self.det_rad = exc.copy(), det.copy()
+
+    def apply(self, estimate: Estimate, *, detection: bool = False, gain: float = 1.0) -> np.ndarray:
+        """Display the correction for ``estimate`` on top of what is displayed; return it.
+
+        The excitation half gets ``current - gain * estimate.exc_rad`` (the estimate already
+        contains the current correction); with ``detection=True`` the detection half is
+        corrected likewise. The previous state is kept for :meth:`revert`.
+        """
+        if not (math.isfinite(gain) and 0 < gain <= 1.5):
+            raise ValueError(f"gain must be in (0, 1.5], got {gain}")
+        new_exc = self.exc_rad - gain * _pad(estimate.exc_rad, self.n_modes)
+        new_det = self.det_rad.copy()
+        if detection:
+            if estimate.det_rad is None:
+                raise ValueError("this network has no detection output to correct with")
+            new_det = self.det_rad - gain * _pad(estimate.det_rad, self.n_modes)
+        new_exc[0] = new_det[0] = 0.0
+        previous = (self.exc_rad.copy(), self.det_rad.copy())
+        self._display(new_exc, new_det)  # raises before changing state if the SLM refuses
+        self._undo.append(previous)
+        return new_exc
+
+    def revert(self) -> None:
+        """Display the state before the last :meth:`apply` (no-op when there is none)."""
+        if self._undo:
+            exc, det = self._undo.pop()
+            self._display(exc, det)
+
+    def reset(self) -> None:
+        """Flat SLM on both halves."""
+        self._undo.append((self.exc_rad.copy(), self.det_rad.copy()))
+        self._display(np.zeros(self.n_modes), np.zeros(self.n_modes))
+
+    def correct(
+        self, z_offsets_um: Sequence[float] | None = None, *, detection: bool = False
+    ) -> Estimate:
+        """Acquire, estimate and apply once; return the estimate that was applied."""
+        est = self.estimate(self.acquire(z_offsets_um))
+        self.apply(est, detection=detection)
+        return est
+
+    def closed_loop(
+        self,
+        max_iterations: int = 5,
+        *,
+        z_offsets_um: Sequence[float] | None = None,
+        gain: float = 1.0,
+        min_improvement: float = 0.05,
+        detection: bool = False,
+    ) -> LoopResult:
+        """Iterate acquire -> predict -> correct until the predicted residual stops falling.
+
+        The predicted residual after a correction is the RMS (Z2..ZJ) of ``estimate - displayed``:
+        the aberration the network still sees. The loop stops when it falls by less than
+        ``min_improvement`` (relative), keeping the better of the last two states.
+        """
+        if max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
+        t0 = time.perf_counter()
+        residuals: list[float] = []
+        stacks = 0
+        iterations = 0
+        for _ in range(max_iterations):
+            est = self.estimate(self.acquire(z_offsets_um))
+            stacks += est.n_stacks or 1
+            residual = _rms(est.exc_rad)
+            if residuals and residual > residuals[-1] * (1 - min_improvement):
+                if residual > residuals[-1]:
+                    self.revert()  # the last update made it worse
+                    iterations -= 1
+                residuals.append(residual)
+                break
+            residuals.append(residual)
+            self.apply(est, detection=detection, gain=gain)
+            iterations += 1
+        return LoopResult(self.exc_rad.copy(), residuals, iterations, stacks,
+                          time.perf_counter() - t0)
+
+
+def _pad(c: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros(n)
+    c = np.asarray(c, dtype=float)
+    out[: min(n, c.size)] = c[:n]
+    return out

@@ -1,0 +1,119 @@
+import numpy as np
+import pytest
+
+from napari_reflao.correction import Corrector, check_stack, excitation_from_detection
+from napari_reflao.optics import parity_vector
+
+J = 11
+
+
+class FakeScope:
+    """A microscope whose 'network' reads the total aberration (sample + displayed)."""
+
+    def __init__(self, sample_exc, sample_det=None, error=0.0, noise=0.0, fail_display=False):
+        self.sample_exc = np.asarray(sample_exc, float)
+        self.sample_det = np.zeros(J) if sample_det is None else np.asarray(sample_det, float)
+        self.exc = np.zeros(J)
+        self.det = np.zeros(J)
+        self.error = error
+        self.noise = noise  # random misreading per stack (rad RMS per mode), a network's limit
+        self.rng = np.random.default_rng(0)
+        self.fail_display = fail_display
+        self.snaps = 0
+
+    def display(self, exc, det):
+        if self.fail_display:
+            raise RuntimeError("SLM refused the frame")
+        self.exc = np.zeros(J) if exc is None else np.asarray(exc, float)
+        self.det = np.zeros(J) if det is None else np.asarray(det, float)
+
+    def snap_stack(self):
+        self.snaps += 1
+        stack = np.full((3, 16, 16), 2, np.uint8)
+        stack[:, 8, 8] = 200
+        return stack
+
+    def predictor(self, stacks):
+        k = len(stacks)
+        exc = (1 + self.error) * (self.sample_exc + self.exc) + self.rng.normal(0, self.noise, J)
+        det = (1 + self.error) * (self.sample_det + self.det)
+        return {"exc": np.tile(exc, (k, 1)), "det": np.tile(det, (k, 1))}
+
+
+def aberration():
+    s = np.zeros(J)
+    s[[3, 4, 6, 10]] = [0.8, -0.5, 0.3, 0.4]
+    return s
+
+
+def test_the_correction_is_the_negated_prediction_and_revert_restores_the_slm():
+    scope = FakeScope(aberration())
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    est = corr.correct()
+    assert np.allclose(scope.exc, -aberration())
+    assert np.allclose(est.exc_rad, aberration())
+    corr.revert()
+    assert np.allclose(scope.exc, 0)
+
+
+def test_closed_loop_converges_and_stops_when_the_residual_stops_falling():
+    # a network that overshoots by 30 % and misreads each mode by 0.01 rad RMS
+    scope = FakeScope(aberration(), error=0.3, noise=0.01)
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    res = corr.closed_loop(max_iterations=10)
+    assert np.abs(scope.exc + aberration()).max() < 0.03
+    assert res.residual_rms_rad[0] > 10 * res.residual_rms_rad[-2]
+    assert res.iterations < 10 and res.stacks_used == len(res.residual_rms_rad)
+
+
+def test_a_point_guide_star_maps_detection_to_excitation_without_inversion():
+    d = aberration() + np.eye(J)[7]  # with an odd mode (Z8)
+    assert np.allclose(excitation_from_detection(d, "point"), d)
+    m = np.diag(parity_vector(J))
+    via_matrix = excitation_from_detection(d, "matrix", m)
+    assert via_matrix[7] == pytest.approx(-d[7])  # the calibrated matrix flips odd modes
+    assert np.allclose(via_matrix[parity_vector(J) > 0][1:], d[parity_vector(J) > 0][1:])
+
+
+def test_guide_star_mode_corrects_the_excitation_from_the_detection_prediction():
+    s = aberration()
+    scope = FakeScope(np.zeros(J), sample_det=s)
+    corr = Corrector(scope, scope.predictor, mode="guide_star", mapping="point", n_modes=J,
+                     outputs=("det",))
+    corr.correct()
+    assert np.allclose(scope.exc, -s) and np.allclose(scope.det, 0)
+
+
+def test_wrong_model_or_matrix_is_refused_before_the_slm_changes():
+    scope = FakeScope(aberration())
+    with pytest.raises(ValueError, match="detection path only"):
+        Corrector(scope, scope.predictor, mode="mirror", outputs=("det",), n_modes=J)
+    with pytest.raises(ValueError, match="needs the correspondence matrix"):
+        Corrector(scope, scope.predictor, mode="guide_star", mapping="matrix", n_modes=J)
+    with pytest.raises(ValueError, match="calibrate with the same number of modes"):
+        Corrector(scope, scope.predictor, mode="guide_star", mapping="matrix",
+                  matrix=np.eye(J + 2), n_modes=J)
+    assert np.allclose(scope.exc, 0)
+
+
+def test_empty_or_saturated_stacks_are_refused_and_the_slm_is_left_alone():
+    scope = FakeScope(aberration())
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    dark = np.full((3, 16, 16), 2, np.uint8)
+    with pytest.raises(ValueError, match="empty"):
+        corr.estimate(dark[None])
+    bright = np.full((3, 16, 16), 255, np.uint8)
+    assert any("saturated" in p for p in check_stack(bright))
+    scope.snap_stack = lambda: dark
+    with pytest.raises(ValueError, match="empty"):
+        corr.correct()
+    assert np.allclose(scope.exc, 0)
+
+
+def test_a_failing_slm_keeps_the_previous_state():
+    scope = FakeScope(aberration())
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    scope.fail_display = True
+    with pytest.raises(RuntimeError, match="refused"):
+        corr.correct()
+    assert np.allclose(corr.exc_rad, 0) and not corr._undo
