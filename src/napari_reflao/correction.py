@@ -242,7 +242,9 @@ class Corrector:
         self._undo: list[tuple[np.ndarray, np.ndarray]] = []
 
     @classmethod
-    def from_model(cls, microscope: StackMicroscope, model: str = "network2", **kwargs: Any) -> Corrector:
+    def from_model(
+        cls, microscope: StackMicroscope, model: str = "network2", **kwargs: Any
+    ) -> Corrector:
         """A corrector with a model file or shipped model name (``network2``, ``network3``)."""
         from napari_reflao.network import load_model, predict, resolve_model_path
 
@@ -304,7 +306,9 @@ class Corrector:
         self.microscope.display(exc, det)
         self.exc_rad, self.det_rad = exc.copy(), det.copy()
 
-    def apply(self, estimate: Estimate, *, detection: bool = False, gain: float = 1.0) -> np.ndarray:
+    def apply(
+        self, estimate: Estimate, *, detection: bool = False, gain: float = 1.0
+    ) -> np.ndarray:
         """Display the correction for ``estimate`` on top of what is displayed; return it.
 
         The excitation half gets ``current - gain * estimate.exc_rad`` (the estimate already
