@@ -1,0 +1,122 @@
+"""Throughput of focus-stack generation: (3, 192, 192) uint8 stacks from 28 + 28 recipe coefficients.
+
+Usage::
+
+    python benchmarks/bench_forward.py [--sizes 128 256] [--batch 64] [--seconds 10]
+                                       [--backends numpy torch] [--json results.json]
+
+For each pupil size N and backend, two configurations are timed:
+
+- ``reference``: the ideal instrument, no camera noise (the plain matrix/FFT pipeline);
+- ``realistic``: ``Imperfections.typical()`` (mis-registered halves, off-conjugate excitation
+  SLM) and camera noise — what dataset generation uses by default.
+
+Coefficients are the paper's recipe at ``scale`` 0.25 (``draw_modulations('independent')``),
+drawn once per batch outside the timed region. Prints a table and optionally writes JSON with
+the machine, the date and each figure in samples per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+from napari_reflao.datasets import draw_modulations
+from napari_reflao.optics import CameraModel, ForwardModel, Imperfections, OpticalParams
+
+
+def machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import torch
+
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+def bench(n: int, backend: str, config: str, batch: int, seconds: float, scale: float) -> dict:
+    imp = Imperfections.none() if config == "reference" else Imperfections.typical()
+    cam = CameraModel.noiseless() if config == "reference" else CameraModel()
+    precision = "single"
+    model = ForwardModel(OpticalParams(pupil_size_px=n), imp, 28, backend=backend,
+                         precision=precision)
+    rng = np.random.default_rng(0)
+    start = 0
+    mods = draw_modulations("independent", 0, start, batch, n_modes=28, scale=scale)
+    model.stacks(mods[:, 0], mods[:, 1], camera=cam, rng=rng)  # warm-up: constants, caches
+    done, elapsed, batches = 0, 0.0, 0
+    while elapsed < seconds or batches < 3:
+        start += batch
+        mods = draw_modulations("independent", 0, start, batch, n_modes=28, scale=scale)
+        t = time.perf_counter()
+        out = model.stacks(mods[:, 0], mods[:, 1], camera=cam, rng=rng)
+        elapsed += time.perf_counter() - t
+        done += batch
+        batches += 1
+    shape = tuple(out.shape)
+    return {
+        "pupil_size_px": n,
+        "backend": backend,
+        "config": config,
+        "batch": batch,
+        "scale": scale,
+        "samples": done,
+        "seconds": elapsed,
+        "samples_per_s": done / elapsed,
+        "output_shape": list(shape[1:]),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
+    ap.add_argument("--backends", nargs="+", default=["numpy", "torch"])
+    ap.add_argument("--configs", nargs="+", default=["reference", "realistic"])
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--scale", type=float, default=0.25)
+    ap.add_argument("--json", default=None, help="write results here")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    results = []
+    for n in args.sizes:
+        for backend in args.backends:
+            for config in args.configs:
+                r = bench(n, backend, config, args.batch, args.seconds, args.scale)
+                results.append(r)
+                print(f"N={n:4d} {backend:6s} {config:10s} {r['samples_per_s']:8.1f} samples/s",
+                      flush=True)
+    report = {
+        "benchmark": "forward",
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine(),
+        "results": results,
+    }
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
