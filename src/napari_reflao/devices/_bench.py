@@ -1,0 +1,710 @@
+"""The simulated bench: camera images rendered from the SLM pixels actually displayed.
+
+A :class:`SimulatedBench` is plain Python (no Micro-Manager inside). It holds what a real bench
+*is*: the optics (:class:`~napari_reflao.optics.OpticalParams`), the bench's **true**
+imperfections (where each SLM half's pattern lands on the objective pupil, how far the
+excitation SLM sits from the conjugate plane), the camera model, the sample, the physical
+:class:`~napari_reflao.slm.SLMLayout` (where the objective pupil lies on the SLM pixels), a noise
+generator, and the history of SLM frames (previous frame, current frame, display time).
+
+Rendering never sees coefficients. Each camera image comes from the displayed uint8 frame:
+
+1. each SLM half is sampled, by bilinear interpolation of its complex reflectance
+   (:func:`~napari_reflao.slm.half_field_at`), at the points of the forward model's grids mapped
+   through the half's true registration (``reg.to_slm``): excitation on
+   :attr:`ForwardModel.exc_slm_coords`, detection on :attr:`ForwardModel.pupil_coords`;
+2. the fields go through a :class:`~napari_reflao.optics.ForwardModel` whose imperfections have
+   *identity* registrations (they are in the sampling already) but the true off-conjugate
+   offset, with :meth:`~napari_reflao.optics.ForwardModel.intensity_stack_from_fields`;
+3. all camera planes come out of one forward call, cached per (frame version, configuration
+   version, settle bucket), so three cameras snapped in turn cost one render.
+
+Hence ``ForwardModel(params, true_imperfections).intensity_stack(c_exc, c_det)`` equals the
+bench's rendering of ``PatternRenderer(layout).frame(c_exc, c_det)`` to within the 8-bit phase
+quantisation of the frame (``+/- pi / 256`` rad per SLM pixel).
+
+**Liquid-crystal settling.** A newly displayed pattern takes ``settle_ms`` to form. A snap
+``t`` after the display, inside that window, sees each SLM pixel's phase moved from the old
+value along the *wrapped* difference by the fraction ``w = (t - t_display) / settle_ms``
+(a linear ramp; real nematic LCs relax roughly exponentially, which only changes the shape of
+the ramp). The blend is evaluated at the sampled pixels, with ``w`` quantised to 1/32 so that
+snaps close in time share one render. A frame displayed before the previous one settled starts
+its transition from the previous *target* pattern (the partial state is not tracked).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from napari_reflao.optics import (
+    CameraModel,
+    ForwardModel,
+    Imperfections,
+    OpticalParams,
+    Registration,
+    Sample,
+)
+from napari_reflao.slm import SLMLayout
+
+__all__ = [
+    "REFLECTORS",
+    "SYMMETRY_BREAKING",
+    "SimulatedBench",
+    "bench_sample",
+    "symmetry_breaking",
+]
+
+REFLECTORS: tuple[str, ...] = ("mirror", "guide star", "beads on mirror", "beads in agarose")
+"""Reflector kinds of the bench (see :func:`bench_sample` for how each maps onto the optics)."""
+
+SYMMETRY_BREAKING: tuple[str, ...] = ("typical", "none", "registration only", "off-conjugate only")
+"""Choices of :func:`symmetry_breaking` (which true imperfections the bench has)."""
+
+_SETTLE_BUCKETS = 32  # the settle fraction w is quantised to 1/32 for caching
+_DARK_POOL = 4  # pre-drawn dark frames per sensor shape (see SimulatedBench.sensor_image)
+
+
+def symmetry_breaking(choice: str) -> Imperfections:
+    """The bench's true imperfections for a named choice.
+
+    Parameters
+    ----------
+    choice
+        ``"typical"`` (:meth:`Imperfections.typical`: mis-registered halves and an excitation
+        SLM 25 mm off the conjugate plane), ``"none"`` (the ideal instrument),
+        ``"registration only"`` or ``"off-conjugate only"`` (one of the two effects).
+
+    Returns
+    -------
+    Imperfections
+    """
+    key = str(choice).strip().lower()
+    typical = Imperfections.typical()
+    if key == "typical":
+        return typical
+    if key == "none":
+        return Imperfections.none()
+    if key == "registration only":
+        return replace(typical, exc_slm_offset_mm=0.0)
+    if key == "off-conjugate only":
+        return replace(typical, exc_registration=Registration(), det_registration=Registration())
+    raise ValueError(f"symmetry breaking must be one of {list(SYMMETRY_BREAKING)}, got {choice!r}")
+
+
+def bench_sample(
+    reflector: str = "mirror",
+    *,
+    mirror_z_um: float = 0.0,
+    aberration_scale: float = 0.0,
+    aberration_seed: int = 0,
+    layer_distance_um: float | None = None,
+    n_modes: int = 28,
+    guide_star_um: tuple[float, float] = (0.0, 0.0),
+) -> Sample:
+    """The optics' :class:`~napari_reflao.optics.Sample` for a bench reflector and aberration.
+
+    Parameters
+    ----------
+    reflector
+        One of :data:`REFLECTORS`:
+
+        ``"mirror"``
+            A plane mirror (``Sample(reflector="mirror")``).
+        ``"guide star"``
+            A point scatterer (``reflector="point"``) at ``guide_star_um``.
+        ``"beads on mirror"``
+            Approximated by the mirror: the mirror's specular reflection outshines the beads'
+            scattered light by orders of magnitude, so the reflected-light cameras see the
+            mirror; the beads only matter for two-photon validation
+            (:func:`napari_reflao.optics.bead_image`), which is not a camera image.
+        ``"beads in agarose"``
+            Approximated by a point guide star (``reflector="point"``): in agarose there is no
+            mirror, and the reflected light comes from the guide stars (scatterers) mixed in
+            with the fluorescent beads; the agarose and whatever lies above it is the
+            aberrating layer. The beads' fluorescence is not a reflected-light image.
+    mirror_z_um
+        Axial offset of the reflector from focus (micrometres, positive away from the
+        objective).
+    aberration_scale
+        Strength of the sample's aberrating layer: the scale of one draw of the paper's recipe
+        (:func:`napari_reflao.datasets.recipe_coefficients`; dimensionless, ``1`` = the literal
+        recipe, 5.98 rad RMS for 28 modes); ``0`` for no layer.
+    aberration_seed
+        Seed of that draw (integer).
+    layer_distance_um
+        Distance of the layer from the reflector (micrometres); ``None``, ``0`` or ``inf``
+        puts it in the pupil plane (both passes see the same pupil phase).
+    n_modes
+        Modes ``J`` of the recipe draw.
+    guide_star_um
+        Lateral position ``(x, y)`` of a guide star (micrometres).
+
+    Returns
+    -------
+    Sample
+    """
+    from napari_reflao.datasets import recipe_coefficients
+
+    key = str(reflector).strip().lower()
+    if key not in REFLECTORS:
+        raise ValueError(f"reflector must be one of {list(REFLECTORS)}, got {reflector!r}")
+    scale = float(aberration_scale)
+    if not (math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"aberration_scale must be a finite number >= 0, got {aberration_scale!r}")
+    layer = None
+    if scale > 0:
+        layer = recipe_coefficients(int(aberration_seed), n_modes=int(n_modes), scale=scale)
+    distance = None if layer_distance_um in (None, 0, 0.0) else float(layer_distance_um)  # type: ignore[arg-type]
+    if distance is not None and math.isinf(distance):
+        distance = None
+    kind = "mirror" if key in ("mirror", "beads on mirror") else "point"
+    return Sample(
+        reflector=kind,  # type: ignore[arg-type]
+        mirror_z_um=float(mirror_z_um),
+        layer_rad=layer,
+        layer_distance_um=distance if layer is not None else None,
+        guide_star_um=(float(guide_star_um[0]), float(guide_star_um[1])),
+    )
+
+
+class _HalfSampler:
+    """Bilinear sampling of one SLM half at fixed points, precomputed once.
+
+    Equivalent to :func:`napari_reflao.slm.half_field_at` for every frame of the layout: the
+    four neighbour indices and weights of each point are constants, and the grey level ->
+    complex reflectance map is a 256-entry table (LUT inverse and ``grey_2pi`` folded in).
+    """
+
+    def __init__(self, layout: SLMLayout, half: str, x: np.ndarray, y: np.ndarray) -> None:
+        g = layout.geometry(half)
+        self.shape = np.shape(x)
+        px, py = g.pattern_to_pixel(np.ravel(x), np.ravel(y))
+        rows, cols = layout.half_shape
+        col0 = layout.window(half).start
+        x0 = np.floor(px).astype(np.int64)
+        y0 = np.floor(py).astype(np.int64)
+        fx, fy = px - x0, py - y0
+        inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < cols) & (y0 + 1 < rows)
+        width = layout.width_px
+        base = np.where(inside, y0 * width + x0 + col0, 0)
+        self.index = np.stack([base, base + 1, base + width, base + width + 1])
+        self.index[:, ~inside] = 0
+        w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+        w[:, ~inside] = 0.0
+        self.weights = w
+        self.outside = (~inside).astype(float)  # beyond the window: a flat (grey 0) SLM
+        grey = np.arange(256)
+        if layout.lut is not None:
+            inverse = np.zeros(256, dtype=np.int64)
+            inverse[np.asarray(layout.lut)] = grey
+            grey = inverse
+        self.phase_of_value = grey * (2 * np.pi / g.grey_2pi)  # (256,) radians
+        self.field_of_value = np.exp(1j * self.phase_of_value)
+
+    def field(self, frame: np.ndarray) -> np.ndarray:
+        """Complex reflectance at the points for a settled ``frame`` (uint8, full SLM)."""
+        v = self.field_of_value[frame.ravel()[self.index]]
+        out: np.ndarray = ((self.weights * v).sum(axis=0) + self.outside).reshape(self.shape)
+        return out
+
+    def blended_field(self, old: np.ndarray, new: np.ndarray, w: float) -> np.ndarray:
+        """Reflectance while settling: each pixel's phase a fraction ``w`` from old to new."""
+        p_old = self.phase_of_value[old.ravel()[self.index]]
+        p_new = self.phase_of_value[new.ravel()[self.index]]
+        d = np.remainder(p_new - p_old + np.pi, 2 * np.pi) - np.pi  # wrapped difference
+        v = np.exp(1j * (p_old + w * d))
+        out: np.ndarray = ((self.weights * v).sum(axis=0) + self.outside).reshape(self.shape)
+        return out
+
+
+class SimulatedBench:
+    """A simulated reflected-light AO bench that renders camera images from SLM frames.
+
+    Parameters
+    ----------
+    params
+        Optics and camera sampling (default :class:`OpticalParams`: N = 128, 192 x 192
+        planes at Z4 = -2, 0, +2 rad).
+    imperfections
+        The bench's **true** imperfections (default :meth:`Imperfections.typical`).
+    camera
+        Noise, exposure and digitisation (default :class:`CameraModel`: auto-exposure, noise).
+    sample
+        The sample (default: a mirror at focus, no aberration); see :func:`bench_sample`.
+    layout
+        Where the objective pupil physically lies on the SLM (default :class:`SLMLayout`,
+        1920 x 1152). This is the *truth*; an SLM device's geometry properties are the
+        calibration an acquisition draws with. Both default to ``SLMLayout()``.
+    settle_ms
+        Liquid-crystal response time (milliseconds, >= 0).
+    seed
+        Seed of the noise generator.
+    precision
+        ``"single"`` (fast, default) or ``"double"`` (the numpy reference) for the forward model.
+    prerender
+        Render the settled stack as soon as a frame is displayed (inside the settle window,
+        which a real SLM spends settling anyway), so a snap after settling finds it ready.
+
+    Notes
+    -----
+    Times are ``time.perf_counter()`` seconds (``now_s``); ``None`` means "now". All methods
+    are thread-safe (one lock). The flat frame (all grey 0) is displayed at construction.
+    """
+
+    def __init__(
+        self,
+        params: OpticalParams | None = None,
+        imperfections: Imperfections | None = None,
+        camera: CameraModel | None = None,
+        sample: Sample | None = None,
+        layout: SLMLayout | None = None,
+        *,
+        settle_ms: float = 10.0,
+        seed: int | None = None,
+        precision: str = "single",
+        prerender: bool = True,
+    ) -> None:
+        self._lock = threading.RLock()
+        self._params = params if params is not None else OpticalParams()
+        self._imperfections = (
+            imperfections if imperfections is not None else Imperfections.typical()
+        )
+        self._camera = camera if camera is not None else CameraModel()
+        self._sample = sample if sample is not None else Sample()
+        self._layout = layout if layout is not None else SLMLayout()
+        if precision not in ("single", "double"):
+            raise ValueError(f"precision must be 'single' or 'double', got {precision!r}")
+        self._precision = precision
+        self.prerender = bool(prerender)
+        self.manual_exposure = False
+        self.brightness_counts_per_ms = 24.0
+        self._settle_ms = 0.0
+        self.settle_ms = settle_ms
+        self.rng = np.random.default_rng(seed)
+        flat = np.zeros(self._layout.shape, dtype=np.uint8)
+        self._previous = flat
+        self._current = flat
+        self._display_s = -math.inf
+        self._frame_version = 0
+        self._config_version = 0
+        self._model: ForwardModel | None = None
+        self._samplers: tuple[_HalfSampler, _HalfSampler] | None = None
+        self._cache: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()
+        self._dark: dict[tuple[Any, ...], np.ndarray] = {}
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def params(self) -> OpticalParams:
+        """Optics and camera sampling."""
+        return self._params
+
+    @params.setter
+    def params(self, value: OpticalParams) -> None:
+        with self._lock:
+            self._params = value
+            self._invalidate(model=True)
+
+    @property
+    def imperfections(self) -> Imperfections:
+        """The bench's true imperfections (registrations of the halves, off-conjugate offset)."""
+        return self._imperfections
+
+    @imperfections.setter
+    def imperfections(self, value: Imperfections) -> None:
+        with self._lock:
+            self._imperfections = value
+            self._invalidate(model=True)
+
+    @property
+    def camera(self) -> CameraModel:
+        """Camera noise / exposure / digitisation model."""
+        return self._camera
+
+    @camera.setter
+    def camera(self, value: CameraModel) -> None:
+        with self._lock:
+            self._camera = value
+            self._dark.clear()
+
+    @property
+    def sample(self) -> Sample:
+        """The sample below the objective."""
+        return self._sample
+
+    @sample.setter
+    def sample(self, value: Sample) -> None:
+        with self._lock:
+            self._sample = value
+            self._invalidate(model=False)
+
+    @property
+    def layout(self) -> SLMLayout:
+        """Physical SLM layout (size; where the objective pupil lies on each half)."""
+        return self._layout
+
+    @layout.setter
+    def layout(self, value: SLMLayout) -> None:
+        with self._lock:
+            if value.shape != self._layout.shape:
+                flat = np.zeros(value.shape, dtype=np.uint8)
+                self._previous = self._current = flat
+                self._frame_version += 1
+            self._layout = value
+            self._samplers = None
+            self._invalidate(model=False)
+
+    @property
+    def settle_ms(self) -> float:
+        """Liquid-crystal response time, milliseconds."""
+        return self._settle_ms
+
+    @settle_ms.setter
+    def settle_ms(self, value: float) -> None:
+        v = float(value)
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"settle_ms must be a finite number >= 0, got {value!r}")
+        with self._lock:
+            self._settle_ms = v
+
+    @property
+    def config_version(self) -> int:
+        """Counter of configuration changes (optics, imperfections, sample, layout)."""
+        return self._config_version
+
+    @property
+    def defocus_planes_rad(self) -> tuple[float, ...]:
+        """Camera planes rendered (Z4 coefficients, radians), in stack order."""
+        return self._params.defocus_planes_rad
+
+    def reseed(self, seed: int | None) -> None:
+        """Restart the noise generator from ``seed`` (integer, or ``None`` for fresh entropy)."""
+        with self._lock:
+            self.rng = np.random.default_rng(seed)
+
+    def _invalidate(self, *, model: bool) -> None:
+        self._config_version += 1
+        self._cache.clear()
+        if model:
+            self._model = None
+            self._samplers = None
+            self._dark.clear()
+
+    @property
+    def model(self) -> ForwardModel:
+        """The forward model the bench renders with (identity registrations, true offset)."""
+        with self._lock:
+            if self._model is None:
+                imp = replace(
+                    self._imperfections,
+                    exc_registration=Registration(),
+                    det_registration=Registration(),
+                )
+                self._model = ForwardModel(self._params, imp, n_modes=1, precision=self._precision)
+                self._samplers = None
+            return self._model
+
+    def reference_model(self, n_modes: int = 28, precision: str = "double") -> ForwardModel:
+        """A coefficient-driven :class:`ForwardModel` of the same bench (true imperfections).
+
+        What direct simulation of this bench uses; its ``intensity_stack(c_exc, c_det,
+        bench.sample)`` matches the bench's rendering of the corresponding SLM frame.
+        """
+        return ForwardModel(self._params, self._imperfections, n_modes, precision=precision)
+
+    def _get_samplers(self) -> tuple[_HalfSampler, _HalfSampler]:
+        if self._samplers is None:
+            m = self.model
+            imp = self._imperfections
+            xe, ye = np.meshgrid(m.exc_slm_coords, m.exc_slm_coords)
+            xd, yd = np.meshgrid(m.pupil_coords, m.pupil_coords)
+            self._samplers = (
+                _HalfSampler(self._layout, "exc", *imp.exc_registration.to_slm(xe, ye)),
+                _HalfSampler(self._layout, "det", *imp.det_registration.to_slm(xd, yd)),
+            )
+        return self._samplers
+
+    def plane_index(self, defocus_rad: float) -> int:
+        """Index of the camera plane at ``defocus_rad`` (Z4, radians) in the rendered stack.
+
+        A plane the bench does not render yet is appended to
+        :attr:`OpticalParams.defocus_planes_rad` (one model rebuild); planes are never removed.
+        """
+        d = float(defocus_rad)
+        if not math.isfinite(d):
+            raise ValueError(f"defocus_rad must be finite, got {defocus_rad!r}")
+        with self._lock:
+            planes = self._params.defocus_planes_rad
+            for k, p in enumerate(planes):
+                if abs(p - d) < 1e-9:
+                    return k
+            self.params = self._params.with_(defocus_planes_rad=(*planes, d))
+            return len(planes)
+
+    # ------------------------------------------------------------------ SLM history
+    def display(self, frame: np.ndarray, now_s: float | None = None) -> None:
+        """The SLM starts showing ``frame`` (uint8, the layout's ``(height, width)``) at ``now_s``.
+
+        Showing the frame already displayed changes nothing (no new transition).
+        """
+        f = np.asarray(frame)
+        if f.shape != self._layout.shape:
+            raise ValueError(
+                f"SLM frame has shape {f.shape}, expected {self._layout.shape} (height, width)"
+            )
+        if f.dtype != np.uint8:
+            raise ValueError(f"SLM frame must be uint8 grey levels, got dtype {f.dtype}")
+        now = time.perf_counter() if now_s is None else float(now_s)
+        with self._lock:
+            if f is self._current or np.array_equal(f, self._current):
+                return
+            if f.flags.writeable or f.base is not None:
+                f = f.copy()  # keep a private copy (a read-only array we own is kept as is)
+                f.setflags(write=False)
+            self._previous = self._current
+            self._current = f
+            self._display_s = now
+            self._frame_version += 1
+            self._cache.clear()
+            if self.prerender:
+                try:
+                    self._intensity_for(self._frame_version, _SETTLE_BUCKETS, 1.0)
+                except Exception:  # e.g. a sample too strong for N: the snap will say so
+                    pass
+
+    @property
+    def frame(self) -> np.ndarray:
+        """The frame displayed now (read-only uint8)."""
+        return self._current
+
+    @property
+    def previous_frame(self) -> np.ndarray:
+        """The frame displayed before :attr:`frame`."""
+        return self._previous
+
+    @property
+    def display_time_s(self) -> float:
+        """``time.perf_counter()`` seconds at which :attr:`frame` was displayed."""
+        return self._display_s
+
+    @property
+    def frame_version(self) -> int:
+        """Counter of displayed frames (changes whenever a different frame is displayed)."""
+        return self._frame_version
+
+    def settle_fraction(self, now_s: float | None = None) -> float:
+        """Settled fraction ``w = (t - t_display) / settle_ms``, in [0, 1]."""
+        now = time.perf_counter() if now_s is None else float(now_s)
+        if self._settle_ms == 0:
+            return 1.0
+        return float(min(max((now - self._display_s) * 1e3 / self._settle_ms, 0.0), 1.0))
+
+    def is_settled(self, now_s: float | None = None) -> bool:
+        """Whether the displayed pattern has settled at ``now_s`` (seconds)."""
+        return self.settle_fraction(now_s) >= 1.0
+
+    # ------------------------------------------------------------------ rendering
+    def slm_fields(self, now_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """SLM reflectances on the model's grids: excitation ``(S, S)``, detection ``(N, N)``.
+
+        Inside the settle window, the blend of the previous and the current frame.
+        """
+        with self._lock:
+            w = self.settle_fraction(now_s)
+            return self._fields(self._bucket_weight(self._bucket(w)))
+
+    @staticmethod
+    def _bucket(w: float) -> int:
+        return _SETTLE_BUCKETS if w >= 1.0 else int(w * _SETTLE_BUCKETS)
+
+    @staticmethod
+    def _bucket_weight(bucket: int) -> float:
+        return bucket / _SETTLE_BUCKETS
+
+    def _fields(self, w: float) -> tuple[np.ndarray, np.ndarray]:
+        exc, det = self._get_samplers()
+        if w >= 1.0:
+            return exc.field(self._current), det.field(self._current)
+        return (
+            exc.blended_field(self._previous, self._current, w),
+            det.blended_field(self._previous, self._current, w),
+        )
+
+    def _intensity_for(self, version: int, bucket: int, w: float) -> np.ndarray:
+        key = (version, self._config_version, bucket)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        exc, det = self._fields(w)
+        m = self.model
+        stack: np.ndarray = m.to_numpy(m.intensity_stack_from_fields(exc, det, self._sample))[0]
+        stack.setflags(write=False)
+        self._cache[key] = stack
+        while len(self._cache) > 4:
+            self._cache.popitem(last=False)
+        return stack
+
+    def intensity(self, now_s: float | None = None) -> np.ndarray:
+        """Normalised camera intensities ``(P, M, M)`` of the displayed frame at ``now_s``.
+
+        One forward call renders every plane; cached per (frame version, configuration version,
+        settle bucket). The array is read-only.
+        """
+        with self._lock:
+            bucket = self._bucket(self.settle_fraction(now_s))
+            return self._intensity_for(self._frame_version, bucket, self._bucket_weight(bucket))
+
+    def auto_scale(self, intensity: np.ndarray) -> float:
+        """Auto-exposure scale (counts per unit intensity) of a stack: brightest pixel -> level.
+
+        All planes together, as :meth:`ForwardModel.render` does.
+        """
+        peak = float(np.max(intensity))
+        return float(self._camera.auto_level_counts / (peak + 1e-30))
+
+    def camera_scale(self, exposure_ms: float) -> float | None:
+        """Counts per unit intensity of a camera exposing ``exposure_ms``; ``None`` under auto.
+
+        With :attr:`manual_exposure` off (the default) every stack is auto-exposed
+        (:meth:`auto_scale`) and a camera's exposure does not matter; on, the counts are
+        ``intensity * brightness_counts_per_ms * exposure_ms``.
+        """
+        if not self.manual_exposure:
+            return None
+        return float(self.brightness_counts_per_ms) * float(exposure_ms)
+
+    def stack(self, now_s: float | None = None) -> np.ndarray:
+        """8-bit focus stack ``(P, M, M)`` of the displayed frame, with :attr:`camera` and noise."""
+        with self._lock:
+            intensity = self.intensity(now_s)
+            return self.model.to_numpy(self.model.render(intensity, self._camera, self.rng))
+
+    def plane_image(
+        self,
+        plane: int,
+        *,
+        scale: float | None = None,
+        gain: float = 1.0,
+        now_s: float | None = None,
+    ) -> np.ndarray:
+        """One camera plane ``(M, M)`` uint8 of the displayed frame.
+
+        Parameters
+        ----------
+        plane
+            Index into :attr:`defocus_planes_rad` (see :meth:`plane_index`).
+        scale
+            Counts per unit of normalised intensity; ``None`` follows :attr:`camera`
+            (auto-exposure over the whole stack, or its fixed ``exposure``).
+        gain
+            Camera gain (dimensionless): multiplies the counts and divides the photoelectrons
+            per count (so shot noise grows with it).
+        now_s
+            Time of the snap (seconds, ``time.perf_counter``).
+        """
+        with self._lock:
+            intensity = self.intensity(now_s)
+            if not 0 <= plane < intensity.shape[0]:
+                raise IndexError(f"plane {plane} out of range for {intensity.shape[0]} planes")
+            cam = self._camera
+            if scale is None:
+                scale = self.auto_scale(intensity) if cam.exposure is None else cam.exposure
+            g = float(gain)
+            if not (math.isfinite(g) and g > 0):
+                raise ValueError(f"gain must be a finite number > 0, got {gain!r}")
+            model_cam = replace(
+                cam, exposure=float(scale) * g, photons_per_count=cam.photons_per_count / g
+            )
+            m = self.model
+            img: np.ndarray = m.to_numpy(
+                m.render(intensity[plane : plane + 1], model_cam, self.rng)
+            )[0]
+            return img
+
+    def dark_frame(self, shape: tuple[int, int], gain: float = 1.0) -> np.ndarray:
+        """A dark sensor frame (background and read noise, uint8) of ``shape`` (rows, cols).
+
+        Drawn from a small pool of pre-computed frames (``4``) per shape and gain: pixels
+        outside the rendered crop are statistically dark, but not independent between frames
+        (drawing 300 k fresh normals per camera and snap would cost more than the optics).
+        """
+        with self._lock:
+            key = (tuple(shape), float(gain), self._camera)
+            pool = self._dark.get(key)
+            if pool is None:
+                cam = replace(self._camera, exposure=1.0)
+                zeros = np.zeros((_DARK_POOL, 1, *shape), dtype=np.float32)
+                m = self.model
+                pool = m.to_numpy(m.render(zeros, cam, self.rng))[:, 0]
+                self._dark[key] = pool
+            frame: np.ndarray = pool[int(self.rng.integers(len(pool)))]
+            return frame
+
+    def sensor_image(
+        self,
+        plane: int,
+        sensor_shape: tuple[int, int] = (480, 640),
+        *,
+        scale: float | None = None,
+        gain: float = 1.0,
+        now_s: float | None = None,
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """A full camera frame: the rendered plane at the sensor centre, dark noise around it.
+
+        Parameters
+        ----------
+        plane, scale, gain, now_s
+            As :meth:`plane_image`.
+        sensor_shape
+            Sensor ``(rows, cols)`` in pixels (640 x 480 for the rig's Basler acA640-750um).
+        out
+            Optional uint8 buffer of ``sensor_shape`` to fill.
+
+        Returns
+        -------
+        ndarray (rows, cols) uint8
+            The optical axis lies between the four centre pixels (``rows / 2``, ``cols / 2``).
+        """
+        rows, cols = (int(s) for s in sensor_shape)
+        img = self.plane_image(plane, scale=scale, gain=gain, now_s=now_s)
+        m = img.shape[0]
+        if rows < m or cols < m or (rows - m) % 2 or (cols - m) % 2:
+            raise ValueError(
+                f"sensor {cols} x {rows} cannot hold the {m} x {m} plane centred "
+                "(needs at least that size and even margins)"
+            )
+        if out is None:
+            out = np.empty((rows, cols), dtype=np.uint8)
+        out[...] = self.dark_frame((rows, cols), gain)
+        r0, c0 = (rows - m) // 2, (cols - m) // 2
+        out[r0 : r0 + m, c0 : c0 + m] = img
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        """Plain-data summary (optics, true imperfections, camera, sample, settle time)."""
+        from dataclasses import asdict
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, np.ndarray):
+                return v.tolist()
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            if isinstance(v, (list, tuple)):
+                return [plain(x) for x in v]
+            return v
+
+        return {
+            "params": plain(asdict(self._params)),
+            "imperfections": plain(asdict(self._imperfections)),
+            "camera": plain(asdict(self._camera)),
+            "sample": plain(asdict(self._sample)),
+            "layout": plain(asdict(self._layout)),
+            "settle_ms": self._settle_ms,
+        }

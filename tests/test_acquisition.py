@@ -1,0 +1,187 @@
+"""The acquisition API: what the devices show equals direct simulation; settle and faults."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from napari_reflao.acquisition import CameraError, Microscope, from_config
+from napari_reflao.devices import bench_of
+from napari_reflao.optics import CameraModel
+from napari_reflao.slm import PatternRenderer
+
+SIM_CFG = Path(__file__).parents[1] / "mm_config" / "reflao_sim.cfg"
+J = 15
+
+
+@pytest.fixture
+def scope():
+    scope = from_config(SIM_CFG)
+    core = scope.core
+    core.setProperty("Bench", "StackSize_px", 64)  # small optics: fast tests
+    core.setProperty("Bench", "PupilSize_px", 64)
+    core.setProperty("Bench", "Noise", "Off")
+    core.setProperty("SLM", "SettleTime_ms", 2.0)
+    yield scope
+    scope.close()
+
+
+def coefficients(seed: int, rms: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    exc, det = np.zeros(J), np.zeros(J)
+    exc[1:] = rng.normal(size=J - 1) * rms
+    det[1:] = rng.normal(size=J - 1) * rms
+    return exc, det
+
+
+def direct_stack(scope: Microscope, exc: np.ndarray, det: np.ndarray) -> np.ndarray:
+    bench = bench_of(scope.core)
+    model = bench.reference_model(n_modes=J)
+    intensity = model.intensity_stack(exc, det, bench.sample)
+    return model.render(intensity, CameraModel.noiseless())
+
+
+@pytest.mark.parametrize("reflector", ["Mirror", "Guide star"])
+def test_the_devices_show_what_direct_simulation_computes(scope, reflector: str) -> None:
+    scope.core.setProperty("Bench", "Reflector", reflector)
+    for seed in (1, 2):
+        exc, det = coefficients(seed)
+        scope.display(exc, det)
+        stack = scope.snap_stack()
+        want = direct_stack(scope, exc, det)
+        assert stack.shape == want.shape == (3, 64, 64) and stack.dtype == np.uint8
+        # the SLM frame is 8-bit: its phase is quantised to 2 pi / 256
+        assert np.abs(stack.astype(int) - want).max() <= 2
+        assert np.abs(stack.astype(int) - want).mean() < 0.1
+
+
+def test_a_stack_snapped_right_after_display_sees_the_settled_pattern(scope) -> None:
+    core = scope.core
+    core.setProperty("SLM", "SettleTime_ms", 150.0)
+    exc, det = coefficients(3)
+    scope.display(exc, det)  # returns once settled
+    right_after = scope.snap_stack()
+    time.sleep(0.05)
+    np.testing.assert_array_equal(scope.snap_stack(), right_after)
+    np.testing.assert_allclose(right_after, direct_stack(scope, exc, det), atol=2)
+    # without the wait, a snap inside the 150 ms window sees a blend of old and new
+    exc2, det2 = coefficients(4)
+    core.setSLMImage("SLM", scope.frame(exc2, det2))
+    core.displaySLMImage("SLM")
+    core.setCameraDevice("CamFocus")
+    core.snapImage()
+    blended = scope.crop(core.getImage(), "CamFocus")
+    assert core.deviceBusy("SLM")
+    scope.wait_for_slm()
+    settled = scope.snap_stack()[1]
+    assert np.abs(blended.astype(int) - settled).max() > 10
+
+
+def test_the_pattern_is_drawn_with_the_slm_calibration(scope) -> None:
+    exc, det = (c[:6] for c in coefficients(5))
+    reference = PatternRenderer(scope.layout, n_modes=6).frame(exc, det)
+    frame = scope.frame(exc, det)
+    off = np.abs(frame.astype(int) - reference) % 255  # 255: one level across the wrap
+    assert off.max() <= 1 and (off > 0).mean() < 1e-3
+    scope.core.setProperty("SLM", "ExcCentreX_px", 500.0)
+    assert scope.layout.exc.centre_x_px == 500.0
+    moved = PatternRenderer(scope.layout, n_modes=6).frame(exc, det)
+    assert (np.abs(scope.frame(exc, det).astype(int) - moved) % 255).max() <= 1
+
+
+def test_a_miscalibrated_slm_changes_what_the_cameras_see(scope) -> None:
+    exc, det = coefficients(6, rms=0.6)
+    scope.display(exc, det)
+    calibrated = scope.snap_stack()
+    scope.core.setProperty("SLM", "ExcCentreX_px", 530.0)  # the bench's pupil stays put
+    scope.display(exc, det)
+    assert np.abs(scope.snap_stack().astype(int) - calibrated).max() > 10
+
+
+def test_stacks_at_several_mirror_positions(scope) -> None:
+    stacks = scope.snap_stacks([-1.0, 0.0, 1.0])
+    assert stacks.shape == (3, 3, 64, 64)
+    assert float(scope.core.getProperty("Bench", "MirrorZ_um")) == 0.0  # restored
+    assert stacks[1, 1].max() > stacks[0, 1].max()  # in focus at z = 0
+    np.testing.assert_array_equal(stacks[1], scope.snap_stack())
+
+
+def test_a_camera_that_times_out_raises_naming_it(scope) -> None:
+    scope.core.setProperty("CamBehind", "SimulatedFault", "Timeout")
+    with pytest.raises(CameraError, match=r"CamBehind.*timed out") as info:
+        scope.snap_stack()
+    assert info.value.camera == "CamBehind"
+    assert scope.core.getCameraDevice() == "CamFocus"  # the current camera is restored
+
+
+def test_frames_of_the_wrong_shape_or_dtype_are_refused(scope) -> None:
+    with pytest.raises(ValueError, match="uint8"):
+        scope.display_frame(np.zeros((1152, 1920), np.float64))
+    with pytest.raises(ValueError, match="shape"):
+        scope.display_frame(np.zeros((1080, 1920), np.uint8))
+
+
+def test_a_tiny_mda_delivers_every_plane_of_every_event(scope) -> None:
+    pairs = [coefficients(7), coefficients(8)]
+    frames: list[tuple[np.ndarray, dict, str]] = []
+
+    class Collect:
+        def frameReady(self, img, event, meta) -> None:
+            frames.append((img.copy(), dict(event.index), meta["camera_device"]))
+            assert event.slm_image is None and "exc_rad" in event.metadata["reflao"]
+
+    scope.run_mda(pairs, output=Collect())
+    assert [(f[1], f[2]) for f in frames] == [
+        ({"t": t, "cam": c}, cam)
+        for t in range(2)
+        for c, cam in enumerate(("CamBefore", "CamFocus", "CamBehind"))
+    ]
+    for t, (exc, det) in enumerate(pairs):
+        got = np.stack([scope.crop(img, cam) for img, index, cam in frames if index["t"] == t])
+        scope.display(exc, det)
+        np.testing.assert_array_equal(got, scope.snap_stack())
+
+
+def test_mda_events_carry_slm_images_and_z(scope) -> None:
+    events = list(scope.mda_events([coefficients(9)], z_offsets_um=[-0.5, 0.5]))
+    assert [e.index for e in events] == [{"t": 0, "z": 0}, {"t": 0, "z": 1}]
+    assert events[0].slm_image.device == "SLM"
+    assert np.asarray(events[0].slm_image).shape == (1152, 1920)
+    assert tuple(events[1].properties[0]) == ("Bench", "MirrorZ_um", 0.5)
+
+
+def test_an_mda_writes_through_a_pymmcore_plus_writer(scope, tmp_path: Path) -> None:
+    import zarr
+
+    out = tmp_path / "stacks.ome.zarr"
+    scope.run_mda([coefficients(10)], output=str(out))
+    arrays = [a for _, a in zarr.open_group(str(out), mode="r").arrays()]
+    assert arrays and arrays[0].shape[-2:] == (480, 640)
+    assert arrays[0].shape[0] == 3  # one event, three planes
+
+
+def test_a_camera_fault_stops_an_mda_with_the_camera_named(scope) -> None:
+    scope.core.setProperty("CamBefore", "SimulatedFault", "Error")
+    with pytest.raises(CameraError, match="CamBefore"):
+        scope.run_mda([coefficients(11)], output=None)
+
+
+def test_describe_is_plain_data(scope) -> None:
+    d = scope.describe()
+    json.dumps(d)
+    assert d["stack_shape"] == [3, 64, 64] and d["cameras"][1] == "CamFocus"
+    assert d["config"] == str(SIM_CFG.resolve())
+
+
+def test_acquire_yields_the_stacks_of_display_and_snap(scope) -> None:
+    pairs = [coefficients(12), coefficients(13), coefficients(14)]
+    stacks = list(scope.acquire(pairs))
+    assert len(stacks) == 3
+    for (exc, det), stack in zip(pairs, stacks, strict=True):
+        scope.display(exc, det)
+        np.testing.assert_array_equal(stack, scope.snap_stack())
+    assert list(scope.acquire([])) == []
