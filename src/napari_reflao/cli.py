@@ -751,10 +751,74 @@ def _fmt(v: float | None) -> str:
     return f"{v:7.4f}" if v is not None else f"{'-':>7}"
 
 
+# ----------------------------------------------------------------------------- demo
+def _add_demo(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="the end-to-end AO demo on the simulated microscope (the main job)",
+        description=(
+            "Loads mm_config/reflao_sim.cfg into UniMMCore, draws a seeded random sample "
+            "aberration (a mirror under an aberrating layer 0.5 mm above it, the paper's recipe "
+            "at --scale; --guide-star: guide stars and beads in agarose under the layer), "
+            "acquires reflected focus stacks through the devices, predicts with the shipped "
+            "network, corrects the excitation on the SLM and validates by two-photon physics: "
+            "prints Strehl ratio and two-photon signal before/after and writes figures."
+        ),
+    )
+    p.add_argument("--seed", type=int, default=0, metavar="K", help="sample seed (default 0)")
+    p.add_argument("--scale", type=_nonnegative_float, default=0.25, metavar="S",
+                   help="layer strength: the paper's recipe times S (default 0.25)")
+    p.add_argument("--layer-distance-um", type=_positive_float, default=500.0, metavar="L",
+                   help="layer distance above the reflector, micrometres (default 500)")
+    p.add_argument("--guide-star", action="store_true",
+                   help="guide stars and beads in agarose (network3) instead of a mirror")
+    p.add_argument("--model", default=None, metavar="M",
+                   help="model file or shipped name (default network2, or network3)")
+    p.add_argument("--config", default=None, metavar="CFG",
+                   help="Micro-Manager config (default mm_config/reflao_sim.cfg)")
+    p.add_argument("--z-offsets-um", type=_finite_float, nargs="*", default=[-2.0, 0.0, 2.0],
+                   metavar="Z", help="reflector positions whose predictions are averaged "
+                   "(default -2 0 2; none: one stack at focus)")
+    p.add_argument("--out", default="out/demo", metavar="DIR", help="figures (default out/demo)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from napari_reflao.demo import run_demo
+
+    res = run_demo(
+        seed=args.seed,
+        scale=args.scale,
+        layer_distance_um=args.layer_distance_um,
+        guide_star=args.guide_star,
+        model=args.model,
+        config=args.config,
+        z_offsets_um=tuple(args.z_offsets_um),
+        out=args.out,
+    )
+    d = res.to_dict()
+    if args.json:
+        _print_json(d)
+    else:
+        print(
+            f"simulated AO ({res.mode}, model {res.model}): layer {res.layer_distance_um:g} um "
+            f"above the reflector, recipe x {res.scale:g}, seed {res.seed}\n"
+            f"  Strehl ratio       {res.strehl_before:.3f} -> {res.strehl_after:.3f}\n"
+            f"  two-photon signal  {res.two_photon_before:.3f} -> {res.two_photon_after:.3f} "
+            f"(gain {res.two_photon_gain:.1f}x)\n"
+            f"  RMS wavefront      {res.rms_before_rad:.2f} -> {res.rms_after_rad:.2f} rad "
+            f"(residual even {res.residual_rms_even_rad:.2f}, odd {res.residual_rms_odd_rad:.2f})\n"
+            f"  focus stacks used  {res.stacks_used} ({res.frames_used} camera frames)\n"
+            f"  figures            {', '.join(res.figures) or '-'}\n"
+            f"  elapsed            {res.elapsed_s:.1f} s"
+        )
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------- main
 _SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
-    _add_sensing, _add_stack, _add_simulate, _add_train, _add_evaluate,
-)
+    _add_sensing, _add_stack, _add_simulate, _add_train, _add_evaluate, _add_demo)
 
 
 def _build_parser() -> argparse.ArgumentParser:

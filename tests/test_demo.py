@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+
+from napari_reflao.demo import run_demo
+from napari_reflao.network import build_from_spec, save_model, spec_for_preset
+
+
+@pytest.fixture(scope="module")
+def untrained(tmp_path_factory):
+    path = tmp_path_factory.mktemp("m") / "untrained-network2"
+    spec = spec_for_preset("network2")
+    save_model(build_from_spec(spec), spec, path)
+    return path
+
+
+def test_demo_runs_end_to_end_through_the_devices(untrained, tmp_path):
+    res = run_demo(seed=1, model=str(untrained), out=tmp_path, z_offsets_um=(-2.0, 2.0))
+    assert res.stacks_used == 2 and res.frames_used == 6
+    assert 0 < res.strehl_before < 0.5  # the layer at scale 0.25 is a strong aberration
+    assert res.rms_before_rad == pytest.approx(1.49, abs=0.02)  # the recipe's RMS x 0.25
+    assert np.isfinite(res.strehl_after) and np.isfinite(res.two_photon_gain)
+    assert (tmp_path / "demo.png").stat().st_size > 20_000
+    d = res.to_dict()
+    for key in ("strehl_before", "strehl_after", "two_photon_gain", "rms_before_rad",
+                "rms_after_rad", "frames_used", "elapsed_s"):
+        assert key in d
+
+
+def test_demo_without_aberration_is_diffraction_limited_before(untrained, tmp_path):
+    res = run_demo(scale=0.0, model=str(untrained), out=None, z_offsets_um=())
+    # 1 up to the off-conjugate SLM's edge diffraction (the rig's typical imperfections)
+    assert res.strehl_before == pytest.approx(1.0, abs=1e-4)
+    assert res.stacks_used == 1
+
+
+def test_a_missing_model_is_a_clear_error(tmp_path):
+    with pytest.raises((ValueError, FileNotFoundError), match="model"):
+        run_demo(model=str(tmp_path / "nothing"), out=None)
