@@ -117,3 +117,11 @@ def test_a_failing_slm_keeps_the_previous_state():
     with pytest.raises(RuntimeError, match="refused"):
         corr.correct()
     assert np.allclose(corr.exc_rad, 0) and not corr._undo
+
+
+def test_a_mirror_like_guide_star_halves_the_doubled_even_modes_and_drops_odd_ones():
+    s = aberration() + 0.3 * np.eye(J)[7]  # with an odd mode
+    par = parity_vector(J)
+    seen = par * s + s  # the return carries the inverted excitation pass: 2 s_even
+    e = excitation_from_detection(seen, "mirror")
+    assert np.allclose(e[par > 0], s[par > 0]) and np.allclose(e[par < 0], 0)

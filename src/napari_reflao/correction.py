@@ -17,8 +17,12 @@ Two modes:
     excitation aberration equals the detection aberration (no inversion, identity mapping).
   * ``"matrix"`` -- the paper's calibrated excitation<->detection correspondence matrix ``M``
     (``d = M e`` for excitation modulations seen on a mirror, ``M ~ diag((-1)^m)``): the
-    excitation estimate is ``M^-1 d``. Right for modulations of the excitation pass seen through
-    a mirror-like (inverting) reflector.
+    excitation estimate is ``M^-1 d``. Right for an aberration of the excitation pass *only*
+    seen through a mirror-like (inverting) reflector -- the calibration experiment itself.
+  * ``"mirror"`` -- a mirror-like reflector (a mirror, or the focus on the surface of a
+    silver-coated sphere) under a sample aberration ``s`` crossed twice: ``d = (-1)^m s + s``, so
+    even modes arrive doubled and odd modes cancel; the excitation estimate is the even part of
+    ``d`` halved, and odd modes are not observable (``benchmarks/guide_star_mapping.py``).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ __all__ = [
     "excitation_from_detection",
 ]
 
-GUIDE_STAR_MAPPINGS = ("point", "matrix")
+GUIDE_STAR_MAPPINGS = ("point", "matrix", "mirror")
 
 
 class StackMicroscope(Protocol):
@@ -105,8 +109,9 @@ def excitation_from_detection(
     det_rad
         Detection aberration ``(J,)`` (Noll ``Z_1 .. Z_J``, radians), e.g. Network 3's output.
     mapping
-        ``"point"`` (point-like guide star: identity) or ``"matrix"`` (the calibrated
-        correspondence matrix, ``M^-1 d``).
+        ``"point"`` (point-like guide star: identity), ``"matrix"`` (the calibrated
+        correspondence matrix, ``M^-1 d``) or ``"mirror"`` (mirror-like reflector under a
+        twice-crossed aberration: even part of ``d`` halved).
     matrix
         ``(J, J)`` correspondence matrix with ``d = M e`` (for ``"matrix"``).
     """
@@ -115,6 +120,10 @@ def excitation_from_detection(
         raise ValueError(f"det_rad must be a finite 1-D coefficient vector, got shape {d.shape}")
     if mapping == "point":
         return d.copy()
+    if mapping == "mirror":
+        from napari_reflao.optics.zernike import parity_vector
+
+        return np.where(parity_vector(d.size) > 0, d / 2.0, 0.0)
     if mapping != "matrix":
         raise ValueError(f"mapping must be one of {GUIDE_STAR_MAPPINGS}, got {mapping!r}")
     if matrix is None:

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Run every benchmark and write JSON results to benchmarks/results/ (see docs/benchmarks.md).
+# Run on a quiet machine: the figures are throughputs of the 2 cores.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+R=benchmarks/results
+mkdir -p "$R"
+python benchmarks/bench_forward.py --seconds "${SECONDS_PER_CASE:-8}" --json "$R/forward.json"
+OPENBLAS_NUM_THREADS=1 python benchmarks/bench_devices.py --stacks 200 --json "$R/devices.json"
+python benchmarks/bench_network.py --steps 10 --json "$R/network.json"
+tmp=$(mktemp -d)
+reflao simulate --kind independent -n 4096 --out "$tmp/bench.zarr" --json > "$R/simulate.json"
+reflao train --preset network2 --data "$tmp/bench.zarr" --epochs 1 --steps-per-epoch 40 \
+  --val-fraction 0.05 --out "$tmp/train" --json > "$R/train_from_zarr.json"
+rm -rf "$tmp"
