@@ -68,7 +68,9 @@ def test_a_stack_snapped_right_after_display_sees_the_settled_pattern(scope) -> 
     time.sleep(0.05)
     np.testing.assert_array_equal(scope.snap_stack(), right_after)
     np.testing.assert_allclose(right_after, direct_stack(scope, exc, det), atol=2)
-    # without the wait, a snap inside the 150 ms window sees a blend of old and new
+    # without the wait, a snap inside the settle window sees a blend of old and new (a long
+    # window, so a loaded machine cannot let it pass before the snap)
+    core.setProperty("SLM", "SettleTime_ms", 2000.0)
     exc2, det2 = coefficients(4)
     core.setSLMImage("SLM", scope.frame(exc2, det2))
     core.displaySLMImage("SLM")
