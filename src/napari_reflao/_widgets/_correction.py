@@ -1,0 +1,421 @@
+"""Correction: predict the aberrations from a focus stack, apply / revert, close the loop."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from qtpy.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QDoubleSpinBox,
+    QFileDialog,
+    QFormLayout,
+    QGridLayout,
+    QHBoxLayout,
+    QHeaderView,
+    QLineEdit,
+    QPushButton,
+    QSpinBox,
+    QTableWidget,
+    QTableWidgetItem,
+    QWidget,
+)
+
+from napari_reflao._widgets._base import ReflaoWidget
+from napari_reflao._widgets._common import (
+    gui_slot,
+    header,
+    place,
+    show_image,
+    status_label,
+    wrap_path,
+)
+from napari_reflao._widgets._focus_stack import show_stack
+from napari_reflao._widgets._plots import BarCanvas
+from napari_reflao._widgets._rig import RigMicroscope
+from napari_reflao._widgets._slm import show_phase_pair
+
+if TYPE_CHECKING:
+    import napari
+
+    from napari_reflao._widgets._rig import Rig
+    from napari_reflao._widgets._tasks import Task
+
+__all__ = ["CorrectionWidget", "FocusMetrics", "focus_metrics"]
+
+DEFAULT_MODEL = "network2"
+MODES = {"mirror": "mirror (network 1 / 2)", "guide_star": "guide star (network 3)"}
+PREDICTION_LAYERS = ("prediction: excitation phase", "prediction: detection phase")
+FOCUS_LAYERS = ("excitation focus: before", "excitation focus: after")
+_FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 lambda / NA wide
+_FOCUS_ZOOM = 4  # shown 128 px wide
+
+
+@dataclass(frozen=True)
+class FocusMetrics:
+    """The excitation focus at the sample, from the simulated bench's ground truth.
+
+    Attributes
+    ----------
+    strehl
+        On-axis Strehl ratio (intensity relative to the diffraction-limited peak).
+    two_photon
+        Two-photon signal of a fluorescent plane relative to diffraction limited.
+    psf
+        Excitation intensity around focus (relative to the diffraction-limited peak).
+    """
+
+    strehl: float
+    two_photon: float
+    psf: np.ndarray
+
+
+_MODELS: dict[tuple[Any, ...], Any] = {}
+
+
+def focus_metrics(rig: Rig, exc_rad: np.ndarray) -> FocusMetrics | None:
+    """Excitation-focus figures of merit on the simulated bench (``None`` on a real rig).
+
+    The bench's coefficient-driven reference model (its true imperfections) with its sample:
+    what the two-photon focus of the displayed excitation pattern would be.
+    """
+    from napari_reflao.optics import excitation_psf, excitation_strehl, two_photon_signal
+
+    bench = rig.bench
+    if bench is None:
+        return None
+    key = (bench.params, bench.imperfections, rig.n_modes)
+    model = _MODELS.get(key)
+    if model is None:
+        _MODELS.clear()
+        model = _MODELS[key] = bench.reference_model(rig.n_modes, precision="single")
+    sample = bench.sample
+    exc = np.zeros(rig.n_modes)
+    c = np.asarray(exc_rad, float)[: rig.n_modes]
+    exc[: c.size] = c
+    psf = excitation_psf(model, exc, sample)
+    n = psf.shape[-1]
+    lo = (n - _FOCUS_CROP_PX) // 2
+    return FocusMetrics(
+        float(excitation_strehl(model, exc, sample)),
+        float(two_photon_signal(model, exc, sample)),
+        np.ascontiguousarray(psf[lo : lo + _FOCUS_CROP_PX, lo : lo + _FOCUS_CROP_PX], np.float32),
+    )
+
+
+class CorrectionWidget(ReflaoWidget):
+    """Estimate aberrations with a trained network and correct the excitation focus.
+
+    *Predict* snaps a stack and shows the predicted excitation and detection phase (layers
+    and a bar chart); *Apply* displays the negated excitation prediction on top of what the SLM
+    shows (and the detection one with *correct detection too*); *Revert* goes back one step;
+    *Closed loop* repeats until the predicted residual stops falling
+    (``napari_reflao.correction.Corrector``). On the simulated bench the excitation focus
+    before and after, its Strehl ratio and two-photon signal come from the ground truth.
+    """
+
+    def __init__(
+        self,
+        napari_viewer: napari.viewer.Viewer | None = None,
+        *,
+        mmcore: Any = None,
+        parent: QWidget | None = None,
+    ) -> None:
+        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+        self.model = QLineEdit(self.rig.last_model or DEFAULT_MODEL)
+        self.model.setToolTip("a model folder, or a shipped model name (network2, network3)")
+        browse = QPushButton("…")
+        browse.clicked.connect(self._browse)
+        model_row = QHBoxLayout()
+        model_row.addWidget(self.model, 1)
+        model_row.addWidget(browse)
+        self.mode = QComboBox()
+        for key, text in MODES.items():
+            self.mode.addItem(text, key)
+        self.mapping = QComboBox()
+        self.mapping.addItem("point guide star (identity)", "point")
+        self.mapping.addItem("correspondence matrix (Calibration)", "matrix")
+        self.gain = QDoubleSpinBox()
+        self.gain.setRange(0.05, 1.5)
+        self.gain.setSingleStep(0.1)
+        self.gain.setValue(1.0)
+        self.iterations = QSpinBox()
+        self.iterations.setRange(1, 100)
+        self.iterations.setValue(5)
+        self.detection = QCheckBox("correct detection too")
+        form = QFormLayout()
+        form.addRow("Model", model_row)
+        form.addRow("Mode", self.mode)
+        form.addRow("Guide-star mapping", self.mapping)
+        form.addRow("Gain", self.gain)
+        form.addRow("Loop iterations", self.iterations)
+        form.addRow("", self.detection)
+
+        self.predict_button = QPushButton("Predict")
+        self.predict_button.clicked.connect(self.predict)
+        self.apply_button = QPushButton("Apply")
+        self.apply_button.clicked.connect(self.apply)
+        self.revert_button = QPushButton("Revert")
+        self.revert_button.clicked.connect(self.revert)
+        self.loop_button = QPushButton("Closed loop")
+        self.loop_button.clicked.connect(self.closed_loop)
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.clicked.connect(self.runner.cancel)
+        grid = QGridLayout()
+        for k, b in enumerate((self.predict_button, self.apply_button, self.revert_button)):
+            grid.addWidget(b, 0, k)
+        grid.addWidget(self.loop_button, 1, 0, 1, 2)
+        grid.addWidget(self.cancel_button, 1, 2)
+
+        self.bars = BarCanvas(self, "predicted aberration")
+        self.metrics = QTableWidget(3, 2)
+        self.metrics.setHorizontalHeaderLabels(["before", "after"])
+        self.metrics.setVerticalHeaderLabels(
+            ["excitation Strehl", "two-photon signal", "predicted RMS (rad)"]
+        )
+        header(self.metrics).setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
+        self.metrics.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.metrics.setFixedHeight(124)
+        self.status = status_label()
+
+        lay = self.box
+        lay.addLayout(form)
+        lay.addLayout(grid)
+        lay.addWidget(self.bars, 1)
+        lay.addWidget(self.metrics)
+        lay.addWidget(self.status)
+
+        self.estimate: Any = None
+        self.loop_result: Any = None
+        self.before: FocusMetrics | None = None
+        self.after: FocusMetrics | None = None
+        self._corrector: Any = None
+        self._corrector_key: tuple[Any, ...] | None = None
+        self.mode.currentIndexChanged.connect(self._mode_changed)
+        self.connect_signal(self.rig.model_ready, self._on_model_ready)
+        self.connect_signal(self.rig.microscope_changed, self._on_microscope)
+        self._mode_changed()
+        self._on_busy(False)
+
+    # ------------------------------------------------------------------ fields
+    def _browse(self) -> None:
+        path = QFileDialog.getExistingDirectory(self, "Model folder", self.model.text())
+        if path:
+            self.model.setText(path)
+
+    def _mode_changed(self) -> None:
+        self.mapping.setEnabled(self.mode.currentData() == "guide_star")
+
+    @gui_slot
+    def _on_model_ready(self, path: str) -> None:
+        self.model.setText(path)
+        self.status.setText(f"model: the newly trained {wrap_path(path)}")
+
+    @gui_slot
+    def _on_microscope(self) -> None:
+        self._corrector = self._corrector_key = None  # a new core state: forget the undo steps
+        self._on_busy(self.runner.is_busy)
+
+    def _on_busy(self, busy: bool) -> None:
+        ok = self.rig.microscope is not None
+        for b in (self.predict_button, self.loop_button):
+            b.setEnabled(ok and not busy)
+        self.apply_button.setEnabled(ok and not busy and self.estimate is not None)
+        self.revert_button.setEnabled(ok and not busy and self._corrector is not None)
+        self.cancel_button.setEnabled(busy)
+
+    # ------------------------------------------------------------------ corrector
+    def _corrector_for(
+        self, form: dict[str, Any], task: Task | None, report: bool = False
+    ) -> Any:
+        """The Corrector for the form's model and mode, in step with the rig's SLM state.
+
+        Loaded on first use and kept (with its undo steps); runs on the worker thread.
+        """
+        from napari_reflao.correction import Corrector
+        from napari_reflao.network import resolve_model_path
+
+        rig = self.rig
+        path = Path(resolve_model_path(form["model"]))
+        mode, mapping = form["mode"], form["mapping"]
+        matrix = rig.correspondence if mode == "guide_star" and mapping == "matrix" else None
+        if mode == "guide_star" and mapping == "matrix" and matrix is None:
+            raise ValueError(
+                "guide-star mode with the correspondence matrix needs a calibration: measure "
+                "it in the Calibration widget first (or choose the point mapping)"
+            )
+        files = list(path.glob("*")) if path.is_dir() else [path] if path.exists() else []
+        stamp = max((f.stat().st_mtime_ns for f in files), default=0)  # retrained: reload
+        key = (str(path.resolve()), stamp, mode, mapping, id(matrix))
+        if self._corrector is None or self._corrector_key != key:
+            self._corrector = Corrector.from_model(
+                RigMicroscope(rig), str(path), mode=mode, mapping=mapping, matrix=matrix
+            )
+            self._corrector_key = key
+        corr = self._corrector
+        hook = None
+        if task is not None:
+            def hook(what: str) -> None:
+                task.check()
+                if report and what == "display":
+                    task.report(("display", rig.exc_rad, focus_metrics(rig, rig.exc_rad)))
+        corr.microscope = RigMicroscope(rig, hook)
+        j = corr.n_modes
+        corr.exc_rad, corr.det_rad = rig.exc_rad[:j], rig.det_rad[:j]
+        return corr
+
+    def _snapshot_form(self) -> dict[str, Any]:
+        """The form's values, read on the GUI thread for a worker to use."""
+        return {
+            "model": self.model.text().strip() or DEFAULT_MODEL,
+            "mode": self.mode.currentData(), "mapping": self.mapping.currentData(),
+            "gain": self.gain.value(), "iterations": self.iterations.value(),
+            "detection": self.detection.isChecked(),
+        }
+
+    # ------------------------------------------------------------------ actions
+    def predict(self) -> None:
+        """Snap a stack and predict the aberrations (worker thread)."""
+        form, rig = self._snapshot_form(), self.rig
+
+        def body(task: Task) -> Any:
+            corr = self._corrector_for(form, task)
+            stack = corr.acquire()
+            estimate = corr.estimate(stack)
+            return estimate, stack[0], focus_metrics(rig, rig.exc_rad)
+
+        self.status.setText("predicting …")
+        self.runner.start("Prediction", body, on_done=self._predicted)
+
+    def _predicted(self, result: tuple[Any, np.ndarray, FocusMetrics | None]) -> None:
+        estimate, stack, before = result
+        self.estimate, self.before, self.after = estimate, before, None
+        show_stack(self.viewer, stack)
+        det = estimate.det_rad
+        show_phase_pair(self.viewer, PREDICTION_LAYERS, estimate.exc_rad, det, "prediction")
+        self.bars.show_coefficients(
+            {"excitation": estimate.exc_rad, "detection": det},
+            title="predicted aberration (SLM pattern included)",
+        )
+        rms = float(np.sqrt(np.sum(np.asarray(estimate.exc_rad)[1:] ** 2)))
+        self._set_metrics(0, before, rms)
+        self._set_metrics(1, None, None)
+        if before is not None:
+            self._show_focus(0, before)
+        self.status.setText(
+            f"predicted: excitation RMS {rms:.3f} rad"
+            + ("" if det is None else f", detection RMS {np.sqrt(np.sum(det[1:] ** 2)):.3f} rad")
+            + ". <b>Apply</b> displays the correction."
+        )
+        self._on_busy(False)
+
+    def apply(self) -> None:
+        """Display the negated prediction on top of the SLM state (worker thread)."""
+        if self.estimate is None:
+            from napari.utils.notifications import show_error
+
+            show_error("Apply: predict first")
+            return
+        estimate, rig, form = self.estimate, self.rig, self._snapshot_form()
+
+        def body(task: Task) -> Any:
+            corr = self._corrector_for(form, task)
+            corr.apply(estimate, detection=form["detection"], gain=form["gain"])
+            return focus_metrics(rig, rig.exc_rad)
+
+        self.runner.start("Applying the correction", body,
+                          on_done=lambda m: self._now(m, "correction applied"))
+
+    def revert(self) -> None:
+        """Display the state before the last apply (worker thread)."""
+        if self._corrector is None:
+            return
+        corr, rig = self._corrector, self.rig
+
+        def body(task: Task) -> Any:
+            corr.microscope = RigMicroscope(rig)
+            corr.revert()
+            return focus_metrics(rig, rig.exc_rad)
+
+        self.runner.start("Reverting the correction", body,
+                          on_done=lambda m: self._now(m, "reverted to the previous SLM state"))
+
+    def closed_loop(self) -> None:
+        """Predict and correct until the predicted residual stops falling (worker thread)."""
+        rig, form = self.rig, self._snapshot_form()
+
+        def body(task: Task) -> Any:
+            corr = self._corrector_for(form, task, report=True)
+            before = focus_metrics(rig, rig.exc_rad)
+            task.report(("start", rig.exc_rad, before))
+            result = corr.closed_loop(
+                form["iterations"], gain=form["gain"], detection=form["detection"]
+            )
+            return result, focus_metrics(rig, rig.exc_rad)
+
+        self.status.setText("closed loop …")
+        self.runner.start("Closed-loop correction", body, on_progress=self._loop_step,
+                          on_done=self._loop_done)
+
+    def _loop_step(self, item: tuple[str, np.ndarray, FocusMetrics | None]) -> None:
+        what, _exc, metrics = item
+        if what == "start":
+            self.before, self.after = metrics, None
+            self._set_metrics(0, metrics, None)
+            if metrics is not None:
+                self._show_focus(0, metrics)
+        else:
+            self._now(metrics, "closed loop: correction updated")
+
+    def _loop_done(self, result: tuple[Any, FocusMetrics | None]) -> None:
+        loop, metrics = result
+        self.loop_result = loop
+        self._now(metrics, "")
+        res = ", ".join(f"{r:.3f}" for r in loop.residual_rms_rad)
+        self.bars.show_coefficients({"excitation correction": loop.correction_rad},
+                                    title="excitation correction displayed")
+        self.status.setText(
+            f"closed loop: {loop.iterations} updates from {loop.stacks_used} stacks in "
+            f"{loop.elapsed_s:.1f} s; predicted residual RMS per iteration: {res} rad"
+        )
+
+    # ------------------------------------------------------------------ display
+    def _now(self, metrics: FocusMetrics | None, message: str) -> None:
+        self.after = metrics
+        self._set_metrics(1, metrics, None)
+        if metrics is not None:
+            self._show_focus(1, metrics)
+        if message:
+            if metrics is not None and self.before is not None:
+                message += (
+                    f": two-photon signal {self.before.two_photon:.3f} → "
+                    f"{metrics.two_photon:.3f}, Strehl {self.before.strehl:.3f} → "
+                    f"{metrics.strehl:.3f}"
+                )
+            self.status.setText(message)
+        self._on_busy(False)
+
+    def _set_metrics(self, column: int, m: FocusMetrics | None, rms: float | None) -> None:
+        values = [
+            "n/a" if m is None else f"{m.strehl:.3f}",
+            "n/a" if m is None else f"{m.two_photon:.3f}",
+            "" if rms is None else f"{rms:.3f}",
+        ]
+        for row, text in enumerate(values):
+            self.metrics.setItem(row, column, QTableWidgetItem(text))
+
+    def _show_focus(self, index: int, m: FocusMetrics) -> None:
+        """Excitation focus layers (before / after) on one intensity scale."""
+        shown = [x for x in (self.before, self.after) if x is not None]
+        top = max(float(max(x.psf.max() for x in shown)), 1e-6) if shown else 1.0
+        for k, x in enumerate((self.before, self.after)):
+            if x is None:
+                continue
+            show_image(
+                self.viewer, FOCUS_LAYERS[k], x.psf, colormap="magma",
+                contrast_limits=(0.0, top), scale=(_FOCUS_ZOOM, _FOCUS_ZOOM),
+                translate=place("focus", 0, k * (_FOCUS_ZOOM * _FOCUS_CROP_PX + 8)),
+            )

@@ -1,0 +1,293 @@
+"""Training: train a network on a dataset store with a live loss curve; cancel, resume."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from qtpy.QtWidgets import (
+    QComboBox,
+    QDoubleSpinBox,
+    QFileDialog,
+    QFormLayout,
+    QHBoxLayout,
+    QLineEdit,
+    QProgressBar,
+    QPushButton,
+    QSpinBox,
+    QWidget,
+)
+
+from napari_reflao._widgets._base import ReflaoWidget
+from napari_reflao._widgets._common import gui_slot, status_label, wrap_path
+from napari_reflao._widgets._plots import LossCanvas
+
+if TYPE_CHECKING:
+    import napari
+
+    from napari_reflao._widgets._tasks import Task
+
+__all__ = ["TrainingWidget"]
+
+PRESET_KINDS = {"network1": "independent", "network2": "coupled", "network3": "detection"}
+ARCHITECTURES = ("paper", "resnet")
+
+
+class TrainingWidget(ReflaoWidget):
+    """Train Network 1, 2 or 3 on a dataset store (``napari_reflao.training.train``).
+
+    The loss of every optimisation step and the validation MAE of every epoch (radians) are
+    plotted as they come. The run directory holds the checkpoint (*Resume* continues exactly
+    where a cancelled or finished run stopped; raise *Epochs* to go on), the best model and the
+    history. A finished model becomes the Correction widget's default.
+    """
+
+    def __init__(
+        self,
+        napari_viewer: napari.viewer.Viewer | None = None,
+        *,
+        mmcore: Any = None,
+        parent: QWidget | None = None,
+    ) -> None:
+        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+        self.dataset = QLineEdit(self.rig.last_dataset or "")
+        self.dataset.setPlaceholderText("dataset store (a .zarr folder)")
+        self.dataset.editingFinished.connect(self._dataset_changed)
+        browse = QPushButton("…")
+        browse.clicked.connect(self._browse_dataset)
+        data_row = QHBoxLayout()
+        data_row.addWidget(self.dataset, 1)
+        data_row.addWidget(browse)
+        self.preset = QComboBox()
+        self.preset.addItems(list(PRESET_KINDS))
+        self.preset.setToolTip("network1: independent, network2: coupled (mirror), "
+                               "network3: detection only (guide stars)")
+        self.architecture = QComboBox()
+        self.architecture.addItems(list(ARCHITECTURES))
+        self.options = QLineEdit()
+        self.options.setPlaceholderText('architecture options as JSON, e.g. {"dense": 512}')
+        self.epochs = QSpinBox()
+        self.epochs.setRange(1, 100_000)
+        self.epochs.setValue(10)
+        self.batch = QSpinBox()
+        self.batch.setRange(1, 4096)
+        self.batch.setValue(64)
+        self.lr = QDoubleSpinBox()
+        self.lr.setDecimals(6)
+        self.lr.setRange(1e-6, 1.0)
+        self.lr.setSingleStep(1e-4)
+        self.lr.setValue(1e-4)
+        self.patience = QSpinBox()
+        self.patience.setRange(0, 1000)
+        self.patience.setValue(5)
+        self.patience.setSpecialValueText("off")
+        self.patience.setToolTip("early stopping after this many epochs without improvement "
+                                 "(0: off)")
+        self.output = QLineEdit(str(Path.cwd() / "runs" / "network1-paper"))
+        self._output_edited = False
+        self.output.textEdited.connect(lambda _: setattr(self, "_output_edited", True))
+        self.preset.currentTextChanged.connect(self._default_output)
+        self.architecture.currentTextChanged.connect(self._default_output)
+        out_browse = QPushButton("…")
+        out_browse.clicked.connect(self._browse_output)
+        out_row = QHBoxLayout()
+        out_row.addWidget(self.output, 1)
+        out_row.addWidget(out_browse)
+
+        form = QFormLayout()
+        form.addRow("Dataset", data_row)
+        form.addRow("Preset", self.preset)
+        form.addRow("Architecture", self.architecture)
+        form.addRow("Options", self.options)
+        form.addRow("Epochs", self.epochs)
+        form.addRow("Batch size", self.batch)
+        form.addRow("Learning rate", self.lr)
+        form.addRow("Patience", self.patience)
+        form.addRow("Run folder", out_row)
+
+        self.train_button = QPushButton("Train")
+        self.train_button.clicked.connect(lambda: self.train(resume=False))
+        self.resume_button = QPushButton("Resume")
+        self.resume_button.setToolTip("continue the run in the run folder from its checkpoint")
+        self.resume_button.clicked.connect(lambda: self.train(resume=True))
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setEnabled(False)
+        self.cancel_button.clicked.connect(self.runner.cancel)
+        buttons = QHBoxLayout()
+        for b in (self.train_button, self.resume_button, self.cancel_button):
+            buttons.addWidget(b)
+        self.progress = QProgressBar()
+        self.progress.setFormat("epoch %v / %m")
+        self.step_progress = QProgressBar()
+        self.step_progress.setFormat("step %v / %m")
+        self.plot = LossCanvas(self)
+        self.status = status_label()
+        self.result: Any = None
+
+        lay = self.box
+        lay.addLayout(form)
+        lay.addLayout(buttons)
+        lay.addWidget(self.progress)
+        lay.addWidget(self.step_progress)
+        lay.addWidget(self.plot, 1)
+        lay.addWidget(self.status)
+
+        self.connect_signal(self.rig.dataset_ready, self._on_dataset_ready)
+        if self.dataset.text():
+            self._dataset_changed()
+
+    # ------------------------------------------------------------------ fields
+    def _browse_dataset(self) -> None:
+        path = QFileDialog.getExistingDirectory(self, "Dataset store", self.dataset.text())
+        if path:
+            self.dataset.setText(path)
+            self._dataset_changed()
+
+    def _browse_output(self) -> None:
+        path = QFileDialog.getExistingDirectory(self, "Run folder", self.output.text())
+        if path:
+            self.output.setText(path)
+            self._output_edited = True
+
+    @gui_slot
+    def _on_dataset_ready(self, path: str) -> None:
+        self.dataset.setText(path)
+        self._dataset_changed()
+
+    def _dataset_changed(self) -> None:
+        """Pick the preset that trains on the store's kind."""
+        from napari_reflao.datasets import open_store
+
+        try:
+            kind = open_store(self.dataset.text()).kind
+        except Exception:  # not a store (yet): leave the preset alone
+            return
+        for preset, k in PRESET_KINDS.items():
+            if k == kind and self.preset.currentText() != preset:
+                self.preset.setCurrentText(preset)
+                break
+        self._default_output()
+
+    def _default_output(self) -> None:
+        if self._output_edited:
+            return
+        name = f"{self.preset.currentText()}-{self.architecture.currentText()}"
+        data = self.dataset.text().strip()
+        base = Path(data).parent / "runs" if data else Path.cwd() / "runs"
+        self.output.setText(str(base / name))
+
+    def _on_busy(self, busy: bool) -> None:
+        self.train_button.setEnabled(not busy)
+        self.resume_button.setEnabled(not busy)
+        self.cancel_button.setEnabled(busy)
+
+    def config(self) -> Any:
+        """The :class:`~napari_reflao.training.TrainConfig` of the form."""
+        from napari_reflao.training import TrainConfig
+
+        text = self.options.text().strip()
+        try:
+            options = json.loads(text) if text else {}
+        except json.JSONDecodeError as e:
+            raise ValueError(f"architecture options are not valid JSON: {e}") from None
+        if not isinstance(options, dict):
+            raise ValueError("architecture options must be a JSON object, e.g. {\"dense\": 512}")
+        return TrainConfig(
+            preset=self.preset.currentText(), architecture=self.architecture.currentText(),
+            arch_options=options, epochs=self.epochs.value(), batch_size=self.batch.value(),
+            lr=self.lr.value(), patience=self.patience.value() or None,
+        )
+
+    # ------------------------------------------------------------------ training
+    def train(self, *, resume: bool = False) -> None:
+        """Train (or resume) on a worker thread."""
+        from napari.utils.notifications import show_error
+
+        from napari_reflao._widgets._tasks import describe_error
+
+        try:
+            config = self.config()
+        except ValueError as e:
+            show_error(f"Training: {describe_error(e)}")
+            return
+        data_path = Path(self.dataset.text().strip()).expanduser()
+        out = Path(self.output.text().strip()).expanduser()
+
+        def body(task: Task) -> Any:
+            from napari_reflao.training import StoreSource, train
+
+            if not data_path.exists():
+                raise FileNotFoundError(f"no dataset at {data_path}: generate one first")
+            data = StoreSource(data_path, seed=config.seed)
+            yield from train(config, data, out, resume=resume)
+
+        self.plot.clear()
+        self.progress.setRange(0, config.epochs)
+        self.progress.setValue(0)
+        self.step_progress.setValue(0)
+        self.status.setText(
+            ("resuming " if resume else "training ") + f"{config.preset} in {wrap_path(out)}"
+        )
+        self.runner.start(
+            f"Training {config.preset}", body, on_progress=self._on_event,
+            on_cancelled=lambda: self._cancelled(out),
+        )
+
+    def _cancelled(self, out: Path) -> None:
+        from napari_reflao.training import CHECKPOINT_FILE
+
+        if (out / CHECKPOINT_FILE).exists():
+            self.status.setText(
+                f"cancelled; the checkpoint of the last finished epoch is kept in "
+                f"{wrap_path(out)}: <b>Resume</b> continues from it"
+            )
+        else:
+            self.status.setText("cancelled during the first epoch: nothing to resume from")
+
+    def _on_event(self, event: Any) -> None:
+        from napari_reflao.training import EpochProgress, StepProgress, TrainingDone
+
+        if isinstance(event, StepProgress):
+            self.step_progress.setRange(0, event.steps_per_epoch)
+            self.step_progress.setValue(event.step)
+            self.plot.add_step(event.global_step, event.train_loss)
+            self.status.setText(
+                f"epoch {event.epoch + 1}, step {event.step} / {event.steps_per_epoch}: loss "
+                f"{event.train_loss:.4f} rad, {event.samples_per_s:.0f} samples/s"
+            )
+        elif isinstance(event, EpochProgress):
+            self.progress.setRange(0, event.epochs)
+            self.progress.setValue(event.epoch + 1)
+            self.plot.add_epoch(event.global_step, event.val_mae_rad)
+            paths = ", ".join(f"{k} {v:.4f}" for k, v in event.val_mae_by_path.items())
+            self.status.setText(
+                f"epoch {event.epoch + 1} / {event.epochs}: train {event.train_loss:.4f}, "
+                f"val MAE {event.val_mae_rad:.4f} rad ({paths})"
+                + (" <b>best</b>" if event.improved else "")
+                + ("; early stop" if event.stopped_early else "")
+            )
+        elif isinstance(event, TrainingDone):
+            self._done(event)
+
+    def _done(self, event: Any) -> None:
+        self.result = event
+        self.progress.setValue(self.progress.maximum())
+        # history from a resumed run starts before this session's curve: draw the epochs
+        if not self.plot.val and event.history:
+            for h in event.history:
+                self.plot.add_epoch(h["global_step"], h["val_mae_rad"])
+        best = event.best_val_mae_rad
+        if math.isfinite(best):
+            self.status.setText(
+                f"done: {event.epochs_completed} epochs, best val MAE <b>{best:.4f} rad</b>"
+                + ("; stopped early" if event.stopped_early else "")
+                + f"<br>model: {wrap_path(event.model_path)}"
+            )
+            self.rig.last_model = event.model_path
+            self.rig.model_ready.emit(event.model_path)
+        else:
+            self.status.setText(
+                f"nothing left to train in {wrap_path(Path(event.checkpoint_path).parent)}"
+            )

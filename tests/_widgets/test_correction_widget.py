@@ -1,0 +1,83 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from napari_reflao._widgets import CorrectionWidget
+from napari_reflao._widgets._correction import FOCUS_LAYERS, PREDICTION_LAYERS
+
+
+@pytest.fixture
+def aberrated(sim_core):
+    sim_core.setProperty("Bench", "AberrationScale", 0.15)
+    sim_core.setProperty("Bench", "AberrationSeed", 4)
+    return sim_core
+
+
+def test_predict_apply_revert(viewer, aberrated, tiny_models, qtbot, wait_idle, errors):
+    w = CorrectionWidget(viewer, mmcore=aberrated)
+    viewer.window.add_dock_widget(w)
+    w.model.setText(str(tiny_models["network2"]))
+    start_exc = np.zeros(28)
+    start_exc[4] = 0.3
+    w.rig.display(start_exc, None)
+    w.predict()
+    wait_idle(w)
+    assert not errors
+    est = w.estimate
+    assert est.exc_rad.shape == (28,) and est.det_rad.shape == (28,)
+    for name in (*PREDICTION_LAYERS, FOCUS_LAYERS[0], "focus stack: at focus"):
+        assert name in viewer.layers
+    assert w.before is not None and 0 < w.before.two_photon < 1
+    assert w.metrics.item(0, 0).text() != "n/a"
+    w.apply()
+    wait_idle(w)
+    # the negated excitation prediction on top of what was displayed
+    np.testing.assert_allclose(w.rig.exc_rad[1:], (start_exc - est.exc_rad)[1:], atol=1e-6)
+    np.testing.assert_allclose(w.rig.det_rad, 0)
+    assert FOCUS_LAYERS[1] in viewer.layers and w.after is not None
+    w.revert()
+    wait_idle(w)
+    np.testing.assert_allclose(w.rig.exc_rad, start_exc)
+    assert not errors
+
+
+def test_closed_loop_runs_and_reports_the_residuals(aberrated, tiny_models, qtbot, wait_idle,
+                                                     errors):
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.model.setText(str(tiny_models["network2"]))
+    w.iterations.setValue(2)
+    w.gain.setValue(0.5)
+    w.closed_loop()
+    wait_idle(w)
+    assert not errors
+    assert 1 <= len(w.loop_result.residual_rms_rad) <= 3
+    assert "closed loop" in w.status.text()
+    np.testing.assert_allclose(w.rig.exc_rad[1:], w.loop_result.correction_rad[1:])
+
+
+def test_guide_star_mode_uses_the_detection_network(aberrated, tiny_models, qtbot, wait_idle,
+                                                    errors):
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.model.setText(str(tiny_models["network3"]))
+    w.mode.setCurrentIndex(w.mode.findData("guide_star"))
+    w.predict()
+    wait_idle(w)
+    assert not errors and w.estimate.det_rad is not None
+    # a detection-only network cannot run in mirror mode: said so, with the remedy
+    w.mode.setCurrentIndex(w.mode.findData("mirror"))
+    w.predict()
+    wait_idle(w)
+    assert errors and "guide_star" in errors[-1]
+
+
+def test_a_missing_model_is_reported_with_the_cause(sim_core, qtbot, wait_idle, errors,
+                                                    tmp_path):
+    w = CorrectionWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    w.model.setText(str(tmp_path / "nothing-here"))
+    w.predict()
+    wait_idle(w)
+    assert errors and "Prediction failed" in errors[-1] and "nothing-here" in errors[-1]

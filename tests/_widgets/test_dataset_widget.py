@@ -1,0 +1,62 @@
+from __future__ import annotations
+
+import numpy as np
+
+from napari_reflao._widgets import DatasetWidget
+from napari_reflao.datasets import open_store
+
+
+def _form(w, path, n, backend="devices", kind="coupled"):
+    w.kind.setCurrentText(kind)
+    w.count.setValue(n)
+    w.chunk.setValue(2)
+    w.backend.setCurrentIndex(w.backend.findData(backend))
+    w.output.setText(str(path))
+
+
+def test_a_tiny_dataset_is_acquired_on_the_simulated_rig(sim_core, qtbot, tmp_path, wait_idle,
+                                                         errors):
+    w = DatasetWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    exc = np.zeros(28)
+    exc[4] = 0.5
+    w.rig.display(exc, None)
+    _form(w, tmp_path / "d.zarr", 4)
+    with qtbot.waitSignal(w.rig.dataset_ready, timeout=30_000):
+        w.generate()
+    wait_idle(w)
+    store = open_store(tmp_path / "d.zarr")
+    assert len(store) == 4 and store.is_complete and store.kind == "coupled"
+    assert store.attrs["backend"] == "devices" and store.attrs["config_sha256"]
+    assert w.progress.value() == 4 and "4 / 4 samples" in w.status.text()
+    np.testing.assert_allclose(w.rig.exc_rad, exc)  # the SLM shows what it showed before
+    assert not errors
+
+
+def test_a_cancelled_dataset_resumes_to_completion(core, qtbot, tmp_path, wait_idle):
+    w = DatasetWidget(mmcore=core)  # direct simulation needs no microscope
+    qtbot.addWidget(w)
+    _form(w, tmp_path / "d.zarr", 40, backend="direct", kind="independent")
+    w.generate()
+    qtbot.waitUntil(lambda: w.progress.value() >= 2, timeout=30_000)
+    w.cancel_button.click()
+    wait_idle(w)
+    kept = len(open_store(tmp_path / "d.zarr"))
+    assert 2 <= kept < 40 and "Resume" in w.status.text()
+    w.count.setValue(6)  # fewer than the store's 40: resume finishes the store
+    w.resume_button.click()
+    wait_idle(w)
+    store = open_store(tmp_path / "d.zarr")
+    assert store.is_complete and len(store) == 40 == w.count.value()
+    assert store.attrs["history"][-1]["event"] == "resumed"
+
+
+def test_an_existing_store_is_not_overwritten_silently(core, qtbot, tmp_path, wait_idle, errors):
+    w = DatasetWidget(mmcore=core)
+    qtbot.addWidget(w)
+    _form(w, tmp_path / "d.zarr", 2, backend="direct")
+    w.generate()
+    wait_idle(w)
+    w.generate()
+    wait_idle(w)
+    assert errors and "exists" in errors[-1]

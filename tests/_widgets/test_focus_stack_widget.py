@@ -1,0 +1,76 @@
+from __future__ import annotations
+
+import numpy as np
+
+from napari_reflao._widgets import FocusStackWidget
+from napari_reflao._widgets._focus_stack import plane_names
+
+
+def test_snap_puts_the_three_planes_in_layers_updated_in_place(viewer, sim_core, errors,
+                                                               wait_idle):
+    w = FocusStackWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(w)
+    w.snap()
+    wait_idle(w)
+    names = plane_names(3)
+    assert [n for n in names if n in viewer.layers] == names
+    layers = [viewer.layers[n] for n in names]
+    first = [layer.data.copy() for layer in layers]
+    assert all(d.shape == (192, 192) and d.dtype == np.uint8 and d.max() > 10 for d in first)
+    assert max(d.max() for d in first) >= 200  # auto exposure: the peak reads 240
+    w.snap()
+    wait_idle(w)
+    assert [viewer.layers[n] for n in names] == layers  # the same layer objects
+    assert any(not np.array_equal(a, layer.data) for a, layer in zip(first, layers, strict=True))
+    assert len(viewer.layers) == 3
+    assert not errors
+
+
+def test_live_view_streams_until_stopped(viewer, sim_core, qtbot, wait_idle):
+    w = FocusStackWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(w)
+    w.interval.setValue(0)
+    w.live_button.setChecked(True)
+    qtbot.waitUntil(lambda: "live:" in w.status.text(), timeout=10_000)
+    w.live_button.setChecked(False)
+    wait_idle(w)
+    assert not w.live_button.isChecked()
+
+
+def test_closing_the_viewer_stops_the_live_view(make_viewer, sim_core, qtbot):
+    viewer = make_viewer()
+    w = FocusStackWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(w)
+    w.start_live()
+    qtbot.waitUntil(lambda: "live:" in w.status.text(), timeout=10_000)
+    task = w.runner._task
+    viewer.close()
+    assert task.done.wait(10)
+
+
+def test_exposure_sets_every_camera(sim_core, qtbot):
+    w = FocusStackWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    w.auto_exposure.setChecked(False)
+    assert sim_core.getProperty("Bench", "ExposureMode") == "Manual"
+    w.exposure.setValue(3.5)
+    for cam in ("CamBefore", "CamFocus", "CamBehind"):
+        assert sim_core.getExposure(cam) == 3.5
+
+
+def test_a_failing_camera_is_named_in_the_error(sim_core, qtbot, errors, wait_idle):
+    sim_core.setProperty("CamBehind", "SimulatedFault", "Error")
+    w = FocusStackWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    w.snap()
+    wait_idle(w)
+    assert errors and "CamBehind" in errors[-1] and "Snap failed" in errors[-1]
+
+
+def test_deleting_the_widget_stops_its_worker(sim_core, qtbot):
+    w = FocusStackWidget(mmcore=sim_core)
+    w.start_live()
+    qtbot.waitUntil(lambda: "live:" in w.status.text(), timeout=10_000)
+    task = w.runner._task
+    w.deleteLater()
+    qtbot.waitUntil(lambda: task.done.is_set(), timeout=10_000)

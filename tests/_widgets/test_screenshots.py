@@ -1,0 +1,181 @@
+"""Screenshots of every widget on the simulated rig, after a real run of each (docs/gui.md).
+
+Written to ``$REFLAO_SCREENSHOT_DIR`` when set (``scripts/screenshots.sh`` sets it to
+``docs/images``), else to a temporary folder; always checked for content.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from qtpy.QtGui import QImage
+
+from napari_reflao._widgets import (
+    CalibrationWidget,
+    CorrectionWidget,
+    DatasetWidget,
+    FocusStackWidget,
+    MicroscopeWidget,
+    SLMWidget,
+    TrainingWidget,
+)
+
+
+@pytest.fixture
+def shots(tmp_path: Path) -> Path:
+    out = Path(os.environ.get("REFLAO_SCREENSHOT_DIR", tmp_path))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _pixels(path: Path) -> np.ndarray:
+    img = QImage(str(path)).convertToFormat(QImage.Format.Format_RGB888)
+    w, h, bpl = img.width(), img.height(), img.bytesPerLine()
+    buf = np.frombuffer(img.constBits().asstring(h * bpl), np.uint8).reshape(h, bpl)
+    return buf[:, : 3 * w].reshape(h, w, 3)
+
+
+def assert_not_blank(path: Path, min_colours: int = 40) -> None:
+    px = _pixels(path)
+    assert px.shape[0] > 100 and px.shape[1] > 100, path
+    assert px.std() > 10, f"{path} is (nearly) uniform"
+    colours = np.unique(px.reshape(-1, 3)[:: max(1, px.size // 3 // 200_000)], axis=0)
+    assert len(colours) >= min_colours, f"{path}: only {len(colours)} colours"
+
+
+def _grab(widget, path: Path) -> Path:
+    """The widget's content, down to its last visible child (not the empty dock below)."""
+    from qtpy.QtCore import QRect, Qt
+    from qtpy.QtWidgets import QWidget
+
+    children = widget.findChildren(QWidget, options=Qt.FindChildOption.FindDirectChildrenOnly)
+    bottom = max((c.geometry().bottom() for c in children if c.isVisible()), default=0)
+    h = min(widget.height(), max(bottom + 10, 120))
+    widget.grab(QRect(0, 0, widget.width(), h)).save(str(path))
+    assert_not_blank(path)
+    return path
+
+
+def _model(name: str, tiny: Path) -> Path:
+    """The shipped model when installed (meaningful pictures), else the one-epoch test model."""
+    from napari_reflao.network import ModelFileError, resolve_model_path
+
+    try:
+        return resolve_model_path(name)
+    except ModelFileError:
+        return tiny
+
+
+@pytest.mark.slow
+def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_models,
+                                     qtbot, wait_idle, shots, tmp_path, errors):
+    viewer = make_viewer(show=True)
+    viewer.window._qt_window.resize(1560, 960)
+    widgets = {
+        "microscope": MicroscopeWidget(viewer, mmcore=sim_core),
+        "focus-stack": FocusStackWidget(viewer, mmcore=sim_core),
+        "slm": SLMWidget(viewer, mmcore=sim_core),
+        "dataset": DatasetWidget(viewer, mmcore=sim_core),
+        "training": TrainingWidget(viewer, mmcore=sim_core),
+        "correction": CorrectionWidget(viewer, mmcore=sim_core),
+        "calibration": CalibrationWidget(viewer, mmcore=sim_core),
+    }
+    titles = {"focus-stack": "Focus stack", "slm": "SLM"}
+    docks = {
+        k: viewer.window.add_dock_widget(w, name=titles.get(k, k.capitalize()), tabify=True)
+        for k, w in widgets.items()
+    }
+
+    def show(key):
+        docks[key].show()
+        docks[key].raise_()
+        qtbot.wait(100)
+
+    # Microscope: the config is loaded (sim_core); refresh the table as a user would
+    show("microscope")
+    widgets["microscope"].load()
+    wait_idle(widgets["microscope"])
+    qtbot.waitUntil(lambda: "AberrationScale" in widgets["microscope"]._sample_controls)
+    sample = widgets["microscope"]._sample_controls
+    sample["AberrationScale"].setValue(0.15)
+    sample["AberrationSeed"].setValue(4)
+    sample["LayerDistance_um"].setValue(500.0)
+    qtbot.wait(200)
+    _grab(widgets["microscope"], shots / "widget-microscope.png")
+
+    show("focus-stack")
+    widgets["focus-stack"].snap()
+    wait_idle(widgets["focus-stack"])
+    _grab(widgets["focus-stack"], shots / "widget-focus-stack.png")
+    viewer.scene.camera.center = (96, 296)  # the three planes
+    viewer.scene.camera.zoom = 1.1
+    qtbot.wait(300)
+    viewer.screenshot(str(shots / "window-focus-stack.png"), canvas_only=False)
+    assert_not_blank(shots / "window-focus-stack.png", min_colours=200)
+
+    show("slm")
+    slm = widgets["slm"]
+    slm._spins[(0, 5)].setValue(1.2)
+    slm._spins[(0, 8)].setValue(-0.6)
+    slm._spins[(1, 6)].setValue(0.9)
+    slm._spins[(1, 11)].setValue(0.5)
+    slm.apply()
+    wait_idle(slm)
+    widgets["focus-stack"].snap()  # the stack through the new pattern
+    wait_idle(widgets["focus-stack"])
+    _grab(slm, shots / "widget-slm.png")
+    viewer.reset_view()
+    qtbot.wait(300)
+    viewer.screenshot(str(shots / "window-slm.png"), canvas_only=False)
+    assert_not_blank(shots / "window-slm.png", min_colours=200)
+
+    show("dataset")
+    ds = widgets["dataset"]
+    ds.count.setValue(4)
+    ds.chunk.setValue(2)
+    ds.kind.setCurrentText("coupled")
+    ds.output.setText(str(tmp_path / "coupled.zarr"))
+    ds.generate()
+    wait_idle(ds)
+    _grab(ds, shots / "widget-dataset.png")
+
+    show("training")
+    tr = widgets["training"]
+    tr.dataset.setText(str(tiny_stores["coupled"]))
+    tr._dataset_changed()
+    tr.options.setText(json.dumps({"dense": 64}))
+    tr.epochs.setValue(3)
+    tr.batch.setValue(2)
+    tr.patience.setValue(0)
+    tr.output.setText(str(tmp_path / "run"))
+    tr.train()
+    wait_idle(tr, 120_000)
+    _grab(tr, shots / "widget-training.png")
+
+    show("correction")
+    corr = widgets["correction"]
+    corr.model.setText(str(_model("network2", tiny_models["network2"])))
+    slm.zero()
+    wait_idle(slm)
+    corr.predict()
+    wait_idle(corr)
+    corr.apply()
+    wait_idle(corr)
+    _grab(corr, shots / "widget-correction.png")
+    viewer.reset_view()
+    qtbot.wait(300)
+    viewer.screenshot(str(shots / "napari-reflao.png"), canvas_only=False)
+    assert_not_blank(shots / "napari-reflao.png", min_colours=200)
+
+    show("calibration")
+    cal = widgets["calibration"]
+    cal.model.setText(str(_model("network3", tiny_models["network3"])))
+    cal.modulations.setValue(28)
+    cal.measure()
+    wait_idle(cal, 60_000)
+    _grab(cal, shots / "widget-calibration.png")
+    assert not errors
