@@ -10,6 +10,6 @@ OPENBLAS_NUM_THREADS=1 python benchmarks/bench_devices.py --stacks 200 --json "$
 python benchmarks/bench_network.py --steps 10 --json "$R/network.json"
 tmp=$(mktemp -d)
 reflao simulate --kind independent -n 4096 --out "$tmp/bench.zarr" --json > "$R/simulate.json"
-reflao train --preset network2 --data "$tmp/bench.zarr" --epochs 1 --steps-per-epoch 40 \
+reflao train --preset network1 --data "$tmp/bench.zarr" --epochs 1 --steps-per-epoch 40 \
   --val-fraction 0.05 --out "$tmp/train" --json > "$R/train_from_zarr.json"
 rm -rf "$tmp"

@@ -191,7 +191,9 @@ class TorchBackend:
         if isinstance(seed, torch.Generator):
             return seed
         g = torch.Generator(device=self.device)
-        if seed is None:
+        if isinstance(seed, np.random.Generator):  # a numpy stream: draw the torch seed from it
+            g.manual_seed(int(seed.integers(2**63)))
+        elif seed is None:
             g.seed()
         else:
             g.manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))

@@ -339,10 +339,13 @@ class ForwardModel:
             return
         xp = self.xp
         if coeffs is not None:
-            # sum_j |c_j| max|dZ_j| bounds the step from above: most batches pass on this alone
-            bound = float(xp.to_numpy(abs(coeffs)).max(axis=0) @ steps)
-            if bound < math.pi:
+            # sum_j |c_j| max|dZ_j| bounds each sample's step from above: most samples pass on
+            # this alone, and only the others get the exact check
+            bound = xp.to_numpy(abs(coeffs)) @ steps
+            suspect = np.flatnonzero(bound >= math.pi)
+            if suspect.size == 0:
                 return
+            phi = phi[xp.real(suspect).long() if xp.name == "torch" else suspect]
         ph = phi.reshape(phi.shape[0], size, size)
         if size == self._n:
             mask = self._mask
@@ -655,7 +658,16 @@ class ForwardModel:
         """Normalised camera intensities ``(B, P, M, M)`` from a return pupil field."""
         pupil = self._pinhole(pupil)
         planes = self._camera_planes(pupil, phase_exact=False)
-        return self.xp.stack([self.xp.abs2(e) for e in planes], axis=1)
+        xp = self.xp
+        if xp.name != "numpy":
+            return xp.stack([xp.abs2(e) for e in planes], axis=1)
+        m = self.params.camera_size_px
+        out = np.empty((pupil.shape[0], self.params.n_planes, m, m), dtype=xp.rdtype)
+        for k, e in enumerate(planes):  # |E|^2 straight into the output, no temporaries
+            o = out[:, k]
+            np.multiply(e.real, e.real, out=o)
+            o += np.square(e.imag)
+        return out
 
     def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
         """Incoherent detection PSF at each camera plane (normalised), ``(B, P, M, M)``.
