@@ -462,12 +462,21 @@ def _render_chunk(
     for b in range(0, n, batch_size):
         c = coeffs[b : b + batch_size]
         intensity = model.intensity_stack(c[:, 0], c[:, 1], sample)
-        for k in range(c.shape[0]):
+
+        def render(ks: range, b: int = b, intensity: np.ndarray = intensity) -> None:
             # camera noise and 8 bits per sample: each sample has its own noise generator (so
-            # the batching cannot change it), and a 3-plane stack stays in cache (measured
-            # faster than rendering the whole batch at once)
-            rng = noise_rng(seed, first_index + b + k)
-            images[b + k] = model.render(intensity[k], camera, rng)
+            # neither the batching nor the threads can change it), and a 3-plane stack stays in
+            # cache (measured faster than rendering the whole batch at once)
+            for k in ks:
+                rng = noise_rng(seed, first_index + b + k)
+                images[b + k] = model.render(intensity[k], camera, rng)
+
+        # two threads: numpy releases the GIL in the noise draws and the element-wise work
+        half = (c.shape[0] + 1) // 2
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            other = pool.submit(render, range(half, c.shape[0]))
+            render(range(half))
+            other.result()  # re-raises what went wrong in the other thread
     return images
 
 
