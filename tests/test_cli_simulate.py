@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pytest
 
 from napari_reflao.cli import main
 from napari_reflao.datasets import draw_modulations, open_store
+
+if TYPE_CHECKING:
+    import pytest
 
 TINY = ["--modes", "6", "--pupil-size", "32", "--camera-size", "32", "--scale", "0.1"]
 
@@ -73,23 +75,13 @@ def test_simulate_devices_backend_needs_a_config(tmp_path, capsys):
     assert "needs --config" in capsys.readouterr().err
     assert main([*base, "--pupil-size", "32", "--config", "x.cfg"]) == 2
     assert "direct backend only" in capsys.readouterr().err
-    if importlib.util.find_spec("napari_reflao.acquisition") is None:
-        assert main([*base, "--config", "x.cfg"]) == 2
-        assert "napari_reflao.acquisition" in capsys.readouterr().err
-    else:
-        assert main([*base, "--config", "x.cfg"]) == 2
-        assert "config file x.cfg does not exist" in capsys.readouterr().err
+    assert main([*base, "--config", "x.cfg"]) == 2
+    assert "config file x.cfg does not exist" in capsys.readouterr().err
     assert not (tmp_path / "d.zarr").exists()
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("napari_reflao.acquisition") is None,
-    reason="needs napari_reflao.acquisition",
-)
 def test_simulate_devices_backend_records_the_simulated_rig(tmp_path, capsys):
     cfg = Path(__file__).parents[1] / "mm_config" / "reflao_sim.cfg"
-    if not cfg.is_file():
-        pytest.skip("mm_config/reflao_sim.cfg is not in this checkout")
     out = tmp_path / "d.zarr"
     args = ["--kind", "detection", "--out", str(out), "--chunk-size", "2", "--modes", "6",
             "--backend", "devices", "--config", str(cfg)]

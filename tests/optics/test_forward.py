@@ -222,7 +222,7 @@ def test_off_conjugate_excitation_slm_breaks_the_correspondence_and_vanishes_at_
 
 
 def test_torch_equals_numpy_within_float32_tolerance():
-    torch = pytest.importorskip("torch")
+    import torch
     rng = np.random.default_rng(3)
     exc = rng.normal(0, 0.3, (4, J))
     det = rng.normal(0, 0.3, (4, J))
