@@ -86,6 +86,49 @@ def bench(n: int, backend: str, config: str, batch: int, seconds: float, scale: 
     }
 
 
+def plain_baseline(n: int, batch: int, seconds: float, scale: float) -> dict:
+    """The yardstick of issue 2: a plain batched numpy matrix-DFT, run on the same machine now.
+
+    Phase from the basis, ``exp(i phi)`` in the pupil, a mirror flip, three defocused planes by
+    two complex64 matrix products each, ``|E|^2``, 8 bits. No imperfections, no noise.
+    """
+    from napari_reflao.optics import focal_coordinates, zernike_basis
+
+    m = 192
+    basis = zernike_basis(28, n).reshape(28, -1).astype(np.float32)
+    r = focal_coordinates(n, 2.0 / n)
+    u = focal_coordinates(m, 0.25)
+    z4 = zernike_basis(4, n)[3]
+    d = np.exp(-2j * np.pi * np.outer(u, r)).astype(np.complex64)
+    defocus = [np.exp(1j * k * z4).astype(np.complex64) for k in (-2.0, 0.0, 2.0)]
+    disk = (zernike_basis(1, n)[0] > 0).astype(np.float32)
+
+    def run(mods: np.ndarray) -> np.ndarray:
+        phi_e = (mods[:, 0].astype(np.float32) @ basis).reshape(-1, n, n)
+        phi_d = (mods[:, 1].astype(np.float32) @ basis).reshape(-1, n, n)
+        pupil = disk * np.exp(1j * (phi_e[:, ::-1, ::-1] + phi_d)).astype(np.complex64)
+        out = np.empty((len(mods), 3, m, m), np.uint8)
+        for k, f in enumerate(defocus):
+            e = d @ (pupil * f) @ d.T
+            i = e.real**2 + e.imag**2
+            i *= 240 / i.max(axis=(-2, -1), keepdims=True)
+            out[:, k] = np.rint(i).astype(np.uint8)
+        return out
+
+    start, done, elapsed = 0, 0, 0.0
+    run(draw_modulations("independent", 0, 0, batch, n_modes=28, scale=scale))
+    while elapsed < seconds or done < 3 * batch:
+        start += batch
+        mods = draw_modulations("independent", 0, start, batch, n_modes=28, scale=scale)
+        t = time.perf_counter()
+        run(mods)
+        elapsed += time.perf_counter() - t
+        done += batch
+    return {"pupil_size_px": n, "backend": "plain numpy matrix DFT", "config": "yardstick",
+            "batch": batch, "scale": scale, "samples": done, "seconds": elapsed,
+            "samples_per_s": done / elapsed}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
@@ -101,6 +144,10 @@ def main() -> None:
     torch.set_num_threads(os.cpu_count() or 1)
     results = []
     for n in args.sizes:
+        r = plain_baseline(n, args.batch, args.seconds, args.scale)
+        results.append(r)
+        print(f"N={n:4d} plain numpy matrix DFT (yardstick) {r['samples_per_s']:8.1f} samples/s",
+              flush=True)
         for backend in args.backends:
             for config in args.configs:
                 r = bench(n, backend, config, args.batch, args.seconds, args.scale)

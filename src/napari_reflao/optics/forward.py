@@ -615,7 +615,7 @@ class ForwardModel:
             pres = []
             for delta in p.defocus_planes_rad:
                 f = base * np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
-                pres.append(np.outer(f, f).astype(self.xp.cdtype))
+                pres.append(f.astype(self.xp.cdtype))  # separable: the same factor per axis
             k = np.arange(m)
             post1 = np.exp(2j * np.pi * k * a / nf_i) * np.exp(-2j * np.pi * a * b / nf_i)
             return nf_i, pres, np.outer(post1, post1).astype(self.xp.cdtype)
@@ -639,9 +639,10 @@ class ForwardModel:
             buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
             buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
             for pre in pres:
+                # x factor on the way in, y factor fused with the copy into the second buffer
                 np.multiply(pupil, pre, out=buf_x[..., :n])
                 x = scipy.fft.fft(buf_x, axis=-1, workers=2)
-                buf_y[:, :n, :] = x[..., :m]
+                np.multiply(x[..., :m], pre[:, None], out=buf_y[:, :n, :])
                 y = scipy.fft.fft(buf_y, axis=-2, workers=2)[..., :m, :]
                 yield y * post if phase_exact else y
             return
