@@ -49,7 +49,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -59,6 +59,7 @@ from torch import nn
 
 from napari_reflao import __version__
 from napari_reflao.datasets import DATASET_KINDS, draw_modulations
+from napari_reflao.datasets._store import to_plain
 from napari_reflao.network import (
     PRESETS,
     ModelSpec,
@@ -444,7 +445,7 @@ class ArraySource(_IndexedSource):
         self.images, self.coefficients = images, coefficients
         self.kind, self.n_modes = kind, int(coefficients.shape[2])
         self.input_shape = tuple(int(s) for s in images.shape[1:])  # type: ignore[assignment]
-        self._optics = _plain(dict(optical_params or {}))
+        self._optics = to_plain(dict(optical_params or {}))
         self.name = name
         super().__init__(images.shape[0], val_fraction, seed)
 
@@ -513,13 +514,13 @@ class StoreSource(_IndexedSource):
             "source": "store", "path": str(self.path.resolve()), "n_samples": len(self.store),
             "kind": self.kind, "n_modes": self.n_modes, "input_shape": list(self.input_shape),
             "val_fraction": self.val_fraction, "seed": self.seed,
-            "attrs": {k: _plain(self._attrs[k]) for k in keep if k in self._attrs},
+            "attrs": {k: to_plain(self._attrs[k]) for k in keep if k in self._attrs},
         }
 
     def optical_params(self) -> dict[str, Any]:
         """The store's optics, camera, sample and recipe (attrs), as plain data."""
         keep = ("optics", "camera", "sample", "scale", "coupling", "backend", "config")
-        return {k: _plain(self._attrs[k]) for k in keep if k in self._attrs}
+        return {k: to_plain(self._attrs[k]) for k in keep if k in self._attrs}
 
     def _epoch_order(self, epoch: int) -> np.ndarray:
         chunk_of = self.train_idx // self.chunk_size
@@ -571,28 +572,6 @@ def _unplain(obj: Any) -> Any:
     if obj in ("inf", "-inf", "nan"):
         return float(obj)
     return obj
-
-
-def _plain(obj: Any) -> Any:
-    """Plain JSON data from dataclasses, numpy values, tuples (non-finite floats as strings)."""
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return _plain(asdict(obj))
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else str(v)
-    if obj is None or isinstance(obj, str):
-        return obj
-    return str(obj)
 
 
 class SimulatorSource:
@@ -731,9 +710,12 @@ class SimulatorSource:
         ``camera``, ``sample``, ``scale``, ``coupling``.
         """
         return {
-            "optics": {"params": _plain(self.params), "imperfections": _plain(self.imperfections)},
-            "camera": _plain(self.camera),
-            "sample": _plain(self.sample),
+            "optics": {
+                "params": to_plain(self.params),
+                "imperfections": to_plain(self.imperfections),
+            },
+            "camera": to_plain(self.camera),
+            "sample": to_plain(self.sample),
             "scale": self.scale,
             "coupling": self.coupling,
         }
