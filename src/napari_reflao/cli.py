@@ -878,26 +878,15 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         if args.sample_seed is not None:
             if bench is None:
                 raise ValueError("--sample-seed needs the simulated rig (a bench device)")
-            from napari_reflao.datasets import recipe_coefficients
-            from napari_reflao.optics import Sample
+            from napari_reflao.demo import set_bench_sample
 
-            layer = recipe_coefficients(np.random.default_rng(args.sample_seed), 28,
-                                        args.sample_scale)
-            bench.sample = Sample(reflector="point" if args.guide_star else "mirror",
-                                  layer_rad=layer, layer_distance_um=500.0)
+            set_bench_sample(mic, guide_star=args.guide_star, scale=args.sample_scale,
+                             seed=args.sample_seed, layer_distance_um=500.0)
         truth = None
         if bench is not None:
-            from napari_reflao.optics import ForwardModel, Sample
-            from napari_reflao.optics.metrics import excitation_strehl, two_photon_signal
+            from napari_reflao.demo import BenchMetrics
 
-            model = ForwardModel(bench.params, bench.imperfections, 28)
-            s = bench.sample
-            sample = Sample(layer_rad=s.layer_rad, layer_distance_um=s.layer_distance_um,
-                            exc_rad=s.exc_rad, det_rad=s.det_rad)
-
-            def truth(c: Any) -> tuple[float, float]:
-                return (float(excitation_strehl(model, c, sample)),
-                        float(two_photon_signal(model, c, sample)))
+            truth = BenchMetrics(bench)
 
         out: dict[str, Any] = {"method": args.method}
         if args.method == "sensorless":

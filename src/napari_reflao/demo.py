@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DemoResult", "default_config_path", "run_demo"]
+__all__ = ["BenchMetrics", "DemoResult", "default_config_path", "run_demo", "set_bench_sample"]
 
 
 def default_config_path() -> Path:
@@ -35,6 +35,47 @@ def default_config_path() -> Path:
     raise FileNotFoundError(
         "mm_config/reflao_sim.cfg not found next to the package; pass --config PATH"
     )
+
+
+def set_bench_sample(
+    microscope: Any, *, guide_star: bool, scale: float, seed: int, layer_distance_um: float
+) -> None:
+    """Put the seeded random layer on the simulated bench through its device properties.
+
+    Through the properties (as a Micro-Manager user would), not by assigning ``bench.sample``:
+    the bench device rebuilds its sample from them whenever one changes (e.g. ``MirrorZ_um``
+    during ``snap_stacks``), so a sample set any other way would be lost mid-measurement.
+    """
+    if not microscope.bench:
+        raise ValueError("this config has no simulated bench to put a sample on")
+    core, label = microscope.core, microscope.bench
+    core.setProperty(label, "Reflector", "Beads in agarose" if guide_star else "Beads on mirror")
+    core.setProperty(label, "AberrationSeed", int(seed))
+    core.setProperty(label, "LayerDistance_um", float(layer_distance_um))
+    core.setProperty(label, "AberrationScale", float(scale))
+
+
+class BenchMetrics:
+    """Two-photon validation on a simulated bench: the excitation focus its sample really gives.
+
+    The reflector does not change the excitation focus, so the sample's aberration (layer and
+    pupil-plane phases) is evaluated on a mirror with the bench's true optics.
+    """
+
+    def __init__(self, bench: Any, n_modes: int = 28) -> None:
+        from napari_reflao.optics import ForwardModel, Sample
+
+        s = bench.sample
+        self.model = ForwardModel(bench.params, bench.imperfections, n_modes)
+        self.sample = Sample(layer_rad=s.layer_rad, layer_distance_um=s.layer_distance_um,
+                             exc_rad=s.exc_rad, det_rad=s.det_rad)
+
+    def __call__(self, exc_rad: Any) -> tuple[float, float]:
+        """(Strehl ratio, two-photon signal of a plane) with ``exc_rad`` on the excitation half."""
+        from napari_reflao.optics.metrics import excitation_strehl, two_photon_signal
+
+        return (float(excitation_strehl(self.model, exc_rad, self.sample)),
+                float(two_photon_signal(self.model, exc_rad, self.sample)))
 
 
 @dataclass
@@ -111,10 +152,8 @@ def run_demo(
     """
     from napari_reflao.acquisition import from_config
     from napari_reflao.correction import Corrector
-    from napari_reflao.datasets import recipe_coefficients
     from napari_reflao.devices import bench_of
-    from napari_reflao.optics import ForwardModel, Sample, parity_vector
-    from napari_reflao.optics.metrics import excitation_strehl, two_photon_signal
+    from napari_reflao.optics import parity_vector
 
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
@@ -123,10 +162,11 @@ def run_demo(
     mic = from_config(config if config is not None else default_config_path())
     try:
         bench = bench_of(mic.core)
-        layer = recipe_coefficients(np.random.default_rng(seed), n_modes=28, scale=scale)
-        reflector = "point" if guide_star else "mirror"
-        bench.sample = Sample(reflector=reflector, layer_rad=layer,
-                              layer_distance_um=layer_distance_um)
+        set_bench_sample(mic, guide_star=guide_star, scale=scale, seed=seed,
+                         layer_distance_um=layer_distance_um)
+        layer = bench.sample.layer_rad
+        if layer is None:  # scale 0: no layer
+            layer = np.zeros(28)
         corrector = Corrector.from_model(
             mic, name, mode="guide_star" if guide_star else "mirror", mapping="point"
         )
@@ -135,13 +175,10 @@ def run_demo(
         stacks_used = max(1, estimate.n_stacks)
         correction = corrector.exc_rad.copy()
         # two-photon validation on the same sample, with the bench's true optics
-        truth = ForwardModel(bench.params, bench.imperfections, 28)
-        sample = Sample(reflector="mirror", layer_rad=layer, layer_distance_um=layer_distance_um)
-        flat = np.zeros(28)
-        s_before = float(excitation_strehl(truth, flat, sample))
-        s_after = float(excitation_strehl(truth, correction, sample))
-        t_before = float(two_photon_signal(truth, flat, sample))
-        t_after = float(two_photon_signal(truth, correction, sample))
+        metrics = BenchMetrics(bench)
+        truth, sample = metrics.model, metrics.sample
+        s_before, t_before = metrics(np.zeros(28))
+        s_after, t_after = metrics(correction)
         residual = layer + correction
         par = parity_vector(28)
         even = np.sqrt(np.sum(residual[1:][par[1:] > 0] ** 2))
