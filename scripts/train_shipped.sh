@@ -6,15 +6,16 @@
 #   bash scripts/train_shipped.sh            # all steps
 #   REFLAO_DATA=/big/disk bash scripts/train_shipped.sh
 #
-# Steps (each resumes), network2 first: 40 000-sample training stores per kind (recipe scale 0.25, typical rig
-# imperfections, camera noise), training (paper CNN, MAE, Adam), an independent held-out store
-# of 2 000 samples per kind, evaluation, and copying the best model into
-# src/napari_reflao/models/<name>/.
+# Steps (each resumes), network2 first: 40 000-sample training stores per kind (recipe scale
+# 0.25, typical rig imperfections, camera noise); training (paper CNN, MAE, Adam at 3e-4 for
+# epochs 0-4, then x0.75 per epoch down to 1e-5, early stop after 4 epochs without improvement,
+# at most REFLAO_EPOCHS epochs); an independent held-out store of 2 000 samples per kind;
+# evaluation; and copying the best model into src/napari_reflao/models/<name>/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${REFLAO_DATA:-$HOME/reflao-data}"
 N_TRAIN="${REFLAO_N_TRAIN:-40000}"
-EPOCHS="${REFLAO_EPOCHS:-6}"
+EPOCHS="${REFLAO_EPOCHS:-30}"
 mkdir -p "$DATA" docs/images
 
 run() { echo "+ $*" >&2; "$@"; }
@@ -29,7 +30,8 @@ for spec in "network2 coupled 12" "network3 detection 11"; do
   resume=()
   [ -f "$DATA/train-$name/checkpoint.safetensors" ] && resume=(--resume)
   run reflao train --preset "$name" --data "$DATA/$kind-train.zarr" --epochs "$EPOCHS" \
-      --lr 3e-4 --patience 4 --checkpoint-every 200 --seed 0 \
+      --lr 3e-4 --lr-decay 0.75 --lr-decay-start 4 --min-lr 1e-5 --patience 4 \
+      --checkpoint-every 200 --seed 0 \
       --out "$DATA/train-$name" "${resume[@]}" --json
   mkdir -p "src/napari_reflao/models/$name"
   cp "$DATA/train-$name/model/model.safetensors" "$DATA/train-$name/model/model.json" \

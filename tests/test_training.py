@@ -114,6 +114,28 @@ def test_early_stopping_ends_training_after_patience_epochs(defocus_data, tmp_pa
     assert done.stopped_early and done.epochs_completed == 3
 
 
+def test_the_learning_rate_decays_per_epoch_down_to_its_floor(defocus_data, tmp_path):
+    config = _config(epochs=4, steps_per_epoch=1, lr=1e-3, lr_decay=0.5, min_lr=2e-4)
+    assert [config.lr_at(e) for e in range(4)] == pytest.approx([1e-3, 5e-4, 2.5e-4, 2e-4])
+    done = _run(config, defocus_data, tmp_path / "run")
+    assert [h["lr"] for h in done.history] == pytest.approx([1e-3, 5e-4, 2.5e-4, 2e-4])
+    _, _, optim = load_checkpoint(tmp_path / "run")
+    assert optim["param_groups"][0]["lr"] == pytest.approx(2e-4)  # what the optimiser used
+    late = _config(lr=1e-3, lr_decay=0.5, lr_decay_start=2)
+    assert [late.lr_at(e) for e in range(5)] == pytest.approx([1e-3, 1e-3, 1e-3, 5e-4, 2.5e-4])
+    with pytest.raises(ValueError, match="lr_decay must be a number in"):
+        _config(lr_decay=0.0)
+    with pytest.raises(ValueError, match="lr_decay must be a number in"):
+        _config(lr_decay=1.5)
+
+
+def test_the_decay_may_change_when_a_run_is_resumed(defocus_data, tmp_path):
+    _run(_config(epochs=1, steps_per_epoch=1), defocus_data, tmp_path / "run")
+    done = _run(_config(epochs=3, steps_per_epoch=1, lr_decay=0.1), defocus_data,
+                tmp_path / "run", resume=True)
+    assert [h["lr"] for h in done.history] == pytest.approx([1e-3, 1e-4, 1e-5])
+
+
 def test_preset_and_data_kind_must_agree(defocus_data, tmp_path):
     with pytest.raises(ValueError, match="preset network1 trains on 'independent' data"):
         _run(_config(preset="network1"), defocus_data, tmp_path / "run")

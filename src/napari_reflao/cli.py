@@ -521,6 +521,13 @@ def _add_train(subparsers: Any) -> None:
                    help="samples per step and process (default 64)")
     p.add_argument("--lr", type=_positive_float, default=1e-4, metavar="LR",
                    help="Adam learning rate (default 1e-4, the paper's)")
+    p.add_argument("--lr-decay", type=_positive_float, default=1.0, metavar="G",
+                   help="multiply the learning rate by G every epoch (0 < G <= 1; default 1: "
+                   "constant; may change on --resume)")
+    p.add_argument("--lr-decay-start", type=_int_ge0, default=0, metavar="E",
+                   help="epochs 0..E train at --lr, decay starts after epoch E (default 0)")
+    p.add_argument("--min-lr", type=float, default=0.0, metavar="LR",
+                   help="floor of the decayed learning rate (default 0)")
     p.add_argument("--patience", type=_int_ge0, default=5, metavar="P",
                    help="stop after P epochs without validation improvement (0: never; default 5)")
     p.add_argument("--steps-per-epoch", type=_int_ge1, default=None, metavar="S",
@@ -589,6 +596,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config = TrainConfig(
         preset=args.preset, architecture=args.arch, arch_options=arch_options,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        lr_decay=args.lr_decay, lr_decay_start=args.lr_decay_start, min_lr=args.min_lr,
         patience=args.patience or None, seed=args.seed, steps_per_epoch=args.steps_per_epoch,
         checkpoint_every_steps=args.checkpoint_every, device=args.device,
     )

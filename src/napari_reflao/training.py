@@ -128,6 +128,15 @@ class TrainConfig:
         Samples per optimisation step **per process**.
     lr
         Adam learning rate (the paper: 1e-4).
+    lr_decay
+        Exponential decay per epoch: epoch ``e`` (from 0) trains at
+        ``lr * lr_decay**max(e - lr_decay_start, 0)``, never below ``min_lr``. 1 (the default,
+        the paper's constant rate) disables it. Unlike ``lr``, the schedule may change when a
+        run is resumed (the next epochs follow the new schedule).
+    lr_decay_start
+        First epoch whose successor is decayed (the epochs up to it train at ``lr``).
+    min_lr
+        Floor of the decayed learning rate.
     betas, eps, weight_decay
         Adam parameters.
     loss
@@ -160,6 +169,9 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 64
     lr: float = 1e-4
+    lr_decay: float = 1.0
+    lr_decay_start: int = 0
+    min_lr: float = 0.0
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
     weight_decay: float = 0.0
@@ -179,6 +191,7 @@ class TrainConfig:
         for name in ("epochs", "batch_size"):
             _check_int(getattr(self, name), name, 1)
         _check_int(self.seed, "seed", 0)
+        _check_int(self.lr_decay_start, "lr_decay_start", 0)
         for name in ("patience", "steps_per_epoch", "checkpoint_every_steps", "val_batch_size"):
             if getattr(self, name) is not None:
                 _check_int(getattr(self, name), name, 1)
@@ -187,7 +200,10 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("weight_decay", "min_delta_rad"):
+        d = self.lr_decay
+        if not (isinstance(d, (int, float)) and 0.0 < d <= 1.0):
+            raise ValueError(f"lr_decay must be a number in (0, 1], got {d!r}")
+        for name in ("weight_decay", "min_delta_rad", "min_lr"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -199,6 +215,12 @@ class TrainConfig:
             raise ValueError(f"loss must be 'mae' or 'mse', got {self.loss!r}")
         if not isinstance(self.arch_options, dict):
             raise ValueError("arch_options must be a dict")
+
+    def lr_at(self, epoch: int) -> float:
+        """Learning rate of epoch ``epoch`` (from 0) under the decay schedule."""
+        if self.lr_decay == 1:
+            return self.lr
+        return max(self.lr * self.lr_decay ** max(epoch - self.lr_decay_start, 0), self.min_lr)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict."""
@@ -1226,6 +1248,9 @@ def _train(
 
     while state["epoch"] < config.epochs and not state["stopped_early"]:
         epoch = state["epoch"]
+        lr = config.lr_at(epoch)
+        for group in opt.param_groups:
+            group["lr"] = lr
         net.train()
         t0, done = time.perf_counter(), 0
         batches = _prefetched(data.train_batches(
@@ -1270,8 +1295,9 @@ def _train(
         best = state["best_val_mae_rad"]
         improved = best is None or val < best - config.min_delta_rad
         state["history"].append({
-            "epoch": epoch, "global_step": state["global_step"], "train_loss": train_loss,
-            "val_mae_rad": val, **{f"val_mae_{k}_rad": v for k, v in by_path.items()},
+            "epoch": epoch, "global_step": state["global_step"], "lr": lr,
+            "train_loss": train_loss, "val_mae_rad": val,
+            **{f"val_mae_{k}_rad": v for k, v in by_path.items()},
         })
         state.update(epoch=epoch + 1, step=0, loss_sum=0.0, loss_count=0)
         if improved:
