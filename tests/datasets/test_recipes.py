@@ -54,6 +54,23 @@ def test_recipe_accepts_a_seed_and_other_mode_counts():
     assert recipe_coefficients(0, 2)[1] in (1.5 * np.pi, -1.5 * np.pi)
 
 
+def test_recipe_over_a_subset_of_modes_leaves_the_others_zero():
+    from napari_reflao.optics import parity_vector
+
+    even = [j for j in range(2, 29) if parity_vector(28)[j - 1] > 0]
+    c = recipe_coefficients(5, 28, 0.25, modes=even)
+    assert np.count_nonzero(c) == len(even) == 15  # m = 0, 2, 4, 6 up to Z28
+    assert set(np.flatnonzero(c) + 1) == set(even)
+    np.testing.assert_allclose(np.sort(np.abs(c[np.array(even) - 1])),
+                               np.sort(0.25 * 1.5 * np.pi / np.arange(1, 16)))
+    # all modes named explicitly: the same draw as the default (datasets stay reproducible)
+    np.testing.assert_array_equal(recipe_coefficients(5, 28, modes=range(2, 29)),
+                                  recipe_coefficients(5, 28))
+    for bad in ([1, 4], [4, 4], [29], []):
+        with pytest.raises(ValueError, match="modes must be distinct Noll indices"):
+            recipe_coefficients(5, 28, modes=bad)
+
+
 def test_sample_depends_only_on_seed_and_index():
     for kind in DATASET_KINDS:
         a = draw_modulation(kind, 11, 42)

@@ -17,6 +17,7 @@ from napari_reflao.devices import (
     bench_of,
     check_slm_frame,
 )
+from napari_reflao.optics import parity_vector
 from napari_reflao.slm import PatternRenderer
 
 SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
@@ -159,6 +160,27 @@ def test_bench_properties_reach_the_simulation(core) -> None:
     with pytest.raises(ValueError, match=r"PupilSize_px|even"):
         core.setProperty("Bench", "PupilSize_px", 65)
     assert b.params.pupil_size_px == 64  # a refused value changes nothing
+
+
+def test_a_pupil_plane_aberration_on_a_mirror_shows_only_its_even_modes(core) -> None:
+    # both passes see the pupil phase; the mirror inverts the pupil, so odd-m modes cancel
+    b = bench_of(core)
+    core.setProperty("Bench", "Noise", "Off")
+    core.setProperty("Bench", "SymmetryBreaking", "None")
+    clean = snap(core, "CamFocus").astype(float)
+    core.setProperty("Bench", "AberrationScale", 0.1)
+    core.setProperty("Bench", "AberrationParity", "Odd")
+    layer = b.sample.layer_rad
+    assert layer is not None and np.all(layer[parity_vector(28) > 0] == 0)
+    odd = snap(core, "CamFocus").astype(float)
+    core.setProperty("Bench", "AberrationParity", "Even")
+    layer = b.sample.layer_rad
+    assert np.all(layer[parity_vector(28) < 0] == 0) and np.linalg.norm(layer) > 0.5
+    even = snap(core, "CamFocus").astype(float)
+    assert np.abs(odd - clean).max() <= 2  # invisible, up to rounding
+    assert np.abs(even - clean).max() > 50
+    with pytest.raises(ValueError, match="not allowed"):
+        core.setProperty("Bench", "AberrationParity", "Both")
 
 
 def test_mirror_z_defocuses_the_image(core) -> None:

@@ -125,33 +125,52 @@ def recipe_coefficients(
     rng: np.random.Generator | int | Sequence[int] | np.random.SeedSequence,
     n_modes: int = 28,
     scale: float = 1.0,
+    modes: Sequence[int] | None = None,
 ) -> np.ndarray:
     """One random modulation by the paper's recipe (radians).
 
     Parameters
     ----------
     rng
-        A ``numpy.random.Generator`` (consumed: one permutation, then ``n_modes - 1`` signs),
-        or anything ``numpy.random.default_rng`` accepts.
+        A ``numpy.random.Generator`` (consumed: one permutation, then ``K`` signs, ``K`` the
+        number of modes drawn), or anything ``numpy.random.default_rng`` accepts.
     n_modes
         Number of modes ``J`` (``Z_1 .. Z_J``), ``>= 2``.
     scale
         Factor on the whole vector (dimensionless, finite, ``>= 0``); ``1`` is the literal
         recipe with magnitudes ``1.5 pi / n``.
+    modes
+        Noll indices (``2 .. J``, distinct) the recipe is drawn over; the others stay 0. Default
+        ``Z_2 .. Z_J``. With ``K`` modes the magnitudes are ``1.5 pi / n``, ``n = 1 .. K``: e.g.
+        the even modes only (``m`` even, what a mirror doubles) at about the same RMS as a full
+        draw.
 
     Returns
     -------
     ndarray, shape (n_modes,), float64
-        ``c[0] = 0`` (piston); ``c[1:]`` is a random permutation of
-        ``scale * 1.5 pi / n`` (``n = 1 .. J - 1``), each with a random sign.
+        ``c[0] = 0`` (piston); the drawn modes are a random permutation of
+        ``scale * 1.5 pi / n`` (``n = 1 .. K``), each with a random sign.
     """
     n_modes = _check_n_modes(n_modes)
     s = _check_scale(scale)
+    if modes is None:
+        index = np.arange(1, n_modes)
+    else:
+        try:
+            js = [int(j) for j in modes]
+        except (TypeError, ValueError):
+            raise ValueError(f"modes must be Noll indices, got {modes!r}") from None
+        if not js or len(set(js)) != len(js) or not all(2 <= j <= n_modes for j in js):
+            raise ValueError(
+                f"modes must be distinct Noll indices in 2..{n_modes} (at least one), got {js}"
+            )
+        index = np.array(js) - 1
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    magnitudes = _BASE_RAD / np.arange(1, n_modes, dtype=float)
-    signs = np.where(gen.random(n_modes - 1) < 0.5, -1.0, 1.0)
+    k = len(index)
+    magnitudes = _BASE_RAD / np.arange(1, k + 1, dtype=float)
+    signs = np.where(gen.random(k) < 0.5, -1.0, 1.0)
     out = np.zeros(n_modes)
-    out[1:] = s * signs * gen.permutation(magnitudes)
+    out[index] = s * signs * gen.permutation(magnitudes)
     return out
 
 

@@ -10,6 +10,7 @@ Import from here, not from the underscore modules.
 """
 
 from napari_reflao.devices._bench import (
+    ABERRATION_PARITIES,
     REFLECTORS,
     SYMMETRY_BREAKING,
     SimulatedBench,
@@ -32,6 +33,7 @@ from napari_reflao.devices._sim_devices import (
 from napari_reflao.devices._slm_base import GEOMETRY_PROPERTIES, ReflaoSLM, check_slm_frame
 
 __all__ = [
+    "ABERRATION_PARITIES",
     "GEOMETRY_PROPERTIES",
     "REFLECTORS",
     "SYMMETRY_BREAKING",

@@ -50,10 +50,12 @@ from napari_reflao.optics import (
     OpticalParams,
     Registration,
     Sample,
+    parity_vector,
 )
 from napari_reflao.slm import SLMLayout
 
 __all__ = [
+    "ABERRATION_PARITIES",
     "REFLECTORS",
     "SYMMETRY_BREAKING",
     "SimulatedBench",
@@ -63,6 +65,9 @@ __all__ = [
 
 REFLECTORS: tuple[str, ...] = ("mirror", "guide star", "beads on mirror", "beads in agarose")
 """Reflector kinds of the bench (see :func:`bench_sample` for how each maps onto the optics)."""
+
+ABERRATION_PARITIES: tuple[str, ...] = ("all", "even", "odd")
+"""Choices of the modes a bench aberration is drawn over (see :func:`bench_sample`)."""
 
 SYMMETRY_BREAKING: tuple[str, ...] = ("typical", "none", "registration only", "off-conjugate only")
 """Choices of :func:`symmetry_breaking` (which true imperfections the bench has)."""
@@ -107,6 +112,7 @@ def bench_sample(
     layer_distance_um: float | None = None,
     n_modes: int = 28,
     guide_star_um: tuple[float, float] = (0.0, 0.0),
+    aberration_parity: str = "all",
 ) -> Sample:
     """The optics' :class:`~napari_reflao.optics.Sample` for a bench reflector and aberration.
 
@@ -145,6 +151,11 @@ def bench_sample(
         Modes ``J`` of the recipe draw.
     guide_star_um
         Lateral position ``(x, y)`` of a guide star (micrometres).
+    aberration_parity
+        Modes the recipe is drawn over: ``"all"`` (``Z_2 .. Z_J``), ``"even"`` (azimuthal
+        order ``m`` even: the modes a mirror doubles, so the only ones a pupil-plane
+        aberration on a mirror shows) or ``"odd"``. See
+        :func:`~napari_reflao.datasets.recipe_coefficients` (``modes``).
 
     Returns
     -------
@@ -158,9 +169,21 @@ def bench_sample(
     scale = float(aberration_scale)
     if not (math.isfinite(scale) and scale >= 0):
         raise ValueError(f"aberration_scale must be a finite number >= 0, got {aberration_scale!r}")
+    par = str(aberration_parity).strip().lower()
+    if par not in ABERRATION_PARITIES:
+        raise ValueError(
+            f"aberration_parity must be one of {list(ABERRATION_PARITIES)}, "
+            f"got {aberration_parity!r}"
+        )
     layer = None
     if scale > 0:
-        layer = recipe_coefficients(int(aberration_seed), n_modes=int(n_modes), scale=scale)
+        modes = None
+        if par != "all":
+            sign = 1.0 if par == "even" else -1.0
+            pv = parity_vector(int(n_modes))
+            modes = [j for j in range(2, int(n_modes) + 1) if pv[j - 1] == sign]
+        layer = recipe_coefficients(int(aberration_seed), n_modes=int(n_modes), scale=scale,
+                                    modes=modes)
     distance = None if layer_distance_um in (None, 0, 0.0) else float(layer_distance_um)  # type: ignore[arg-type]
     if distance is not None and math.isinf(distance):
         distance = None

@@ -149,6 +149,10 @@ class SimulatedBenchDevice(HubDevice):
         Distance of the layer from the reflector (micrometres); 0 = in the pupil plane.
     AberrationModes
         Modes ``J`` of the draw (2..66).
+    AberrationParity
+        ``All`` (Z2..ZJ), ``Even`` or ``Odd``: the modes the draw is made over (azimuthal order
+        m even: the modes a mirror doubles; a pupil-plane aberration on a mirror shows only
+        these).
     SymmetryBreaking
         The bench's true imperfections: ``Typical``, ``None``, ``Registration only``,
         ``Off-conjugate only``.
@@ -175,6 +179,7 @@ class SimulatedBenchDevice(HubDevice):
         self._aberration_seed = 0
         self._layer_distance_um = 0.0
         self._aberration_modes = 28
+        self._aberration_parity = "All"
         self._symmetry = "Typical"
         self._noise = "On"
         self._noise_seed = 0
@@ -196,6 +201,7 @@ class SimulatedBenchDevice(HubDevice):
         self._prop("AberrationSeed", int, "_aberration_seed", limits=(0, 2**31 - 1))
         self._prop("LayerDistance_um", float, "_layer_distance_um", limits=(0.0, 100000.0))
         self._prop("AberrationModes", int, "_aberration_modes", limits=(2, 66))
+        self._prop("AberrationParity", str, "_aberration_parity", allowed=["All", "Even", "Odd"])
         self._prop("SymmetryBreaking", str, "_symmetry", allowed=list(self._symmetries))
         self._prop("Noise", str, "_noise", allowed=["On", "Off"])
         self._prop("NoiseSeed", int, "_noise_seed", limits=(0, 2**31 - 1))
@@ -292,6 +298,7 @@ class SimulatedBenchDevice(HubDevice):
             aberration_seed=self._aberration_seed,
             layer_distance_um=self._layer_distance_um or None,
             n_modes=self._aberration_modes,
+            aberration_parity=self._aberration_parity.lower(),
         )
         if not _same_sample(sample, b.sample):
             b.sample = sample
