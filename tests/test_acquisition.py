@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -187,3 +188,26 @@ def test_acquire_yields_the_stacks_of_display_and_snap(scope) -> None:
         scope.display(exc, det)
         np.testing.assert_array_equal(stack, scope.snap_stack())
     assert list(scope.acquire([])) == []
+
+
+def test_a_script_with_a_microscope_exits_cleanly(tmp_path):
+    # MMCore's notification thread, still delivering at interpreter exit, aborted about one
+    # run in four with "FATAL: exception not rethrown" (exit code 134) before the fix
+    import subprocess
+    import sys
+
+    script = tmp_path / "script.py"
+    script.write_text(
+        "import sys\n"
+        "from napari_reflao.acquisition import Microscope\n"
+        "from napari_reflao.demo import default_config_path\n"
+        "scope = Microscope.from_config(default_config_path())\n"
+        "scope.core.setProperty(scope.bench, 'AberrationSeed', 5)\n"
+        "if sys.argv[1] == 'close':\n"
+        "    scope.close()\n"
+    )
+    env = dict(os.environ, PYMM_LOG_FILE="0")
+    for how in ("close", "keep") * 4:
+        r = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True,
+                           env=env, timeout=120)
+        assert r.returncode == 0 and "FATAL" not in r.stderr, (how, r.returncode, r.stderr[-500:])

@@ -178,6 +178,37 @@ def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tup
 
 
 # ------------------------------------------------------------------------------ microscope
+def _stop_notifications(core: Any) -> None:
+    """Stop MMCore's notification thread of ``core`` (its events no longer reach Python).
+
+    MMCore delivers device events to Python from a C++ thread. One still delivering while the
+    interpreter finalises is torn down by the interpreter inside a C++ ``catch (...)``, which
+    aborts the process ("FATAL: exception not rethrown", exit code 134) after all work is
+    done. Unregistering the callback joins that thread first.
+    """
+    import pymmcore
+
+    try:
+        pymmcore.CMMCore.registerCallback(core, None)
+    except Exception:  # pragma: no cover - a core without a callback slot
+        pass
+
+
+def _stop_notifications_at_exit(core: Any) -> None:
+    """Call :func:`_stop_notifications` on ``core`` at interpreter exit (if it still lives)."""
+    import atexit
+    import weakref
+
+    ref = weakref.ref(core)
+
+    def stop() -> None:
+        c = ref()
+        if c is not None:
+            _stop_notifications(c)
+
+    atexit.register(stop)
+
+
 class Microscope:
     """A reflected-light AO microscope driven through a pymmcore-plus core.
 
@@ -266,6 +297,7 @@ class Microscope:
         from pymmcore_plus.experimental.unicore import UniMMCore
 
         core = UniMMCore()
+        _stop_notifications_at_exit(core)
         load_config(core, path, adapter_paths=adapter_paths)
         scope = cls(core, **kwargs)
         scope._owns_core = True
@@ -278,6 +310,7 @@ class Microscope:
         """Unload the devices of a core this microscope created (:meth:`from_config`)."""
         if self._owns_core:
             self.core.unloadAllDevices()
+            _stop_notifications(self.core)
             self._owns_core = False
 
     def __enter__(self) -> Microscope:
