@@ -35,6 +35,29 @@ def test_sensorless_ao_raises_the_two_photon_signal_through_a_sample_aberration(
     assert res.metric_history == sorted(res.metric_history)  # each round helps
 
 
+def test_a_combined_step_that_does_not_help_is_halved_then_refused():
+    # two modes that act on the metric together: each parabola asks for the whole offset, so
+    # the combined step overshoots to the mirror point (no better); half of it is exact
+    def metric(c):
+        return float(np.exp(-((c[3] + c[4] - 1.0) ** 2)))
+
+    res = modal_sensorless(metric, 5, modes=[4, 5], rounds=1, bias_rad=1.0)
+    assert res.measurements == 1 + 4 + 2  # centre, 2 per mode, full step, half step
+    np.testing.assert_allclose(res.correction_rad[3:], [0.5, 0.5], atol=1e-9)
+    assert res.metric == pytest.approx(1.0)
+    # a metric that no step can raise: the correction stays where it started
+    flat = modal_sensorless(lambda c: 1.0 - 1e-3 * np.sum(c**2), 5, rounds=2)
+    np.testing.assert_array_equal(flat.correction_rad, np.zeros(5))
+    assert flat.metric_history == [1.0, 1.0, 1.0]
+
+
+def test_steps_stay_within_the_measured_interval():
+    # the optimum is 3 rad away: one round moves one bias (1 rad), never further
+    res = modal_sensorless(lambda c: float(np.exp(-0.1 * (c[3] - 3.0) ** 2)), 5, modes=[4],
+                           rounds=1, bias_rad=1.0)
+    assert res.correction_rad[3] == pytest.approx(1.0)
+
+
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="modes must be Noll indices"):
         modal_sensorless(lambda c: 1.0, J, modes=[1])

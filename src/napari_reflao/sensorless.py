@@ -5,8 +5,16 @@ metric (e.g. the two-photon signal) is measured once at ``c`` and at ``c +/- b e
 corrected mode ``j``: ``2N + 1`` measurements for ``N`` modes. Each mode's optimum is the vertex of
 the parabola through its three measurements; for a Gaussian-shaped metric (two-photon signal,
 Strehl ratio) the parabola is fitted to the logarithm of the metric, which is exact for
-``M(a) = M0 exp(-k (a - a0)^2)`` (Booth et al.). Steps are clipped to ``+/- 2 b`` so one noisy
-measurement cannot throw the correction far away.
+``M(a) = M0 exp(-k (a - a0)^2)`` (Booth et al.). All modes are updated together at the end of a
+round, which is what makes ``2N + 1`` enough; it assumes the modes act independently on the
+metric, which holds for small aberrations and fails for large ones. So that a round can never
+make things worse:
+
+- a mode's step is clipped to the measured interval ``+/- b`` (a vertex outside it is an
+  extrapolation), and a mode whose three measurements show no maximum moves to the best of them;
+- the combined step is measured (that measurement is the next round's centre) and kept only if
+  the metric rose; otherwise half the step is tried, and if that is not better either the round
+  changes nothing (one or two extra measurements, counted).
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ class SensorlessResult:
     history
         Correction after each round, ``(rounds + 1, J)`` (the first row is the start).
     metric_history
-        Metric at the centre of each round and at the end.
+        Metric at the start and after each round (non-decreasing).
     elapsed_s
         Wall time.
     """
@@ -118,10 +126,9 @@ def modal_sensorless(
         return v
 
     history = [c.copy()]
-    metrics: list[float] = []
+    centre = m(c)
+    metrics: list[float] = [centre]
     for _ in range(rounds):
-        centre = m(c)
-        metrics.append(centre)
         floor = max(abs(centre), 1e-12) * 1e-6
         step = np.zeros(n_modes)
         for j in mode_list:
@@ -133,15 +140,19 @@ def modal_sensorless(
             else:
                 y0, yp, ym = centre, plus, minus
             curvature = yp + ym - 2 * y0
-            if curvature < 0:  # a maximum: vertex of the parabola
-                a = bias_rad * (ym - yp) / (2 * curvature)
-            else:  # no maximum inside: move towards the better side
-                a = bias_rad * (1.0 if yp > ym else -1.0)
-            step[j - 1] = float(np.clip(a, -2 * bias_rad, 2 * bias_rad))
-        c = c + step
+            if curvature < 0:  # a maximum: vertex of the parabola, within the measured interval
+                a = float(np.clip(bias_rad * (ym - yp) / (2 * curvature), -bias_rad, bias_rad))
+            else:  # no maximum: the best of the three measurements
+                a = (0.0, bias_rad, -bias_rad)[int(np.argmax([y0, yp, ym]))]
+            step[j - 1] = a
+        for fraction in (1.0, 0.5):  # accept the combined step only if the metric rose
+            trial = m(c + fraction * step)
+            if trial > centre:
+                c, centre = c + fraction * step, trial
+                break
         history.append(c.copy())
-    final = m(c)
-    metrics.append(final)
+        metrics.append(centre)
+    final = centre
     return SensorlessResult(
         correction_rad=c,
         metric=final,
