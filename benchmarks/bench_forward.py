@@ -1,4 +1,4 @@
-"""Throughput of focus-stack generation: (3, 192, 192) uint8 stacks from 28 + 28 recipe coefficients.
+"""Throughput of focus-stack generation: (3, 192, 192) uint8 stacks from 28 + 28 recipe coeffs.
 
 Usage::
 
