@@ -30,10 +30,11 @@ The baseline, in the same run and on the same aberrations, is classical modal se
 (:func:`napari_reflao.sensorless.modal_sensorless`: Z4..Z28, ``2N + 1`` = 51 measurements per
 round plus the accept check, bias ``--bias-rad`` (1 rad), parabola on the log signal) with the
 two-photon signal of a fluorescent plane as the metric, one two-photon frame per measurement,
-for ``--rounds`` rounds. "frames to match" is the number of measurements after which
-sensorless first reaches the Strehl ratio of our correction (``null`` if it never does within the rounds run). Strehl ratios and two-photon
-signals are computed with the bench's true optics. Wall times are this machine's simulation
-times; on a rig a two-photon frame takes 0.1-1 s, a camera frame milliseconds.
+for ``--rounds`` rounds. "frames to match" is the number of measurements after which sensorless
+first reaches the Strehl ratio of our correction (``null`` if it never does within the rounds
+run). Strehl ratios and two-photon signals are computed with the bench's true optics. Wall times
+are this machine's simulation times; on a rig a two-photon frame takes 0.1-1 s, a camera frame
+milliseconds.
 """
 
 from __future__ import annotations
