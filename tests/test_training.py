@@ -136,6 +136,27 @@ def test_the_decay_may_change_when_a_run_is_resumed(defocus_data, tmp_path):
     assert [h["lr"] for h in done.history] == pytest.approx([1e-3, 1e-4, 1e-5])
 
 
+def test_fine_tuning_starts_from_the_given_model(defocus_data, tmp_path):
+    trained = _run(_config(epochs=6), defocus_data, tmp_path / "a")
+    # one step at a vanishing learning rate: the validation MAE is that of the starting weights
+    frozen = dict(epochs=1, steps_per_epoch=1, lr=1e-12)
+    tuned = _run(_config(init_from=str(trained.model_path), **frozen), defocus_data, tmp_path / "b")
+    fresh = _run(_config(**frozen), defocus_data, tmp_path / "c")
+    assert tuned.history[0]["val_mae_rad"] < 1.2 * trained.best_val_mae_rad
+    assert fresh.history[0]["val_mae_rad"] > 2.0 * trained.best_val_mae_rad
+    _, spec = load_model(tuned.model_path)
+    assert spec.training["config"]["init_from"] == str(trained.model_path)
+
+
+def test_fine_tuning_refuses_a_model_of_another_shape(defocus_data, tmp_path):
+    trained = _run(_config(epochs=1, steps_per_epoch=1), defocus_data, tmp_path / "a")
+    other = _config(init_from=str(trained.model_path), arch_options={"padding": "same", "dense": 32})
+    with pytest.raises(ValueError, match="cannot start from .*arch_options"):
+        _run(other, defocus_data, tmp_path / "b")
+    with pytest.raises(ValueError, match="no model at"):
+        _run(_config(init_from=str(tmp_path / "missing")), defocus_data, tmp_path / "c")
+
+
 def test_preset_and_data_kind_must_agree(defocus_data, tmp_path):
     with pytest.raises(ValueError, match="preset network1 trains on 'independent' data"):
         _run(_config(preset="network1"), defocus_data, tmp_path / "run")

@@ -540,6 +540,9 @@ def _add_train(subparsers: Any) -> None:
                    help="--on-the-fly: validation samples, rendered once (default 1024)")
     p.add_argument("--seed", type=_int_ge0, default=0, metavar="K",
                    help="seed of the weights, data order, split and stream (default 0)")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="start from this model's weights (a model directory, or network2 / "
+                        "network3): fine-tune instead of training from random weights")
     p.add_argument("--device", default=None, metavar="DEV",
                    help="cpu, cuda, cuda:1... (default: the GPU when there is one)")
     _add_simulator_options(p)
@@ -598,7 +601,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         lr_decay=args.lr_decay, lr_decay_start=args.lr_decay_start, min_lr=args.min_lr,
         patience=args.patience or None, seed=args.seed, steps_per_epoch=args.steps_per_epoch,
-        checkpoint_every_steps=args.checkpoint_every, device=args.device,
+        checkpoint_every_steps=args.checkpoint_every, device=args.device, init_from=args.init,
     )
     out = Path(args.out) if args.out is not None else Path("runs") / f"{args.preset}-{args.arch}"
     talk = _is_rank0() and not args.json

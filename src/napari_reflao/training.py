@@ -161,6 +161,13 @@ class TrainConfig:
     device
         ``"cpu"``, ``"cuda"``, ``"cuda:1"``...; default CUDA (the local rank's GPU) when
         available, else CPU.
+    init_from
+        Start from the weights of this model (a model directory or file, or a shipped model
+        name such as ``"network2"``) instead of random weights: fine-tuning, e.g. the shipped
+        model on data from your own rig. The model must have the preset's kind and outputs,
+        the architecture, the number of modes and the input shape of this run; anything else
+        is refused. Its optical parameters may differ (that is the point of fine-tuning).
+        Ignored on resume (the checkpoint holds the weights).
     """
 
     preset: str = "network1"
@@ -184,6 +191,7 @@ class TrainConfig:
     val_batch_size: int | None = None
     prefetch: int = 2
     device: str | None = None
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -215,6 +223,10 @@ class TrainConfig:
             raise ValueError(f"loss must be 'mae' or 'mse', got {self.loss!r}")
         if not isinstance(self.arch_options, dict):
             raise ValueError("arch_options must be a dict")
+        if self.init_from is not None:
+            if not isinstance(self.init_from, (str, os.PathLike)) or not str(self.init_from):
+                raise ValueError(f"init_from must be a model path or name, got {self.init_from!r}")
+            object.__setattr__(self, "init_from", str(self.init_from))
 
     def lr_at(self, epoch: int) -> float:
         """Learning rate of epoch ``epoch`` (from 0) under the decay schedule."""
@@ -1146,6 +1158,24 @@ def train(
             dist.destroy_process_group()
 
 
+def _initial_weights(name_or_path: str, spec: ModelSpec) -> dict[str, torch.Tensor]:
+    """The state dict of the model ``name_or_path``, checked against this run's ``spec``."""
+    from napari_reflao.network import load_model
+
+    module, init_spec = load_model(name_or_path)  # raises ModelFileError on a bad file
+    mismatch = [
+        f"{name} {getattr(init_spec, name)!r} (this run: {getattr(spec, name)!r})"
+        for name in ("architecture", "kind", "outputs", "n_modes", "input_shape", "arch_options")
+        if getattr(init_spec, name) != getattr(spec, name)
+    ]
+    if mismatch:
+        raise ValueError(
+            f"cannot start from {name_or_path}: it has " + ", ".join(mismatch)
+            + "; choose a model trained with the same preset, architecture and modes"
+        )
+    return module.state_dict()
+
+
 def _train(
     config: TrainConfig, data: DataSource, out: Path, resume: bool, d: _Dist
 ) -> Iterator[TrainingEvent]:
@@ -1204,6 +1234,8 @@ def _train(
             f"{out} already holds a training run; pass resume=True (--resume) to continue it or "
             "choose another output directory"
         )
+    elif config.init_from is not None:
+        model.load_state_dict(_initial_weights(config.init_from, spec))
     if d.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     _barrier(d)
