@@ -96,6 +96,27 @@ def test_the_pattern_is_drawn_with_the_slm_calibration(scope) -> None:
     assert (np.abs(scope.frame(exc, det).astype(int) - moved) % 255).max() <= 1
 
 
+def test_frames_drawn_from_several_threads_equal_the_reference_renderer() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from napari_reflao.acquisition import _FastPatternRenderer
+    from napari_reflao.slm import SLMGeometry, SLMLayout
+
+    layout = SLMLayout(det=SLMGeometry(centre_x_px=470.0, grey_2pi=212, rotation_deg=3.0))
+    fast, reference = _FastPatternRenderer(layout, J), PatternRenderer(layout, n_modes=J)
+    pairs = [coefficients(seed, rms=0.8) for seed in range(12)]
+    pairs += [(pairs[0][0], None), (None, pairs[1][1])]  # one half only: the other stays flat
+    with ThreadPoolExecutor(4) as pool:  # the renderer's own worker is shared by all of them
+        frames = list(pool.map(lambda p: fast.frame(*p), pairs))
+    for (exc, det), frame in zip(pairs, frames):
+        want = reference.frame(exc, det).astype(int)
+        off = np.abs(frame.astype(int) - want)
+        wrap = np.where(np.arange(1920) < 960, 256, 212)  # the 2 pi level of each half
+        off = np.minimum(off, wrap - off)  # one level across a wrap is one level
+        assert off.max() <= 1 and (off > 0).mean() < 1e-3
+        assert frame[:, 960:].max() < 212  # detection half wraps at its own 2 pi level
+
+
 def test_a_miscalibrated_slm_changes_what_the_cameras_see(scope) -> None:
     exc, det = coefficients(6, rms=0.6)
     scope.display(exc, det)

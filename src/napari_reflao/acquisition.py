@@ -30,7 +30,10 @@ A camera that fails or times out raises :class:`CameraError`, naming the camera.
 from __future__ import annotations
 
 import math
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from functools import lru_cache
 from pathlib import Path
@@ -76,6 +79,13 @@ class _FastPatternRenderer(PatternRenderer):
     16384 rim angles, linearly interpolated (error < 1e-6 rad). The grey levels equal
     :meth:`PatternRenderer.frame` except where float32 rounding moves a pixel across a
     grey-level boundary (one level, ~1e-4 of the pixels).
+
+    The two halves are drawn at the same time: the excitation half on a shared worker thread
+    (:func:`_frame_pool`), the detection half by the caller, each into its own columns of the
+    frame (numpy releases the GIL in this work). If the worker has not started the excitation
+    half by the time the caller is done (busy with another frame, or not scheduled yet), the
+    caller draws it too. Each pixel is computed the same way either way, so the frame does not
+    depend on which thread drew it; :meth:`frame` may be called from several threads.
     """
 
     def __init__(self, layout: SLMLayout | None = None, n_modes: int = 28) -> None:
@@ -88,49 +98,88 @@ class _FastPatternRenderer(PatternRenderer):
             self._plans[half] = _half_plan(geometry, self.layout.half_shape, self.n_modes)
         return self._plans[half]
 
+    def _coefficients(self, half: str, c: Any) -> np.ndarray:
+        """Checked coefficients of one half -> modes ``Z_2 .. Z_J`` in grey levels."""
+        a = np.asarray(c, dtype=float)
+        if a.ndim != 1 or a.size < 1:
+            raise ValueError(
+                f"{half}_rad must be a 1-D coefficient vector (radians), got shape {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{half}_rad contains NaN or inf")
+        if a.size > self.n_modes:
+            raise ValueError(
+                f"{half}_rad has {a.size} modes; this renderer was built for {self.n_modes}"
+            )
+        coef = np.zeros(self.n_modes - 1)
+        coef[: a.size - 1] = a[1:]
+        return coef * (self.layout.geometry(half).grey_2pi / (2 * np.pi))
+
+    def _draw_half(self, frame: np.ndarray, half: str, coef: np.ndarray) -> None:
+        """Write one half's grey levels (``coef`` from :meth:`_coefficients`) into ``frame``."""
+        lay = self.layout
+        tensor, cheb_u, cheb_v, outside, i0, w, rim = self._plan(half)
+        p = (tensor @ coef).astype(np.float32)  # p[a, b] of T_a(u) T_b(v), grey levels
+        # einsum, not matmul: a K = 7 product that multi-threaded BLAS handles badly on a
+        # busy machine (thread wake-ups cost more than the 8 M multiply-adds)
+        levels = np.einsum("ib,bk->ik", cheb_v, p.T @ cheb_u.T)  # (rows, cols)
+        t = rim @ coef
+        val = np.diff(t).astype(np.float32)[i0]
+        val *= w
+        val += t[:-1].astype(np.float32)[i0]
+        levels.ravel()[outside] = val  # outside: boolean mask (faster than the indices)
+        np.rint(levels, out=levels)
+        grey_2pi = lay.geometry(half).grey_2pi
+        if grey_2pi == 256:
+            # int32 -> uint8 assignment wraps modulo 256: the phase wrap, on integers
+            frame[:, lay.window(half)] = levels.astype(np.int32)
+        else:
+            frame[:, lay.window(half)] = np.remainder(levels.astype(np.int32), grey_2pi)
+
     def frame(self, exc_rad: np.ndarray | None, det_rad: np.ndarray | None) -> np.ndarray:
         """The uint8 frame for (exc, det) coefficients (radians; ``None`` = flat half)."""
         lay = self.layout
-        frame = np.zeros(lay.shape, dtype=np.uint8)
+        jobs = []
         for half, c in (("exc", exc_rad), ("det", det_rad)):
-            if c is None:
-                continue
-            a = np.asarray(c, dtype=float)
-            if a.ndim != 1 or a.size < 1:
-                raise ValueError(
-                    f"{half}_rad must be a 1-D coefficient vector (radians), got shape {a.shape}"
-                )
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"{half}_rad contains NaN or inf")
-            if a.size > self.n_modes:
-                raise ValueError(
-                    f"{half}_rad has {a.size} modes; this renderer was built for {self.n_modes}"
-                )
-            coef = np.zeros(self.n_modes - 1)
-            coef[: a.size - 1] = a[1:]
-            tensor, cheb_u, cheb_v, outside, i0, w, rim = self._plan(half)
-            geometry = lay.geometry(half)
-            to_grey = geometry.grey_2pi / (2 * np.pi)  # work in grey levels from the start
-            p = (tensor @ (coef * to_grey)).astype(np.float32)  # p[a, b] of T_a(u) T_b(v)
-            # einsum, not matmul: a K = 7 product that multi-threaded BLAS handles badly on a
-            # busy machine (thread wake-ups cost more than the 8 M multiply-adds)
-            levels = np.einsum("ib,bk->ik", cheb_v, p.T @ cheb_u.T)  # (rows, cols)
-            t = rim @ (coef * to_grey)
-            t0 = t[:-1].astype(np.float32)
-            val = np.take(np.diff(t).astype(np.float32), i0)
-            val *= w
-            val += np.take(t0, i0)
-            levels.ravel()[outside] = val
-            np.rint(levels, out=levels)
-            if geometry.grey_2pi == 256:
-                # int32 -> uint8 assignment wraps modulo 256: the phase wrap, on integers
-                frame[:, lay.window(half)] = levels.astype(np.int32)
-            else:
-                grey = np.remainder(levels.astype(np.int32), geometry.grey_2pi)
-                frame[:, lay.window(half)] = grey
+            if c is not None:
+                jobs.append((half, self._coefficients(half, c)))
+                self._plan(half)  # built here, not on the worker
+        frame = np.zeros(lay.shape, dtype=np.uint8)
+        if len(jobs) == 2:
+            other = _frame_pool().submit(self._draw_half, frame, *jobs[0])
+            try:
+                self._draw_half(frame, *jobs[1])
+            finally:
+                if other.cancel():  # not started by the worker: draw it here
+                    self._draw_half(frame, *jobs[0])
+                else:
+                    other.result()  # re-raises what went wrong on the worker
+        else:
+            for job in jobs:
+                self._draw_half(frame, *job)
         if lay.lut is not None:
             frame = np.asarray(lay.lut, dtype=np.uint8)[frame]
         return frame
+
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _frame_pool() -> ThreadPoolExecutor:
+    """The one-thread executor that draws excitation halves, created on first use.
+
+    One per process (a forked child makes its own). Its thread waits idle between frames and
+    is joined at interpreter exit (``concurrent.futures`` shuts its executors down).
+    """
+    global _POOL
+    pool = _POOL
+    if pool is not None and pool[0] == os.getpid():
+        return pool[1]
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid():
+            _POOL = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="reflao-frame"))
+        return _POOL[1]
 
 
 @lru_cache(maxsize=4)
@@ -164,7 +213,7 @@ def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tup
     cheb_v = np.polynomial.chebyshev.chebvander(v / s, deg).astype(np.float32)
     yy, xx = np.mgrid[0:rows, 0:cols]
     x, y = g.pixel_to_pattern(xx, yy)
-    outside = np.flatnonzero((np.hypot(x, y) >= 1.0).ravel())
+    outside = (np.hypot(x, y) >= 1.0).ravel()
     ang = np.arctan2(y.ravel()[outside], x.ravel()[outside])
     f = (ang + np.pi) * (_RIM / (2 * np.pi))
     i0 = np.minimum(np.floor(f).astype(np.int64), _RIM - 1)
@@ -568,8 +617,6 @@ class Microscope:
         ndarray
             ``(P, M, M)`` uint8 per pair, in order.
         """
-        from concurrent.futures import ThreadPoolExecutor
-
         pairs = iter(coefficients)
         first = next(pairs, None)
         if first is None:
