@@ -75,7 +75,10 @@ def test_evaluate_reads_a_dataset_store(capsys, trained, tmp_path):
     assert "random" in capsys.readouterr().out
 
 
-def test_bad_input_is_one_line_and_exit_code_2(capsys, tmp_path):
+def test_bad_input_is_one_line_and_exit_code_2(capsys, tmp_path, monkeypatch):
+    import napari_reflao.network as network
+
+    monkeypatch.setattr(network.resources, "files", lambda _: tmp_path)  # nothing shipped
     assert main(["evaluate", "--model", "network3", "--simulate", "4"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "shipped model 'network3' is not installed" in err

@@ -36,3 +36,20 @@ def test_demo_without_aberration_is_diffraction_limited_before(untrained, tmp_pa
 def test_a_missing_model_is_a_clear_error(tmp_path):
     with pytest.raises((ValueError, FileNotFoundError), match="model"):
         run_demo(model=str(tmp_path / "nothing"), out=None)
+
+
+def test_the_main_job_with_the_shipped_network_corrects_the_excitation_focus(tmp_path):
+    # the quick start: mirror under a layer 0.5 mm above it, network2, three stacks
+    res = run_demo(seed=0, out=tmp_path)
+    assert res.model == "network2" and res.frames_used == 9
+    assert res.strehl_before < 0.2
+    assert res.strehl_after > 2.5 * res.strehl_before, res.to_dict()
+    assert res.two_photon_gain > 3.0
+    assert res.residual_rms_even_rad < 0.5 * res.rms_before_rad  # even modes: what it sees best
+
+
+def test_the_guide_star_experiment_with_the_shipped_network_corrects_too():
+    res = run_demo(seed=0, guide_star=True, out=None)
+    assert res.model == "network3" and res.mode == "guide_star"
+    assert res.strehl_before < 0.2 and res.strehl_after > 0.4, res.to_dict()
+    assert res.rms_after_rad < 0.6 * res.rms_before_rad

@@ -239,13 +239,13 @@ def test_loading_never_unpickles(tmp_path):
 
 
 def test_a_shipped_model_name_resolves_inside_the_package(tmp_path, monkeypatch):
-    with pytest.raises(ModelFileError, match="shipped model 'network2' is not installed"):
-        load_model("network2")
     import napari_reflao.network as network
 
+    monkeypatch.setattr(network.resources, "files", lambda _: tmp_path / "pkg")  # none shipped
+    with pytest.raises(ModelFileError, match="shipped model 'network2' is not installed"):
+        load_model("network2")
     spec = _small_spec("network2")
     save_model(_trained_looking(spec), spec, tmp_path / "pkg" / "models" / "network2")
-    monkeypatch.setattr(network.resources, "files", lambda _: tmp_path / "pkg")
     assert resolve_model_path("network2") == tmp_path / "pkg" / "models" / "network2"
     assert load_model("network2")[1].preset == "network2"
     assert resolve_model_path("somewhere/else") == type(tmp_path)("somewhere/else")
