@@ -50,6 +50,19 @@ def test_train_without_json_reports_each_epoch(capsys, tmp_path):
     assert "epoch 1/1: train" in out and "val MAE" in out and "best validation MAE" in out
 
 
+def test_train_init_fine_tunes_a_model_and_refuses_a_missing_one(capsys, trained, tmp_path):
+    d = _json(capsys, ["train", "--preset", "network1", "--on-the-fly", *TINY, "--epochs", "1",
+                       "--steps-per-epoch", "1", "--val-size", "8", "--init", f"{trained}/model",
+                       "--out", str(tmp_path / "ft"), "--json"])
+    assert d["epochs_completed"] == 1
+    meta = json.loads((tmp_path / "ft" / "model" / "model.json").read_text())
+    assert meta["training"]["config"]["init_from"] == f"{trained}/model"
+    assert main(["train", "--preset", "network1", "--on-the-fly", *TINY, "--epochs", "1",
+                 "--init", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no model at" in err
+
+
 def test_evaluate_prints_the_headline_errors_as_json(capsys, trained, tmp_path):
     fig = tmp_path / "h.png"
     d = _json(capsys, ["evaluate", "--model", f"{trained}/model", "--simulate", "12",
