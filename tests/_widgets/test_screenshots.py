@@ -101,8 +101,8 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
     wait_idle(widgets["microscope"])
     qtbot.waitUntil(lambda: "AberrationScale" in widgets["microscope"]._sample_controls)
     sample = widgets["microscope"]._sample_controls
-    sample["AberrationScale"].setValue(0.15)
-    sample["AberrationSeed"].setValue(4)
+    sample["AberrationScale"].setValue(0.25)  # the demo's sample: 1.5 rad RMS
+    sample["AberrationSeed"].setValue(0)
     sample["LayerDistance_um"].setValue(500.0)
     qtbot.wait(200)
     _grab(widgets["microscope"], shots / "widget-microscope.png")
