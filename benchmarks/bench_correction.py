@@ -13,18 +13,20 @@ first_seed + n - 1`` of the paper's recipe at scale 0.25 (1.5 rad RMS), never us
 
 ``even``
     Mirror mode, a pupil-plane sample aberration of even modes only (``AberrationParity Even``:
-    a mirror doubles them, the only ones it shows), beads on a mirror, network 2. Our
-    correction from 1 and from 3 focus stacks (z = -2, 0, +2 um).
+    a mirror doubles them, the only ones it shows), beads on a mirror, network 2.
 ``layer``
     Mirror mode, all modes in a layer 0.5 mm above the mirror (the paper's planar sample),
-    network 2, 3 stacks; residual per parity and the Cramer-Rao bound of the sensing analysis
+    network 2; residual per parity and the Cramer-Rao bound of the sensing analysis
     (``--crb-seeds`` samples, one stack and three).
 ``guide``
     Guide-star mode: guide stars and beads in agarose under the same layer, network 3, the
-    point-scatterer mapping, 3 stacks.
+    point-scatterer mapping.
 ``loop``
     One closed-loop iteration: snap the 3 cameras + predict + display (SLM settle included),
     median over 30 iterations on the ``layer`` sample.
+
+Ours, in every case (``OURS``): one shot from 1 stack; one shot from 3 stacks (z = -2, 0, +2
+um, predictions averaged as in the paper); the closed loop of at most 3 iterations of 1 stack.
 
 The baseline, in the same run and on the same aberrations, is classical modal sensorless AO
 (:func:`napari_reflao.sensorless.modal_sensorless`: Z4..Z28, ``2N + 1`` = 51 measurements per
@@ -52,6 +54,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 Z_OFFSETS_UM = (-2.0, 0.0, 2.0)
+OURS: dict[str, tuple[float, ...] | int | None] = {
+    "ours_1stack": None,               # one shot from one stack (3 camera frames)
+    "ours_3stacks": Z_OFFSETS_UM,      # one shot, predictions of 3 mirror positions averaged
+    "ours_loop3": 3,                   # closed loop, <= 3 iterations of one stack each
+}
 
 
 def _median(xs: list[float]) -> float:
@@ -162,23 +169,30 @@ def sensorless_run(metrics: Any, rounds: int, target_strehl: list[float],
             "correction_rad": c, "wall_s": wall, "frames_to_match": reach}
 
 
-def ours(bench: Bench, corrector: Any, metrics: Any, z: tuple[float, ...] | None) -> dict[str, Any]:
-    """One correction (acquire, predict, display) from 1 stack or one per z offset."""
+def ours(bench: Bench, corrector: Any, metrics: Any, z: tuple[float, ...] | int | None
+         ) -> dict[str, Any]:
+    """Our correction from a flat SLM: one shot from 1 stack (``z=None``) or from one stack
+    per z offset (a tuple, predictions averaged), or (an int K) the closed loop of at most K
+    iterations of one stack each, stopping when the predicted residual stops falling."""
     corrector.reset()
     t0 = time.perf_counter()
-    est = corrector.correct(list(z) if z else None)
+    if isinstance(z, int):
+        loop = corrector.closed_loop(max_iterations=z)  # mirror: both halves
+        n_stacks, predicted = loop.stacks_used, None
+    else:
+        est = corrector.correct(list(z) if z else None)
+        n_stacks, predicted = (len(z) if z else 1), est.exc_rad
     wall = time.perf_counter() - t0
     correction = corrector.exc_rad.copy()
     s, t = metrics(correction)
-    n_stacks = len(z) if z else 1
     return {"stacks": n_stacks, "frames": n_stacks * bench.mic.n_planes, "strehl_after": s,
             "two_photon_after": t, "correction_rad": correction, "wall_s": wall,
-            "predicted_rad": est.exc_rad}
+            "predicted_rad": predicted}
 
 
 def run_case(bench: Bench, name: str, corrector: Any, reflector: str, parity: str,
              distance_um: float, seeds: list[int], rounds: int,
-             zs: dict[str, tuple[float, ...] | None], bias_rad: float = 1.0) -> dict[str, Any]:
+             zs: dict[str, tuple[float, ...] | int | None], bias_rad: float = 1.0) -> dict[str, Any]:
     rows = []
     for seed in seeds:
         metrics = bench.set_sample(reflector, parity, distance_um, seed)
@@ -327,18 +341,15 @@ def main() -> None:
         if "even" in args.cases:
             result["even"] = run_case(bench, "even", mirror, "Beads on mirror", "Even", 0.0,
                                       seeds, args.rounds,
-                                      {"ours_1stack": None, "ours_3stacks": Z_OFFSETS_UM},
-                                      args.bias_rad)
+                                      OURS, args.bias_rad)
         if "layer" in args.cases:
             result["layer"] = run_case(bench, "layer", mirror, "Beads on mirror", "All", 500.0,
-                                       seeds, args.rounds, {"ours_3stacks": Z_OFFSETS_UM},
-                                       args.bias_rad)
+                                       seeds, args.rounds, OURS, args.bias_rad)
             if args.crb_seeds:
                 result["layer"]["sensing_bound"] = crb_bound(seeds[: args.crb_seeds], 500.0)
         if "guide" in args.cases:
             result["guide"] = run_case(bench, "guide", guide, "Beads in agarose", "All", 500.0,
-                                       seeds, args.rounds, {"ours_3stacks": Z_OFFSETS_UM},
-                                       args.bias_rad)
+                                       seeds, args.rounds, OURS, args.bias_rad)
         if "loop" in args.cases:
             result["loop"] = loop_timing(bench, mirror)
     finally:

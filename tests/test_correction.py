@@ -66,6 +66,26 @@ def test_closed_loop_converges_and_stops_when_the_residual_stops_falling():
     assert res.iterations < 10 and res.stacks_used == len(res.residual_rms_rad)
 
 
+class CoupledPriorScope(FakeScope):
+    """A mirror network trained on coupled data: it reads both paths as their mean."""
+
+    def predictor(self, stacks):
+        mean = 0.5 * (self.sample_exc + self.exc + self.sample_det + self.det)
+        return {"exc": np.tile(mean, (len(stacks), 1)), "det": np.tile(mean, (len(stacks), 1))}
+
+
+def test_the_mirror_loop_corrects_both_halves_to_stay_where_a_coupled_network_was_trained():
+    s = aberration()
+    scope = CoupledPriorScope(s, sample_det=s)
+    Corrector(scope, scope.predictor, n_modes=J).closed_loop(max_iterations=6)
+    assert np.allclose(scope.exc, -s) and np.allclose(scope.det, -s)
+    # correcting the excitation alone drives such a network off its training data: the loop
+    # overshoots (each iteration sees a flat excitation and an aberrated detection path)
+    scope = CoupledPriorScope(s, sample_det=s)
+    Corrector(scope, scope.predictor, n_modes=J).closed_loop(max_iterations=6, detection=False)
+    assert np.allclose(scope.det, 0) and np.linalg.norm(scope.exc + s) > 0.5 * np.linalg.norm(s)
+
+
 def test_a_point_guide_star_maps_detection_to_excitation_without_inversion():
     d = aberration() + np.eye(J)[7]  # with an odd mode (Z8)
     assert np.allclose(excitation_from_detection(d, "point"), d)

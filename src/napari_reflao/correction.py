@@ -364,13 +364,24 @@ class Corrector:
         z_offsets_um: Sequence[float] | None = None,
         gain: float = 1.0,
         min_improvement: float = 0.05,
-        detection: bool = False,
+        detection: bool | None = None,
     ) -> LoopResult:
         """Iterate acquire -> predict -> correct until the predicted residual stops falling.
 
         The predicted residual after a correction is the RMS (Z2..ZJ) of ``estimate - displayed``:
         the aberration the network still sees. The loop stops when it falls by less than
         ``min_improvement`` (relative), keeping the better of the last two states.
+
+        ``detection``: also correct the detection half at every iteration. ``None`` (default):
+        yes in mirror mode with a network that predicts the detection path (network 1/2), no
+        otherwise. A mirror network was trained on stacks whose two paths are aberrated alike
+        (coupled, or independent but both random); correcting only the excitation leaves a
+        stack with a flat excitation and a fully aberrated detection path, which such a network
+        rarely saw, and its next prediction degrades (on the simulated rig the loop then ends
+        below the one-shot correction). Correcting both keeps every iteration's stack inside
+        the training distribution. A guide-star network (detection only, trained with a flat
+        excitation) is not affected by the excitation correction and its loop leaves the
+        detection half alone unless asked.
         """
         if max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
@@ -381,6 +392,8 @@ class Corrector:
         for _ in range(max_iterations):
             est = self.estimate(self.acquire(z_offsets_um))
             stacks += est.n_stacks or 1
+            if detection is None:
+                detection = self.mode == "mirror" and est.det_rad is not None
             residual = _rms(est.exc_rad)
             if residuals and residual > residuals[-1] * (1 - min_improvement):
                 if residual > residuals[-1]:

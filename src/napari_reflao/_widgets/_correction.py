@@ -146,6 +146,11 @@ class CorrectionWidget(ReflaoWidget):
         self.iterations.setRange(1, 100)
         self.iterations.setValue(5)
         self.detection = QCheckBox("correct detection too")
+        self.detection.setToolTip(
+            "Apply: also correct the detection half. The closed loop always corrects it in "
+            "mirror mode with a network that predicts it (network 1 / 2), so that each stack "
+            "stays like the ones the network was trained on."
+        )
         form = QFormLayout()
         form.addRow("Model", model_row)
         form.addRow("Mode", self.mode)
@@ -352,7 +357,8 @@ class CorrectionWidget(ReflaoWidget):
             before = focus_metrics(rig, rig.exc_rad)
             task.report(("start", rig.exc_rad, before))
             result = corr.closed_loop(
-                form["iterations"], gain=form["gain"], detection=form["detection"]
+                form["iterations"], gain=form["gain"],
+                detection=True if form["detection"] else None,  # None: the network's default
             )
             return result, focus_metrics(rig, rig.exc_rad)
 
