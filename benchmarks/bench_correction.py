@@ -192,7 +192,8 @@ def ours(bench: Bench, corrector: Any, metrics: Any, z: tuple[float, ...] | int 
 
 def run_case(bench: Bench, name: str, corrector: Any, reflector: str, parity: str,
              distance_um: float, seeds: list[int], rounds: int,
-             zs: dict[str, tuple[float, ...] | int | None], bias_rad: float = 1.0) -> dict[str, Any]:
+             zs: dict[str, tuple[float, ...] | int | None],
+             bias_rad: float = 1.0) -> dict[str, Any]:
     rows = []
     for seed in seeds:
         metrics = bench.set_sample(reflector, parity, distance_um, seed)

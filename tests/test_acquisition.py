@@ -108,7 +108,7 @@ def test_frames_drawn_from_several_threads_equal_the_reference_renderer() -> Non
     pairs += [(pairs[0][0], None), (None, pairs[1][1])]  # one half only: the other stays flat
     with ThreadPoolExecutor(4) as pool:  # the renderer's own worker is shared by all of them
         frames = list(pool.map(lambda p: fast.frame(*p), pairs))
-    for (exc, det), frame in zip(pairs, frames):
+    for (exc, det), frame in zip(pairs, frames, strict=True):
         want = reference.frame(exc, det).astype(int)
         off = np.abs(frame.astype(int) - want)
         wrap = np.where(np.arange(1920) < 960, 256, 212)  # the 2 pi level of each half

@@ -139,7 +139,7 @@ def test_the_decay_may_change_when_a_run_is_resumed(defocus_data, tmp_path):
 def test_fine_tuning_starts_from_the_given_model(defocus_data, tmp_path):
     trained = _run(_config(epochs=6), defocus_data, tmp_path / "a")
     # one step at a vanishing learning rate: the validation MAE is that of the starting weights
-    frozen = dict(epochs=1, steps_per_epoch=1, lr=1e-12)
+    frozen = {"epochs": 1, "steps_per_epoch": 1, "lr": 1e-12}
     tuned = _run(_config(init_from=str(trained.model_path), **frozen), defocus_data, tmp_path / "b")
     fresh = _run(_config(**frozen), defocus_data, tmp_path / "c")
     assert tuned.history[0]["val_mae_rad"] < 1.2 * trained.best_val_mae_rad
@@ -150,8 +150,9 @@ def test_fine_tuning_starts_from_the_given_model(defocus_data, tmp_path):
 
 def test_fine_tuning_refuses_a_model_of_another_shape(defocus_data, tmp_path):
     trained = _run(_config(epochs=1, steps_per_epoch=1), defocus_data, tmp_path / "a")
-    other = _config(init_from=str(trained.model_path), arch_options={"padding": "same", "dense": 32})
-    with pytest.raises(ValueError, match="cannot start from .*arch_options"):
+    narrow = {"padding": "same", "dense": 32}
+    other = _config(init_from=str(trained.model_path), arch_options=narrow)
+    with pytest.raises(ValueError, match=r"cannot start from .*arch_options"):
         _run(other, defocus_data, tmp_path / "b")
     with pytest.raises(ValueError, match="no model at"):
         _run(_config(init_from=str(tmp_path / "missing")), defocus_data, tmp_path / "c")
