@@ -81,3 +81,21 @@ def test_a_missing_model_is_reported_with_the_cause(sim_core, qtbot, wait_idle, 
     w.predict()
     wait_idle(w)
     assert errors and "Prediction failed" in errors[-1] and "nothing-here" in errors[-1]
+
+
+def test_the_default_shipped_model_improves_the_focus(viewer, sim_core, qtbot, wait_idle, errors):
+    # out of the box: no model chosen, the demo's sample (a layer 0.5 mm above the mirror)
+    for prop, value in (("AberrationScale", 0.25), ("AberrationSeed", 0),
+                        ("LayerDistance_um", 500.0)):
+        sim_core.setProperty("Bench", prop, value)
+    w = CorrectionWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(w)
+    assert w.model.text() == "network2"
+    w.predict()
+    wait_idle(w)
+    w.apply()
+    wait_idle(w)
+    assert not errors
+    assert w.before is not None and w.after is not None
+    assert w.before.strehl < 0.2 and w.after.strehl > 2.5 * w.before.strehl
+    assert w.after.two_photon > 3 * w.before.two_photon
