@@ -51,10 +51,10 @@ def test_a_shipped_model_predicts_held_out_stacks_far_better_than_chance(shipped
     assert zero == pytest.approx(0.17, abs=0.02)  # the recipe at scale 0.25: mean |c_j|
     assert 0.15 < chance < 0.3
     if name == "network3":
-        assert mae < 0.4 * chance, (mae, chance)
+        assert mae < 0.3 * chance, (mae, chance)  # shipped: 0.19 on 2 000 held-out samples
     else:
         # a mirror network sees even modes (the mirror doubles them) much better than odd ones,
         # whose excitation/detection split the cameras barely sense (docs/sensing.md)
-        assert mae < 0.7 * chance, (mae, chance)
-        assert path.mae_even < 0.5 * zero, (path.mae_even, zero)
+        assert mae < 0.6 * chance, (mae, chance)  # shipped: 0.48
+        assert path.mae_even < 0.4 * zero, (path.mae_even, zero)  # shipped: 0.31
         assert path.mae_even < path.mae_odd
