@@ -379,9 +379,9 @@ class Corrector:
         stack with a flat excitation and a fully aberrated detection path, which such a network
         rarely saw, and its next prediction degrades (on the simulated rig the loop then ends
         below the one-shot correction). Correcting both keeps every iteration's stack inside
-        the training distribution. A guide-star network (detection only, trained with a flat
-        excitation) is not affected by the excitation correction and its loop leaves the
-        detection half alone unless asked.
+        the training distribution. In guide-star mode (a detection-only network) the loop leaves
+        the detection half alone unless asked: a point-like guide star re-emits the same
+        wavefront however well the excitation is corrected.
         """
         if max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
