@@ -100,20 +100,7 @@ class _FastPatternRenderer(PatternRenderer):
 
     def _coefficients(self, half: str, c: Any) -> np.ndarray:
         """Checked coefficients of one half -> modes ``Z_2 .. Z_J`` in grey levels."""
-        a = np.asarray(c, dtype=float)
-        if a.ndim != 1 or a.size < 1:
-            raise ValueError(
-                f"{half}_rad must be a 1-D coefficient vector (radians), got shape {a.shape}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{half}_rad contains NaN or inf")
-        if a.size > self.n_modes:
-            raise ValueError(
-                f"{half}_rad has {a.size} modes; this renderer was built for {self.n_modes}"
-            )
-        coef = np.zeros(self.n_modes - 1)
-        coef[: a.size - 1] = a[1:]
-        return coef * (self.layout.geometry(half).grey_2pi / (2 * np.pi))
+        return self._modes(half, c) * (self.layout.geometry(half).grey_2pi / (2 * np.pi))
 
     def _draw_half(self, frame: np.ndarray, half: str, coef: np.ndarray) -> None:
         """Write one half's grey levels (``coef`` from :meth:`_coefficients`) into ``frame``."""

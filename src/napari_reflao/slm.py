@@ -207,6 +207,17 @@ class PatternRenderer:
             self._basis[half] = b
         return self._basis[half]
 
+    def _modes(self, half: str, c: object) -> np.ndarray:
+        """Checked coefficients of one half -> ``Z_2 .. Z_J`` (radians, zero-padded to J)."""
+        a = _coefficients(c, f"{half}_rad")
+        if a.size > self.n_modes:
+            raise ValueError(
+                f"{half}_rad has {a.size} modes; this renderer was built for {self.n_modes}"
+            )
+        coef = np.zeros(self.n_modes - 1)
+        coef[: a.size - 1] = a[1:]
+        return coef
+
     def frame(self, exc_rad: np.ndarray | None, det_rad: np.ndarray | None) -> np.ndarray:
         """The uint8 frame for (exc, det) coefficients (radians; ``None`` = flat half)."""
         lay = self.layout
@@ -214,13 +225,7 @@ class PatternRenderer:
         for half, c in (("exc", exc_rad), ("det", det_rad)):
             if c is None:
                 continue
-            a = _coefficients(c, f"{half}_rad")
-            if a.size > self.n_modes:
-                raise ValueError(
-                    f"{half}_rad has {a.size} modes; this renderer was built for {self.n_modes}"
-                )
-            coef = np.zeros(self.n_modes - 1, dtype=np.float32)
-            coef[: a.size - 1] = a[1:]
+            coef = self._modes(half, c).astype(np.float32)
             phi = (coef @ self._half_basis(half)).reshape(lay.half_shape)
             frame[:, lay.window(half)] = _to_grey(phi, lay.geometry(half))
         if lay.lut is not None:
