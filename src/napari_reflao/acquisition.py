@@ -43,6 +43,7 @@ import numpy as np
 from pymmcore_plus import DeviceType
 from pymmcore_plus.mda import MDAEngine
 
+from napari_reflao._blas import one_blas_thread
 from napari_reflao.devices import GEOMETRY_PROPERTIES, check_slm_frame, load_config
 from napari_reflao.optics.zernike import noll_to_nm, zernike
 from napari_reflao.slm import PatternRenderer, SLMGeometry, SLMLayout
@@ -107,9 +108,9 @@ class _FastPatternRenderer(PatternRenderer):
         lay = self.layout
         tensor, cheb_u, cheb_v, outside, i0, w, rim = self._plan(half)
         p = (tensor @ coef).astype(np.float32)  # p[a, b] of T_a(u) T_b(v), grey levels
-        # einsum, not matmul: a K = 7 product that multi-threaded BLAS handles badly on a
-        # busy machine (thread wake-ups cost more than the 8 M multiply-adds)
-        levels = np.einsum("ib,bk->ik", cheb_v, p.T @ cheb_u.T)  # (rows, cols)
+        # a K = 7 product: on one BLAS thread (two wait for a core on a busy machine)
+        with one_blas_thread():
+            levels = cheb_v @ (p.T @ cheb_u.T)  # (rows, cols)
         t = rim @ coef
         val = np.diff(t).astype(np.float32)[i0]
         val *= w

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from napari_reflao._blas import one_blas_thread
 from napari_reflao.optics import (
     CameraModel,
     ForwardModel,
@@ -564,9 +565,10 @@ class SimulatedBench:
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        exc, det = self._fields(w)
         m = self.model
-        stack: np.ndarray = m.to_numpy(m.intensity_stack_from_fields(exc, det, self._sample))[0]
+        with one_blas_thread():  # one stack: small products (see napari_reflao._blas)
+            exc, det = self._fields(w)
+            stack: np.ndarray = m.to_numpy(m.intensity_stack_from_fields(exc, det, self._sample))[0]
         stack.setflags(write=False)
         self._cache[key] = stack
         while len(self._cache) > 4:

@@ -635,15 +635,16 @@ class ForwardModel:
             nf, pres, post = fft
             m, n = self.params.camera_size_px, self._n
             b = pupil.shape[0]
+            workers = 2 if b > 1 else 1  # one stack: threads cost more than they save
             # zero-padded work buffers, reused: only their leading blocks are ever written
             buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
             buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
             for pre in pres:
                 # x factor on the way in, y factor fused with the copy into the second buffer
                 np.multiply(pupil, pre, out=buf_x[..., :n])
-                x = scipy.fft.fft(buf_x, axis=-1, workers=2)
+                x = scipy.fft.fft(buf_x, axis=-1, workers=workers)
                 np.multiply(x[..., :m], pre[:, None], out=buf_y[:, :n, :])
-                y = scipy.fft.fft(buf_y, axis=-2, workers=2)[..., :m, :]
+                y = scipy.fft.fft(buf_y, axis=-2, workers=workers)[..., :m, :]
                 yield y * post if phase_exact else y
             return
         m = self.params.camera_size_px
