@@ -210,6 +210,21 @@ def test_resume_with_different_settings_fails_naming_the_attribute(tmp_path, cha
         generate_dataset(path, n_samples=8, resume=True, **{**KW, **change})
 
 
+def test_a_store_with_other_noise_draws_is_not_resumed(tmp_path):
+    # a store begun by an older version (Generator.standard_normal noise) must not be finished
+    # with other draws: the error names the noise, and the store keeps what it had
+    import zarr
+
+    path = tmp_path / "d.zarr"
+    generate_dataset(path, n_samples=8, chunk_size=4, **KW)
+    old = "per sample: SeedSequence(seed, spawn_key=(index, NOISE_STREAM=0x6E6F6973))"
+    zarr.open_group(str(path), mode="r+").attrs["noise"] = old
+    before = _data_files(path)
+    with pytest.raises(ValueError, match="cannot resume .*its noise is"):
+        generate_dataset(path, n_samples=12, resume=True, **KW)
+    assert _data_files(path) == before
+
+
 def test_an_existing_dataset_is_never_overwritten_without_overwrite(tmp_path):
     path = tmp_path / "d.zarr"
     generate_dataset(path, n_samples=4, chunk_size=4, **KW)

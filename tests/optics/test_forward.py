@@ -261,6 +261,35 @@ def test_camera_is_8_bit_with_auto_exposure_and_seeded_noise(ideal):
     assert abs(a.astype(float).mean() - clean.astype(float).mean() - 2.0) < 0.5  # background
 
 
+def test_camera_noise_has_the_shot_and_read_noise_variance(ideal):
+    # a uniform signal of S counts: mean S + background, variance S / (photons per count)
+    # + read noise^2 + 1/12 (rounding to integer counts), as a camera's photon transfer curve
+    cam = CameraModel(exposure=60.0)  # counts per unit intensity
+    inten = np.full((64, 3, 64, 64), 1.0, dtype=np.float32)
+    img = ideal.render(inten, cam, rng=3).astype(float)
+    s = 60.0
+    var = s / cam.photons_per_count + cam.read_noise_counts**2 + 1.0 / 12.0
+    assert abs(img.mean() - (s + cam.background_counts)) < 0.01
+    assert abs(img.var() / var - 1.0) < 0.01  # 786 432 pixels: +/- 0.2 % statistical error
+    # and the shape: a Gaussian's fraction within one standard deviation
+    within = np.mean(np.abs(img - img.mean()) <= np.sqrt(var))
+    assert abs(within - 0.6827) < 0.01
+
+
+def test_the_normal_table_is_a_unit_gaussian():
+    from napari_reflao.optics._backend import normal_table
+
+    z = normal_table().astype(float)
+    assert z.size == 1 << 16 and np.all(np.diff(z) > 0)
+    assert abs(z.mean()) < 1e-12 and abs(np.mean(z**2) - 1.0) < 1e-6
+    assert np.allclose(z, -z[::-1], atol=1e-6)  # symmetric
+    from math import erf, sqrt
+
+    cdf = np.array([0.5 * (1 + erf(v / sqrt(2))) for v in z[::257]])
+    expected = (np.arange(z.size)[::257] + 0.5) / z.size
+    assert np.abs(cdf - expected).max() < 2e-5  # equiprobable bins
+
+
 def test_bad_inputs_name_the_problem(ideal):
     with pytest.raises(ValueError, match="exc_rad contains NaN"):
         ideal.intensity_stack(np.full(J, np.nan), None)

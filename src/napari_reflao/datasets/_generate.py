@@ -85,6 +85,7 @@ _IDENTITY = (
     "camera",
     "sample",
     "config_sha256",
+    "noise",
 )
 
 
@@ -156,6 +157,13 @@ class GenerationReport:
         d["samples_per_s"] = self.samples_per_s
         plain: dict[str, Any] = to_plain(d)
         return plain
+
+
+#: How the direct backend draws camera noise (a store resumes only with the same draws).
+NOISE_DESCRIPTION = (
+    "per sample: SeedSequence(seed, spawn_key=(index, NOISE_STREAM=0x6E6F6973)); "
+    "standard normals from 16 random bits through normal_table"
+)
 
 
 def noise_rng(seed: int, index: int) -> np.random.Generator:
@@ -271,7 +279,7 @@ def iter_generate(
             sample=sample,
             config=None,
             config_sha256=None,
-            noise="per sample: SeedSequence(seed, spawn_key=(index, NOISE_STREAM=0x6E6F6973))",
+            noise=NOISE_DESCRIPTION,
             render_batch_size=batch_size,
         )
     else:
@@ -304,6 +312,7 @@ def iter_generate(
             "n_modes": n_modes,
             "image_shape": store.attrs["image_shape"] if image_shape is None else list(image_shape),
             **{k: metadata[k] for k in ("backend", "optics", "camera", "sample", "config_sha256")},
+            "noise": metadata.get("noise"),
         }
         _check_resume(store, wanted)
         if chunk_size is not None and chunk_size != store.chunk_size:

@@ -6,6 +6,7 @@ reference, or complex64 for fast CPU generation) and torch (float32, batched, CP
 
 from __future__ import annotations
 
+import functools
 import threading
 from typing import Any
 
@@ -95,21 +96,48 @@ class NumpyBackend:
         return np.ascontiguousarray(a.swapaxes(-1, -2))
 
 
+_TABLE_BITS = 16
+
+
+@functools.lru_cache(maxsize=1)
+def normal_table() -> np.ndarray:
+    """The ``2**16`` equiprobable standard-normal values :func:`_parallel_normal` draws from.
+
+    ``z_k = Phi^-1((k + 1/2) / 2**16)`` (the centres of equal-probability bins), scaled to unit
+    variance: a drawn value is exact in distribution to 1/65536 in its CDF and lies within
+    +/- 4.33 (a Gaussian goes beyond that once in 66 000 draws). Read-only float32.
+    """
+    from scipy.special import ndtri
+
+    k = np.arange(1 << _TABLE_BITS)
+    z = ndtri((k + 0.5) / (1 << _TABLE_BITS))
+    z /= np.sqrt(np.mean(z**2))
+    out = z.astype(np.float32)
+    out.setflags(write=False)
+    return out
+
+
+def _table_normal(rng: np.random.Generator, out: np.ndarray) -> None:
+    idx = rng.integers(0, 1 << _TABLE_BITS, size=out.shape, dtype=np.uint16)
+    np.take(normal_table(), idx, out=out)
+
+
 def _parallel_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Standard-normal float32 draws filled by two threads (independent child streams)."""
+    """Standard-normal float32 draws (``normal_table``: 16 random bits per value).
+
+    Three times faster than ``Generator.standard_normal`` (camera noise is a third of a
+    simulated stack's cost). Large arrays are filled by two threads (independent child streams).
+    """
     out = np.empty(shape, dtype=np.float32)
     flat = out.reshape(-1)
     if flat.size < 1 << 20:
-        rng.standard_normal(out=out, dtype=np.float32)
+        _table_normal(rng, out)
         return out
     half = flat.size // 2
     children = rng.spawn(2)
-    parts = (flat[:half], flat[half:])
-    t = threading.Thread(
-        target=children[0].standard_normal, kwargs={"out": parts[0], "dtype": np.float32}
-    )
+    t = threading.Thread(target=_table_normal, args=(children[0], flat[:half]))
     t.start()
-    children[1].standard_normal(out=parts[1], dtype=np.float32)
+    _table_normal(children[1], flat[half:])
     t.join()
     return out
 
