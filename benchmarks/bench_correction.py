@@ -314,6 +314,8 @@ def main() -> None:
     p.add_argument("--bias-rad", type=float, default=1.0, help="sensorless bias (radians)")
     p.add_argument("--crb-seeds", type=int, default=3)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--loop-iterations", type=int, default=100,
+                   help="timed closed-loop iterations (the median is reported)")
     p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "correction.json"))
     args = p.parse_args()
 
@@ -352,7 +354,7 @@ def main() -> None:
             result["guide"] = run_case(bench, "guide", guide, "Beads in agarose", "All", 500.0,
                                        seeds, args.rounds, OURS, args.bias_rad)
         if "loop" in args.cases:
-            result["loop"] = loop_timing(bench, mirror)
+            result["loop"] = loop_timing(bench, mirror, args.loop_iterations)
     finally:
         bench.mic.close()
     result["elapsed_s"] = time.perf_counter() - t_start

@@ -67,6 +67,7 @@ class CameraError(RuntimeError):
 
 # ------------------------------------------------------------------------------ fast frames
 _RIM = 1 << 14  # rim-angle table size of _FastPatternRenderer
+_BAND_ROWS = 192  # rows drawn at a time: 192 x 960 float32 = 737 kB, inside a core's L2
 
 
 class _FastPatternRenderer(PatternRenderer):
@@ -104,25 +105,34 @@ class _FastPatternRenderer(PatternRenderer):
         return self._modes(half, c) * (self.layout.geometry(half).grey_2pi / (2 * np.pi))
 
     def _draw_half(self, frame: np.ndarray, half: str, coef: np.ndarray) -> None:
-        """Write one half's grey levels (``coef`` from :meth:`_coefficients`) into ``frame``."""
+        """Write one half's grey levels (``coef`` from :meth:`_coefficients`) into ``frame``.
+
+        Band by band (:data:`_BAND_ROWS` rows): each band's float work stays in the core's cache
+        from the polynomial product to the 8-bit write.
+        """
         lay = self.layout
-        tensor, cheb_u, cheb_v, outside, i0, w, rim = self._plan(half)
+        tensor, cheb_u, cheb_v, bands, rim = self._plan(half)
         p = (tensor @ coef).astype(np.float32)  # p[a, b] of T_a(u) T_b(v), grey levels
-        # a K = 7 product: on one BLAS thread (two wait for a core on a busy machine)
-        with one_blas_thread():
-            levels = cheb_v @ (p.T @ cheb_u.T)  # (rows, cols)
+        right = p.T @ cheb_u.T  # (deg + 1, cols)
         t = rim @ coef
-        val = np.diff(t).astype(np.float32)[i0]
-        val *= w
-        val += t[:-1].astype(np.float32)[i0]
-        levels.ravel()[outside] = val  # outside: boolean mask (faster than the indices)
-        np.rint(levels, out=levels)
+        t0 = t[:-1].astype(np.float32)
+        dt = np.diff(t).astype(np.float32)
         grey_2pi = lay.geometry(half).grey_2pi
-        if grey_2pi == 256:
-            # int32 -> uint8 assignment wraps modulo 256: the phase wrap, on integers
-            frame[:, lay.window(half)] = levels.astype(np.int32)
-        else:
-            frame[:, lay.window(half)] = np.remainder(levels.astype(np.int32), grey_2pi)
+        out = frame[:, lay.window(half)]
+        # K = 7 products: on one BLAS thread (two wait for a core on a busy machine)
+        with one_blas_thread():
+            for r0, r1, outside, i0, w in bands:
+                levels = cheb_v[r0:r1] @ right  # (rows, cols)
+                val = dt[i0]
+                val *= w
+                val += t0[i0]
+                levels.ravel()[outside] = val  # outside: boolean mask (faster than indices)
+                np.rint(levels, out=levels)
+                if grey_2pi == 256:
+                    # int32 -> uint8 assignment wraps modulo 256: the phase wrap, on integers
+                    out[r0:r1] = levels.astype(np.int32)
+                else:
+                    out[r0:r1] = np.remainder(levels.astype(np.int32), grey_2pi)
 
     def frame(self, exc_rad: np.ndarray | None, det_rad: np.ndarray | None) -> np.ndarray:
         """The uint8 frame for (exc, det) coefficients (radians; ``None`` = flat half)."""
@@ -201,17 +211,23 @@ def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tup
     cheb_v = np.polynomial.chebyshev.chebvander(v / s, deg).astype(np.float32)
     yy, xx = np.mgrid[0:rows, 0:cols]
     x, y = g.pixel_to_pattern(xx, yy)
-    outside = (np.hypot(x, y) >= 1.0).ravel()
-    ang = np.arctan2(y.ravel()[outside], x.ravel()[outside])
-    f = (ang + np.pi) * (_RIM / (2 * np.pi))
-    i0 = np.minimum(np.floor(f).astype(np.int64), _RIM - 1)
-    w = (f - i0).astype(np.float32)
+    outside_2d = np.hypot(x, y) >= 1.0
+    bands = []
+    for r0 in range(0, rows, _BAND_ROWS):
+        r1 = min(r0 + _BAND_ROWS, rows)
+        outside = outside_2d[r0:r1].ravel()
+        ang = np.arctan2(y[r0:r1].ravel()[outside], x[r0:r1].ravel()[outside])
+        f = (ang + np.pi) * (_RIM / (2 * np.pi))
+        i0 = np.minimum(np.floor(f).astype(np.int64), _RIM - 1)
+        w = (f - i0).astype(np.float32)
+        for arr in (outside, i0, w):
+            arr.setflags(write=False)
+        bands.append((r0, r1, outside, i0, w))
     t = np.arange(_RIM + 1) * (2 * np.pi / _RIM) - np.pi
     rim = np.stack([zernike(j, np.ones_like(t), t) for j in modes], axis=1)
-    plan = (tensor, cheb_u, cheb_v, outside, i0, w, rim)
-    for arr in plan:
+    for arr in (tensor, cheb_u, cheb_v, rim):
         arr.setflags(write=False)
-    return plan
+    return (tensor, cheb_u, cheb_v, tuple(bands), rim)
 
 
 # ------------------------------------------------------------------------------ microscope
