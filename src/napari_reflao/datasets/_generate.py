@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 from napari_reflao import __version__
+from napari_reflao._blas import one_blas_thread
 from napari_reflao.datasets._recipes import draw_modulations
 from napari_reflao.datasets._store import (
     DEFAULT_CHUNK_SIZE,
@@ -366,6 +367,7 @@ def iter_generate(
         report.elapsed_s = time.perf_counter() - t_start
         return len(store), total
 
+    models = _render_models(model) if model is not None else ()
     try:
         yield len(store), total
         for lo in range(start, total, store.chunk_size):
@@ -374,7 +376,7 @@ def iter_generate(
             coeffs = coeffs.astype(np.float32)  # what is stored is exactly what is shown
             t0 = time.perf_counter()
             if model is not None:
-                images = _render_chunk(model, coeffs, lo, seed, batch_size, camera, sample)
+                images = _render_chunk(models, coeffs, lo, seed, batch_size, camera, sample)
             else:
                 assert acquisition is not None
                 images = np.empty((hi - lo, *store.image_shape), dtype=np.uint8)
@@ -456,7 +458,7 @@ class _ChunkWriter:
 
 
 def _render_chunk(
-    model: Any,
+    models: tuple[Any, ...],
     coeffs: np.ndarray,
     first_index: int,
     seed: int,
@@ -464,29 +466,54 @@ def _render_chunk(
     camera: Any,
     sample: Any,
 ) -> np.ndarray:
-    """Direct backend: one chunk of stacks; sample ``i`` has noise ``noise_rng(seed, i)``."""
-    p = model.params
+    """Direct backend: one chunk of stacks; sample ``i`` has noise ``noise_rng(seed, i)``.
+
+    The chunk is split between ``len(models)`` threads (one model each: a model's work buffers
+    are its own), each rendering its share in batches of ``batch_size / len(models)``.
+    numpy releases the GIL in the FFTs, products, noise draws and element-wise work, so the
+    threads run side by side; every sample is computed the same way whichever thread has it.
+    """
+    p = models[0].params
     n = coeffs.shape[0]
     images = np.empty((n, p.n_planes, p.camera_size_px, p.camera_size_px), dtype=np.uint8)
-    for b in range(0, n, batch_size):
-        c = coeffs[b : b + batch_size]
-        intensity = model.intensity_stack(c[:, 0], c[:, 1], sample)
+    step = max(1, batch_size // len(models))
 
-        def render(ks: range, b: int = b, intensity: np.ndarray = intensity) -> None:
-            # camera noise and 8 bits per sample: each sample has its own noise generator (so
-            # neither the batching nor the threads can change it), and a 3-plane stack stays in
-            # cache (measured faster than rendering the whole batch at once)
-            for k in ks:
+    def work(model: Any, lo: int, hi: int) -> None:
+        for b in range(lo, hi, step):
+            c = coeffs[b : min(b + step, hi)]
+            intensity = model.intensity_stack(c[:, 0], c[:, 1], sample)
+            # camera noise and 8 bits per sample, each from its own generator (neither the
+            # batching nor the threads can change it); a 3-plane stack stays in cache
+            for k in range(c.shape[0]):
                 rng = noise_rng(seed, first_index + b + k)
                 images[b + k] = model.render(intensity[k], camera, rng)
 
-        # two threads: numpy releases the GIL in the noise draws and the element-wise work
-        half = (c.shape[0] + 1) // 2
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            other = pool.submit(render, range(half, c.shape[0]))
-            render(range(half))
-            other.result()  # re-raises what went wrong in the other thread
+    edges = np.linspace(0, n, len(models) + 1).round().astype(int)
+    # one BLAS thread per worker (process-wide while entered): threads that split a product
+    # wait for a busy core, 10x slower beside a training job (docs/benchmarks.md)
+    with one_blas_thread(), ThreadPoolExecutor(max_workers=len(models) - 1 or 1) as pool:
+        others = [pool.submit(work, m, edges[i], edges[i + 1])
+                  for i, m in enumerate(models[1:], start=1)]
+        try:
+            work(models[0], edges[0], edges[1])
+        finally:
+            for f in others:
+                f.result()  # re-raises what went wrong in another thread
     return images
+
+
+def _render_models(model: Any, n_threads: int = 2) -> tuple[Any, ...]:
+    """``model`` and ``n_threads - 1`` twins of it, each using one FFT worker."""
+    from napari_reflao.optics import ForwardModel
+
+    twins = [
+        ForwardModel(model.params, model.imperfections, model.n_modes, precision="single")
+        for _ in range(n_threads - 1)
+    ]
+    models = (model, *twins)
+    for m in models:
+        m.fft_workers = 1
+    return models
 
 
 def _snap(

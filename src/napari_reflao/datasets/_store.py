@@ -328,8 +328,13 @@ class DatasetStore:
         if not np.all(np.isfinite(coefficients)):
             raise ValueError("coefficients contain NaN or inf")
         stop = start + expected
-        self._images[start:stop] = images
-        self._coefficients[start:stop] = coefficients.astype(np.float32)
+        import zarr
+
+        # encode a shard's per-sample inner chunks in one batch, not one task each: a third
+        # less CPU per append (docs/datasets.md)
+        with zarr.config.set({"codec_pipeline.batch_size": max(self.chunk_size, 1)}):
+            self._images[start:stop] = images
+            self._coefficients[start:stop] = coefficients.astype(np.float32)
         self._set_attrs(n_completed=stop)
         return stop
 

@@ -145,6 +145,8 @@ class ForwardModel:
         self._cam_t = xp.complex(self._plan.cam_t)
         self._cam_lt = xp.complex(np.ascontiguousarray(self._plan.cam_l.transpose(0, 2, 1)))
         self._cache: OrderedDict[Any, Any] = OrderedDict()
+        #: FFT threads per camera transform; ``None``: 2 for a batch, 1 for a single stack
+        self.fft_workers: int | None = None
 
     # ------------------------------------------------------------------ constants
     def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:
@@ -635,7 +637,7 @@ class ForwardModel:
             nf, pres, post = fft
             m, n = self.params.camera_size_px, self._n
             b = pupil.shape[0]
-            workers = 2 if b > 1 else 1  # one stack: threads cost more than they save
+            workers = self.fft_workers or (2 if b > 1 else 1)  # one stack: threads cost more
             # zero-padded work buffers, reused: only their leading blocks are ever written
             buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
             buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
@@ -667,8 +669,8 @@ class ForwardModel:
         out = np.empty((pupil.shape[0], self.params.n_planes, m, m), dtype=xp.rdtype)
         for k, e in enumerate(planes):  # |E|^2 straight into the output, no temporaries
             o = out[:, k]
-            np.multiply(e.real, e.real, out=o)
-            o += np.square(e.imag)
+            np.abs(e, out=o)  # twice as fast as re^2 + im^2 on the strided views
+            np.square(o, out=o)
         return out
 
     def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
