@@ -15,9 +15,11 @@ elsewhere (dataset generation) keep every thread.
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
 
 __all__ = ["one_blas_thread"]
 
@@ -28,7 +30,7 @@ _controller: Any = None
 
 
 def _blas() -> Any:
-    """threadpoolctl's BLAS libraries of this process (scanned once, after numpy and scipy)."""
+    """The BLAS libraries of this process, by threadpoolctl (scanned once, after numpy/scipy)."""
     global _controller
     if _controller is None:
         import numpy  # noqa: F401  - load the BLAS libraries before the scan

@@ -220,7 +220,7 @@ def test_a_store_with_other_noise_draws_is_not_resumed(tmp_path):
     old = "per sample: SeedSequence(seed, spawn_key=(index, NOISE_STREAM=0x6E6F6973))"
     zarr.open_group(str(path), mode="r+").attrs["noise"] = old
     before = _data_files(path)
-    with pytest.raises(ValueError, match="cannot resume .*its noise is"):
+    with pytest.raises(ValueError, match=r"cannot resume .*its noise is"):
         generate_dataset(path, n_samples=12, resume=True, **KW)
     assert _data_files(path) == before
 
@@ -318,6 +318,46 @@ def test_devices_backend_flushes_per_chunk_and_resumes(tmp_path):
     _, coefficients = open_store(path).read()
     expected = draw_modulations("independent", 7, 0, 10, J, 0.1).astype(np.float32)
     np.testing.assert_array_equal(coefficients, expected)
+
+
+class BatchAcquisition(RenderingAcquisition):
+    """Also has ``acquire(pairs)``, as ``Microscope`` does (frames drawn while settling)."""
+
+    def __init__(self, camera: CameraModel, short_by: int = 0) -> None:
+        super().__init__(camera)
+        self.batches: list[int] = []
+        self.short_by = short_by
+
+    def acquire(self, pairs):
+        pairs = list(pairs)
+        self.batches.append(len(pairs))
+        for exc, det in pairs[: len(pairs) - self.short_by]:
+            self.display(exc, det)
+            yield self.snap_stack()
+
+
+def test_devices_backend_acquires_a_chunk_at_once_when_it_can(tmp_path):
+    kw = {k: v for k, v in KW.items() if k != "params"}
+    camera = CameraModel(noise=False)
+    one_by_one = RenderingAcquisition(camera)
+    batched = BatchAcquisition(camera)
+    generate_dataset(tmp_path / "a.zarr", n_samples=10, chunk_size=4, acquisition=one_by_one,
+                     **kw)
+    generate_dataset(tmp_path / "b.zarr", n_samples=10, chunk_size=4, acquisition=batched, **kw)
+    # the first sample is snapped on its own (to learn the stack shape), then one call per chunk
+    assert batched.batches == [3, 4, 2]
+    ai, ac = open_store(tmp_path / "a.zarr").read()
+    bi, bc = open_store(tmp_path / "b.zarr").read()
+    np.testing.assert_array_equal(ac, bc)
+    np.testing.assert_array_equal(ai, bi)
+    # an acquire() that comes up short fails clearly; the chunks before it are kept
+    short = BatchAcquisition(camera, short_by=1)
+    short.batches = []
+    path = tmp_path / "c.zarr"
+    generate_dataset(path, n_samples=4, chunk_size=4, acquisition=one_by_one, **kw)
+    with pytest.raises(ValueError, match="gave 3 focus stacks for 4 samples"):
+        generate_dataset(path, n_samples=8, acquisition=short, resume=True, **kw)
+    assert len(open_store(path)) == 4
 
 
 def test_devices_backend_rejects_a_wrong_stack(tmp_path):

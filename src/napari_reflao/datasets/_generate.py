@@ -24,6 +24,7 @@ import hashlib
 import shutil
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -379,12 +380,7 @@ def iter_generate(
                 images = _render_chunk(models, coeffs, lo, seed, batch_size, camera, sample)
             else:
                 assert acquisition is not None
-                images = np.empty((hi - lo, *store.image_shape), dtype=np.uint8)
-                for k in range(hi - lo):
-                    if lo + k in pending:  # snapped already, to learn the stack shape
-                        images[k] = pending.pop(lo + k)
-                    else:
-                        images[k] = _snap(acquisition, coeffs[k], store.image_shape)
+                images = _snap_chunk(acquisition, coeffs, lo, store.image_shape, pending)
             report.render_s += time.perf_counter() - t0
             # the previous chunk was written while this one rendered; report it, then hand
             # this one over (a consumer that stops us at the yield keeps exactly what it saw)
@@ -516,12 +512,52 @@ def _render_models(model: Any, n_threads: int = 2) -> tuple[Any, ...]:
     return models
 
 
+def _snap_chunk(
+    acquisition: Acquisition,
+    coeffs: np.ndarray,
+    first_index: int,
+    shape: tuple[int, ...],
+    pending: dict[int, np.ndarray],
+) -> np.ndarray:
+    """Devices backend: the focus stacks of one chunk's samples (``pending``: snapped already).
+
+    An acquisition with an ``acquire(pairs)`` method (``Microscope.acquire``: the next SLM
+    frame is drawn while the current one settles) gets the chunk in one call; otherwise each
+    sample is displayed and snapped in turn.
+    """
+    images = np.empty((coeffs.shape[0], *shape), dtype=np.uint8)
+    todo = []
+    for k in range(coeffs.shape[0]):
+        if first_index + k in pending:  # snapped already, to learn the stack shape
+            images[k] = pending.pop(first_index + k)
+        else:
+            todo.append(k)
+    acquire = getattr(acquisition, "acquire", None)
+    if not callable(acquire):
+        for k in todo:
+            images[k] = _snap(acquisition, coeffs[k], shape)
+        return images
+    pairs = [(coeffs[k, 0].astype(np.float64), coeffs[k, 1].astype(np.float64)) for k in todo]
+    with closing(iter(acquire(pairs))) as stacks:
+        n = 0
+        for k, image in zip(todo, stacks):  # noqa: B905 - stacks may be longer; counted below
+            images[k] = _checked_stack(image, shape)
+            n += 1
+    if n != len(todo):
+        raise ValueError(f"acquisition.acquire() gave {n} focus stacks for {len(todo)} samples")
+    return images
+
+
 def _snap(
     acquisition: Acquisition, coeffs: np.ndarray, shape: tuple[int, ...] | None
 ) -> np.ndarray:
     """Devices backend: display one sample's coefficients and snap its focus stack."""
     acquisition.display(coeffs[0].astype(np.float64), coeffs[1].astype(np.float64))
-    image = np.asarray(acquisition.snap_stack())
+    return _checked_stack(acquisition.snap_stack(), shape)
+
+
+def _checked_stack(stack: Any, shape: tuple[int, ...] | None) -> np.ndarray:
+    image = np.asarray(stack)
     wrong_shape = image.ndim != 3 or (shape is not None and image.shape != tuple(shape))
     if image.dtype != np.uint8 or wrong_shape:
         want = "(P, M, M)" if shape is None else str(tuple(shape))
