@@ -66,3 +66,23 @@ def test_centring_finds_a_deliberate_pupil_offset_within_2_px():
         assert res.asymmetry_after < res.asymmetry_before
     finally:
         mic.close()
+
+
+def test_asymmetry_does_not_jump_between_snaps_of_the_same_pattern():
+    # camera noise moves the centroid across half-pixel boundaries; the metric must not jump
+    from napari_reflao.acquisition import from_config
+    from napari_reflao.calibration import centre_symmetric_pattern
+    from napari_reflao.devices import bench_of
+    from napari_reflao.optics import Imperfections
+
+    mic = from_config("mm_config/reflao_sim.cfg")
+    try:
+        bench_of(mic.core).imperfections = Imperfections.none()
+        geo = mic.layout.exc
+        for dx in (0.0, 8.0, 16.0):
+            mic.core.setProperty(mic.slm, "ExcCentreX_px", geo.centre_x_px + dx)
+            mic.display(centre_symmetric_pattern(28, 4.0), None)
+            values = np.array([asymmetry(mic.snap_stack()) for _ in range(12)])
+            assert values.max() - values.min() < 0.1 * values.mean(), (dx, values)
+    finally:
+        mic.close()

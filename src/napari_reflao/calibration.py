@@ -51,21 +51,34 @@ def centre_symmetric_pattern(n_modes: int = 28, amplitude_rad: float = 4.0) -> n
 def asymmetry(stack: np.ndarray) -> float:
     """How far a focus stack is from point symmetry (0 = symmetric), dimensionless.
 
-    ``sum |I - rot180(I)| / sum I`` over the in-focus plane (the middle one), after removing the
-    background. Pixel-centred cameras make the 180-degree rotation exact.
+    ``sum |I - rot180(I)| / sum I`` over the in-focus plane (the middle one), rotated about the
+    intensity centroid (a tilt, i.e. a shifted spot, does not count). The background is removed
+    first: the median plus three robust standard deviations (``1.4826 * MAD``), and at least one
+    count for integer camera data, so the camera noise around the spot (tens of thousands of
+    pixels) does not swamp the spot. The rotation centre is known to within a pixel only, so the
+    smallest value over the 3 x 3 integer shifts around the centroid's is taken (a half-pixel
+    rounding flip of the centroid would otherwise misalign the rotated image by one pixel).
     """
-    s = np.asarray(stack, dtype=float)
+    raw = np.asarray(stack)
+    s = raw.astype(float)
     plane = s[s.shape[0] // 2] if s.ndim == 3 else s
-    plane = np.clip(plane - np.median(plane), 0, None)
+    bg = float(np.median(plane))
+    mad = float(np.median(np.abs(plane - bg)))
+    floor = 1.0 if np.issubdtype(raw.dtype, np.integer) else 0.0
+    plane = np.clip(plane - (bg + max(3.0 * 1.4826 * mad, floor)), 0, None)
     total = plane.sum()
     if total <= 0:
         raise ValueError("the focus stack is empty: no reflected light to centre on")
-    # compare about the intensity centroid, so a tilt (a shifted spot) does not count
     yy, xx = np.indices(plane.shape)
     cy, cx = (yy * plane).sum() / total, (xx * plane).sum() / total
-    shift = (round(2 * cy - (plane.shape[0] - 1)), round(2 * cx - (plane.shape[1] - 1)))
-    rotated = np.roll(plane[::-1, ::-1], shift, axis=(0, 1))
-    return float(np.abs(plane - rotated).sum() / total)
+    sy, sx = round(2 * cy - (plane.shape[0] - 1)), round(2 * cx - (plane.shape[1] - 1))
+    flipped = plane[::-1, ::-1]
+    best = min(
+        float(np.abs(plane - np.roll(flipped, (sy + dy, sx + dx), axis=(0, 1))).sum())
+        for dy in (-1, 0, 1)
+        for dx in (-1, 0, 1)
+    )
+    return best / float(total)
 
 
 @dataclass
