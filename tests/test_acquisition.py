@@ -232,3 +232,27 @@ def test_a_script_with_a_microscope_exits_cleanly(tmp_path):
         r = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True,
                            env=env, timeout=120)
         assert r.returncode == 0 and "FATAL" not in r.stderr, (how, r.returncode, r.stderr[-500:])
+
+
+def test_a_camera_timing_out_mid_dataset_keeps_what_was_written_and_resumes(scope, tmp_path):
+    from napari_reflao.datasets import generate_dataset, open_store
+
+    path = tmp_path / "dev.zarr"
+    kw = {"kind": "coupled", "n_samples": 12, "chunk_size": 4, "n_modes": J, "scale": 0.1,
+          "seed": 3, "acquisition": scope}
+
+    def fail_after_first_chunk(done: int, total: int) -> None:
+        if done >= 4:
+            scope.core.setProperty("CamFocus", "SimulatedFault", "Timeout")
+
+    with pytest.raises(CameraError, match=r"CamFocus.*timed out"):
+        generate_dataset(path, progress=fail_after_first_chunk, **kw)
+    # the first chunk is reported once the second is acquired (writes overlap acquisition), so
+    # the fault hits the third chunk: both chunks acquired before it are kept
+    assert len(open_store(path)) == 8
+    scope.core.setProperty("CamFocus", "SimulatedFault", "None")
+    generate_dataset(path, resume=True, **kw)
+    images, _ = open_store(path).read()
+    ref = tmp_path / "ref.zarr"
+    generate_dataset(ref, **kw)  # noise off: the resumed store equals one made in one go
+    np.testing.assert_array_equal(images, open_store(ref).read()[0])
