@@ -77,8 +77,10 @@ def test_each_half_is_sampled_like_half_field_at_through_the_true_registration(
     xd, yd = np.meshgrid(m.pupil_coords, m.pupil_coords)
     want_e = half_field_at(frame, "exc", *imp.exc_registration.to_slm(xe, ye), LAYOUT)
     want_d = half_field_at(frame, "det", *imp.det_registration.to_slm(xd, yd), LAYOUT)
-    np.testing.assert_allclose(exc, want_e, atol=1e-12)
-    np.testing.assert_allclose(det, want_d, atol=1e-12)
+    # single precision (the bench's model is single): |field| = 1, so 1e-6 is float32 rounding
+    assert exc.dtype == np.complex64 and det.dtype == np.complex64
+    np.testing.assert_allclose(exc, want_e, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(det, want_d, rtol=0, atol=1e-6)
 
 
 def test_the_bench_renders_from_pixels_not_coefficients(renderer: PatternRenderer) -> None:
@@ -120,7 +122,8 @@ def test_the_liquid_crystal_takes_the_short_way_round_the_phase_circle() -> None
     b.display(np.full(LAYOUT.shape, 6, dtype=np.uint8), now_s=1.0)
     exc, _ = b.slm_fields(now_s=1.0051)  # halfway from 250 to 6 + 256: grey 256 = 0
     inside = np.abs(exc) > 0.99
-    np.testing.assert_allclose(np.angle(exc[inside]), 0.0, atol=1e-9)
+    # float32 fields: grey 256 (= 2 pi) has an angle of 1.7e-7
+    np.testing.assert_allclose(np.angle(exc[inside]), 0.0, atol=1e-6)
 
 
 def test_one_render_serves_every_camera_plane(

@@ -222,30 +222,37 @@ class _HalfSampler:
         self.index[:, ~inside] = 0
         w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
         w[:, ~inside] = 0.0
-        self.weights = w
-        self.outside = (~inside).astype(float)  # beyond the window: a flat (grey 0) SLM
+        # single precision, as the bench's forward model (precision="single" by default)
+        self.weights = w.astype(np.float32)
+        self.outside = (~inside).astype(np.float32)  # beyond the window: a flat (grey 0) SLM
         grey = np.arange(256)
         if layout.lut is not None:
             inverse = np.zeros(256, dtype=np.int64)
             inverse[np.asarray(layout.lut)] = grey
             grey = inverse
-        self.phase_of_value = grey * (2 * np.pi / g.grey_2pi)  # (256,) radians
-        self.field_of_value = np.exp(1j * self.phase_of_value)
+        self.phase_of_value = (grey * (2 * np.pi / g.grey_2pi)).astype(np.float32)  # radians
+        self.field_of_value = np.exp(1j * self.phase_of_value).astype(np.complex64)
+
+    def _combine(self, v: np.ndarray) -> np.ndarray:
+        """Bilinear sum of the four neighbours' reflectances ``v`` (4, P), in place."""
+        v *= self.weights
+        out = v[0] + v[1]
+        out += v[2]
+        out += v[3]
+        out += self.outside
+        return out.reshape(self.shape)
 
     def field(self, frame: np.ndarray) -> np.ndarray:
-        """Complex reflectance at the points for a settled ``frame`` (uint8, full SLM)."""
-        v = self.field_of_value[frame.ravel()[self.index]]
-        out: np.ndarray = ((self.weights * v).sum(axis=0) + self.outside).reshape(self.shape)
-        return out
+        """Complex reflectance (complex64) at the points for a settled ``frame`` (full SLM)."""
+        return self._combine(self.field_of_value[frame.ravel()[self.index]])
 
     def blended_field(self, old: np.ndarray, new: np.ndarray, w: float) -> np.ndarray:
         """Reflectance while settling: each pixel's phase a fraction ``w`` from old to new."""
         p_old = self.phase_of_value[old.ravel()[self.index]]
         p_new = self.phase_of_value[new.ravel()[self.index]]
-        d = np.remainder(p_new - p_old + np.pi, 2 * np.pi) - np.pi  # wrapped difference
-        v = np.exp(1j * (p_old + w * d))
-        out: np.ndarray = ((self.weights * v).sum(axis=0) + self.outside).reshape(self.shape)
-        return out
+        pi = np.float32(np.pi)
+        d = np.remainder(p_new - p_old + pi, 2 * pi) - pi  # wrapped difference
+        return self._combine(np.exp(1j * (p_old + np.float32(w) * d)))
 
 
 class SimulatedBench:
