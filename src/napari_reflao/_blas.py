@@ -8,8 +8,9 @@ a (192, 128) @ (128, 576) complex product 2.1 ms on one thread, 15 ms on two bes
 job). :func:`one_blas_thread` limits BLAS to one thread while it is entered.
 
 The limit is process-wide (BLAS has one thread count), so entries from several threads are
-counted: the first sets one thread, the last restores what was there before. Batched products
-elsewhere (dataset generation) keep every thread.
+counted: the first sets one thread, the last restores what was there before. Where work is
+worth splitting (dataset generation) it is split between our own threads, each running its own
+products on one BLAS thread (docs/design-notes.md, "Threads").
 """
 
 from __future__ import annotations

@@ -492,9 +492,12 @@ def _render_chunk(
                   for i, m in enumerate(models[1:], start=1)]
         try:
             work(models[0], edges[0], edges[1])
-        finally:
-            for f in others:
-                f.result()  # re-raises what went wrong in another thread
+        except BaseException:
+            for f in others:  # let the other threads stop; report the first error
+                f.exception()
+            raise
+        for f in others:
+            f.result()  # re-raises what went wrong in another thread
     return images
 
 
