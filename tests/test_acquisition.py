@@ -117,6 +117,31 @@ def test_frames_drawn_from_several_threads_equal_the_reference_renderer() -> Non
         assert frame[:, 960:].max() < 212  # detection half wraps at its own 2 pi level
 
 
+def test_a_half_shown_again_is_copied_and_equals_a_fresh_drawing() -> None:
+    from napari_reflao.acquisition import _FastPatternRenderer
+
+    fast = _FastPatternRenderer(None, J)
+    (e1, d1), (e2, d2), (e3, _) = (coefficients(s, rms=0.8) for s in (21, 22, 23))
+    first = fast.frame(e1, d1)
+    drawn: list[str] = []
+    original = fast._draw_half
+
+    def counting(frame, half, coef):
+        drawn.append(half)
+        original(frame, half, coef)
+
+    fast._draw_half = counting  # type: ignore[method-assign]
+    first[:] = 0  # a caller's frame is its own: changing it does not touch what is kept
+    again = fast.frame(e2, d1)  # new excitation, the same detection half
+    assert drawn == ["exc"]
+    np.testing.assert_array_equal(again, _FastPatternRenderer(None, J).frame(e2, d1))
+    fast.frame(e1, d2)  # e1 is one of the two kept excitation halves
+    assert drawn == ["exc", "det"]
+    fast.frame(e3, d2)
+    fast.frame(e1, d1)  # e1 has been pushed out by e2 and e3; d1 is kept (d2, d1)
+    assert drawn == ["exc", "det", "exc", "exc"]
+
+
 def test_a_miscalibrated_slm_changes_what_the_cameras_see(scope) -> None:
     exc, det = coefficients(6, rms=0.6)
     scope.display(exc, det)

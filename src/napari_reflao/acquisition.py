@@ -67,6 +67,7 @@ class CameraError(RuntimeError):
 
 # ------------------------------------------------------------------------------ fast frames
 _RIM = 1 << 14  # rim-angle table size of _FastPatternRenderer
+_RECENT_HALVES = 2  # halves kept per side: a fixed half, or the last two of a revert
 _BAND_ROWS = 192  # rows drawn at a time: 192 x 960 float32 = 737 kB, inside a core's L2
 
 
@@ -88,11 +89,33 @@ class _FastPatternRenderer(PatternRenderer):
     half by the time the caller is done (busy with another frame, or not scheduled yet), the
     caller draws it too. Each pixel is computed the same way either way, so the frame does not
     depend on which thread drew it; :meth:`frame` may be called from several threads.
+
+    The last two halves drawn on each side are kept: a half whose coefficients did not change
+    (the flat excitation of a detection dataset, the fixed detection half of a guide-star loop,
+    a revert) is copied, not drawn again.
     """
 
     def __init__(self, layout: SLMLayout | None = None, n_modes: int = 28) -> None:
         super().__init__(layout, n_modes)
         self._plans: dict[str, tuple[Any, ...]] = {}
+        # the last halves drawn, per half: (coefficient bytes, read-only uint8 half)
+        self._recent: dict[str, list[tuple[bytes, np.ndarray]]] = {"exc": [], "det": []}
+        self._recent_lock = threading.Lock()
+
+    def _recall(self, half: str, coef: np.ndarray) -> np.ndarray | None:
+        key = coef.tobytes()
+        with self._recent_lock:
+            for k, drawn in self._recent[half]:
+                if k == key:
+                    return drawn
+        return None
+
+    def _remember(self, half: str, coef: np.ndarray, drawn: np.ndarray) -> None:
+        drawn.setflags(write=False)
+        with self._recent_lock:
+            recent = self._recent[half]
+            recent.insert(0, (coef.tobytes(), drawn))
+            del recent[_RECENT_HALVES:]
 
     def _plan(self, half: str) -> tuple[Any, ...]:
         if half not in self._plans:
@@ -137,12 +160,18 @@ class _FastPatternRenderer(PatternRenderer):
     def frame(self, exc_rad: np.ndarray | None, det_rad: np.ndarray | None) -> np.ndarray:
         """The uint8 frame for (exc, det) coefficients (radians; ``None`` = flat half)."""
         lay = self.layout
+        frame = np.zeros(lay.shape, dtype=np.uint8)
         jobs = []
         for half, c in (("exc", exc_rad), ("det", det_rad)):
-            if c is not None:
-                jobs.append((half, self._coefficients(half, c)))
+            if c is None:
+                continue
+            coef = self._coefficients(half, c)
+            drawn = self._recall(half, coef)
+            if drawn is not None:  # a half shown a moment ago (a fixed half, a revert)
+                frame[:, lay.window(half)] = drawn
+            else:
+                jobs.append((half, coef))
                 self._plan(half)  # built here, not on the worker
-        frame = np.zeros(lay.shape, dtype=np.uint8)
         if len(jobs) == 2:
             other = _frame_pool().submit(self._draw_half, frame, *jobs[0])
             try:
@@ -155,6 +184,8 @@ class _FastPatternRenderer(PatternRenderer):
         else:
             for job in jobs:
                 self._draw_half(frame, *job)
+        for half, coef in jobs:
+            self._remember(half, coef, frame[:, lay.window(half)].copy())
         if lay.lut is not None:
             frame = np.asarray(lay.lut, dtype=np.uint8)[frame]
         return frame
