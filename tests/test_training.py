@@ -146,6 +146,12 @@ def test_fine_tuning_starts_from_the_given_model(defocus_data, tmp_path):
     assert fresh.history[0]["val_mae_rad"] > 2.0 * trained.best_val_mae_rad
     _, spec = load_model(tuned.model_path)
     assert spec.training["config"]["init_from"] == str(trained.model_path)
+    # the model file records the run it started from, and that run's own start: the whole chain
+    init = spec.training["init"]
+    assert init["model"] == str(trained.model_path) and init["training"]["epochs_completed"] == 6
+    again = _run(_config(init_from=str(tuned.model_path), **frozen), defocus_data, tmp_path / "d")
+    chain = load_model(again.model_path)[1].training["init"]["training"]["init"]
+    assert chain["training"]["epochs_completed"] == 6 and "init" not in chain["training"]
 
 
 def test_fine_tuning_refuses_a_model_of_another_shape(defocus_data, tmp_path):

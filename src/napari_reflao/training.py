@@ -1158,6 +1158,19 @@ def train(
             dist.destroy_process_group()
 
 
+def init_lineage(name_or_path: str) -> dict[str, Any]:
+    """What a fine-tuning run started from: the model's name or path and its own training record.
+
+    The record (``model.json``'s ``training``) carries its own ``init`` when that model was
+    fine-tuned in turn, so a model file documents its whole chain of training runs.
+    """
+    from napari_reflao.network import load_model
+
+    _, init_spec = load_model(name_or_path)
+    return {"model": str(name_or_path), "preset": init_spec.preset,
+            "metrics": dict(init_spec.metrics or {}), "training": init_spec.training}
+
+
 def _initial_weights(name_or_path: str, spec: ModelSpec) -> dict[str, torch.Tensor]:
     """The state dict of the model ``name_or_path``, checked against this run's ``spec``."""
     from napari_reflao.network import load_model
@@ -1269,8 +1282,16 @@ def _train(
             "rng": "torch.manual_seed(SeedSequence([seed, 0xD50, rank, global_step])) every step",
         }
 
+    lineage = None
+    if config.init_from is not None:
+        try:
+            lineage = init_lineage(config.init_from)
+        except (OSError, ValueError) as err:  # e.g. the start model is gone when resuming
+            lineage = {"model": config.init_from, "training": None, "unreadable": str(err)}
+
     def provenance() -> dict[str, Any]:
         return {
+            **({} if lineage is None else {"init": lineage}),
             "config": config.to_dict(), "data": data.describe(), "epochs_completed": state["epoch"],
             "global_step": state["global_step"], "world_size": d.world_size,
             "device": device.type, "software_version": __version__,
