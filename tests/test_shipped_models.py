@@ -36,7 +36,12 @@ def test_a_shipped_model_loads_by_name_and_fits_in_the_package(shipped):
     assert size <= 25 * 2**20, f"{name} is {size / 2**20:.1f} MB (limit 25 MB)"
     assert spec.preset == name and spec.n_modes == 28 and spec.input_shape == (3, 192, 192)
     training = spec.training
-    assert training["epochs_completed"] >= 5 and training["data"]["n_samples"] >= 40_000
+    assert training["data"]["n_samples"] >= 40_000
+    epochs, run = 0, training  # fine-tuned models carry the runs they started from
+    while run is not None:
+        epochs += run["epochs_completed"]
+        run = run.get("init", {}).get("training")
+    assert epochs >= 5
     assert spec.metrics["val_mae_rad"] < 0.15  # radians, per coefficient (random: ~0.25)
 
 
