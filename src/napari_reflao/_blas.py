@@ -45,7 +45,7 @@ def _blas() -> Any:
 def _take_control() -> None:
     """Let this thread set OpenBLAS limits.
 
-    threadpoolctl >= 3.6 lets only one Python thread (the first to set a limit) change a
+    threadpoolctl (3.8 here) lets only one Python thread (the first to set a limit) change a
     pthreads OpenBLAS; entries here are serialised by ``_LOCK``, so taking control is safe.
     """
     from threadpoolctl import OpenBLASController

@@ -176,7 +176,7 @@ def _add_stack(subparsers: Any) -> None:
     p.add_argument("--layer-distance-um", type=_positive_float, default=500.0, metavar="L",
                    help="layer distance above the mirror, micrometres (default 500)")
     p.add_argument("--pupil-size", type=int, default=128, metavar="N",
-                   help="pupil grid in pixels (default 128; 256 for --scale 1)")
+                   help="pupil grid in pixels (default 128; 384-512 for --scale 1)")
     p.add_argument("--ideal", action="store_true",
                    help="an ideal instrument (default: a real rig's imperfections)")
     p.add_argument("--out", default="out/stack", metavar="DIR",
@@ -286,7 +286,7 @@ def _add_simulate(subparsers: Any) -> None:
                    help="samples in the dataset")
     p.add_argument("--out", required=True, metavar="PATH", help="directory of the zarr store")
     p.add_argument("--scale", type=_nonnegative_float, default=0.25, metavar="S",
-                   help="recipe scale (1 = the paper's 1.5 pi / n, needs --pupil-size 256; "
+                   help="recipe scale (1 = the paper's 1.5 pi / n, needs --pupil-size 384-512; "
                         "default 0.25)")
     p.add_argument("--seed", type=int, default=0, metavar="K", help="dataset seed (default 0)")
     p.add_argument("--modes", type=int, default=28, metavar="J",
