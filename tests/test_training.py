@@ -152,6 +152,13 @@ def test_fine_tuning_starts_from_the_given_model(defocus_data, tmp_path):
     again = _run(_config(init_from=str(tuned.model_path), **frozen), defocus_data, tmp_path / "d")
     chain = load_model(again.model_path)[1].training["init"]["training"]["init"]
     assert chain["training"]["epochs_completed"] == 6 and "init" not in chain["training"]
+    # the checkpoint keeps the record: a resumed run still has it when the start model is gone
+    import shutil
+
+    shutil.rmtree(trained.model_path)
+    more = _run(_config(init_from=str(trained.model_path), **{**frozen, "epochs": 2}),
+                defocus_data, tmp_path / "b", resume=True)
+    assert load_model(more.model_path)[1].training["init"]["training"]["epochs_completed"] == 6
 
 
 def test_fine_tuning_refuses_a_model_of_another_shape(defocus_data, tmp_path):

@@ -1166,13 +1166,18 @@ def init_lineage(name_or_path: str) -> dict[str, Any]:
     """
     from napari_reflao.network import load_model
 
-    _, init_spec = load_model(name_or_path)
+    return _lineage(name_or_path, load_model(name_or_path)[1])
+
+
+def _lineage(name_or_path: str, init_spec: ModelSpec) -> dict[str, Any]:
     return {"model": str(name_or_path), "preset": init_spec.preset,
             "metrics": dict(init_spec.metrics or {}), "training": init_spec.training}
 
 
-def _initial_weights(name_or_path: str, spec: ModelSpec) -> dict[str, torch.Tensor]:
-    """The state dict of the model ``name_or_path``, checked against this run's ``spec``."""
+def _initial_weights(
+    name_or_path: str, spec: ModelSpec
+) -> tuple[dict[str, torch.Tensor], ModelSpec]:
+    """The state dict and spec of the model ``name_or_path``, checked against ``spec``."""
     from napari_reflao.network import load_model
 
     module, init_spec = load_model(name_or_path)  # raises ModelFileError on a bad file
@@ -1186,7 +1191,7 @@ def _initial_weights(name_or_path: str, spec: ModelSpec) -> dict[str, torch.Tens
             f"cannot start from {name_or_path}: it has " + ", ".join(mismatch)
             + "; choose a model trained with the same preset, architecture and modes"
         )
-    return module.state_dict()
+    return module.state_dict(), init_spec
 
 
 def _train(
@@ -1218,6 +1223,7 @@ def _train(
         "bad_epochs": 0, "stopped_early": False, "loss_sum": 0.0, "loss_count": 0,
         "history": [],
     }
+    lineage: dict[str, Any] | None = None  # the model this run started from, if any
     if resume:
         meta, model_state, optim_state = load_checkpoint(ckpt_path)
         old = meta["config"]
@@ -1238,6 +1244,7 @@ def _train(
         model.load_state_dict(model_state)
         opt.load_state_dict(optim_state)
         state.update(meta["state"])
+        lineage = meta.get("init")
         # patience may change on resume: a stopped run goes on when it is raised
         state["stopped_early"] = (
             config.patience is not None and state["bad_epochs"] >= config.patience
@@ -1248,7 +1255,14 @@ def _train(
             "choose another output directory"
         )
     elif config.init_from is not None:
-        model.load_state_dict(_initial_weights(config.init_from, spec))
+        weights, init_spec = _initial_weights(config.init_from, spec)
+        model.load_state_dict(weights)
+        lineage = _lineage(config.init_from, init_spec)
+    if lineage is None and config.init_from is not None:  # a checkpoint from before lineage
+        try:
+            lineage = init_lineage(config.init_from)
+        except (OSError, ValueError) as err:  # e.g. the start model is gone by now
+            lineage = {"model": config.init_from, "training": None, "unreadable": str(err)}
     if d.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     _barrier(d)
@@ -1280,14 +1294,8 @@ def _train(
             "config": config.to_dict(), "data": data.describe(), "spec": spec.to_dict(),
             "world_size": d.world_size, "software_version": __version__,
             "rng": "torch.manual_seed(SeedSequence([seed, 0xD50, rank, global_step])) every step",
+            **({} if lineage is None else {"init": lineage}),
         }
-
-    lineage = None
-    if config.init_from is not None:
-        try:
-            lineage = init_lineage(config.init_from)
-        except (OSError, ValueError) as err:  # e.g. the start model is gone when resuming
-            lineage = {"model": config.init_from, "training": None, "unreadable": str(err)}
 
     def provenance() -> dict[str, Any]:
         return {

@@ -350,6 +350,14 @@ def test_devices_backend_acquires_a_chunk_at_once_when_it_can(tmp_path):
     bi, bc = open_store(tmp_path / "b.zarr").read()
     np.testing.assert_array_equal(ac, bc)
     np.testing.assert_array_equal(ai, bi)
+    # acquire() may return a list as well as a generator
+    class ListAcquisition(BatchAcquisition):
+        def acquire(self, pairs):
+            return list(super().acquire(pairs))
+
+    generate_dataset(tmp_path / "l.zarr", n_samples=10, chunk_size=4,
+                     acquisition=ListAcquisition(camera), **kw)
+    np.testing.assert_array_equal(open_store(tmp_path / "l.zarr").read()[0], ai)
     # an acquire() that comes up short fails clearly; the chunks before it are kept
     short = BatchAcquisition(camera, short_by=1)
     short.batches = []

@@ -24,7 +24,6 @@ import hashlib
 import shutil
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import closing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -261,16 +260,15 @@ def iter_generate(
     path = Path(path)
 
     model = None
+    models: tuple[Any, ...] = ()
     metadata: dict[str, Any] = {"backend": backend}
     if backend == "direct":
         from napari_reflao.optics import CameraModel, ForwardModel, Imperfections, Sample
 
-        model = ForwardModel(
-            params,
-            imperfections if imperfections is not None else Imperfections.typical(),
-            n_modes,
-            precision="single",
-        )
+        imp = imperfections if imperfections is not None else Imperfections.typical()
+        # one model per render thread: a model's FFT work buffers are its own
+        models = _render_models(lambda: ForwardModel(params, imp, n_modes, precision="single"))
+        model = models[0]
         camera = camera if camera is not None else CameraModel()
         sample = sample if sample is not None else Sample()
         p = model.params
@@ -368,7 +366,6 @@ def iter_generate(
         report.elapsed_s = time.perf_counter() - t_start
         return len(store), total
 
-    models = _render_models(model) if model is not None else ()
     try:
         yield len(store), total
         for lo in range(start, total, store.chunk_size):
@@ -501,15 +498,9 @@ def _render_chunk(
     return images
 
 
-def _render_models(model: Any, n_threads: int = 2) -> tuple[Any, ...]:
-    """``model`` and ``n_threads - 1`` twins of it, each using one FFT worker."""
-    from napari_reflao.optics import ForwardModel
-
-    twins = [
-        ForwardModel(model.params, model.imperfections, model.n_modes, precision="single")
-        for _ in range(n_threads - 1)
-    ]
-    models = (model, *twins)
+def _render_models(make: Callable[[], Any], n_threads: int = 2) -> tuple[Any, ...]:
+    """``n_threads`` models from ``make()``, each using one FFT worker (the threads are ours)."""
+    models = tuple(make() for _ in range(n_threads))
     for m in models:
         m.fft_workers = 1
     return models
@@ -541,11 +532,16 @@ def _snap_chunk(
             images[k] = _snap(acquisition, coeffs[k], shape)
         return images
     pairs = [(coeffs[k, 0].astype(np.float64), coeffs[k, 1].astype(np.float64)) for k in todo]
-    with closing(iter(acquire(pairs))) as stacks:
-        n = 0
+    stacks = iter(acquire(pairs))
+    n = 0
+    try:
         for k, image in zip(todo, stacks):  # noqa: B905 - stacks may be longer; counted below
             images[k] = _checked_stack(image, shape)
             n += 1
+    finally:
+        close = getattr(stacks, "close", None)  # a generator: let it restore the devices
+        if close is not None:
+            close()
     if n != len(todo):
         raise ValueError(f"acquisition.acquire() gave {n} focus stacks for {len(todo)} samples")
     return images

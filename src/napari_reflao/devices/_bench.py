@@ -573,8 +573,8 @@ class SimulatedBench:
         if hit is not None:
             return hit
         m = self.model
+        exc, det = self._fields(w)
         with one_blas_thread():  # one stack: small products (see napari_reflao._blas)
-            exc, det = self._fields(w)
             stack: np.ndarray = m.to_numpy(m.intensity_stack_from_fields(exc, det, self._sample))[0]
         stack.setflags(write=False)
         self._cache[key] = stack
