@@ -8,8 +8,9 @@ Usage::
 For each architecture (network1 outputs, 2 x 28 coefficients):
 
 - ``train_samples_per_s``: Adam steps (MAE loss) on batches of in-memory uint8 tensors,
-  normalised on the fly as in training (``napari_reflao.network.normalise_input``), after two
-  warm-up steps;
+  normalised on the fly, in the channels-last layout the trainer uses, after two warm-up steps;
+- ``train_samples_per_s_bfloat16``: the same under bfloat16 autocast (``reflao train
+  --precision bfloat16``; fast on CPUs with AVX-512 BF16 / AMX and on Ampere+ GPUs);
 - ``infer_b1_median_ms``: median latency of ``predict`` on one stack (evaluation mode);
 - ``infer_b64_samples_per_s``: ``predict`` throughput at batch 64.
 
@@ -50,7 +51,7 @@ def _sync(device: torch.device) -> None:
 def bench(arch: str, batch: int, steps: int, device: torch.device) -> dict:
     spec = spec_for_preset("network1", architecture=arch)
     torch.manual_seed(0)
-    model = build_from_spec(spec).to(device)
+    model = build_from_spec(spec).to(device, memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     rng = np.random.default_rng(0)
     x_u8 = torch.as_tensor(rng.integers(0, 256, (batch, 3, 192, 192), dtype=np.uint8)).to(device)
@@ -58,21 +59,25 @@ def bench(arch: str, batch: int, steps: int, device: torch.device) -> dict:
     y = output_targets(c, spec)
     model.train()
 
-    def step() -> None:
-        x = x_u8.float().mul_(1 / 255)
-        loss = (model(x) - y).abs().mean()
+    def step(bf16: bool) -> None:
+        x = x_u8.float().mul_(1 / 255).contiguous(memory_format=torch.channels_last)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            pred = model(x)
+        loss = (pred.float() - y).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    for _ in range(2):
-        step()
-    _sync(device)
-    t = time.perf_counter()
-    for _ in range(steps):
-        step()
-    _sync(device)
-    train_rate = steps * batch / (time.perf_counter() - t)
+    train_rate = {}
+    for bf16 in (False, True):
+        for _ in range(2):
+            step(bf16)
+        _sync(device)
+        t = time.perf_counter()
+        for _ in range(steps):
+            step(bf16)
+        _sync(device)
+        train_rate[bf16] = steps * batch / (time.perf_counter() - t)
 
     model.eval()
     one = x_u8[:1].cpu().numpy()
@@ -94,7 +99,8 @@ def bench(arch: str, batch: int, steps: int, device: torch.device) -> dict:
         "arch": arch,
         "parameters": count_parameters(model),
         "train_batch": batch,
-        "train_samples_per_s": train_rate,
+        "train_samples_per_s": train_rate[False],
+        "train_samples_per_s_bfloat16": train_rate[True],
         "infer_b1_median_ms": 1e3 * statistics.median(lat),
         "infer_b64_samples_per_s": infer_rate,
     }
@@ -114,9 +120,10 @@ def main() -> None:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else _cpu()
     rows = [bench(a, args.batch, args.steps, device) for a in args.arch]
     print(f"{name}, torch {torch.__version__}, {args.threads} threads, batch {args.batch}")
-    print(f"{'arch':8} {'params':>10} {'train/s':>9} {'b1 ms':>8} {'b64 /s':>9}")
+    print(f"{'arch':8} {'params':>10} {'train/s':>9} {'bf16 /s':>9} {'b1 ms':>8} {'b64 /s':>9}")
     for r in rows:
         print(f"{r['arch']:8} {r['parameters']:>10} {r['train_samples_per_s']:9.1f} "
+              f"{r['train_samples_per_s_bfloat16']:9.1f} "
               f"{r['infer_b1_median_ms']:8.2f} {r['infer_b64_samples_per_s']:9.1f}")
     if args.json:
         out = {"device": name, "torch": torch.__version__, "threads": args.threads,

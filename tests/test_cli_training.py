@@ -43,6 +43,17 @@ def test_train_on_the_fly_prints_one_json_summary(capsys, tmp_path):
     assert d["epochs_completed"] == 3 and d["global_step"] == 3
 
 
+def test_train_precision_bfloat16_is_recorded_and_a_wrong_one_refused(capsys, tmp_path):
+    d = _json(capsys, ["train", "--preset", "network3", "--on-the-fly", *TINY, "--epochs", "1",
+                       "--steps-per-epoch", "1", "--val-size", "8", "--precision", "bfloat16",
+                       "--out", str(tmp_path / "r"), "--json"])
+    assert d["epochs_completed"] == 1
+    meta = json.loads((tmp_path / "r" / "model" / "model.json").read_text())
+    assert meta["training"]["config"]["precision"] == "bfloat16"
+    assert main(["train", "--preset", "network3", "--on-the-fly", "--precision", "float16"]) == 2
+    assert "invalid choice: 'float16'" in capsys.readouterr().err
+
+
 def test_train_without_json_reports_each_epoch(capsys, tmp_path):
     assert main(["train", "--preset", "network2", "--on-the-fly", *TINY, "--epochs", "1",
                  "--steps-per-epoch", "1", "--val-size", "4", "--out", str(tmp_path / "r")]) == 0

@@ -545,6 +545,10 @@ def _add_train(subparsers: Any) -> None:
                         "network3): fine-tune instead of training from random weights")
     p.add_argument("--device", default=None, metavar="DEV",
                    help="cpu, cuda, cuda:1... (default: the GPU when there is one)")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="arithmetic of the training passes: bfloat16 is mixed precision, 2-3x "
+                        "faster on CPUs with AVX-512 BF16/AMX and on Ampere+ GPUs; the weights "
+                        "and saved models stay float32 (default float32)")
     _add_simulator_options(p)
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default runs/<preset>-<arch>)")
@@ -602,6 +606,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         lr_decay=args.lr_decay, lr_decay_start=args.lr_decay_start, min_lr=args.min_lr,
         patience=args.patience or None, seed=args.seed, steps_per_epoch=args.steps_per_epoch,
         checkpoint_every_steps=args.checkpoint_every, device=args.device, init_from=args.init,
+        precision=args.precision,
     )
     out = Path(args.out) if args.out is not None else Path("runs") / f"{args.preset}-{args.arch}"
     talk = _is_rank0() and not args.json

@@ -77,6 +77,7 @@ if TYPE_CHECKING:
 __all__ = [
     "CHECKPOINT_FILE",
     "DEFAULT_STREAM_STEPS",
+    "PRECISIONS",
     "ArraySource",
     "CheckpointError",
     "DataSource",
@@ -97,6 +98,8 @@ MODEL_DIR = "model"
 HISTORY_FILE = "history.json"
 DEFAULT_STREAM_STEPS = 1000
 """Steps per epoch of an endless (on-the-fly) source when the config does not say."""
+PRECISIONS = ("float32", "bfloat16")
+"""Arithmetic of the training passes (:attr:`TrainConfig.precision`)."""
 
 _CKPT_FORMAT = "napari-reflao-checkpoint"
 _CKPT_VERSION = 1
@@ -168,6 +171,14 @@ class TrainConfig:
         the architecture, the number of modes and the input shape of this run; anything else
         is refused. Its optical parameters may differ (that is the point of fine-tuning).
         Ignored on resume (the checkpoint holds the weights).
+    precision
+        ``"float32"`` (default) or ``"bfloat16"``: the arithmetic of the training forward and
+        backward passes. ``"bfloat16"`` runs convolutions and dense layers under
+        :func:`torch.autocast` in bfloat16 while the weights, the optimiser state, the loss and
+        validation stay float32 (mixed precision; no loss scaling is needed with bfloat16). It
+        is 2-3x faster on CPUs with AVX-512 BF16 / AMX (Intel Xeon 4th generation and later)
+        and on GPUs from NVIDIA Ampere on; elsewhere it is emulated and slower (a warning says
+        so). The saved models are float32 either way. May change on resume.
     """
 
     preset: str = "network1"
@@ -192,6 +203,7 @@ class TrainConfig:
     prefetch: int = 2
     device: str | None = None
     init_from: str | None = None
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -219,6 +231,11 @@ class TrainConfig:
         if len(betas) != 2 or not all(0.0 <= b < 1.0 for b in betas):
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
         object.__setattr__(self, "betas", betas)
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
+                f"got {self.precision!r}"
+            )
         if self.loss not in ("mae", "mse"):
             raise ValueError(f"loss must be 'mae' or 'mse', got {self.loss!r}")
         if not isinstance(self.arch_options, dict):
@@ -1084,6 +1101,26 @@ def _prefetched(source: Iterator[Any], depth: int) -> Iterator[Any]:
         pf.close()
 
 
+def _bf16_is_native(device: torch.device) -> bool:
+    """Whether ``device`` has bfloat16 arithmetic in hardware (else autocast emulates it)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type == "cpu":
+        probe = getattr(torch.backends.mkldnn, "is_available", lambda: False)
+        native = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
+        return bool(probe() and native is not None and native())
+    return True  # mps and others: let torch decide
+
+
+def _autocast(config: TrainConfig, device: torch.device) -> Any:
+    """The context of the training forward pass: bfloat16 autocast, or nothing."""
+    import contextlib
+
+    if config.precision == "float32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
 def _best(state: Mapping[str, Any]) -> float:
     b = state["best_val_mae_rad"]
     return math.inf if b is None else float(b)
@@ -1213,7 +1250,9 @@ def _train(
         arch_options=dict(config.arch_options),
         optical_params=data.optical_params(),
     )
-    model = build_from_spec(spec).to(device)
+    # channels-last is the layout oneDNN and cuDNN convolve fastest (CPU: +11 % in float32,
+    # +20 % in bfloat16 for the paper CNN); the saved tensors are made contiguous again
+    model = build_from_spec(spec).to(device, memory_format=torch.channels_last)
     opt = torch.optim.Adam(
         model.parameters(), lr=config.lr, betas=config.betas, eps=config.eps,
         weight_decay=config.weight_decay,
@@ -1263,6 +1302,13 @@ def _train(
             lineage = init_lineage(config.init_from)
         except (OSError, ValueError) as err:  # e.g. the start model is gone by now
             lineage = {"model": config.init_from, "training": None, "unreadable": str(err)}
+    if config.precision == "bfloat16" and not _bf16_is_native(device):
+        import warnings
+
+        warnings.warn(
+            f"precision='bfloat16' on {device}, which has no native bfloat16 arithmetic: "
+            "training will be slower than in float32", RuntimeWarning, stacklevel=3,
+        )
     if d.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     _barrier(d)
@@ -1319,9 +1365,13 @@ def _train(
         ), config.prefetch)
         for images, coeffs in batches:
             torch.manual_seed(_step_seed(config.seed, d.rank, state["global_step"]))
-            x = normalise_input(images, spec, device)
+            x = normalise_input(images, spec, device).contiguous(
+                memory_format=torch.channels_last
+            )
             y = output_targets(torch.as_tensor(coeffs, device=device), spec).float()
-            diff = net(x).float() - y
+            with _autocast(config, device):
+                pred = net(x)
+            diff = pred.float() - y
             per = diff.abs() if config.loss == "mae" else diff.square()
             loss = (per * mask).sum() / (mask_sum * diff.shape[0])
             opt.zero_grad(set_to_none=True)
