@@ -188,6 +188,43 @@ def test_fine_tuning_starts_from_the_given_model(defocus_data, tmp_path):
     assert load_model(more.model_path)[1].training["init"]["training"]["epochs_completed"] == 6
 
 
+def test_the_weight_average_is_validated_saved_and_resumed_exactly(defocus_data, tmp_path):
+    start = _run(_config(epochs=1, steps_per_epoch=2), defocus_data, tmp_path / "a")
+    w0 = load_file(Path(start.model_path) / "model.safetensors")
+    # one step from known weights w0 to w1: the average is 0.75 w0 + 0.25 w1, BN statistics too
+    one = _run(_config(epochs=1, steps_per_epoch=1, ema_decay=0.75,
+                       init_from=str(start.model_path)), defocus_data, tmp_path / "b")
+    w1 = {k[6:]: v for k, v in _checkpoint_tensors(tmp_path / "b").items() if k.startswith("model.")}
+    saved = load_file(Path(one.model_path) / "model.safetensors")
+    meta, _, _ = load_checkpoint(tmp_path / "b")
+    assert set(saved) == set(w0) == set(w1) == set(meta["ema_state"])
+    moved = 0
+    for k, v in saved.items():
+        if v.is_floating_point():
+            assert torch.allclose(v, 0.75 * w0[k] + 0.25 * w1[k], rtol=1e-5, atol=1e-7), k
+            moved += not torch.equal(w0[k], w1[k])
+        else:
+            assert torch.equal(v, w1[k]), k  # batch counters are copied
+        assert torch.equal(meta["ema_state"][k], v), k  # the checkpoint holds the same average
+    assert moved > 0
+    model, spec = load_model(one.model_path)  # validation scored the average
+    report = evaluate_model(model, spec, defocus_data.val_batches(64))
+    assert float(report.det.mae.mean()) == pytest.approx(one.best_val_mae_rad, rel=1e-4)
+    assert spec.training["config"]["ema_decay"] == 0.75
+    # a run with an average resumes exactly, and one without may start averaging on resume
+    ema = {"steps_per_epoch": 3, "ema_decay": 0.9}
+    _run(_config(epochs=2, **ema), defocus_data, tmp_path / "full")
+    _run(_config(epochs=1, **ema), defocus_data, tmp_path / "part")
+    _run(_config(epochs=2, **ema), defocus_data, tmp_path / "part", resume=True)
+    _assert_same_state(tmp_path / "full", tmp_path / "part")
+    assert any(k.startswith("ema.") for k in _checkpoint_tensors(tmp_path / "full"))
+    _run(_config(epochs=1, steps_per_epoch=3), defocus_data, tmp_path / "late")
+    late = _run(_config(epochs=2, **ema), defocus_data, tmp_path / "late", resume=True)
+    assert late.epochs_completed == 2 and load_checkpoint(tmp_path / "late")[0]["ema_state"]
+    with pytest.raises(ValueError, match=r"ema_decay must be a number in \(0, 1\)"):
+        _config(ema_decay=1.0)
+
+
 def test_fine_tuning_refuses_a_model_of_another_shape(defocus_data, tmp_path):
     trained = _run(_config(epochs=1, steps_per_epoch=1), defocus_data, tmp_path / "a")
     narrow = {"padding": "same", "dense": 32}

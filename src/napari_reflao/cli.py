@@ -549,6 +549,9 @@ def _add_train(subparsers: Any) -> None:
                    help="arithmetic of the training passes: bfloat16 is mixed precision, 2-3x "
                         "faster on CPUs with AVX-512 BF16/AMX and on Ampere+ GPUs; the weights "
                         "and saved models stay float32 (default float32)")
+    p.add_argument("--ema", type=_positive_float, default=None, metavar="D",
+                   help="keep a moving average of the weights, decay D per step (e.g. 0.999: "
+                        "about the last 1000 steps); validation and the saved models use it")
     _add_simulator_options(p)
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default runs/<preset>-<arch>)")
@@ -606,7 +609,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         lr_decay=args.lr_decay, lr_decay_start=args.lr_decay_start, min_lr=args.min_lr,
         patience=args.patience or None, seed=args.seed, steps_per_epoch=args.steps_per_epoch,
         checkpoint_every_steps=args.checkpoint_every, device=args.device, init_from=args.init,
-        precision=args.precision,
+        precision=args.precision, ema_decay=args.ema,
     )
     out = Path(args.out) if args.out is not None else Path("runs") / f"{args.preset}-{args.arch}"
     talk = _is_rank0() and not args.json

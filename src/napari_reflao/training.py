@@ -179,6 +179,14 @@ class TrainConfig:
         is 2-3x faster on CPUs with AVX-512 BF16 / AMX (Intel Xeon 4th generation and later)
         and on GPUs from NVIDIA Ampere on; elsewhere it is emulated and slower (a warning says
         so). The saved models are float32 either way. May change on resume.
+    ema_decay
+        Keep an exponential moving average of the weights (Polyak averaging): after every step
+        ``ema = ema_decay * ema + (1 - ema_decay) * weights``, for the parameters and the
+        batch-norm statistics alike, starting from the initial (or fine-tuning start) weights.
+        Validation, the saved best model and :attr:`TrainingDone.model` then use the average,
+        which is less noisy than the last step's weights (0.999 averages over about the last
+        1000 steps). ``None`` (default) disables it. May change on resume (a checkpoint without
+        an average starts one from its weights).
     """
 
     preset: str = "network1"
@@ -204,6 +212,7 @@ class TrainConfig:
     device: str | None = None
     init_from: str | None = None
     precision: str = "float32"
+    ema_decay: float | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -236,6 +245,9 @@ class TrainConfig:
                 f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
                 f"got {self.precision!r}"
             )
+        e = self.ema_decay
+        if e is not None and not (isinstance(e, (int, float)) and 0.0 < e < 1.0):
+            raise ValueError(f"ema_decay must be a number in (0, 1) or None, got {e!r}")
         if self.loss not in ("mae", "mse"):
             raise ValueError(f"loss must be 'mae' or 'mse', got {self.loss!r}")
         if not isinstance(self.arch_options, dict):
@@ -332,7 +344,8 @@ class TrainingDone(TrainingEvent):
     history: list[dict[str, Any]]
     """One dict per epoch: train_loss, val_mae_rad and per path (radians)."""
     model: nn.Module | None = field(default=None, repr=False, compare=False)
-    """This process's network with its final weights (the best ones are at ``model_path``)."""
+    """This process's network with its final weights (the best ones are at ``model_path``); the
+    weight average when :attr:`TrainConfig.ema_decay` is set."""
 
 
 # ----------------------------------------------------------------------------- data sources
@@ -879,13 +892,18 @@ def _tensor_digest(tensors: Mapping[str, torch.Tensor]) -> str:
 
 
 def _save_checkpoint(
-    path: Path, model: nn.Module, opt: torch.optim.Optimizer, meta: dict[str, Any]
+    path: Path, model: nn.Module, opt: torch.optim.Optimizer, meta: dict[str, Any],
+    ema: nn.Module | None = None,
 ) -> None:
     from safetensors.torch import save_file
 
-    tensors: dict[str, torch.Tensor] = {
-        f"model.{k}": v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()
-    }
+    tensors: dict[str, torch.Tensor] = {}
+    for prefix, module in (("model", model), ("ema", ema)):
+        if module is not None:
+            tensors.update({
+                f"{prefix}.{k}": v.detach().cpu().contiguous().clone()
+                for k, v in module.state_dict().items()
+            })
     optim_tensors: dict[str, torch.Tensor] = {}
     meta = dict(meta, optimizer=_flatten(opt.state_dict(), "optim", optim_tensors))
     tensors.update(optim_tensors)
@@ -909,7 +927,8 @@ def load_checkpoint(
     -------
     (meta, model_state, optimizer_state)
         JSON metadata (counters, config, data description, model spec), the model's
-        ``state_dict`` and the optimizer's ``state_dict``.
+        ``state_dict`` and the optimizer's ``state_dict``. ``meta["ema_state"]`` is the
+        ``state_dict`` of the weight average (:attr:`TrainConfig.ema_decay`), or ``None``.
 
     Raises
     ------
@@ -939,6 +958,7 @@ def load_checkpoint(
         raise CheckpointError(f"{p}: the tensors do not match their recorded digest (corrupted)")
     model_state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     optim_state = _unflatten(meta.pop("optimizer"), tensors)
+    meta["ema_state"] = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")} or None
     return meta, model_state, optim_state
 
 
@@ -1121,6 +1141,22 @@ def _autocast(config: TrainConfig, device: torch.device) -> Any:
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
+def _ema_pairs(ema: nn.Module, model: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(average, live) tensor pairs of two modules of one architecture, in place-updatable."""
+    live = model.state_dict(keep_vars=True)
+    return [(v.data, live[k].data) for k, v in ema.state_dict(keep_vars=True).items()]
+
+
+@torch.no_grad()
+def _ema_update(pairs: list[tuple[torch.Tensor, torch.Tensor]], decay: float) -> None:
+    """``avg = decay * avg + (1 - decay) * live`` for float tensors; counters are copied."""
+    for avg, live in pairs:
+        if avg.is_floating_point():
+            avg.lerp_(live, 1.0 - decay)
+        else:
+            avg.copy_(live)
+
+
 def _best(state: Mapping[str, Any]) -> float:
     b = state["best_val_mae_rad"]
     return math.inf if b is None else float(b)
@@ -1263,6 +1299,7 @@ def _train(
         "history": [],
     }
     lineage: dict[str, Any] | None = None  # the model this run started from, if any
+    ema_state: dict[str, torch.Tensor] | None = None
     if resume:
         meta, model_state, optim_state = load_checkpoint(ckpt_path)
         old = meta["config"]
@@ -1282,6 +1319,7 @@ def _train(
             )
         model.load_state_dict(model_state)
         opt.load_state_dict(optim_state)
+        ema_state = meta["ema_state"]
         state.update(meta["state"])
         lineage = meta.get("init")
         # patience may change on resume: a stopped run goes on when it is raised
@@ -1302,6 +1340,14 @@ def _train(
             lineage = init_lineage(config.init_from)
         except (OSError, ValueError) as err:  # e.g. the start model is gone by now
             lineage = {"model": config.init_from, "training": None, "unreadable": str(err)}
+    ema: nn.Module | None = None  # the weight average (TrainConfig.ema_decay)
+    if config.ema_decay is not None:
+        import copy
+
+        ema = copy.deepcopy(model).eval().requires_grad_(False)
+        if ema_state is not None:
+            ema.load_state_dict(ema_state)
+        ema_pairs = _ema_pairs(ema, model)
     if config.precision == "bfloat16" and not _bf16_is_native(device):
         import warnings
 
@@ -1340,6 +1386,7 @@ def _train(
             "config": config.to_dict(), "data": data.describe(), "spec": spec.to_dict(),
             "world_size": d.world_size, "software_version": __version__,
             "rng": "torch.manual_seed(SeedSequence([seed, 0xD50, rank, global_step])) every step",
+            "ema": None if ema is None else "ema.* = running average of model.*",
             **({} if lineage is None else {"init": lineage}),
         }
 
@@ -1377,6 +1424,8 @@ def _train(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not None:
+                _ema_update(ema_pairs, config.ema_decay)  # type: ignore[arg-type]
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise FloatingPointError(
@@ -1392,7 +1441,7 @@ def _train(
             ckpt = bool(k) and state["global_step"] % k == 0 and state["step"] < steps  # type: ignore[operator]
             if ckpt:
                 if d.rank == 0:
-                    _save_checkpoint(ckpt_path, model, opt, checkpoint_meta())
+                    _save_checkpoint(ckpt_path, model, opt, checkpoint_meta(), ema)
                 _barrier(d)
             rate = done * d.world_size / max(time.perf_counter() - t0, 1e-9)
             yield StepProgress(
@@ -1400,9 +1449,12 @@ def _train(
             )
         rate = done * d.world_size / max(time.perf_counter() - t0, 1e-9)
         _sync_buffers(model, d)
+        if ema is not None:
+            _sync_buffers(ema, d)
+        evaluated = model if ema is None else ema  # what is validated and saved
         loss_sum, loss_count = _all_sum([state["loss_sum"], float(state["loss_count"])], d, device)
         train_loss = loss_sum / max(loss_count, 1.0)
-        val, by_path = _validate(model, data, spec, val_bs, d, device)
+        val, by_path = _validate(evaluated, data, spec, val_bs, d, device)
         best = state["best_val_mae_rad"]
         improved = best is None or val < best - config.min_delta_rad
         state["history"].append({
@@ -1425,9 +1477,9 @@ def _train(
                     "train_loss": train_loss, "epoch": epoch,
                 }
                 best_spec = spec.with_(training=provenance(), metrics=metrics)
-                save_model(model, best_spec, out / MODEL_DIR)
+                save_model(evaluated, best_spec, out / MODEL_DIR)
             (out / HISTORY_FILE).write_text(json.dumps(state["history"], indent=1) + "\n")
-            _save_checkpoint(ckpt_path, model, opt, checkpoint_meta())
+            _save_checkpoint(ckpt_path, model, opt, checkpoint_meta(), ema)
         _barrier(d)
         yield EpochProgress(
             epoch, state["global_step"], config.epochs, train_loss, val, by_path,
@@ -1436,5 +1488,5 @@ def _train(
     yield TrainingDone(
         max(state["epoch"] - 1, 0), state["global_step"], state["epoch"],
         _best(state), state["stopped_early"], str(out / MODEL_DIR), str(ckpt_path),
-        list(state["history"]), model,
+        list(state["history"]), model if ema is None else ema,
     )
