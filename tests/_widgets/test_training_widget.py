@@ -52,6 +52,22 @@ def test_resume_continues_with_more_epochs(tiny_stores, core, qtbot, tmp_path, w
     assert errors and "already holds a training run" in errors[-1]
 
 
+def test_precision_and_weight_average_reach_the_run(tiny_stores, core, qtbot, tmp_path,
+                                                    wait_idle, errors):
+    w = TrainingWidget(mmcore=core)
+    qtbot.addWidget(w)
+    assert w.config().precision == "float32" and w.config().ema_decay is None  # the defaults
+    _form(w, tiny_stores["detection"], tmp_path / "run")
+    w.precision.setCurrentText("bfloat16")
+    w.ema.setValue(0.99)
+    w.train()
+    wait_idle(w, 60_000)
+    assert not errors
+    _, spec = load_model(w.result.model_path)
+    assert spec.training["config"]["precision"] == "bfloat16"
+    assert spec.training["config"]["ema_decay"] == 0.99
+
+
 def test_bad_options_are_reported_not_raised(core, qtbot, errors):
     w = TrainingWidget(mmcore=core)
     qtbot.addWidget(w)

@@ -85,6 +85,20 @@ class TrainingWidget(ReflaoWidget):
         self.patience.setSpecialValueText("off")
         self.patience.setToolTip("early stopping after this many epochs without improvement "
                                  "(0: off)")
+        self.precision = QComboBox()
+        self.precision.addItems(["float32", "bfloat16"])
+        self.precision.setToolTip(
+            "bfloat16: mixed precision, 2-3x faster on CPUs with AVX-512 BF16 / AMX and on "
+            "Ampere+ GPUs (slower elsewhere); the saved model is float32 either way"
+        )
+        self.ema = QDoubleSpinBox()
+        self.ema.setDecimals(4)
+        self.ema.setRange(0.0, 0.9999)
+        self.ema.setSingleStep(0.001)
+        self.ema.setValue(0.0)
+        self.ema.setSpecialValueText("off")
+        self.ema.setToolTip("moving average of the weights, decay per step (e.g. 0.999); "
+                            "validation and the saved model use it (0: off)")
         self.output = QLineEdit(str(Path.cwd() / "runs" / "network1-paper"))
         self._output_edited = False
         self.output.textEdited.connect(lambda _: setattr(self, "_output_edited", True))
@@ -105,6 +119,8 @@ class TrainingWidget(ReflaoWidget):
         form.addRow("Batch size", self.batch)
         form.addRow("Learning rate", self.lr)
         form.addRow("Patience", self.patience)
+        form.addRow("Precision", self.precision)
+        form.addRow("Weight average", self.ema)
         form.addRow("Run folder", out_row)
 
         self.train_button = QPushButton("Train")
@@ -198,6 +214,7 @@ class TrainingWidget(ReflaoWidget):
             preset=self.preset.currentText(), architecture=self.architecture.currentText(),
             arch_options=options, epochs=self.epochs.value(), batch_size=self.batch.value(),
             lr=self.lr.value(), patience=self.patience.value() or None,
+            precision=self.precision.currentText(), ema_decay=self.ema.value() or None,
         )
 
     # ------------------------------------------------------------------ training
