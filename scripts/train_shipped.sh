@@ -79,7 +79,7 @@ for name in $MODELS; do
       stage network3 nw3-ft3   detection-train2 nw3-ft2  6   8e-5   0.8   0     3   2    0.03
       stage network3 nw3-ft4   detection-train3 nw3-ft3  4   3e-5   0.85  0     3   3    0.03 \
           --precision bfloat16
-      stage network3 nw3-ft5   detection-train4 nw3-ft4  5   4e-5   0.75  0     3   4    0.015 \
+      stage network3 nw3-ft5   detection-train4 nw3-ft4  6   4e-5   0.75  0     3   4    0.015 \
           --precision bfloat16 --ema 0.999
       ship network3 nw3-ft5 detection
       ;;
