@@ -1287,7 +1287,7 @@ def _train(
         optical_params=data.optical_params(),
     )
     # channels-last is the layout oneDNN and cuDNN convolve fastest (CPU: +11 % in float32,
-    # +20 % in bfloat16 for the paper CNN); the saved tensors are made contiguous again
+    # +21 % in bfloat16 for the paper CNN); the saved tensors are made contiguous again
     model = build_from_spec(spec).to(device, memory_format=torch.channels_last)
     opt = torch.optim.Adam(
         model.parameters(), lr=config.lr, betas=config.betas, eps=config.eps,
