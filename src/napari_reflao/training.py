@@ -43,6 +43,8 @@ own shard of every epoch (or of the stream), and rank 0 writes the files.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import itertools
 import json
@@ -1126,19 +1128,9 @@ def _bf16_is_native(device: torch.device) -> bool:
     if device.type == "cuda":
         return bool(torch.cuda.is_bf16_supported())
     if device.type == "cpu":
-        probe = getattr(torch.backends.mkldnn, "is_available", lambda: False)
-        native = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
-        return bool(probe() and native is not None and native())
+        native = getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+        return bool(torch.backends.mkldnn.is_available() and native())
     return True  # mps and others: let torch decide
-
-
-def _autocast(config: TrainConfig, device: torch.device) -> Any:
-    """The context of the training forward pass: bfloat16 autocast, or nothing."""
-    import contextlib
-
-    if config.precision == "float32":
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def _ema_pairs(ema: nn.Module, model: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -1348,6 +1340,12 @@ def _train(
         if ema_state is not None:
             ema.load_state_dict(ema_state)
         ema_pairs = _ema_pairs(ema, model)
+    evaluated = model if ema is None else ema  # what is validated, saved and returned
+    # the training forward pass: bfloat16 autocast, or nothing
+    autocast = (
+        functools.partial(torch.autocast, device.type, dtype=torch.bfloat16)
+        if config.precision == "bfloat16" else contextlib.nullcontext
+    )
     if config.precision == "bfloat16" and not _bf16_is_native(device):
         import warnings
 
@@ -1386,7 +1384,6 @@ def _train(
             "config": config.to_dict(), "data": data.describe(), "spec": spec.to_dict(),
             "world_size": d.world_size, "software_version": __version__,
             "rng": "torch.manual_seed(SeedSequence([seed, 0xD50, rank, global_step])) every step",
-            "ema": None if ema is None else "ema.* = running average of model.*",
             **({} if lineage is None else {"init": lineage}),
         }
 
@@ -1416,7 +1413,7 @@ def _train(
                 memory_format=torch.channels_last
             )
             y = output_targets(torch.as_tensor(coeffs, device=device), spec).float()
-            with _autocast(config, device):
+            with autocast():
                 pred = net(x)
             diff = pred.float() - y
             per = diff.abs() if config.loss == "mae" else diff.square()
@@ -1451,7 +1448,6 @@ def _train(
         _sync_buffers(model, d)
         if ema is not None:
             _sync_buffers(ema, d)
-        evaluated = model if ema is None else ema  # what is validated and saved
         loss_sum, loss_count = _all_sum([state["loss_sum"], float(state["loss_count"])], d, device)
         train_loss = loss_sum / max(loss_count, 1.0)
         val, by_path = _validate(evaluated, data, spec, val_bs, d, device)
@@ -1488,5 +1484,5 @@ def _train(
     yield TrainingDone(
         max(state["epoch"] - 1, 0), state["global_step"], state["epoch"],
         _best(state), state["stopped_early"], str(out / MODEL_DIR), str(ckpt_path),
-        list(state["history"]), model if ema is None else ema,
+        list(state["history"]), evaluated,
     )
