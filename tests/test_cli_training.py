@@ -43,7 +43,11 @@ def test_train_on_the_fly_prints_one_json_summary(capsys, tmp_path):
     assert d["epochs_completed"] == 3 and d["global_step"] == 3
 
 
-def test_train_precision_bfloat16_is_recorded_and_a_wrong_one_refused(capsys, tmp_path):
+def test_train_precision_bfloat16_is_recorded_and_a_wrong_one_refused(capsys, tmp_path,
+                                                                      monkeypatch):
+    import napari_reflao.training as training
+
+    monkeypatch.setattr(training, "_bf16_is_native", lambda device: True)  # any CPU
     d = _json(capsys, ["train", "--preset", "network3", "--on-the-fly", *TINY, "--epochs", "1",
                        "--steps-per-epoch", "1", "--val-size", "8", "--precision", "bfloat16",
                        "--out", str(tmp_path / "r"), "--json"])

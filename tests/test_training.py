@@ -94,8 +94,28 @@ def test_training_drives_the_validation_mae_far_below_random_pairing(defocus_dat
     assert [h["val_mae_rad"] for h in history] == [h["val_mae_rad"] for h in done.history]
 
 
-def test_bfloat16_mixed_precision_learns_and_saves_float32_weights(defocus_data, tmp_path):
-    done = _run(_config(epochs=10, precision="bfloat16"), defocus_data, tmp_path / "run")
+@pytest.fixture(params=[True, False], ids=["native-bf16", "emulated-bf16"])
+def bf16_native(request, monkeypatch) -> bool:
+    """The CPU's bfloat16 capability forced both ways, whatever this machine has."""
+    import napari_reflao.training as training
+
+    monkeypatch.setattr(training, "_bf16_is_native", lambda device: request.param)
+    return request.param
+
+
+def _maybe_warns(emulated: bool):
+    """Expect the slow-bfloat16 warning exactly where it is due (none at all otherwise)."""
+    import contextlib
+
+    if emulated:
+        return pytest.warns(RuntimeWarning, match="no native bfloat16 arithmetic")
+    return contextlib.nullcontext()
+
+
+def test_bfloat16_mixed_precision_learns_and_saves_float32_weights(defocus_data, tmp_path,
+                                                                    bf16_native):
+    with _maybe_warns(not bf16_native):
+        done = _run(_config(epochs=10, precision="bfloat16"), defocus_data, tmp_path / "run")
     model, spec = load_model(done.model_path)
     assert spec.training["config"]["precision"] == "bfloat16"
     with safe_open(str(Path(done.model_path) / "model.safetensors"), framework="pt") as f:
@@ -106,19 +126,14 @@ def test_bfloat16_mixed_precision_learns_and_saves_float32_weights(defocus_data,
     assert mae < 0.3 * float(report.det.random_pairing_mae.mean())  # as well as float32 learns
 
 
-def test_the_precision_is_checked_and_may_change_on_resume(defocus_data, tmp_path, monkeypatch):
+def test_the_precision_is_checked_and_may_change_on_resume(defocus_data, tmp_path, bf16_native):
     with pytest.raises(ValueError, match="precision must be one of 'float32', 'bfloat16'"):
         _config(precision="float16")
-    _run(_config(epochs=1, steps_per_epoch=1), defocus_data, tmp_path / "run")
-    done = _run(_config(epochs=2, steps_per_epoch=1, precision="bfloat16"), defocus_data,
-                tmp_path / "run", resume=True)
+    _run(_config(epochs=1, steps_per_epoch=1), defocus_data, tmp_path / "run")  # never warns
+    with _maybe_warns(not bf16_native):
+        done = _run(_config(epochs=2, steps_per_epoch=1, precision="bfloat16"), defocus_data,
+                    tmp_path / "run", resume=True)
     assert done.epochs_completed == 2
-    import napari_reflao.training as training
-
-    monkeypatch.setattr(training, "_bf16_is_native", lambda device: False)
-    with pytest.warns(RuntimeWarning, match="no native bfloat16 arithmetic"):
-        _run(_config(epochs=1, steps_per_epoch=1, precision="bfloat16"), defocus_data,
-             tmp_path / "emulated")
 
 
 def test_events_report_steps_epochs_and_throughput(defocus_data, tmp_path):
