@@ -61,7 +61,7 @@ from torch import nn
 
 from napari_reflao import __version__
 from napari_reflao.datasets import DATASET_KINDS, draw_modulations
-from napari_reflao.datasets._store import to_plain
+from napari_reflao._util import to_plain
 from napari_reflao.network import (
     PRESETS,
     ModelSpec,

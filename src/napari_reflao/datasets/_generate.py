@@ -20,7 +20,6 @@ byte-identical to one generated in one go.
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -32,6 +31,7 @@ import numpy as np
 
 from napari_reflao import __version__
 from napari_reflao._blas import one_blas_thread
+from napari_reflao._util import check_int, sha256_file, to_plain
 from napari_reflao.datasets._recipes import draw_modulations
 from napari_reflao.datasets._store import (
     DEFAULT_CHUNK_SIZE,
@@ -44,7 +44,6 @@ from napari_reflao.datasets._store import (
     first_difference,
     lookup,
     open_store,
-    to_plain,
 )
 
 if TYPE_CHECKING:
@@ -177,21 +176,6 @@ def noise_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(seq)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _check_int(value: Any, name: str, low: int) -> int:
-    integer = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-    if not integer or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
-
-
 def _check_resume(store: DatasetStore, wanted: dict[str, Any]) -> None:
     have = {k: store.attrs.get(k) for k in _IDENTITY}
     name = first_difference(have, to_plain(wanted))
@@ -251,11 +235,11 @@ def iter_generate(
         raise ValueError("config= describes the devices of backend='devices'; not used by 'direct'")
     if resume and overwrite:
         raise ValueError("choose resume=True (continue the store) or overwrite=True (replace it)")
-    n_samples = _check_int(n_samples, "n_samples", 1)
-    n_modes = _check_int(n_modes, "n_modes", 2)
-    batch_size = _check_int(batch_size, "batch_size", 1)
+    n_samples = check_int(n_samples, "n_samples", 1)
+    n_modes = check_int(n_modes, "n_modes", 2)
+    batch_size = check_int(batch_size, "batch_size", 1)
     if chunk_size is not None:
-        chunk_size = _check_int(chunk_size, "chunk_size", 1)
+        chunk_size = check_int(chunk_size, "chunk_size", 1)
     draw_modulations(kind, seed, 0, 0, n_modes, scale, coupling)  # validates kind, seed, scale...
     path = Path(path)
 
@@ -294,7 +278,7 @@ def iter_generate(
             camera=None,
             sample=None,
             config=None if cfg is None else str(cfg.resolve()),
-            config_sha256=None if cfg is None else _sha256(cfg),
+            config_sha256=None if cfg is None else sha256_file(cfg),
             acquisition=describe() if callable(describe) else type(acquisition).__name__,
         )
 

@@ -21,9 +21,7 @@ counted) is invisible, and a resumed generation rewrites it.
 from __future__ import annotations
 
 import json
-import math
 import shutil
-from dataclasses import asdict, is_dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_reflao import __version__
+from napari_reflao._util import to_plain
 
 if TYPE_CHECKING:
     from collections.abc import Iterator, Mapping, Sequence
@@ -69,33 +68,6 @@ class NotADatasetStoreError(FileNotFoundError, ValueError):
     """The path does not exist or does not hold a napari-reflao dataset store."""
 
 
-# ----------------------------------------------------------------------------- plain JSON
-def to_plain(obj: Any) -> Any:
-    """Plain JSON data (dicts, lists, numbers, strings) from dataclasses and numpy values.
-
-    Tuples and arrays become lists; non-finite floats become the strings ``"inf"``, ``"-inf"``
-    and ``"nan"`` (JSON has no such numbers), so the result survives a JSON round trip exactly.
-    """
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return to_plain(asdict(obj))
-    if isinstance(obj, dict):
-        return {str(k): to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_plain(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else str(v)
-    if obj is None or isinstance(obj, str):
-        return obj
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot store {type(obj).__name__} {obj!r} as dataset metadata")
 
 
 def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:

@@ -59,11 +59,12 @@ the exc and det columns then share their differencing error exactly).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from napari_reflao._util import to_plain
 from napari_reflao.optics.forward import ForwardModel
 from napari_reflao.optics.parameters import CameraModel, Sample
 from napari_reflao.optics.zernike import noll_to_nm, parity
@@ -237,26 +238,6 @@ def _noise_sigma(stack: np.ndarray, camera: CameraModel) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- report
-def _plain(obj: Any) -> Any:
-    """JSON-ready copy: dataclasses -> dicts, arrays/tuples -> lists, numpy scalars -> Python."""
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return {k: _plain(v) for k, v in asdict(obj).items()}
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [_plain(v) for v in obj.tolist()]
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer, int)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    return obj
-
-
 @dataclass(frozen=True)
 class ModeSensing:
     """How well one mode of one SLM half is sensed.
@@ -404,7 +385,7 @@ class SensingReport:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON-serialisable dict (non-finite numbers become ``None``)."""
-        return {k: _plain(getattr(self, k)) for k in self.__dataclass_fields__}
+        return {k: to_plain(getattr(self, k), nonfinite="null") for k in self.__dataclass_fields__}
 
     def to_text(self) -> str:
         """Human-readable table: one line per mode, then the per-parity summary."""
@@ -493,10 +474,10 @@ def _config_lines(config: dict[str, Any]) -> list[str]:
 def _config(model: ForwardModel, sample: Sample) -> dict[str, Any]:
     info = model.describe()
     return {
-        "params": _plain(info["params"]),
-        "imperfections": _plain(info["imperfections"]),
+        "params": to_plain(info["params"], nonfinite="null"),
+        "imperfections": to_plain(info["imperfections"], nonfinite="null"),
         "imperfections_ideal": bool(model.imperfections.is_ideal),
-        "sample": _plain(sample),
+        "sample": to_plain(sample, nonfinite="null"),
     }
 
 

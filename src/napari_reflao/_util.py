@@ -1,0 +1,89 @@
+"""Small helpers that several floors share: file digests, integer checks, plain JSON data.
+
+Imports nothing of ours (it sits on the lowest floor, beside ``optics``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["check_int", "from_plain", "sha256_file", "to_plain"]
+
+_NONFINITE = ("inf", "-inf", "nan")
+
+
+def sha256_file(path: str | Path) -> str:
+    """The SHA-256 hex digest of a file's bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_int(value: object, name: str, minimum: int) -> int:
+    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum``, else ``ValueError``.
+
+    The message names the parameter: ``"n_samples must be an integer >= 1, got 0"``.
+    """
+    integer = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not integer or value < minimum:  # type: ignore[operator]
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)  # type: ignore[call-overload]
+
+
+def to_plain(obj: Any, *, nonfinite: str = "string") -> Any:
+    """Plain JSON data (dicts, lists, numbers, strings) from dataclasses and numpy values.
+
+    Tuples and arrays become lists, paths strings. JSON has no non-finite numbers: with
+    ``nonfinite="string"`` (default) they become ``"inf"``, ``"-inf"`` and ``"nan"``, so the result
+    survives a JSON round trip exactly (:func:`from_plain` undoes it); with ``"null"`` they become
+    ``None`` (for reports read by people and other programs).
+
+    Raises ``TypeError`` for anything else (an object JSON cannot hold).
+    """
+    if nonfinite not in ("string", "null"):
+        raise ValueError(f"nonfinite must be 'string' or 'null', got {nonfinite!r}")
+    return _plain(obj, nonfinite == "string")
+
+
+def _plain(obj: Any, strings: bool) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return _plain(asdict(obj), strings)
+    if isinstance(obj, dict):
+        return {str(k): _plain(v, strings) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v, strings) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist(), strings)
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        if math.isfinite(v):
+            return v
+        return str(v) if strings else None
+    if obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} {obj!r} as plain JSON data")
+
+
+def from_plain(obj: Any) -> Any:
+    """Undo :func:`to_plain`'s strings for non-finite floats (lists stay lists)."""
+    if isinstance(obj, dict):
+        return {k: from_plain(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [from_plain(v) for v in obj]
+    if isinstance(obj, str) and obj in _NONFINITE:
+        return float(obj)
+    return obj
