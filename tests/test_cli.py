@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -123,3 +125,54 @@ def test_operating_point_and_layer_draws_are_independent(
     b = _json(capsys, [*base, "--scale", "0.3"])
     assert a["config"]["sample"]["layer_rad"] == b["config"]["sample"]["layer_rad"]
     assert a["exc_rad"] != b["exc_rad"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["sensing", "--scale", "-1"], "argument --scale: must be >= 0, got -1"),
+        (["sensing", "--layer-distance-um", "0"],
+         "argument --layer-distance-um: must be > 0, got 0"),
+        (["sensing", "--threshold", "inf"], "argument --threshold: must be finite, got inf"),
+        (["sensing", "--threshold", "x"], "argument --threshold: not a number: 'x'"),
+        (["train", "--preset", "network1", "--on-the-fly", "--epochs", "0"],
+         "argument --epochs: must be >= 1, got 0"),
+        (["train", "--preset", "network1", "--on-the-fly", "--epochs", "two"],
+         "argument --epochs: not an integer: 'two'"),
+        (["evaluate", "--model", "m", "--simulate", "2", "--seed", "-1"],
+         "argument --seed: must be >= 0, got -1"),
+    ],
+)
+def test_a_bad_option_value_names_the_option_and_its_bound(
+    capsys: pytest.CaptureFixture[str], argv: list[str], message: str
+) -> None:
+    assert main(argv) == 2
+    assert f"reflao {argv[0]}: error: {message}" in capsys.readouterr().err
+
+
+_HELP_OF_EVERY_COMMAND = """
+import contextlib, io, sys
+from napari_reflao.cli import main
+commands = ("sensing", "stack", "simulate", "train", "evaluate", "demo", "correct", "calibrate")
+with contextlib.redirect_stdout(io.StringIO()):
+    assert main(["--help"]) == 0
+    for command in commands:
+        assert main([command, "--help"]) == 0
+heavy = ("torch", "napari", "qtpy", "PyQt5", "PyQt6", "PySide2", "PySide6")
+print(sorted(m for m in sys.modules if m.split(".")[0] in heavy))
+"""
+
+
+def test_help_imports_neither_torch_nor_napari_nor_qt() -> None:
+    # a fresh interpreter: this test process has long imported all three
+    r = subprocess.run([sys.executable, "-c", _HELP_OF_EVERY_COMMAND], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
+def test_python_m_runs_the_command_line_as_torchrun_does() -> None:
+    r = subprocess.run([sys.executable, "-m", "napari_reflao.cli", "--version"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().startswith("reflao ")

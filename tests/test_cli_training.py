@@ -45,9 +45,9 @@ def test_train_on_the_fly_prints_one_json_summary(capsys, tmp_path):
 
 def test_train_precision_bfloat16_is_recorded_and_a_wrong_one_refused(capsys, tmp_path,
                                                                       monkeypatch):
-    import napari_reflao.training as training
+    from napari_reflao.training import _precision
 
-    monkeypatch.setattr(training, "_bf16_is_native", lambda device: True)  # any CPU
+    monkeypatch.setattr(_precision, "_bf16_is_native", lambda device: True)  # any CPU
     d = _json(capsys, ["train", "--preset", "network3", "--on-the-fly", *TINY, "--epochs", "1",
                        "--steps-per-epoch", "1", "--val-size", "8", "--precision", "bfloat16",
                        "--out", str(tmp_path / "r"), "--json"])
@@ -104,9 +104,9 @@ def test_evaluate_reads_a_dataset_store(capsys, trained, tmp_path):
 
 
 def test_bad_input_is_one_line_and_exit_code_2(capsys, tmp_path, monkeypatch):
-    import napari_reflao.network as network
+    from napari_reflao.network import _files
 
-    monkeypatch.setattr(network.resources, "files", lambda _: tmp_path)  # nothing shipped
+    monkeypatch.setattr(_files.resources, "files", lambda _: tmp_path)  # nothing shipped
     assert main(["evaluate", "--model", "network3", "--simulate", "4"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "shipped model 'network3' is not installed" in err

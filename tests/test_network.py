@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import pickle
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -11,7 +13,9 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
+from napari_reflao.datasets import DATASET_KINDS
 from napari_reflao.network import (
+    ARCHITECTURES,
     PRESETS,
     ModelFileError,
     ModelSpec,
@@ -24,6 +28,7 @@ from napari_reflao.network import (
     save_model,
     spec_for_preset,
 )
+from napari_reflao.network.spec import ARCHITECTURE_NAMES, PRESET_KINDS
 
 SMALL = (3, 32, 32)
 
@@ -86,6 +91,33 @@ def test_presets_follow_the_three_networks_of_the_paper():
     assert spec_for_preset("network3").n_outputs == 28
     with pytest.raises(ValueError, match="preset 'network3' is kind 'detection'"):
         ModelSpec("paper", "coupled", 28, ("det",), preset="network3")
+
+
+def test_the_presets_and_specs_are_readable_without_torch():
+    code = (
+        "import sys\n"
+        "from napari_reflao.network.spec import PRESET_KINDS, PRESETS, spec_for_preset\n"
+        "assert tuple(PRESETS) == ('network1', 'network2', 'network3'), PRESETS\n"
+        "assert PRESET_KINDS['network3'] == 'detection'\n"
+        "assert spec_for_preset('network2').n_outputs == 56\n"
+        "assert 'torch' not in sys.modules, 'napari_reflao.network.spec imported torch'\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert run.returncode == 0, run.stderr
+
+
+def test_preset_kinds_are_dataset_kinds_and_architecture_names_are_the_modules():
+    assert PRESET_KINDS == {n: p.kind for n, p in PRESETS.items()}
+    assert set(PRESET_KINDS.values()) <= set(DATASET_KINDS)
+    assert tuple(ARCHITECTURES) == ARCHITECTURE_NAMES
+
+
+def test_every_public_name_of_the_network_face_resolves():
+    import napari_reflao.network as network
+
+    assert all(getattr(network, name) is not None for name in network.__all__)
+    with pytest.raises(AttributeError, match="has no attribute 'nope'"):
+        _ = network.nope
 
 
 def test_same_padding_keeps_small_images_usable_and_valid_padding_says_why_not():
@@ -156,7 +188,7 @@ def _rewrite_metadata(path, **changes):
     from safetensors import safe_open
     from safetensors.torch import save_file
 
-    from napari_reflao.network import _sha256
+    from napari_reflao._util import sha256_file as _sha256
 
     meta = json.loads((path / "model.json").read_text())
     meta.update(changes)
@@ -228,7 +260,7 @@ def test_loading_never_unpickles(tmp_path):
 
     # a pickle in place of the weights, with model.json updated to its hash
     (path / "model.safetensors").write_bytes(pickle.dumps(Exploit()))
-    from napari_reflao.network import _sha256
+    from napari_reflao._util import sha256_file as _sha256
 
     meta = json.loads((path / "model.json").read_text())
     meta["weights_sha256"] = _sha256(path / "model.safetensors")
@@ -239,9 +271,9 @@ def test_loading_never_unpickles(tmp_path):
 
 
 def test_a_shipped_model_name_resolves_inside_the_package(tmp_path, monkeypatch):
-    import napari_reflao.network as network
+    from napari_reflao.network import _files
 
-    monkeypatch.setattr(network.resources, "files", lambda _: tmp_path / "pkg")  # none shipped
+    monkeypatch.setattr(_files.resources, "files", lambda _: tmp_path / "pkg")  # none shipped
     with pytest.raises(ModelFileError, match="shipped model 'network2' is not installed"):
         load_model("network2")
     spec = _small_spec("network2")

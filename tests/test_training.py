@@ -97,9 +97,9 @@ def test_training_drives_the_validation_mae_far_below_random_pairing(defocus_dat
 @pytest.fixture(params=[True, False], ids=["native-bf16", "emulated-bf16"])
 def bf16_native(request, monkeypatch) -> bool:
     """The CPU's bfloat16 capability forced both ways, whatever this machine has."""
-    import napari_reflao.training as training
+    from napari_reflao.training import _precision
 
-    monkeypatch.setattr(training, "_bf16_is_native", lambda device: request.param)
+    monkeypatch.setattr(_precision, "_bf16_is_native", lambda device: request.param)
     return request.param
 
 

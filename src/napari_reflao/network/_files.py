@@ -1,0 +1,285 @@
+"""Model files (DESIGN §5): safetensors weights + JSON metadata, written atomically, loaded safely.
+
+A model is a directory with ``model.safetensors`` (the weights; the metadata is also embedded in
+its header, so the file alone is self-describing) and ``model.json`` (:class:`ModelSpec` plus
+the SHA-256 of the weights file). :func:`load_model` never unpickles: it reads safetensors only,
+checks the hash, and validates the architecture, ``J``, kind and input shape against the
+metadata and the tensor shapes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import nn
+
+from napari_reflao._util import sha256_file
+from napari_reflao.network._architectures import _unwrap, build_from_spec
+from napari_reflao.network.spec import ModelSpec
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping, Sequence
+
+__all__ = [
+    "METADATA_FILE",
+    "SHIPPED_MODELS",
+    "WEIGHTS_FILE",
+    "ModelFileError",
+    "load_model",
+    "resolve_model_path",
+    "save_model",
+]
+
+WEIGHTS_FILE = "model.safetensors"
+METADATA_FILE = "model.json"
+_HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding the spec JSON
+
+SHIPPED_MODELS: tuple[str, ...] = ("network2", "network3")
+"""Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
+
+
+class ModelFileError(ValueError):
+    """A model file is missing, truncated, tampered with, or does not match what was asked for."""
+
+
+def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+
+
+def save_model(model: nn.Module, spec: ModelSpec, path: str | os.PathLike[str]) -> Path:
+    """Write a model directory: ``model.safetensors`` + ``model.json``.
+
+    Parameters
+    ----------
+    model
+        The network (a DistributedDataParallel wrapper is unwrapped).
+    spec
+        Its metadata; checked against the module's tensor shapes before anything is written.
+    path
+        Target directory; created, or replaced as a whole (the new files are written next to
+        it first, so a crash never leaves a half-written model).
+
+    Returns
+    -------
+    pathlib.Path
+        The model directory.
+    """
+    from safetensors.torch import save_file
+
+    model = _unwrap(model)
+    tensors = _state_tensors(model)
+    _check_tensors(spec, {k: tuple(v.shape) for k, v in tensors.items()}, "the module")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = spec.to_dict()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        weights = tmp / WEIGHTS_FILE
+        save_file(tensors, str(weights), metadata={_HEADER_KEY: json.dumps(meta)})
+        meta["weights_sha256"] = sha256_file(weights)
+        (tmp / METADATA_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n")
+        if path.exists():
+            if not (path / METADATA_FILE).is_file() and any(path.iterdir()):
+                raise ValueError(f"{path} exists and is not a model directory; not replacing it")
+            old = path.with_name(f".{path.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def _check_tensors(spec: ModelSpec, shapes: Mapping[str, tuple[int, ...]], where: str) -> None:
+    """Refuse tensors that do not fit the network described by ``spec``."""
+    try:
+        expected = {k: tuple(v.shape) for k, v in build_from_spec(spec).state_dict().items()}
+    except ValueError as exc:
+        raise ModelFileError(f"cannot build the network described by the metadata: {exc}") from None
+    missing = sorted(set(expected) - set(shapes))
+    unexpected = sorted(set(shapes) - set(expected))
+    if missing or unexpected:
+        raise ModelFileError(
+            f"the tensors of {where} are not those of architecture {spec.architecture!r} "
+            f"(missing: {', '.join(missing[:4]) or 'none'}; "
+            f"unexpected: {', '.join(unexpected[:4]) or 'none'})"
+        )
+    bad = [k for k in expected if expected[k] != tuple(shapes[k])]
+    if bad:
+        k = bad[0]
+        hint = ""
+        last = list(expected)[-1]
+        if last in bad:
+            hint = (
+                f"; the output layer has {shapes[last][0]} outputs but the metadata says "
+                f"{spec.n_outputs} ({len(spec.outputs)} x J={spec.n_modes})"
+            )
+        raise ModelFileError(
+            f"tensor {k!r} of {where} has shape {tuple(shapes[k])} but architecture "
+            f"{spec.architecture!r} with input shape {spec.input_shape} needs {expected[k]}"
+            f"{hint}"
+        )
+
+
+def _read_metadata(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ModelFileError(f"{path} is not valid JSON (truncated or edited?): {exc}") from None
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{path} does not hold a JSON object")
+    return meta
+
+
+def load_model(
+    path: str | os.PathLike[str],
+    *,
+    architecture: str | None = None,
+    n_modes: int | None = None,
+    kind: str | None = None,
+    input_shape: Sequence[int] | None = None,
+    device: str | torch.device | None = None,
+) -> tuple[nn.Module, ModelSpec]:
+    """Load a model directory (or a single ``.safetensors`` file written by :func:`save_model`).
+
+    Parameters
+    ----------
+    path
+        Model directory, a single model ``.safetensors`` file, or a shipped model name
+        (:data:`SHIPPED_MODELS`, see :func:`resolve_model_path`).
+    architecture, n_modes, kind, input_shape
+        What the caller expects; a model that differs is refused with a :class:`ModelFileError`.
+    device
+        Where to put the module (default CPU).
+
+    Returns
+    -------
+    (module, spec)
+        The network in evaluation mode and its metadata.
+
+    Raises
+    ------
+    ModelFileError
+        Missing, truncated or tampered files (the SHA-256 recorded in ``model.json`` does not
+        match), metadata that does not match the tensors, or a model other than expected.
+        Nothing is ever unpickled.
+    """
+    from safetensors import SafetensorError, safe_open
+
+    path = resolve_model_path(path)
+    if path.is_dir():
+        meta_path, weights = path / METADATA_FILE, path / WEIGHTS_FILE
+        if not meta_path.is_file() or not weights.is_file():
+            raise ModelFileError(
+                f"{path} is not a model directory (needs {METADATA_FILE} and {WEIGHTS_FILE})"
+            )
+        meta = _read_metadata(meta_path)
+        recorded = meta.get("weights_sha256")
+        if not isinstance(recorded, str):
+            raise ModelFileError(f"{meta_path} has no weights_sha256 entry")
+        if sha256_file(weights) != recorded:
+            raise ModelFileError(
+                f"{weights} does not match the SHA-256 recorded in {METADATA_FILE}: the file is "
+                "truncated, modified or belongs to another model; refusing to load it"
+            )
+    elif path.is_file():
+        weights, meta = path, {}
+    else:
+        raise ModelFileError(f"no model at {path}")
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            header = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+            tensors = {k: f.get_tensor(k) for k in shapes}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise ModelFileError(
+            f"{weights} is not a readable safetensors file (truncated or corrupted?): {exc}"
+        ) from None
+    embedded = header.get(_HEADER_KEY)
+    if not meta:
+        if embedded is None:
+            raise ModelFileError(f"{weights} carries no napari-reflao metadata")
+        try:
+            meta = json.loads(embedded)
+        except json.JSONDecodeError as exc:
+            raise ModelFileError(
+                f"the metadata embedded in {weights} is corrupted: {exc}"
+            ) from None
+    try:
+        spec = ModelSpec.from_dict(meta)
+    except ValueError as exc:
+        raise ModelFileError(f"invalid model metadata in {path}: {exc}") from None
+    if embedded is not None:
+        try:
+            inner = ModelSpec.from_dict(json.loads(embedded))
+        except (ValueError, json.JSONDecodeError):
+            inner = None
+        if inner != spec:
+            raise ModelFileError(
+                f"{METADATA_FILE} and the metadata embedded in {WEIGHTS_FILE} disagree in {path}"
+            )
+    expect = {"architecture": architecture, "n_modes": n_modes, "kind": kind}
+    for name, want in expect.items():
+        have = getattr(spec, name)
+        if want is not None and want != have:
+            raise ModelFileError(f"model {path} has {name}={have!r}, expected {want!r}")
+    if input_shape is not None and tuple(int(s) for s in input_shape) != spec.input_shape:
+        raise ModelFileError(
+            f"model {path} takes input shape {spec.input_shape}, expected {tuple(input_shape)}"
+        )
+    _check_tensors(spec, shapes, str(weights))
+    module = build_from_spec(spec)
+    expected = module.state_dict()
+    for k, t in tensors.items():
+        if t.dtype != expected[k].dtype:
+            raise ModelFileError(
+                f"tensor {k!r} in {weights} has dtype {t.dtype}, expected {expected[k].dtype}"
+            )
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ModelFileError(f"tensor {k!r} in {weights} contains NaN or inf")
+    module.load_state_dict(tensors, strict=True)
+    module.eval()
+    if device is not None:
+        module.to(device)
+    return module, spec
+
+
+def resolve_model_path(name_or_path: str | os.PathLike[str]) -> Path:
+    """A model path, or the directory of a shipped model (:data:`SHIPPED_MODELS`).
+
+    Parameters
+    ----------
+    name_or_path
+        An existing file or directory, or ``"network2"`` / ``"network3"`` (resolved to
+        ``napari_reflao/models/<name>/`` inside the installed package).
+
+    Raises
+    ------
+    ModelFileError
+        A shipped name whose model is not installed.
+    """
+    p = Path(name_or_path)
+    if p.exists() or str(name_or_path) not in SHIPPED_MODELS:
+        return p
+    name = str(name_or_path)
+    shipped = Path(str(resources.files("napari_reflao"))) / "models" / name
+    if not (shipped / METADATA_FILE).is_file():
+        raise ModelFileError(
+            f"the shipped model {name!r} is not installed (expected {shipped}); train one with "
+            f"`reflao train --preset {name}` and pass its model directory instead"
+        )
+    return shipped

@@ -1,0 +1,112 @@
+"""Inference: uint8 focus stacks in, Zernike coefficients (radians) out.
+
+Input: ``(B, P, M, M)`` uint8 stacks (``P = 3`` planes, ``M = 192`` pixels on the rig), divided
+by 255. Output: ``len(outputs) * J`` values, the concatenation ``(exc Z1..ZJ, det Z1..ZJ)`` (or
+``det Z1..ZJ``) in radians. The piston columns are part of the output, as in the paper, but
+carry no information; :func:`predict` sets them to 0.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from napari_reflao.network._architectures import _unwrap
+
+if TYPE_CHECKING:
+    from torch import nn
+
+    from napari_reflao.network.spec import ModelSpec
+
+__all__ = ["normalise_input", "predict", "split_outputs"]
+
+
+def normalise_input(
+    stacks: np.ndarray | torch.Tensor, spec: ModelSpec, device: Any = None
+) -> torch.Tensor:
+    """uint8 stacks ``(B, P, M, M)`` -> float32 network input on ``device``.
+
+    Parameters
+    ----------
+    stacks
+        8-bit camera stacks (numpy or torch), shape ``(B,) + spec.input_shape``.
+    spec
+        The model's metadata (input shape and normalisation).
+    device
+        torch device of the result.
+    """
+    t = torch.as_tensor(stacks)
+    if t.dtype != torch.uint8:
+        raise ValueError(
+            f"stacks must be uint8 camera images (the network was trained on 8-bit images), "
+            f"got dtype {t.dtype}"
+        )
+    if t.ndim != 4 or tuple(t.shape[1:]) != spec.input_shape:
+        raise ValueError(
+            f"stacks must have shape (B, {', '.join(map(str, spec.input_shape))}), "
+            f"got {tuple(t.shape)}"
+        )
+    t = t.to(device) if device is not None else t
+    return t.to(torch.float32).mul_(1.0 / 255.0)
+
+
+def split_outputs(y: np.ndarray, spec: ModelSpec) -> dict[str, np.ndarray | None]:
+    """Raw outputs ``(B, len(outputs) * J)`` -> ``{"exc", "det"}`` arrays, piston 0 (radians)."""
+    j = spec.n_modes
+    out: dict[str, np.ndarray | None] = {"exc": None, "det": None}
+    for i, name in enumerate(spec.outputs):
+        part = np.array(y[:, i * j : (i + 1) * j], dtype=np.float32)
+        part[:, 0] = 0.0
+        out[name] = part
+    return out
+
+
+def predict(
+    model: nn.Module,
+    spec: ModelSpec,
+    stacks: np.ndarray | torch.Tensor,
+    *,
+    batch_size: int = 64,
+    device: Any = None,
+) -> dict[str, np.ndarray | None]:
+    """Excitation and detection aberrations predicted from focus stacks (radians).
+
+    Parameters
+    ----------
+    model, spec
+        As returned by :func:`load_model` (the module is switched to evaluation mode).
+    stacks
+        uint8 stacks ``(B, P, M, M)`` or a single ``(P, M, M)`` stack.
+    batch_size
+        Stacks per forward pass.
+    device
+        Where to run (default: the module's device).
+
+    Returns
+    -------
+    dict
+        ``{"exc": (B, J) or None, "det": (B, J) or None}`` float32 Zernike coefficients
+        ``Z1..ZJ`` in radians, piston column 0; ``None`` for a path the model does not output.
+        A single stack gives ``(1, J)`` arrays.
+    """
+    model = _unwrap(model)
+    if device is None:
+        try:
+            device = next(model.parameters()).device
+        except StopIteration:  # pragma: no cover - every architecture has parameters
+            device = torch.device("cpu")
+    t = torch.as_tensor(stacks)
+    if t.ndim == 3:
+        t = t[None]
+    if not (isinstance(batch_size, int) and batch_size >= 1):
+        raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    model.eval()
+    chunks = []
+    with torch.inference_mode():
+        for s in range(0, t.shape[0], batch_size):
+            x = normalise_input(t[s : s + batch_size], spec, device)
+            chunks.append(model(x).float().cpu().numpy())
+    y = np.concatenate(chunks) if chunks else np.zeros((0, spec.n_outputs), np.float32)
+    return split_outputs(y, spec)
