@@ -99,11 +99,10 @@ def test_the_pattern_is_drawn_with_the_slm_calibration(scope) -> None:
 def test_frames_drawn_from_several_threads_equal_the_reference_renderer() -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from napari_reflao.acquisition import _FastPatternRenderer
-    from napari_reflao.slm import SLMGeometry, SLMLayout
+    from napari_reflao.slm import FastPatternRenderer, SLMGeometry, SLMLayout
 
     layout = SLMLayout(det=SLMGeometry(centre_x_px=470.0, grey_2pi=212, rotation_deg=3.0))
-    fast, reference = _FastPatternRenderer(layout, J), PatternRenderer(layout, n_modes=J)
+    fast, reference = FastPatternRenderer(layout, J), PatternRenderer(layout, n_modes=J)
     pairs = [coefficients(seed, rms=0.8) for seed in range(12)]
     pairs += [(pairs[0][0], None), (None, pairs[1][1])]  # one half only: the other stays flat
     with ThreadPoolExecutor(4) as pool:  # the renderer's own worker is shared by all of them
@@ -118,9 +117,9 @@ def test_frames_drawn_from_several_threads_equal_the_reference_renderer() -> Non
 
 
 def test_a_half_shown_again_is_copied_and_equals_a_fresh_drawing() -> None:
-    from napari_reflao.acquisition import _FastPatternRenderer
+    from napari_reflao.slm import FastPatternRenderer
 
-    fast = _FastPatternRenderer(None, J)
+    fast = FastPatternRenderer(None, J)
     (e1, d1), (e2, d2), (e3, _) = (coefficients(s, rms=0.8) for s in (21, 22, 23))
     first = fast.frame(e1, d1)
     drawn: list[str] = []
@@ -134,7 +133,7 @@ def test_a_half_shown_again_is_copied_and_equals_a_fresh_drawing() -> None:
     first[:] = 0  # a caller's frame is its own: changing it does not touch what is kept
     again = fast.frame(e2, d1)  # new excitation, the same detection half
     assert drawn == ["exc"]
-    np.testing.assert_array_equal(again, _FastPatternRenderer(None, J).frame(e2, d1))
+    np.testing.assert_array_equal(again, FastPatternRenderer(None, J).frame(e2, d1))
     fast.frame(e1, d2)  # e1 is one of the two kept excitation halves
     assert drawn == ["exc", "det"]
     fast.frame(e3, d2)
@@ -281,3 +280,140 @@ def test_a_camera_timing_out_mid_dataset_keeps_what_was_written_and_resumes(scop
     ref = tmp_path / "ref.zarr"
     generate_dataset(ref, **kw)  # noise off: the resumed store equals one made in one go
     np.testing.assert_array_equal(images, open_store(ref).read()[0])
+
+
+# ------------------------------------------------------------------ the record of the SLM
+QUANTUM = 2 * np.pi / 256  # one grey level of phase
+
+
+def padded(c: np.ndarray, n: int = 28) -> np.ndarray:
+    out = np.zeros(n)
+    out[: c.size] = c
+    return out
+
+
+def test_a_new_microscope_flattens_the_slm_so_its_record_starts_true(scope) -> None:
+    assert np.array_equal(scope.exc_rad, np.zeros(28))
+    assert np.array_equal(scope.det_rad, np.zeros(28))
+    scope.display(*coefficients(30))  # a pattern left by an earlier script...
+    again = Microscope(scope.core)  # ...is not what a new microscope claims: it shows flat
+    assert not bench_of(scope.core).frame.any()
+    assert not again.exc_rad.any() and not again.det_rad.any()
+
+
+def test_the_record_is_what_was_displayed(scope) -> None:
+    exc, det = coefficients(31)
+    exc[0] = 5.0  # piston: no degree of freedom, recorded as 0
+    scope.display(exc, det)
+    want_exc = padded(exc)
+    want_exc[0] = 0.0
+    np.testing.assert_array_equal(scope.exc_rad, want_exc)
+    np.testing.assert_array_equal(scope.det_rad, padded(det))
+    scope.exc_rad[3] = 9.0  # a copy: the record is not changed through it
+    np.testing.assert_array_equal(scope.exc_rad, want_exc)
+    longer = np.r_[0.0, np.full(33, 0.01)]  # more modes than the record had: it grows
+    scope.display(None, longer)
+    assert scope.exc_rad.shape == scope.det_rad.shape == (34,)
+    np.testing.assert_array_equal(scope.det_rad, longer)
+
+
+def test_none_is_a_flat_half_and_a_half_is_kept_by_passing_it_back(scope) -> None:
+    exc, det = coefficients(32)
+    scope.display(exc, det)
+    scope.display(None, det)
+    assert not scope.exc_rad.any()
+    assert not bench_of(scope.core).frame[:, :960].any()  # the excitation half shows flat
+    _, det2 = coefficients(33)
+    scope.display(exc, det)
+    shown = bench_of(scope.core).frame[:, :960].copy()
+    scope.display(scope.exc_rad, det2)  # keep the excitation half, change the detection half
+    np.testing.assert_array_equal(scope.exc_rad, padded(exc))
+    np.testing.assert_array_equal(bench_of(scope.core).frame[:, :960], shown)
+
+
+def test_slm_changed_fires_after_each_display_with_copies(scope) -> None:
+    seen: list[tuple[np.ndarray, np.ndarray]] = []
+    scope.slm_changed.connect(lambda e, d: seen.append((e, d)))
+    exc, det = coefficients(34)
+    scope.display(exc, det)
+    assert len(seen) == 1
+    np.testing.assert_array_equal(seen[0][0], padded(exc))
+    np.testing.assert_array_equal(seen[0][1], padded(det))
+    seen[0][0][:] = 7.0  # a listener changing what it got does not change the record
+    np.testing.assert_array_equal(scope.exc_rad, padded(exc))
+
+
+def test_a_display_the_slm_refuses_keeps_the_record(scope, monkeypatch) -> None:
+    exc, det = coefficients(35)
+    scope.display(exc, det)
+    seen: list[object] = []
+    scope.slm_changed.connect(lambda *a: seen.append(a))
+    with pytest.raises(ValueError, match="uint8"):
+        scope.display_frame(np.zeros((1152, 1920), np.float64))
+    with pytest.raises(ValueError, match="exc_rad contains NaN"):
+        scope.display(np.array([0.0, np.nan]), None)
+
+    def refuse(*args: object) -> None:
+        raise RuntimeError("SLM write failed")
+
+    monkeypatch.setattr(scope.core, "displaySLMImage", refuse)  # the device refuses
+    with pytest.raises(RuntimeError, match="write failed"):
+        scope.display(*coefficients(36))
+    with pytest.raises(RuntimeError, match="write failed"):
+        next(scope.acquire([coefficients(37)]))
+    np.testing.assert_array_equal(scope.exc_rad, padded(exc))
+    np.testing.assert_array_equal(scope.det_rad, padded(det))
+    assert seen == []
+
+
+def test_a_raw_frame_is_recorded_as_the_coefficients_fitted_to_it(scope) -> None:
+    exc, det = coefficients(38, rms=0.8)
+    seen: list[object] = []
+    scope.slm_changed.connect(lambda *a: seen.append(a))
+    scope.display_frame(scope.frame(exc, det))
+    assert len(seen) == 1 and scope.exc_rad.shape == (28,)
+    assert np.abs(scope.exc_rad - padded(exc)).max() < QUANTUM
+    assert np.abs(scope.det_rad - padded(det)).max() < QUANTUM
+    assert scope.exc_rad[0] == scope.det_rad[0] == 0.0
+
+
+def test_acquire_records_the_last_pair_shown_once_at_the_end(scope) -> None:
+    pairs = [coefficients(39), coefficients(40), coefficients(41)]
+    seen: list[object] = []
+    scope.slm_changed.connect(lambda *a: seen.append(a))
+    stacks = scope.acquire(pairs)
+    next(stacks)
+    assert seen == []  # one signal per batch, not one per pair
+    for _ in stacks:
+        pass
+    assert len(seen) == 1
+    np.testing.assert_array_equal(scope.exc_rad, padded(pairs[-1][0]))
+    np.testing.assert_array_equal(scope.det_rad, padded(pairs[-1][1]))
+    stacks = scope.acquire(pairs)
+    next(stacks)
+    stacks.close()  # a batch stopped early: the SLM shows its first pair
+    np.testing.assert_array_equal(scope.exc_rad, padded(pairs[0][0]))
+
+
+def test_an_mda_leaves_the_record_at_its_last_event(scope) -> None:
+    pairs = [coefficients(42), (None, coefficients(43)[1])]
+    scope.run_mda(pairs, output=None)
+    assert not scope.exc_rad.any()  # None: a flat half
+    np.testing.assert_array_equal(scope.det_rad, padded(pairs[-1][1]))
+
+
+def test_every_path_to_the_slm_refuses_a_bad_frame_with_the_same_words(scope) -> None:
+    from napari_reflao.devices import SimulatedSLM
+    from napari_reflao.slm import phase_from_frame
+
+    # the device itself: the core casts a float frame to uint8 before the device sees it
+    paths = [scope.display_frame, SimulatedSLM().set_image, bench_of(scope.core).display,
+             lambda f: phase_from_frame(f, "exc", scope.layout)]
+    for bad, words in ((np.zeros((1152, 1920), np.float32), "must be uint8 grey levels"),
+                       (np.zeros((1080, 1920), np.uint8), r"shape \(1080, 1920\), expected")):
+        messages = set()
+        for path in paths:
+            with pytest.raises(ValueError, match=words) as info:
+                path(bad)
+            messages.add(str(info.value))
+        assert len(messages) == 1, messages

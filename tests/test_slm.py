@@ -6,6 +6,8 @@ from napari_reflao.slm import (
     PatternRenderer,
     SLMGeometry,
     SLMLayout,
+    check_frame,
+    coefficient_vector,
     coefficients_from_frame,
     frame_from_coefficients,
     half_field_at,
@@ -87,3 +89,31 @@ def test_bad_frames_and_geometry_are_refused():
         frame_from_coefficients(np.array([0, np.nan]), None)
     with pytest.raises(ValueError, match="renderer was built for"):
         PatternRenderer(n_modes=4).frame(np.zeros(6), None)
+
+
+def test_a_coefficient_vector_is_padded_or_truncated_with_piston_held_at_zero():
+    c = np.array([3.0, 0.1, -0.2])
+    np.testing.assert_array_equal(coefficient_vector(c, 5), [0, 0.1, -0.2, 0, 0])
+    np.testing.assert_array_equal(coefficient_vector(c, 2), [0, 0.1])
+    np.testing.assert_array_equal(coefficient_vector(None, 4), np.zeros(4))  # None: flat
+    out = coefficient_vector(c, 3)
+    out[1] = 9.0
+    assert c[1] == 0.1  # a fresh vector, never a view of the input
+    with pytest.raises(ValueError, match="exc_rad contains NaN or inf"):
+        coefficient_vector([0.0, np.inf], 28, "exc_rad")
+    with pytest.raises(ValueError, match=r"det_rad must be a 1-D .* shape \(2, 3\)"):
+        coefficient_vector(np.zeros((2, 3)), 28, "det_rad")
+    with pytest.raises(ValueError, match="1-D"):
+        coefficient_vector([], 28)
+
+
+def test_the_frame_check_refuses_a_phase_map_and_a_wrong_size():
+    frame = np.zeros((1152, 1920), np.uint8)
+    assert check_frame(frame, (1152, 1920)) is frame
+    with pytest.raises(ValueError, match="must be uint8 grey levels, got dtype float64"):
+        # never cast: radians would become grey levels 0..6
+        check_frame(frame.astype(float), (1152, 1920))
+    with pytest.raises(ValueError, match=r"shape \(1152, 1920\), expected \(1080, 1920\)"):
+        check_frame(frame, (1080, 1920))
+    with pytest.raises(ValueError, match="uint8"):
+        check_frame(frame.astype(bool), (1152, 1920))

@@ -15,10 +15,9 @@ from napari_reflao.devices import (
     MeadowlarkSLM,
     SimulatedSLM,
     bench_of,
-    check_slm_frame,
 )
 from napari_reflao.optics import parity_vector
-from napari_reflao.slm import PatternRenderer
+from napari_reflao.slm import PatternRenderer, check_frame
 
 SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
 CAMERAS = ("CamBefore", "CamFocus", "CamBehind")
@@ -122,7 +121,7 @@ def test_slm_frames_of_the_wrong_shape_or_dtype_are_refused(core) -> None:
     with pytest.raises(ValueError, match="uint8"):
         slm.set_image(np.zeros((1152, 1920), np.float32))
     with pytest.raises(ValueError, match=r"expected \(1152, 1920\)"):
-        check_slm_frame(np.zeros((1152, 960), np.uint8), (1152, 1920))
+        check_frame(np.zeros((1152, 960), np.uint8), (1152, 1920))
 
 
 def test_property_setters_emit_core_events(core) -> None:

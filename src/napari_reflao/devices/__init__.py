@@ -30,7 +30,7 @@ from napari_reflao.devices._sim_devices import (
     SimulatedSLM,
     bench_of,
 )
-from napari_reflao.devices._slm_base import GEOMETRY_PROPERTIES, ReflaoSLM, check_slm_frame
+from napari_reflao.devices._slm_base import GEOMETRY_PROPERTIES, ReflaoSLM
 
 __all__ = [
     "ABERRATION_PARITIES",
@@ -47,7 +47,6 @@ __all__ = [
     "SimulatedSLM",
     "bench_of",
     "bench_sample",
-    "check_slm_frame",
     "find_blink_sdk",
     "load_config",
     "symmetry_breaking",

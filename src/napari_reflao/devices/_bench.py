@@ -53,7 +53,7 @@ from napari_reflao.optics import (
     Sample,
     parity_vector,
 )
-from napari_reflao.slm import SLMLayout
+from napari_reflao.slm import SLMLayout, check_frame
 
 __all__ = [
     "ABERRATION_PARITIES",
@@ -484,13 +484,7 @@ class SimulatedBench:
 
         Showing the frame already displayed changes nothing (no new transition).
         """
-        f = np.asarray(frame)
-        if f.shape != self._layout.shape:
-            raise ValueError(
-                f"SLM frame has shape {f.shape}, expected {self._layout.shape} (height, width)"
-            )
-        if f.dtype != np.uint8:
-            raise ValueError(f"SLM frame must be uint8 grey levels, got dtype {f.dtype}")
+        f = check_frame(frame, self._layout.shape)
         now = time.perf_counter() if now_s is None else float(now_s)
         with self._lock:
             if f is self._current or np.array_equal(f, self._current):

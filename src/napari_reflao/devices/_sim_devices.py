@@ -390,12 +390,8 @@ class SimulatedSLM(_BenchUser, ReflaoSLM):
         bench = self._find_bench()
         if bench is None:
             return None
-        if bench.layout.shape != frame.shape:
-            raise ValueError(
-                f"SLM {self.get_label()!r}: frame {frame.shape} does not match the bench's SLM "
-                f"layout {bench.layout.shape}"
-            )
         bench.settle_ms = self.settle_ms
+        # the bench checks the frame against its own SLM layout (a bench built for another SLM)
         bench.display(frame, now_s)  # the pixels start to change now (prerender inside)
         return now_s
 

@@ -31,14 +31,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymmcore_plus.experimental.unicore import SLMDevice
 
-from napari_reflao.slm import SLMGeometry, SLMLayout
+from napari_reflao.slm import SLMGeometry, SLMLayout, check_frame
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from numpy.typing import DTypeLike
 
-__all__ = ["GEOMETRY_PROPERTIES", "ReflaoSLM", "check_slm_frame"]
+__all__ = ["GEOMETRY_PROPERTIES", "ReflaoSLM"]
 
 # property suffix -> (SLMGeometry field, type, limits)
 _GEOMETRY_FIELDS: dict[str, tuple[str, type, tuple[float, float]]] = {
@@ -57,27 +57,6 @@ GEOMETRY_PROPERTIES: dict[str, tuple[str, str]] = {
     for suffix, (fld, _, _) in _GEOMETRY_FIELDS.items()
 }
 """SLM property name -> (half, :class:`SLMGeometry` field), e.g. ``"ExcCentreX_px"``."""
-
-
-def check_slm_frame(frame: Any, shape: tuple[int, int]) -> np.ndarray:
-    """Validate an SLM frame: a ``shape`` (rows, cols) uint8 array; returns it as ndarray.
-
-    Raises
-    ------
-    ValueError
-        Naming the wrong shape or dtype (a float phase map is refused, never cast).
-    """
-    f = np.asarray(frame)
-    if f.dtype != np.uint8:
-        raise ValueError(
-            f"SLM frame must be uint8 grey levels, got dtype {f.dtype}; convert phases with "
-            "napari_reflao.slm.PatternRenderer / frame_from_coefficients"
-        )
-    if f.shape != tuple(shape):
-        raise ValueError(
-            f"SLM frame has shape {f.shape}, expected {tuple(shape)} (height, width) for this SLM"
-        )
-    return f
 
 
 class ReflaoSLM(SLMDevice):
@@ -175,7 +154,7 @@ class ReflaoSLM(SLMDevice):
 
     def set_image(self, pixels: np.ndarray) -> None:
         """Load a frame (uint8, 1152 x 1920); it shows after :meth:`display_image`."""
-        f = check_slm_frame(pixels, self.shape()).copy()
+        f = check_frame(pixels, self.shape()).copy()
         f.setflags(write=False)  # a private, read-only copy: the bench may keep it as is
         self._loaded = f
 

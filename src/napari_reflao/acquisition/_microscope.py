@@ -1,60 +1,43 @@
-"""The microscope as a script sees it: show (exc, det) coefficients, snap focus stacks, run MDAs.
+"""The :class:`Microscope`: one pymmcore-plus core seen as SLM + focus-stack cameras.
 
-A :class:`Microscope` wraps a pymmcore-plus core loaded from a config (simulated or real)::
-
-    from napari_reflao.acquisition import from_config
-
-    scope = from_config("mm_config/reflao_sim.cfg")
-    scope.display(exc_rad, det_rad)   # coefficients -> SLM frame -> displayed, settled
-    stack = scope.snap_stack()        # (3, 192, 192) uint8: before / at / behind focus
-
-- **Display.** Coefficients become a frame with a pattern renderer built from the SLM device's
-  geometry properties (``ExcCentreX_px`` ...), go to the SLM with ``setSLMImage`` /
-  ``displaySLMImage``, and the call returns only once the liquid crystal has settled (it sleeps
-  the SLM's ``SettleRemaining_ms``, then ``waitForDevice``): a stack snapped right after
-  :meth:`Microscope.display` never sees a half-formed pattern.
-- **Cameras.** Either a list of camera labels snapped in turn (the simulated rig: pymmcore-plus
-  0.18 cannot stream two Python cameras at once), or one camera with several channels (Micro-
-  Manager's Multi Camera combining the rig's three cameras). Each image is cropped to the
-  ``M x M`` stack plane around the optical axis (the image centre by default).
-- **Several z.** :meth:`Microscope.snap_stacks` moves the simulated bench's mirror, or the focus
-  stage when there is no bench.
-- **MDA.** :meth:`Microscope.mda_events` yields useq-schema ``MDAEvent`` s carrying the SLM frames
-  (``useq.SLMImage``); :meth:`Microscope.run_mda` runs them through ``core.mda.run`` with a
-  :class:`StackMDAEngine` (waits for the SLM, snaps every camera), so pymmcore-plus writers and
-  handlers apply.
-
-A camera that fails or times out raises :class:`CameraError`, naming the camera.
+It is also the one record of what each SLM half shows (:attr:`Microscope.exc_rad`,
+:attr:`Microscope.det_rad`, :attr:`Microscope.slm_changed`): every display through it updates
+the record, so nothing above it keeps its own copy.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
-from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from psygnal import Signal
 from pymmcore_plus import DeviceType
-from pymmcore_plus.mda import MDAEngine
 
-from napari_reflao._blas import one_blas_thread
-from napari_reflao.devices import GEOMETRY_PROPERTIES, check_slm_frame, load_config
-from napari_reflao.optics.zernike import noll_to_nm, zernike
-from napari_reflao.slm import PatternRenderer, SLMGeometry, SLMLayout
+from napari_reflao.acquisition._mda import StackMDAEngine
+from napari_reflao.acquisition._notifications import (
+    stop_notifications,
+    stop_notifications_at_exit,
+)
+from napari_reflao.devices import GEOMETRY_PROPERTIES, load_config
+from napari_reflao.slm import (
+    FastPatternRenderer,
+    SLMGeometry,
+    SLMLayout,
+    check_frame,
+    coefficient_vector,
+    coefficients_from_frame,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Sequence
     from concurrent.futures import Future
 
     import useq
-
-__all__ = ["CameraError", "Microscope", "StackMDAEngine", "from_config"]
 
 
 class CameraError(RuntimeError):
@@ -63,234 +46,6 @@ class CameraError(RuntimeError):
     def __init__(self, camera: str, message: str) -> None:
         self.camera = camera
         super().__init__(f"camera {camera!r} failed to deliver an image: {message}")
-
-
-# ------------------------------------------------------------------------------ fast frames
-_RIM = 1 << 14  # rim-angle table size of _FastPatternRenderer
-_RECENT_HALVES = 2  # halves kept per side: a fixed half, or the last two of a revert
-_BAND_ROWS = 192  # rows drawn at a time: 192 x 960 float32 = 737 kB, inside a core's L2
-
-
-class _FastPatternRenderer(PatternRenderer):
-    """:class:`PatternRenderer` frames in a few milliseconds instead of ~20.
-
-    Inside a half's pupil circle the pattern ``sum_j c_j Z_j`` is a polynomial of total degree
-    ``n_max`` in the pattern coordinates, hence in the pixel coordinates (the geometry is
-    affine): on the pixel grid it is ``V P U^T`` with ``(n_max + 1)``-column Chebyshev factors
-    ``U`` (columns) and ``V`` (rows) -- a rank-7 product for 28 modes. Outside the circle the
-    pattern holds its rim value (``rho`` clamped to 1), a function of the angle only: a table of
-    16384 rim angles, linearly interpolated (error < 1e-6 rad). The grey levels equal
-    :meth:`PatternRenderer.frame` except where float32 rounding moves a pixel across a
-    grey-level boundary (one level, ~1e-4 of the pixels).
-
-    The two halves are drawn at the same time: the excitation half on a shared worker thread
-    (:func:`_frame_pool`), the detection half by the caller, each into its own columns of the
-    frame (numpy releases the GIL in this work). If the worker has not started the excitation
-    half by the time the caller is done (busy with another frame, or not scheduled yet), the
-    caller draws it too. Each pixel is computed the same way either way, so the frame does not
-    depend on which thread drew it; :meth:`frame` may be called from several threads.
-
-    The last two halves drawn on each side are kept: a half whose coefficients did not change
-    (the flat excitation of a detection dataset, the fixed detection half of a guide-star loop,
-    a revert) is copied, not drawn again.
-    """
-
-    def __init__(self, layout: SLMLayout | None = None, n_modes: int = 28) -> None:
-        super().__init__(layout, n_modes)
-        self._plans: dict[str, tuple[Any, ...]] = {}
-        # the last halves drawn, per half: (coefficient bytes, read-only uint8 half)
-        self._recent: dict[str, list[tuple[bytes, np.ndarray]]] = {"exc": [], "det": []}
-        self._recent_lock = threading.Lock()
-
-    def _recall(self, half: str, coef: np.ndarray) -> np.ndarray | None:
-        key = coef.tobytes()
-        with self._recent_lock:
-            for k, drawn in self._recent[half]:
-                if k == key:
-                    return drawn
-        return None
-
-    def _remember(self, half: str, coef: np.ndarray, drawn: np.ndarray) -> None:
-        drawn.setflags(write=False)
-        with self._recent_lock:
-            recent = self._recent[half]
-            recent.insert(0, (coef.tobytes(), drawn))
-            del recent[_RECENT_HALVES:]
-
-    def _plan(self, half: str) -> tuple[Any, ...]:
-        if half not in self._plans:
-            geometry = self.layout.geometry(half)
-            self._plans[half] = _half_plan(geometry, self.layout.half_shape, self.n_modes)
-        return self._plans[half]
-
-    def _coefficients(self, half: str, c: Any) -> np.ndarray:
-        """Checked coefficients of one half -> modes ``Z_2 .. Z_J`` in grey levels."""
-        return self._modes(half, c) * (self.layout.geometry(half).grey_2pi / (2 * np.pi))
-
-    def _draw_half(self, frame: np.ndarray, half: str, coef: np.ndarray) -> None:
-        """Write one half's grey levels (``coef`` from :meth:`_coefficients`) into ``frame``.
-
-        Band by band (:data:`_BAND_ROWS` rows): each band's float work stays in the core's cache
-        from the polynomial product to the 8-bit write.
-        """
-        lay = self.layout
-        tensor, cheb_u, cheb_v, bands, rim = self._plan(half)
-        p = (tensor @ coef).astype(np.float32)  # p[a, b] of T_a(u) T_b(v), grey levels
-        right = p.T @ cheb_u.T  # (deg + 1, cols)
-        t = rim @ coef
-        t0 = t[:-1].astype(np.float32)
-        dt = np.diff(t).astype(np.float32)
-        grey_2pi = lay.geometry(half).grey_2pi
-        out = frame[:, lay.window(half)]
-        # K = 7 products: on one BLAS thread (two wait for a core on a busy machine)
-        with one_blas_thread():
-            for r0, r1, outside, i0, w in bands:
-                levels = cheb_v[r0:r1] @ right  # (rows, cols)
-                val = dt[i0]
-                val *= w
-                val += t0[i0]
-                levels.ravel()[outside] = val  # outside: boolean mask (faster than indices)
-                np.rint(levels, out=levels)
-                if grey_2pi == 256:
-                    # int32 -> uint8 assignment wraps modulo 256: the phase wrap, on integers
-                    out[r0:r1] = levels.astype(np.int32)
-                else:
-                    out[r0:r1] = np.remainder(levels.astype(np.int32), grey_2pi)
-
-    def frame(self, exc_rad: np.ndarray | None, det_rad: np.ndarray | None) -> np.ndarray:
-        """The uint8 frame for (exc, det) coefficients (radians; ``None`` = flat half)."""
-        lay = self.layout
-        frame = np.zeros(lay.shape, dtype=np.uint8)
-        jobs = []
-        for half, c in (("exc", exc_rad), ("det", det_rad)):
-            if c is None:
-                continue
-            coef = self._coefficients(half, c)
-            drawn = self._recall(half, coef)
-            if drawn is not None:  # a half shown a moment ago (a fixed half, a revert)
-                frame[:, lay.window(half)] = drawn
-            else:
-                jobs.append((half, coef))
-                self._plan(half)  # built here, not on the worker
-        if len(jobs) == 2:
-            other = _frame_pool().submit(self._draw_half, frame, *jobs[0])
-            try:
-                self._draw_half(frame, *jobs[1])
-            finally:
-                if other.cancel():  # not started by the worker: draw it here
-                    self._draw_half(frame, *jobs[0])
-                else:
-                    other.result()  # re-raises what went wrong on the worker
-        else:
-            for job in jobs:
-                self._draw_half(frame, *job)
-        for half, coef in jobs:
-            self._remember(half, coef, frame[:, lay.window(half)].copy())
-        if lay.lut is not None:
-            frame = np.asarray(lay.lut, dtype=np.uint8)[frame]
-        return frame
-
-
-_POOL: tuple[int, ThreadPoolExecutor] | None = None
-_POOL_LOCK = threading.Lock()
-
-
-def _frame_pool() -> ThreadPoolExecutor:
-    """The one-thread executor that draws excitation halves, created on first use.
-
-    One per process (a forked child makes its own). Its thread waits idle between frames and
-    is joined at interpreter exit (``concurrent.futures`` shuts its executors down).
-    """
-    global _POOL
-    pool = _POOL
-    if pool is not None and pool[0] == os.getpid():
-        return pool[1]
-    with _POOL_LOCK:
-        if _POOL is None or _POOL[0] != os.getpid():
-            _POOL = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="reflao-frame"))
-        return _POOL[1]
-
-
-@lru_cache(maxsize=4)
-def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tuple[Any, ...]:
-    """Constants of one SLM half for :class:`_FastPatternRenderer` (4 kept, shared)."""
-    rows, cols = half_shape
-    modes = range(2, n_modes + 1)
-    deg = max(noll_to_nm(j)[0] for j in modes)
-    u = (np.arange(cols) - g.centre_x_px) / g.radius_px
-    v = (np.arange(rows) - g.centre_y_px) / g.radius_px
-    s = max(1.0, float(np.abs(u).max()), float(np.abs(v).max()))
-    pairs = [(a, b) for a in range(deg + 1) for b in range(deg + 1 - a)]
-    # exact fit of each mode by the total-degree Chebyshev basis on points of the disk
-    n_r, n_t = 3 * deg + 6, 6 * deg + 8
-    rr = np.sqrt((np.arange(n_r) + 0.5) / n_r)
-    tt = (np.arange(n_t) + 0.5) * (2 * np.pi / n_t)
-    rho, th = (a.ravel() for a in np.meshgrid(rr, tt))
-    px, py = g.pattern_to_pixel(rho * np.cos(th), rho * np.sin(th))
-    cu = np.polynomial.chebyshev.chebvander((px - g.centre_x_px) / g.radius_px / s, deg)
-    cv = np.polynomial.chebyshev.chebvander((py - g.centre_y_px) / g.radius_px / s, deg)
-    a = np.stack([cu[:, i] * cv[:, k] for i, k in pairs], axis=1)
-    z = np.stack([zernike(j, rho, th) for j in modes], axis=1)
-    sol, *_ = np.linalg.lstsq(a, z, rcond=None)
-    err = float(np.abs(a @ sol - z).max())
-    if err > 1e-8:  # pragma: no cover - a polynomial is fitted exactly
-        raise RuntimeError(f"polynomial pattern fit failed (error {err:.2e})")
-    tensor = np.zeros((deg + 1, deg + 1, len(modes)))
-    for k, (i, m) in enumerate(pairs):
-        tensor[i, m] = sol[k]
-    cheb_u = np.polynomial.chebyshev.chebvander(u / s, deg).astype(np.float32)
-    cheb_v = np.polynomial.chebyshev.chebvander(v / s, deg).astype(np.float32)
-    yy, xx = np.mgrid[0:rows, 0:cols]
-    x, y = g.pixel_to_pattern(xx, yy)
-    outside_2d = np.hypot(x, y) >= 1.0
-    bands = []
-    for r0 in range(0, rows, _BAND_ROWS):
-        r1 = min(r0 + _BAND_ROWS, rows)
-        outside = outside_2d[r0:r1].ravel()
-        ang = np.arctan2(y[r0:r1].ravel()[outside], x[r0:r1].ravel()[outside])
-        f = (ang + np.pi) * (_RIM / (2 * np.pi))
-        i0 = np.minimum(np.floor(f).astype(np.int64), _RIM - 1)
-        w = (f - i0).astype(np.float32)
-        for arr in (outside, i0, w):
-            arr.setflags(write=False)
-        bands.append((r0, r1, outside, i0, w))
-    t = np.arange(_RIM + 1) * (2 * np.pi / _RIM) - np.pi
-    rim = np.stack([zernike(j, np.ones_like(t), t) for j in modes], axis=1)
-    for arr in (tensor, cheb_u, cheb_v, rim):
-        arr.setflags(write=False)
-    return (tensor, cheb_u, cheb_v, tuple(bands), rim)
-
-
-# ------------------------------------------------------------------------------ microscope
-def _stop_notifications(core: Any) -> None:
-    """Stop MMCore's notification thread of ``core`` (its events no longer reach Python).
-
-    MMCore delivers device events to Python from a C++ thread. One still delivering while the
-    interpreter finalises is torn down by the interpreter inside a C++ ``catch (...)``, which
-    aborts the process ("FATAL: exception not rethrown", exit code 134) after all work is
-    done. Unregistering the callback joins that thread first.
-    """
-    import pymmcore
-
-    try:
-        pymmcore.CMMCore.registerCallback(core, None)
-    except Exception:  # pragma: no cover - a core without a callback slot
-        pass
-
-
-def _stop_notifications_at_exit(core: Any) -> None:
-    """Call :func:`_stop_notifications` on ``core`` at interpreter exit (if it still lives)."""
-    import atexit
-    import weakref
-
-    ref = weakref.ref(core)
-
-    def stop() -> None:
-        c = ref()
-        if c is not None:
-            _stop_notifications(c)
-
-    atexit.register(stop)
 
 
 class Microscope:
@@ -315,13 +70,25 @@ class Microscope:
         even-sized crops), one pair for all cameras or a mapping label -> pair. Default: the
         centre of each camera's image when the microscope is built.
     n_modes
-        Zernike modes the pattern renderer starts with (grows on demand).
+        Zernike modes ``J`` the pattern renderer and the SLM record start with (both grow when
+        coefficients with more modes come); at least 2.
 
     Notes
     -----
     The SLM patterns are drawn with the SLM device's geometry properties (the calibration);
     on the simulated rig the bench's physical layout defaults to the same values.
+
+    **What the SLM shows.** The microscope is the one record of the coefficients each half
+    shows: :attr:`exc_rad` and :attr:`det_rad` (``(J,)`` radians, piston 0), updated by
+    :meth:`display`, :meth:`display_frame`, :meth:`acquire` and the MDA engine, each time with
+    :attr:`slm_changed`. Building a microscope shows a flat frame, so the record starts true
+    (zeros). A display the SLM refuses leaves the record as it was. Frames sent to the core
+    directly (``setSLMImage``) bypass the record.
     """
+
+    slm_changed = Signal(object, object)
+    """``(exc_rad, det_rad)`` now shown (``(J,)`` radians each, copies); emitted after each
+    successful display, in the thread that displayed."""
 
     def __init__(
         self,
@@ -343,9 +110,15 @@ class Microscope:
             raise ValueError(f"stack_size_px must be >= 1, got {stack_size_px}")
         self._stack_size = None if stack_size_px is None else int(stack_size_px)
         self._axis = self._axes(axis_px)
+        if int(n_modes) < 2:
+            raise ValueError(f"n_modes must be >= 2, got {n_modes}")
         self._n_modes = int(n_modes)
-        self._renderer: _FastPatternRenderer | None = None
+        self._renderer: FastPatternRenderer | None = None
         self._owns_core = False
+        # (exc, det) shown, replaced as one tuple: a reader never sees halves of two displays
+        self._shown = (np.zeros(self._n_modes), np.zeros(self._n_modes))
+        # what the SLM showed before is unknown (a pattern left by an earlier script): flatten
+        self._show(np.zeros((core.getSLMHeight(self.slm), core.getSLMWidth(self.slm)), np.uint8))
 
     @property
     def stack_size_px(self) -> int:
@@ -381,7 +154,7 @@ class Microscope:
         from pymmcore_plus.experimental.unicore import UniMMCore
 
         core = UniMMCore()
-        _stop_notifications_at_exit(core)
+        stop_notifications_at_exit(core)
         load_config(core, path, adapter_paths=adapter_paths)
         scope = cls(core, **kwargs)
         scope._owns_core = True
@@ -394,7 +167,7 @@ class Microscope:
         """Unload the devices of a core this microscope created (:meth:`from_config`)."""
         if self._owns_core:
             self.core.unloadAllDevices()
-            _stop_notifications(self.core)
+            stop_notifications(self.core)
             self._owns_core = False
 
     def __enter__(self) -> Microscope:
@@ -491,11 +264,11 @@ class Microscope:
             det=SLMGeometry(**geometry["det"]),
         )
 
-    def _get_renderer(self, n_modes: int) -> _FastPatternRenderer:
+    def _get_renderer(self, n_modes: int) -> FastPatternRenderer:
         layout = self.layout
         r = self._renderer
         if r is None or r.layout != layout or r.n_modes < n_modes:
-            r = _FastPatternRenderer(layout, max(n_modes, self._n_modes))
+            r = FastPatternRenderer(layout, max(n_modes, self._n_modes))
             self._renderer = r
         return r
 
@@ -507,6 +280,16 @@ class Microscope:
         sizes = [np.size(c) for c in (exc_rad, det_rad) if c is not None]
         return self._get_renderer(max(sizes, default=2)).frame(exc_rad, det_rad)
 
+    @property
+    def exc_rad(self) -> np.ndarray:
+        """Coefficients the excitation (left) half shows: ``(J,)`` radians, a copy."""
+        return self._shown[0].copy()
+
+    @property
+    def det_rad(self) -> np.ndarray:
+        """Coefficients the detection (right) half shows: ``(J,)`` radians, a copy."""
+        return self._shown[1].copy()
+
     def display(self, exc_rad: Any, det_rad: Any) -> None:
         """Show excitation and detection coefficients (``(J,)``, radians) and wait until settled.
 
@@ -514,24 +297,72 @@ class Microscope:
         ----------
         exc_rad, det_rad
             Zernike coefficients (Noll ``Z_1 .. Z_J``, radians) of the left (excitation) and
-            right (detection) SLM halves; ``None`` for a flat half.
+            right (detection) SLM halves. ``None`` is a flat half (all zeros); to keep what a
+            half shows, pass it back (``scope.display(new_exc, scope.det_rad)``).
+
+        Raises
+        ------
+        ValueError
+            For coefficients that are not a finite 1-D vector; the record stays as it was.
         """
-        self.display_frame(self.frame(exc_rad, det_rad))
+        shown = self._as_record(exc_rad, det_rad)
+        self._show(self.frame(exc_rad, det_rad))
+        self._record(*shown)
 
     def display_frame(self, frame: np.ndarray) -> None:
         """Show a uint8 SLM frame and return once the SLM has settled.
+
+        The record (:attr:`exc_rad`, :attr:`det_rad`) becomes the coefficients fitted to the
+        frame (:func:`~napari_reflao.slm.coefficients_from_frame`, a few hundred ms): for a
+        Zernike pattern, its coefficients to within grey-level quantisation; for any other
+        frame, the Zernike pattern nearest to it.
 
         Raises
         ------
         ValueError
             For a frame of the wrong shape or dtype (pymmcore-plus would cast a float frame to
-            uint8 silently).
+            uint8 silently), or whose pupil circles lie outside the SLM halves (nothing to fit
+            the record to); nothing is shown then.
         """
+        layout = self.layout
+        f = check_frame(frame, layout.shape)
+        fitted = coefficients_from_frame(f, self._shown[0].size, layout)
+        self._show(f)
+        self._record(fitted[0], fitted[1])
+
+    def _show(self, frame: np.ndarray) -> None:
+        """Check a frame, show it and wait until settled; raises before showing a bad frame."""
         core = self.core
-        f = check_slm_frame(frame, (core.getSLMHeight(self.slm), core.getSLMWidth(self.slm)))
+        f = check_frame(frame, (core.getSLMHeight(self.slm), core.getSLMWidth(self.slm)))
         core.setSLMImage(self.slm, f)
         core.displaySLMImage(self.slm)
         self.wait_for_slm()
+
+    def _as_record(self, exc_rad: Any, det_rad: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Checked ``(J,)`` copies of a pair (``None`` flat); ``J`` grows to the modes given."""
+        sizes = [np.size(c) for c in (exc_rad, det_rad) if c is not None]
+        n = max([self._shown[0].size, *sizes])
+        return coefficient_vector(exc_rad, n, "exc_rad"), coefficient_vector(det_rad, n, "det_rad")
+
+    def _record(self, exc: np.ndarray, det: np.ndarray) -> None:
+        """The SLM now shows ``(exc, det)`` (fresh ``(J,)`` vectors): record it, tell listeners."""
+        self._shown = (exc, det)
+        self.slm_changed.emit(exc.copy(), det.copy())
+
+    def _record_event(self, event: useq.MDAEvent) -> None:
+        """Record what an MDA event's SLM image shows (see :class:`StackMDAEngine`)."""
+        shown = event.metadata.get("reflao")
+        if shown is not None:  # an event of :meth:`mda_events`: its coefficients
+            self._record(*self._as_record(shown.get("exc_rad"), shown.get("det_rad")))
+            return
+        frame = np.asarray(event.slm_image)
+        layout = self.layout
+        if frame.ndim == 0:  # one grey level everywhere: a uniform phase, flat
+            self._record(*self._as_record(None, None))
+        elif frame.dtype == np.uint8 and frame.shape == layout.shape:
+            fitted = coefficients_from_frame(frame, self._shown[0].size, layout)
+            self._record(fitted[0], fitted[1])
+        # else pymmcore-plus refused the frame (it only logs that): the SLM shows what it showed
 
     def wait_for_slm(self) -> None:
         """Wait until the SLM's displayed pattern has settled.
@@ -651,6 +482,12 @@ class Microscope:
         ------
         ndarray
             ``(P, M, M)`` uint8 per pair, in order.
+
+        Notes
+        -----
+        The record (:attr:`exc_rad`, :attr:`det_rad`, :attr:`slm_changed`) is updated once,
+        when the generator ends (exhausted, failed or closed), to the last pair shown: one
+        signal per batch, not per pair.
         """
         pairs = iter(coefficients)
         first = next(pairs, None)
@@ -661,25 +498,31 @@ class Microscope:
         sizes = [np.size(c) for c in first if c is not None]
         renderer = self._get_renderer(max(sizes, default=2))
 
-        def draw(pair: Any) -> np.ndarray:
+        def draw(pair: Any) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
             exc, det = pair
             need = max([np.size(c) for c in (exc, det) if c is not None], default=2)
             if need > renderer.n_modes:
                 raise ValueError(
                     f"coefficients have {need} modes, the first pair had {renderer.n_modes}"
                 )
-            return renderer.frame(exc, det)
+            return renderer.frame(exc, det), self._as_record(exc, det)
 
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            pending: Future[np.ndarray] | None = pool.submit(draw, first)
-            while pending is not None:
-                frame = check_slm_frame(pending.result(), shape)
-                core.setSLMImage(self.slm, frame)
-                core.displaySLMImage(self.slm)
-                nxt = next(pairs, None)
-                pending = None if nxt is None else pool.submit(draw, nxt)
-                self.wait_for_slm()
-                yield self.snap_stack()
+        shown: tuple[np.ndarray, np.ndarray] | None = None
+        try:
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                pending: Future[Any] | None = pool.submit(draw, first)
+                while pending is not None:
+                    frame, pair = pending.result()
+                    core.setSLMImage(self.slm, check_frame(frame, shape))
+                    core.displaySLMImage(self.slm)
+                    shown = pair
+                    nxt = next(pairs, None)
+                    pending = None if nxt is None else pool.submit(draw, nxt)
+                    self.wait_for_slm()
+                    yield self.snap_stack()
+        finally:
+            if shown is not None:
+                self._record(*shown)
 
     def _z_control(self) -> tuple[str, str | None, float]:
         """(kind, label, current z): the bench mirror, or the focus stage."""
@@ -824,43 +667,6 @@ class Microscope:
             "axis_px": {k: list(v) for k, v in self._axis.items()},
             "slm_layout": asdict(self.layout),
         }
-
-
-# ------------------------------------------------------------------------------ MDA engine
-class StackMDAEngine(MDAEngine):
-    """pymmcore-plus ``MDAEngine`` for focus stacks: waits for the SLM, snaps every plane.
-
-    The stock engine displays an event's SLM image and snaps immediately (no settle wait), and
-    snaps only the current camera. This engine displays, waits until the SLM has settled
-    (:meth:`Microscope.wait_for_slm`), then snaps each of the microscope's cameras (or the
-    channels of its multi-channel camera), yielding one frame per plane with index ``"cam"``
-    (as pymmcore-plus does for Multi Camera). Frames are full camera images. The yielded events
-    drop ``slm_image`` (2.2 MB per frame in metadata); ``metadata["reflao"]`` keeps the
-    coefficients. A camera error raises :class:`CameraError` (the stock engine only logs it).
-    """
-
-    def __init__(self, microscope: Microscope, **kwargs: Any) -> None:
-        super().__init__(microscope.core, **kwargs)
-        self.microscope = microscope
-
-    def exec_single_event(self, event: useq.MDAEvent) -> Iterator[Any]:
-        """Display the event's SLM image, wait for it to settle, snap every plane."""
-        scope = self.microscope
-        core = self.mmcore
-        if event.slm_image is not None:
-            core.displaySLMImage(event.slm_image.device or core.getSLMDevice())
-            scope.wait_for_slm()
-            event = event.model_copy(update={"slm_image": None})
-        t0 = event.metadata.get("runner_t0") or time.perf_counter()
-        frames = list(scope.snap_frames())
-        elapsed_ms = (time.perf_counter() - t0) * 1000
-        for k, (label, img) in enumerate(frames):
-            sub = event
-            if len(frames) > 1:
-                sub = event.model_copy(update={"index": {**event.index, "cam": k}})
-            device = core.getPhysicalCameraDevice(k) if scope.multi_channel else label
-            meta = self.get_frame_metadata(sub, runner_time_ms=elapsed_ms, camera_device=device)
-            yield img, sub, meta
 
 
 def from_config(path: str | Path, **kwargs: Any) -> Microscope:

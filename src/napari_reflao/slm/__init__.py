@@ -1,0 +1,37 @@
+"""Zernike coefficients <-> SLM frames: two halves, pupil geometry, phase wrapping, grey levels.
+
+The SLM (Meadowlark HSP1920: 1920 x 1152 pixels, 8-bit) is split into a left half for the
+excitation path and a right half for the detection path (:data:`HALVES`).
+
+- :class:`SLMLayout`, :class:`SLMGeometry` -- the frame size and where each half's pupil lies.
+- :func:`frame_from_coefficients`, :func:`pattern_phase` -- the reference pattern;
+  :class:`PatternRenderer` caches each half's basis; :class:`FastPatternRenderer` draws the same
+  frames in a few milliseconds (what an acquisition uses).
+- :func:`phase_from_frame`, :func:`half_field_at`, :func:`coefficients_from_frame` -- read a
+  frame back.
+- :func:`coefficient_vector`, :func:`check_frame` -- the one check of a coefficient vector and of
+  a frame, shared by every path to the SLM.
+
+Import from here, not from the underscore modules.
+"""
+
+from napari_reflao.slm._checks import check_frame, coefficient_vector
+from napari_reflao.slm._fast import FastPatternRenderer
+from napari_reflao.slm._layout import HALVES, SLMGeometry, SLMLayout
+from napari_reflao.slm._readback import coefficients_from_frame, half_field_at, phase_from_frame
+from napari_reflao.slm._render import PatternRenderer, frame_from_coefficients, pattern_phase
+
+__all__ = [
+    "HALVES",
+    "FastPatternRenderer",
+    "PatternRenderer",
+    "SLMGeometry",
+    "SLMLayout",
+    "check_frame",
+    "coefficient_vector",
+    "coefficients_from_frame",
+    "frame_from_coefficients",
+    "half_field_at",
+    "pattern_phase",
+    "phase_from_frame",
+]
