@@ -15,6 +15,7 @@ from napari_reflao.datasets._generate import (
     generate_dataset,
     iter_generate,
     noise_rng,
+    repair_store,
 )
 from napari_reflao.datasets._recipes import (
     DATASET_KINDS,
@@ -25,6 +26,7 @@ from napari_reflao.datasets._recipes import (
 )
 from napari_reflao.datasets._store import (
     DEFAULT_CHUNK_SIZE,
+    CorruptStoreError,
     DatasetStore,
     NotADatasetStoreError,
     StoreExistsError,
@@ -33,17 +35,21 @@ from napari_reflao.datasets._store import (
     open_store,
     split_indices,
 )
+from napari_reflao.datasets._verify import StoreProblem, StoreReport, verify_store
 
 __all__ = [
     "BACKENDS",
     "DATASET_KINDS",
     "DEFAULT_CHUNK_SIZE",
     "Acquisition",
+    "CorruptStoreError",
     "DatasetStore",
     "FocusStackDataset",
     "GenerationReport",
     "NotADatasetStoreError",
     "StoreExistsError",
+    "StoreProblem",
+    "StoreReport",
     "create_store",
     "draw_modulation",
     "draw_modulations",
@@ -54,7 +60,9 @@ __all__ = [
     "open_store",
     "recipe_coefficients",
     "recipe_rms",
+    "repair_store",
     "split_indices",
+    "verify_store",
 ]
 
 

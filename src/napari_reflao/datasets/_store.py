@@ -16,15 +16,23 @@ Appends are atomic per chunk: :meth:`DatasetStore.append` writes the chunk's ima
 coefficients, and only then raises the ``n_completed`` attribute. Every reader stops at
 ``n_completed``; a chunk torn by a killed process (files half-written, or written but not yet
 counted) is invisible, and a resumed generation rewrites it.
+
+Lost data never reads back silently. zarr returns the fill value for a chunk that is not there,
+so :func:`open_store` validates the metadata against the attributes and checks that the file of
+every counted chunk exists (one ``stat`` per chunk and array), every read re-checks the files it
+touches and turns a chunk that does not decode into :class:`CorruptStoreError`, naming the
+chunk, its samples and the repair (``docs/datasets.md``, "Verification and repair").
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import stat
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeGuard
 
 import numpy as np
 
@@ -37,6 +45,7 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "STORE_FORMAT",
+    "CorruptStoreError",
     "DatasetStore",
     "NotADatasetStoreError",
     "StoreExistsError",
@@ -67,6 +76,117 @@ class StoreExistsError(FileExistsError, ValueError):
 class NotADatasetStoreError(FileNotFoundError, ValueError):
     """The path does not exist or does not hold a napari-reflao dataset store."""
 
+
+class CorruptStoreError(ValueError):
+    """A dataset store is damaged: data it counts is lost, or its metadata was edited.
+
+    Raised by every read path (:func:`open_store`, :meth:`DatasetStore.read`,
+    :func:`iter_batches`, ``FocusStackDataset``, resuming) instead of reading fill values or
+    failing deep inside zarr. The message is one line: the store, the damaged file (a chunk such
+    as ``images/c/1/0/0/0`` with the samples it holds, or a metadata file) and what to do.
+
+    Attributes
+    ----------
+    path
+        The store.
+    key
+        The damaged file, relative to the store (``"images/c/1/0/0/0"``,
+        ``"coefficients/zarr.json"``, ``"zarr.json"``), or ``None``.
+    samples
+        Half-open range ``(start, stop)`` of the samples the damaged chunk holds, or ``None``
+        for metadata.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | Path,
+        key: str | None = None,
+        samples: tuple[int, int] | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.path = Path(path)
+        self.key = key
+        self.samples = samples
+
+
+def repair_command(path: str | Path) -> str:
+    """The command that repairs a damaged store (re-renders lost chunks, rewrites metadata)."""
+    return f"reflao simulate --resume --repair --out {path}"
+
+
+def _samples_text(samples: tuple[int, int]) -> str:
+    lo, hi = samples
+    return f"sample {lo}" if hi - lo == 1 else f"samples {lo}-{hi - 1}"
+
+
+def _chunk_error(
+    path: Path, key: str, samples: tuple[int, int], problem: str, more: Sequence[str] = ()
+) -> CorruptStoreError:
+    """The error for a counted chunk that is lost (``more``: further damaged chunks' keys)."""
+    also = ""
+    if more:
+        shown = ", ".join(more[:3]) + (f" and {len(more) - 3} more" if len(more) > 3 else "")
+        also = f" (also damaged: {shown})"
+    return CorruptStoreError(
+        f"dataset store {path} is damaged: chunk {key} ({_samples_text(samples)}) {problem}"
+        f"{also}; run `{repair_command(path)}` to re-render the lost samples from (seed, index)",
+        path=path, key=key, samples=samples,
+    )
+
+
+def _array_meta_error(path: Path, name: str, problem: str) -> CorruptStoreError:
+    """The error for an array's ``zarr.json`` that contradicts the store's attributes."""
+    key = f"{name}/zarr.json"
+    return CorruptStoreError(
+        f"dataset store {path} is damaged: {key} {problem}; run `{repair_command(path)}` to "
+        "rewrite it from the store's attributes",
+        path=path, key=key,
+    )
+
+
+def _root_error(path: Path, problem: str) -> CorruptStoreError:
+    """The error for damaged root attributes (the dataset's description: nothing rebuilds it)."""
+    return CorruptStoreError(
+        f"dataset store {path} is damaged: {problem}; restore {path / 'zarr.json'} from a "
+        "backup, or delete the store and generate it again",
+        path=path, key="zarr.json",
+    )
+
+
+def _one_line(exc: BaseException, limit: int = 120) -> str:
+    """``Type: message`` of an exception on one line, at most ``limit`` characters."""
+    # the first sentence only: zarr's checksum error goes on with raw bytes reprs
+    text = " ".join(f"{type(exc).__name__}: {str(exc).split('. ')[0]}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _settle_zarr(timeout_s: float = 10.0) -> None:
+    """Let zarr's event loop finish the reads that a failed read left in flight.
+
+    zarr gathers a read's chunk tasks on its own event-loop thread; when one fails, the others
+    are still pending, and a process that exits right after the error (a CLI) destroys them:
+    a flood of ``Task was destroyed but it is pending!`` on stderr. Waiting for them (a few
+    milliseconds) keeps a failed read's shutdown clean. Best effort: never hides the real error.
+    """
+    import asyncio
+
+    try:
+        from zarr.core.sync import sync
+    except ImportError:  # pragma: no cover - zarr layout changed; nothing to settle then
+        return
+
+    async def others_done() -> None:
+        me = asyncio.current_task()
+        pending = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+        if pending:
+            await asyncio.wait(pending, timeout=timeout_s)
+
+    try:
+        sync(others_done())
+    except Exception:  # the caller raises the error that matters
+        pass
 
 
 
@@ -128,13 +248,250 @@ def _coefficient_codecs() -> list[Any]:
     return [ZstdCodec(level=3)]
 
 
+def _create_arrays(
+    group: Any, n: int, shape: tuple[int, ...], chunk_size: int, n_modes: int
+) -> None:
+    """The two arrays of a store (also how a damaged array ``zarr.json`` is rebuilt)."""
+    group.create_array(
+        "images",
+        shape=(n, *shape),
+        chunks=(1, *shape),
+        shards=(chunk_size, *shape),
+        dtype="uint8",
+        fill_value=0,
+        compressors=_image_codecs(),
+        dimension_names=("sample", "plane", "y", "x"),
+    )
+    group.create_array(
+        "coefficients",
+        shape=(n, 2, n_modes),
+        chunks=(chunk_size, 2, n_modes),
+        dtype="float32",
+        fill_value=0.0,
+        compressors=_coefficient_codecs(),
+        dimension_names=("sample", "path", "mode"),
+    )
+
+
 def _looks_like_our_store(path: Path) -> bool:
     meta = path / "zarr.json"
     try:
         doc = json.loads(meta.read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(doc, dict) and doc.get("attributes", {}).get("format") == STORE_FORMAT
+    attrs = doc.get("attributes") if isinstance(doc, dict) else None
+    return isinstance(attrs, dict) and attrs.get("format") == STORE_FORMAT
+
+
+# ----------------------------------------------------------------------------- validation
+ARRAYS = ("images", "coefficients")
+"""The store's arrays, in the order a chunk is written."""
+
+
+def _is_int(v: Any) -> TypeGuard[int]:
+    return isinstance(v, int) and not isinstance(v, bool)  # JSON has no other integers
+
+
+def _json_error(exc: ValueError) -> str:
+    if isinstance(exc, json.JSONDecodeError):
+        return f"is not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})"
+    return f"is not valid JSON ({_one_line(exc, 80)})"
+
+
+def _read_json(file: Path) -> Any:
+    """Parsed JSON of ``file``; ``FileNotFoundError`` or ``ValueError`` (with a message)."""
+    text = file.read_bytes()
+    try:
+        return json.loads(text)
+    except ValueError as exc:  # JSONDecodeError, and UnicodeDecodeError for binary junk
+        raise ValueError(_json_error(exc)) from exc
+
+
+def _root_attrs(path: Path) -> dict[str, Any]:
+    """The validated attributes of the store at ``path``.
+
+    A directory that holds our arrays but whose ``zarr.json`` is lost or unreadable is a
+    damaged store (:class:`CorruptStoreError`); anything else that is not ours is
+    :class:`NotADatasetStoreError`, as before.
+    """
+    if not path.exists():
+        hint = _leftover_hint(path)
+        raise NotADatasetStoreError(f"dataset store {path} does not exist{hint}")
+    ours_inside = any((path / name / "zarr.json").is_file() for name in ARRAYS)
+    not_ours = NotADatasetStoreError(
+        f"{path} is not a napari-reflao dataset store (no zarr v3 group with "
+        f"format={STORE_FORMAT!r})"
+    )
+    try:
+        doc = _read_json(path / "zarr.json")
+    except (FileNotFoundError, NotADirectoryError):
+        if ours_inside:
+            problem = "its zarr.json (the dataset's description) is missing"
+            raise _root_error(path, problem) from None
+        raise not_ours from None
+    except ValueError as exc:
+        if ours_inside:
+            raise _root_error(path, f"its zarr.json {exc}") from None
+        raise not_ours from None
+    attrs = doc.get("attributes") if isinstance(doc, dict) else None
+    if not isinstance(attrs, dict) or attrs.get("format") != STORE_FORMAT:
+        raise not_ours
+    version = attrs.get("format_version")
+    if not _is_int(version) or version > FORMAT_VERSION:
+        raise NotADatasetStoreError(
+            f"{path} has store format version {version!r}; this napari-reflao "
+            f"({__version__}) reads versions up to {FORMAT_VERSION}"
+        )
+    _check_attrs(path, attrs)
+    return attrs
+
+
+def _check_attrs(path: Path, attrs: dict[str, Any]) -> None:
+    """Raise :class:`CorruptStoreError` naming the first attribute of the wrong type or range."""
+    from napari_reflao.datasets._recipes import DATASET_KINDS
+
+    def bad(name: str, expected: str) -> CorruptStoreError:
+        if name not in attrs:
+            return _root_error(path, f"its attribute {name} is missing ({expected})")
+        shown = repr(attrs[name])
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        return _root_error(path, f"its attribute {name} is {shown}, {expected}")
+
+    ints = (("n_modes", 2), ("chunk_size", 1), ("n_target", 1), ("n_completed", 0), ("seed", 0))
+    for name, low in ints:
+        v = attrs.get(name)
+        if not _is_int(v) or v < low:
+            raise bad(name, f"expected an integer >= {low}")
+    if attrs["n_completed"] > attrs["n_target"]:
+        raise bad("n_completed", f"beyond n_target ({attrs['n_target']}, the samples it holds)")
+    if attrs.get("kind") not in DATASET_KINDS:
+        raise bad("kind", f"expected one of {', '.join(DATASET_KINDS)}")
+    shape = attrs.get("image_shape")
+    if not (isinstance(shape, list) and len(shape) == 3 and all(_is_int(s) and s >= 1
+                                                                 for s in shape)):
+        raise bad("image_shape", "expected [P, M, M]: three positive integers")
+    for name in ("scale", "coupling"):
+        v = attrs.get(name)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
+            raise bad(name, "expected a finite number")
+    if not isinstance(attrs.get("history", []), list):
+        raise bad("history", "expected a list of events")
+
+
+def _array_problems(path: Path, name: str, array: Any, attrs: Mapping[str, Any]) -> str | None:
+    """What is wrong with an opened array's metadata, given the attributes (``None``: nothing).
+
+    The leading size may exceed ``n_target``: a process killed while growing a store resizes
+    the arrays before it raises ``n_target`` (the extra samples are never counted).
+    """
+    n, c, j = attrs["n_target"], attrs["chunk_size"], attrs["n_modes"]
+    per_sample = tuple(attrs["image_shape"]) if name == "images" else (2, j)
+    dtype = "uint8" if name == "images" else "float32"
+    shape = tuple(int(s) for s in array.shape)
+    if len(shape) != 1 + len(per_sample) or shape[1:] != per_sample or shape[0] < n:
+        return (
+            f"declares shape {list(shape)}, but the attributes (n_target {n}, "
+            f"{'image_shape' if name == 'images' else 'n_modes'} "
+            f"{list(per_sample) if name == 'images' else j}) need [{n}, "
+            f"{', '.join(map(str, per_sample))}]"
+        )
+    if str(array.dtype) != dtype:
+        return f"declares data_type {str(array.dtype)!r}, but the store's {name} are {dtype}"
+    if name == "images":
+        grid = array.shards
+        inner = tuple(int(s) for s in array.chunks)
+        if grid is None or inner != (1, *per_sample):
+            return (
+                f"declares chunks {list(inner)}, but the store's images are sharded with one "
+                f"inner chunk [1, {', '.join(map(str, per_sample))}] per sample"
+            )
+        from zarr.codecs import ShardingCodec
+
+        codec = array.metadata.codecs[0]
+        if not isinstance(codec, ShardingCodec) or codec.index_location.value != "end":
+            return "declares another sharding layout (the store's index is at the end of a shard)"
+    else:
+        grid = array.chunks
+    grid = tuple(int(s) for s in grid)
+    if grid != (c, *per_sample):
+        return (
+            f"declares chunks of {grid[0]} samples {list(grid)}, but the attribute chunk_size "
+            f"is {c}"
+        )
+    return None
+
+
+def _open_array(
+    path: Path, group: Any, name: str, attrs: Mapping[str, Any]
+) -> tuple[Any, str | None]:
+    """``(array, None)``, or ``(None, problem)`` for an array ``zarr.json`` that is damaged."""
+    try:
+        doc = _read_json(path / name / "zarr.json")
+    except (FileNotFoundError, NotADirectoryError):
+        return None, "is missing"
+    except ValueError as exc:
+        return None, str(exc)
+    if not isinstance(doc, dict) or doc.get("node_type") != "array":
+        return None, "does not describe a zarr array"
+    try:
+        array = group[name]
+    except Exception as exc:  # whatever zarr makes of an edited document: say what it said
+        return None, f"cannot be read by zarr ({_one_line(exc, 100)})"
+    return array, _array_problems(path, name, array, attrs)
+
+
+# ----------------------------------------------------------------------------- chunk files
+def _chunk_key_template(name: str, array: Any) -> str:
+    """``str.format`` template of an array's chunk keys in the store: ``images/c/{}/0/0/0``.
+
+    Made once per array from zarr's own key encoding (checking a 100 000-sample store then
+    costs one ``stat`` per chunk, not a call into zarr as well).
+    """
+    mark = 987654321
+    coords = (mark, 0, 0, 0) if name == "images" else (mark, 0, 0)
+    key = array.metadata.encode_chunk_key(coords)
+    return f"{name}/{key.replace('{', '{{').replace('}', '}}').replace(str(mark), '{}', 1)}"
+
+
+def _chunk_key(name: str, array: Any, k: int) -> str:
+    """Key of chunk ``k`` of an array, relative to the store: ``images/c/1/0/0/0``."""
+    return _chunk_key_template(name, array).format(k)
+
+
+def _min_chunk_bytes(name: str, chunk_size: int) -> int:
+    """Smallest possible size of a chunk file: an image shard's index, one coefficient byte."""
+    # a shard ends with its index: (offset, length) as two uint64 per inner chunk, then a crc32c
+    return 16 * chunk_size + 4 if name == "images" else 1
+
+
+def _chunk_file_problem(file: str | Path, name: str, chunk_size: int) -> str | None:
+    """Cheap check of one chunk file (one ``stat``): ``None`` when present and big enough."""
+    try:
+        st = os.stat(file)
+    except (FileNotFoundError, NotADirectoryError):
+        return "is missing"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a file"
+    least = _min_chunk_bytes(name, chunk_size)
+    if st.st_size < least:
+        return f"is truncated ({st.st_size} bytes; a complete one has at least {least})"
+    return None
+
+
+def _leftover_hint(path: Path) -> str:
+    """Hint at the copies an interrupted overwrite can leave beside ``path`` (see _generate)."""
+    try:
+        found = sorted(path.parent.glob(f".{path.name}.old-*")) + sorted(
+            path.parent.glob(f".{path.name}.new-*")
+        )
+    except OSError:
+        return ""
+    if not found:
+        return ""
+    return (
+        f" (an interrupted --overwrite left {', '.join(str(f) for f in found[:2])}: rename the "
+        "one you want back to this path)"
+    )
 
 
 class DatasetStore:
@@ -150,12 +507,20 @@ class DatasetStore:
         Whether :meth:`append` is allowed.
     """
 
-    def __init__(self, group: Any, path: Path, writable: bool) -> None:
+    def __init__(
+        self, group: Any, path: Path, writable: bool, arrays: Sequence[Any] | None = None
+    ) -> None:
         self._group = group
         self.path = path
         self.writable = writable
-        self._images = group["images"]
-        self._coefficients = group["coefficients"]
+        images, coefficients = arrays if arrays is not None else (group[n] for n in ARRAYS)
+        # write every chunk, even one equal to the fill value (an all-black stack): a counted
+        # chunk then always has its file, so a missing file always means lost data
+        config = {"write_empty_chunks": True}
+        self._images = images.with_config(config)
+        self._coefficients = coefficients.with_config(config)
+        self._key_templates = {name: _chunk_key_template(name, a)
+                               for name, a in zip(ARRAYS, (images, coefficients), strict=True)}
         self._attrs: dict[str, Any] = dict(group.attrs)
 
     # ------------------------------------------------------------------ metadata
@@ -206,6 +571,96 @@ class DatasetStore:
             f"n_completed={len(self)}, n_target={self.n_target})"
         )
 
+    # ------------------------------------------------------------------ chunks
+    def _array(self, name: str) -> Any:
+        return self._images if name == "images" else self._coefficients
+
+    def chunk_key(self, name: str, k: int) -> str:
+        """Key of chunk ``k`` of array ``name`` relative to the store (``images/c/1/0/0/0``)."""
+        return self._key_templates[name].format(k)
+
+    def chunk_samples(self, k: int) -> tuple[int, int]:
+        """Half-open range of the *counted* samples chunk ``k`` holds."""
+        lo = k * self.chunk_size
+        return lo, min(lo + self.chunk_size, len(self))
+
+    @property
+    def n_counted_chunks(self) -> int:
+        """Chunks holding counted samples (the last one may be partly counted)."""
+        return -(-len(self) // self.chunk_size)
+
+    def _chunk_problems(
+        self, chunks: range, names: Sequence[str] = ARRAYS
+    ) -> list[tuple[str, int, str]]:
+        """``(key, chunk, problem)`` of every missing or truncated chunk file (stats only)."""
+        found = []
+        root = f"{self.path}{os.sep}"
+        for name in names:
+            template = self._key_templates[name]
+            for k in chunks:
+                key = template.format(k)
+                problem = _chunk_file_problem(root + key, name, self.chunk_size)
+                if problem is not None:
+                    found.append((key, k, problem))
+        found.sort(key=lambda f: f[1])  # in sample order, images before coefficients
+        return found
+
+    def _require_chunks(self, chunks: range, names: Sequence[str] = ARRAYS) -> None:
+        """Raise :class:`CorruptStoreError` unless every file of ``chunks`` is there."""
+        found = self._chunk_problems(chunks, names)
+        if found:
+            key, k, problem = found[0]
+            more = [f[0] for f in found[1:]]
+            raise _chunk_error(self.path, key, self.chunk_samples(k), problem, more)
+
+    def _get(self, name: str, lo: int, hi: int, index: int | None = None) -> np.ndarray:
+        """Samples ``lo .. hi - 1`` (or just ``index``) of an array, checked.
+
+        One ``stat`` per chunk touched (a file deleted since opening is not read back as the
+        fill value); a chunk that does not decode becomes :class:`CorruptStoreError`.
+        """
+        c = self.chunk_size
+        chunks = range(lo // c, -(-hi // c))
+        self._require_chunks(chunks, (name,))
+        array = self._array(name)
+        try:
+            return np.asarray(array[index] if index is not None else array[lo:hi])
+        except (MemoryError, OSError):  # not the data's fault (e.g. a permission): as it is
+            _settle_zarr()
+            raise
+        except Exception as exc:  # zstd, blosc, a shard index checksum, a wrong size...
+            _settle_zarr()
+            error = self._locate(name, chunks, exc)
+            if error is None:
+                raise
+            raise error from exc
+
+    def _locate(self, name: str, chunks: range, exc: Exception) -> CorruptStoreError | None:
+        """The error for a failed read of ``chunks``: read each alone to find the bad one.
+
+        ``None`` when, read alone, none fails (then the failure was not one chunk's data).
+        """
+        if len(chunks) == 1:
+            bad, cause = chunks[0], exc
+        else:
+            array = self._array(name)
+            for k in chunks:
+                lo, hi = self.chunk_samples(k)
+                try:
+                    np.asarray(array[lo:hi])
+                except (MemoryError, OSError):
+                    raise
+                except Exception as probe:  # the first chunk that fails on its own
+                    _settle_zarr()
+                    bad, cause = k, probe
+                    break
+            else:
+                return None
+        key = self.chunk_key(name, bad)
+        return _chunk_error(
+            self.path, key, self.chunk_samples(bad), f"does not decode ({_one_line(cause)})"
+        )
+
     # ------------------------------------------------------------------ reading
     def _range(self, start: int | None, stop: int | None) -> tuple[int, int]:
         n = len(self)
@@ -234,21 +689,32 @@ class DatasetStore:
             Camera counts.
         coefficients : ndarray, (n, 2, J) float32
             Excitation (row 0) and detection (row 1) SLM coefficients, radians.
+
+        Raises
+        ------
+        CorruptStoreError
+            A chunk of the range is missing or does not decode (naming it and its samples).
         """
         lo, hi = self._range(start, stop)
-        return np.asarray(self._images[lo:hi]), np.asarray(self._coefficients[lo:hi])
+        return self._get("images", lo, hi), self._get("coefficients", lo, hi)
 
     def read_coefficients(self, start: int | None = None, stop: int | None = None) -> np.ndarray:
-        """Coefficients ``(n, 2, J)`` float32 (radians) of samples ``start .. stop - 1``."""
+        """Coefficients ``(n, 2, J)`` float32 (radians) of samples ``start .. stop - 1``.
+
+        Raises :class:`CorruptStoreError` for a chunk that is missing or does not decode.
+        """
         lo, hi = self._range(start, stop)
-        return np.asarray(self._coefficients[lo:hi])
+        return self._get("coefficients", lo, hi)
 
     def read_image(self, index: int) -> np.ndarray:
-        """Focus stack ``(P, M, M)`` uint8 of one sample (reads only that sample's bytes)."""
+        """Focus stack ``(P, M, M)`` uint8 of one sample (reads only that sample's bytes).
+
+        Raises :class:`CorruptStoreError` for a chunk that is missing or does not decode.
+        """
         i = int(index)
         if not 0 <= i < len(self):
             raise IndexError(f"sample {index} is outside the {len(self)} completed samples")
-        return np.asarray(self._images[i])
+        return self._get("images", i, i + 1, index=i)
 
     # ------------------------------------------------------------------ writing
     @property
@@ -300,15 +766,59 @@ class DatasetStore:
         if not np.all(np.isfinite(coefficients)):
             raise ValueError("coefficients contain NaN or inf")
         stop = start + expected
+        if start >= len(self):
+            # files of an uncounted chunk are leftovers of a killed run: never merge with them
+            # (zarr reads an existing shard to update part of it, and a torn one fails)
+            self._delete_chunk_files(start // self.chunk_size)
+        self._write(start, stop, images, coefficients.astype(np.float32))
+        self._set_attrs(n_completed=stop)
+        return stop
+
+    def _write(
+        self, start: int, stop: int, images: np.ndarray | None, coefficients: np.ndarray | None
+    ) -> None:
         import zarr
 
         # encode a shard's per-sample inner chunks in one batch, not one task each: a third
         # less CPU per append (docs/datasets.md)
         with zarr.config.set({"codec_pipeline.batch_size": max(self.chunk_size, 1)}):
-            self._images[start:stop] = images
-            self._coefficients[start:stop] = coefficients.astype(np.float32)
-        self._set_attrs(n_completed=stop)
-        return stop
+            if images is not None:
+                self._images[start:stop] = images
+            if coefficients is not None:
+                self._coefficients[start:stop] = coefficients
+
+    def _delete_chunk_files(self, k: int, names: Sequence[str] = ARRAYS) -> None:
+        for name in names:
+            try:
+                (self.path / self.chunk_key(name, k)).unlink()
+            except FileNotFoundError:
+                pass
+
+    def _rewrite_chunk(
+        self, k: int, images: np.ndarray | None, coefficients: np.ndarray | None
+    ) -> None:
+        """Replace chunk ``k`` of the arrays given (repair); ``n_completed`` is unchanged.
+
+        The chunk is written whole (samples ``k * chunk_size`` up to the chunk's or the array's
+        end, counted or not). The damaged files are deleted first: zarr would otherwise read an
+        edge shard to merge into it. Killed in between, the chunk is missing: still detected.
+        """
+        if not self.writable:
+            raise ValueError(f"{self.path} was opened read-only")
+        lo = k * self.chunk_size
+        hi = min(lo + self.chunk_size, self.n_target)
+        shape = (hi - lo, *self.image_shape)
+        if images is not None and (images.dtype != np.uint8 or images.shape != shape):
+            raise ValueError(f"chunk {k} needs images of shape {shape} uint8")
+        if coefficients is not None:
+            want = (hi - lo, 2, self.n_modes)
+            if coefficients.shape != want:
+                raise ValueError(f"chunk {k} needs coefficients of shape {want}")
+            coefficients = coefficients.astype(np.float32)
+        names = [name for name, a in zip(ARRAYS, (images, coefficients), strict=True)
+                 if a is not None]
+        self._delete_chunk_files(k, names)
+        self._write(lo, hi, images, coefficients)
 
     def _set_attrs(self, **changes: Any) -> None:
         changes = to_plain(changes)
@@ -449,31 +959,13 @@ def create_store(
     attrs.update(extra)
     attrs["history"] = [{"event": "created", "time": attrs["created"], "version": __version__}]
     group = zarr.open_group(path, mode="w", zarr_format=3)
-    group.create_array(
-        "images",
-        shape=(n, *shape),
-        chunks=(1, *shape),
-        shards=(c, *shape),
-        dtype="uint8",
-        fill_value=0,
-        compressors=_image_codecs(),
-        dimension_names=("sample", "plane", "y", "x"),
-    )
-    group.create_array(
-        "coefficients",
-        shape=(n, 2, int(n_modes)),
-        chunks=(c, 2, int(n_modes)),
-        dtype="float32",
-        fill_value=0.0,
-        compressors=_coefficient_codecs(),
-        dimension_names=("sample", "path", "mode"),
-    )
+    _create_arrays(group, n, shape, c, int(n_modes))
     group.attrs.update(attrs)  # last: a store without its attributes is not yet "ours"
     return DatasetStore(group, path, writable=True)
 
 
 def open_store(path: str | Path, *, writable: bool = False) -> DatasetStore:
-    """Open an existing dataset store.
+    """Open an existing dataset store, checking that nothing it counts is lost.
 
     Parameters
     ----------
@@ -491,28 +983,34 @@ def open_store(path: str | Path, *, writable: bool = False) -> DatasetStore:
     ------
     NotADatasetStoreError
         ``path`` does not exist, or is not a napari-reflao dataset store.
+    CorruptStoreError
+        The store is damaged: an attribute of the wrong type or range, an array ``zarr.json``
+        that is missing, unreadable or contradicts the attributes (shape, data type, chunks),
+        or a counted chunk whose file is missing or truncated. One line naming the file, the
+        samples and the repair.
+
+    Notes
+    -----
+    Cost: reading three small JSON files and one ``stat`` per counted chunk and array (no
+    chunk is read). :func:`~napari_reflao.datasets.verify_store` decodes everything.
     """
+    store = _open(Path(path), writable=writable)
+    store._require_chunks(range(store.n_counted_chunks))
+    return store
+
+
+def _open(path: Path, *, writable: bool) -> DatasetStore:
+    """Open with the metadata validated, without checking chunk files (verify, repair)."""
     zarr = _zarr()
-    path = Path(path)
-    if not path.exists():
-        raise NotADatasetStoreError(f"dataset store {path} does not exist")
-    if not _looks_like_our_store(path):
-        raise NotADatasetStoreError(
-            f"{path} is not a napari-reflao dataset store (no zarr v3 group with "
-            f"format={STORE_FORMAT!r})"
-        )
+    attrs = _root_attrs(path)
     group = zarr.open_group(path, mode="r+" if writable else "r", zarr_format=3)
-    attrs = dict(group.attrs)
-    version = attrs.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise NotADatasetStoreError(
-            f"{path} has store format version {version!r}; this napari-reflao "
-            f"({__version__}) reads versions up to {FORMAT_VERSION}"
-        )
-    for name in ("images", "coefficients"):
-        if name not in group:
-            raise NotADatasetStoreError(f"{path} is missing its {name!r} array")
-    return DatasetStore(group, path, writable)
+    arrays = []
+    for name in ARRAYS:
+        array, problem = _open_array(path, group, name, attrs)
+        if problem is not None:
+            raise _array_meta_error(path, name, problem)
+        arrays.append(array)
+    return DatasetStore(group, path, writable, arrays)
 
 
 # ----------------------------------------------------------------------------- reading for training
@@ -601,6 +1099,12 @@ def iter_batches(
         Excitation and detection coefficients, radians.
     indices : ndarray, (B,) int64
         Only with ``return_indices``.
+
+    Raises
+    ------
+    CorruptStoreError
+        A chunk it reads is missing or does not decode (checked as each chunk is read; a path
+        is opened with :func:`open_store`, which checks every chunk file first).
     """
     st = _as_store(store)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)):

@@ -42,6 +42,9 @@ class FocusStackDataset(Dataset):  # type: ignore[type-arg]
     :func:`~napari_reflao.datasets.iter_batches`.
 
     Safe with ``DataLoader(num_workers > 0)``: the store is reopened in each worker.
+
+    A damaged store raises :class:`~napari_reflao.datasets.CorruptStoreError` (from opening,
+    reading the coefficients, or the item whose chunk is lost), never a stack of zeros.
     """
 
     def __init__(self, path: str | Path, indices: Sequence[int] | np.ndarray | None = None) -> None:
