@@ -53,6 +53,7 @@ from napari_reflao.optics import (
     Sample,
     parity_vector,
 )
+from napari_reflao.optics.spectra import SPECTRA, sample_aberration
 from napari_reflao.slm import SLMLayout, check_frame
 
 __all__ = [
@@ -114,6 +115,8 @@ def bench_sample(
     n_modes: int = 28,
     guide_star_um: tuple[float, float] = (0.0, 0.0),
     aberration_parity: str = "all",
+    aberration_spectrum: str = "recipe",
+    aberration_rms_rad: float = 0.0,
 ) -> Sample:
     """The optics' :class:`~napari_reflao.optics.Sample` for a bench reflector and aberration.
 
@@ -157,12 +160,20 @@ def bench_sample(
         order ``m`` even: the modes a mirror doubles, so the only ones a pupil-plane
         aberration on a mirror shows) or ``"odd"``. See
         :func:`~napari_reflao.datasets.recipe_coefficients` (``modes``).
+    aberration_spectrum
+        ``"recipe"`` (default: the paper's shuffled harmonic sequence), ``"smooth"`` or
+        ``"tissue"`` (see :mod:`napari_reflao.optics.spectra`), drawn from ``aberration_seed``.
+    aberration_rms_rad
+        RMS wavefront of the layer (radians). ``0`` (default): the strength of
+        ``aberration_scale``, i.e. ``aberration_scale * recipe_rms(n_modes)`` (1.5 rad at scale
+        0.25 for 28 modes), for every spectrum; a recipe draw at scale ``s`` is the same vector
+        whichever way its strength is given.
 
     Returns
     -------
     Sample
     """
-    from napari_reflao.datasets import recipe_coefficients
+    from napari_reflao.datasets import recipe_coefficients, recipe_rms
 
     key = str(reflector).strip().lower()
     if key not in REFLECTORS:
@@ -176,15 +187,29 @@ def bench_sample(
             f"aberration_parity must be one of {list(ABERRATION_PARITIES)}, "
             f"got {aberration_parity!r}"
         )
+    spectrum = str(aberration_spectrum).strip().lower()
+    if spectrum not in SPECTRA:
+        raise ValueError(f"aberration_spectrum must be one of {list(SPECTRA)}, "
+                         f"got {aberration_spectrum!r}")
+    rms = float(aberration_rms_rad)
+    if not (math.isfinite(rms) and rms >= 0):
+        raise ValueError(f"aberration_rms_rad must be a finite number >= 0, got {rms!r}")
     layer = None
-    if scale > 0:
+    if spectrum == "recipe" and (scale > 0 or rms > 0):
         modes = None
         if par != "all":
             sign = 1.0 if par == "even" else -1.0
             pv = parity_vector(int(n_modes))
             modes = [j for j in range(2, int(n_modes) + 1) if pv[j - 1] == sign]
-        layer = recipe_coefficients(int(aberration_seed), n_modes=int(n_modes), scale=scale,
-                                    modes=modes)
+        layer = recipe_coefficients(int(aberration_seed), n_modes=int(n_modes),
+                                    scale=scale if rms == 0 else 1.0, modes=modes)
+        if rms > 0:
+            layer = layer * (rms / float(np.sqrt(np.sum(layer[1:] ** 2))))
+    elif spectrum != "recipe":
+        strength = rms if rms > 0 else scale * recipe_rms(int(n_modes))
+        if strength > 0:
+            layer = sample_aberration(int(aberration_seed), spectrum, strength, int(n_modes),
+                                      parity=None if par == "all" else par)
     distance = None if layer_distance_um in (None, 0, 0.0) else float(layer_distance_um)  # type: ignore[arg-type]
     if distance is not None and math.isinf(distance):
         distance = None

@@ -37,6 +37,7 @@ from napari_reflao.devices._bench import (
 )
 from napari_reflao.devices._slm_base import ReflaoSLM, attr_getter, method_setter
 from napari_reflao.optics import CameraModel
+from napari_reflao.optics.spectra import SPECTRA
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
@@ -153,6 +154,12 @@ class SimulatedBenchDevice(HubDevice):
         ``All`` (Z2..ZJ), ``Even`` or ``Odd``: the modes the draw is made over (azimuthal order
         m even: the modes a mirror doubles; a pupil-plane aberration on a mirror shows only
         these).
+    AberrationSpectrum
+        ``Recipe`` (the paper's), ``Smooth`` (falling with radial order, no tip/tilt) or
+        ``Tissue`` (spherical, astigmatism, coma): see :mod:`napari_reflao.optics.spectra`.
+    AberrationRMS_rad
+        RMS wavefront of the layer, radians; 0 = the strength ``AberrationScale`` gives
+        (scale x 5.98 rad for 28 modes), for every spectrum.
     SymmetryBreaking
         The bench's true imperfections: ``Typical``, ``None``, ``Registration only``,
         ``Off-conjugate only``.
@@ -180,6 +187,8 @@ class SimulatedBenchDevice(HubDevice):
         self._layer_distance_um = 0.0
         self._aberration_modes = 28
         self._aberration_parity = "All"
+        self._aberration_spectrum = "Recipe"
+        self._aberration_rms_rad = 0.0
         self._symmetry = "Typical"
         self._noise = "On"
         self._noise_seed = 0
@@ -202,6 +211,9 @@ class SimulatedBenchDevice(HubDevice):
         self._prop("LayerDistance_um", float, "_layer_distance_um", limits=(0.0, 100000.0))
         self._prop("AberrationModes", int, "_aberration_modes", limits=(2, 66))
         self._prop("AberrationParity", str, "_aberration_parity", allowed=["All", "Even", "Odd"])
+        self._prop("AberrationSpectrum", str, "_aberration_spectrum",
+                   allowed=[s.capitalize() for s in SPECTRA])
+        self._prop("AberrationRMS_rad", float, "_aberration_rms_rad", limits=(0.0, 20.0))
         self._prop("SymmetryBreaking", str, "_symmetry", allowed=list(self._symmetries))
         self._prop("Noise", str, "_noise", allowed=["On", "Off"])
         self._prop("NoiseSeed", int, "_noise_seed", limits=(0, 2**31 - 1))
@@ -299,6 +311,8 @@ class SimulatedBenchDevice(HubDevice):
             layer_distance_um=self._layer_distance_um or None,
             n_modes=self._aberration_modes,
             aberration_parity=self._aberration_parity.lower(),
+            aberration_spectrum=self._aberration_spectrum.lower(),
+            aberration_rms_rad=self._aberration_rms_rad,
         )
         if not _same_sample(sample, b.sample):
             b.sample = sample
