@@ -16,9 +16,12 @@ A subcommand is two functions in its group's module, so others can be added in t
 - ``_cmd_<name>(args) -> int`` does the work and returns the exit code. Heavy imports (the
   optics, torch, pymmcore-plus) go inside it, so ``reflao --help`` stays fast.
 
-Errors from bad input (``ValueError`` raised anywhere below a command) print one line
-``reflao <cmd>: error: <message>`` on stderr and exit with code 2, as argparse does for bad
-options; no traceback.
+Errors a user can cause (bad options, ``ValueError`` raised anywhere below a command, file
+system errors, running out of memory) print one line ``reflao <cmd>: error: <message>`` on
+stderr and exit with code 2, as argparse does for bad options; no traceback. A command checks
+its output paths (``_common.output_dir`` / ``output_file``) and ``--device``
+(``_common.torch_device``) before any work. Anything else is a bug (one line, exit code 1);
+``--debug`` or ``REFLAO_DEBUG=1`` prints the traceback (``_main``).
 
 Examples
 --------

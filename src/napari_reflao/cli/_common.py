@@ -1,4 +1,6 @@
-"""What the subcommands share: exit codes, option parsers, JSON output, progress bars.
+"""What the subcommands share: exit codes, option parsers, path and device checks, JSON output.
+
+Also the progress bars.
 
 Only the standard library at import time, as the parser is built from it: what a helper needs
 beyond that (the optics, tqdm) it imports when called.
@@ -11,6 +13,7 @@ import json
 import math
 import os
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from napari_reflao import __version__
@@ -19,6 +22,7 @@ if TYPE_CHECKING:
     from collections.abc import Callable
 
 EXIT_OK = 0
+EXIT_BUG = 1  # an unexpected exception: a bug of napari-reflao (as Python's own exit code)
 EXIT_USAGE = 2  # bad input, as argparse
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
 
@@ -124,6 +128,181 @@ def given_options(args: argparse.Namespace, *options: str) -> list[str]:
     return given
 
 
+# ----------------------------------------------------------------------------- output paths
+def check_output_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
+    """Check, before any work, that a command can create or fill the directory ``path``.
+
+    ``path`` is an existing writable directory, or does not exist and its nearest existing
+    ancestor is a writable directory (the command creates the folders between). Nothing is
+    created here.
+
+    Parameters
+    ----------
+    path
+        The directory as given.
+    option
+        The option that gave it (``"--out"``), for the message.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        One line naming the option, the path, the problem and what to do: an existing file
+        where the directory should be, a file among its parents, or no write permission.
+    """
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise ValueError(f"{option} {p} is a file, not a directory: choose another {option} "
+                             "or remove the file")
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise ValueError(f"{option} {p}: the directory is not writable (permission denied): "
+                             f"fix its permissions or choose another {option}")
+        return p
+    _check_creatable(p, option)
+    return p
+
+
+def check_output_file(path: str | os.PathLike[str], option: str) -> Path:
+    """Check, before any work, that a command can write the file ``path`` (a figure, a report).
+
+    Its folder must exist and be a writable directory (figures are saved into an existing
+    folder, not one created for them); ``path`` itself must not be a directory, and an existing
+    file must be writable.
+
+    Parameters
+    ----------
+    path
+        The file as given.
+    option
+        The option that gave it (``"--figure"``), for the message.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        One line naming the option, the path, the problem and what to do.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{option} {p} is a directory: give a file name (e.g. {p / 'out.png'})")
+    parent = p.parent
+    if not parent.exists():
+        raise ValueError(f"{option} {p}: the folder {parent} does not exist: create it first or "
+                         f"choose another {option}")
+    if not parent.is_dir():
+        raise ValueError(f"{option} {p}: {parent} is a file, not a folder: choose another "
+                         f"{option}")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ValueError(f"{option} {p}: the file is not writable (permission denied): fix its "
+                         f"permissions or choose another {option}")
+    if not p.exists() and not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {p}: the folder {parent} is not writable (permission "
+                         f"denied): choose another {option}")
+    return p
+
+
+def _check_creatable(p: Path, option: str) -> None:
+    ancestor = p.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ValueError(f"{option} {p}: {ancestor} is a file, not a directory: choose another "
+                         f"{option}")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {p}: cannot create it in {ancestor} (permission denied): "
+                         f"choose another {option}")
+
+
+def output_dir(option: str = "--out") -> Callable[[str], str]:
+    """An option parser of output directories, checked when the command line is parsed.
+
+    ``type=output_dir("--out")``: :func:`check_output_dir` at parse time, so a bad path is an
+    argparse error (``argument --out: ...``) before any work; the value stays the string given.
+    """
+    return _as_option_type(check_output_dir, option)
+
+
+def output_file(option: str) -> Callable[[str], str]:
+    """An option parser of output files (``type=output_file("--figure")``).
+
+    :func:`check_output_file` at parse time, as :func:`output_dir` does for directories.
+    """
+    return _as_option_type(check_output_file, option)
+
+
+def _as_option_type(check: Callable[[str, str], Any], option: str) -> Callable[[str], str]:
+    def parse(text: str) -> str:
+        try:
+            check(text, option)
+        except ValueError as exc:
+            # argparse names the option itself: drop our own "--out " prefix
+            message = str(exc)
+            raise argparse.ArgumentTypeError(message.removeprefix(f"{option} ")) from None
+        return text
+
+    return parse
+
+
+# ----------------------------------------------------------------------------- torch devices
+def torch_device(text: str | None, option: str = "--device") -> Any:
+    """Check a ``--device`` value against this torch before any work; ``None`` stays ``None``.
+
+    Parameters
+    ----------
+    text
+        ``cpu``, ``cuda``, ``cuda:1``, ``mps``... as given, or ``None`` (the command's default).
+    option
+        The option, for the message.
+
+    Returns
+    -------
+    torch.device or None
+        The device.
+
+    Raises
+    ------
+    ValueError
+        Not a device name torch knows, or a GPU this torch build or machine does not have (torch
+        itself would fail late, with an ``AssertionError`` for CUDA on a CPU-only build).
+    """
+    if text is None:
+        return None
+    import torch
+
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError, TypeError):
+        raise ValueError(f"{option} {text!r} is not a torch device: use cpu, cuda, cuda:N or "
+                         "mps") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU-only build" if torch.version.cuda is None else "no CUDA GPU visible"
+            raise ValueError(f"{option} {text}: this torch ({torch.__version__}, {build}) "
+                             "cannot use CUDA: use --device cpu, or install a CUDA torch")
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise ValueError(f"{option} {text}: this machine has {count} CUDA device(s), "
+                             f"cuda:0..cuda:{count - 1}")
+    elif dev.type == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if mps is None or not mps.is_available():
+            raise ValueError(f"{option} {text}: MPS (Apple GPU) is not available here: use "
+                             "--device cpu")
+    elif dev.type != "cpu":
+        raise ValueError(f"{option} {text}: napari-reflao runs on cpu, cuda or mps, not "
+                         f"{dev.type}")
+    return dev
+
+
 # ----------------------------------------------------------------------------- the simulator
 def simulator_parts(args: argparse.Namespace) -> dict[str, Any]:
     """The forward model's parts from ``--pupil-size --camera-size --ideal --noiseless``.
@@ -173,11 +352,13 @@ def command_record(args: argparse.Namespace) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``name`` (the subcommand), ``argv`` (every parsed option but the handler) and ``version``.
+        ``name`` (the subcommand), ``argv`` (every parsed option but the handler and
+        ``--debug``) and ``version``.
     """
     return {
         "name": args.command,
-        "argv": {k: v for k, v in vars(args).items() if k != "func"},
+        # --debug changes how errors print, not the results: it is not recorded
+        "argv": {k: v for k, v in vars(args).items() if k not in ("func", "debug")},
         "version": __version__,
     }
 

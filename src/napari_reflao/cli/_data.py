@@ -10,6 +10,7 @@ from napari_reflao.cli._common import (
     command_record,
     float_at_least,
     given_options,
+    output_dir,
     print_json,
     progress_bar,
     simulator_parts,
@@ -50,7 +51,8 @@ def _add_simulate(subparsers: Any) -> None:
                    help="independent (Network 1), coupled (Network 2) or detection (Network 3)")
     p.add_argument("-n", "--n-samples", dest="n_samples", type=int, required=True, metavar="N",
                    help="samples in the dataset")
-    p.add_argument("--out", required=True, metavar="PATH", help="directory of the zarr store")
+    p.add_argument("--out", required=True, metavar="PATH", type=output_dir("--out"),
+                   help="directory of the zarr store")
     p.add_argument("--scale", type=float_at_least(0), default=0.25, metavar="S",
                    help="recipe scale (1 = the paper's 1.5 pi / n, needs --pupil-size 384-512; "
                         "default 0.25)")

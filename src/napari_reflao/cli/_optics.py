@@ -10,6 +10,7 @@ from napari_reflao.cli._common import (
     finite_float,
     float_above,
     float_at_least,
+    output_dir,
     print_json,
 )
 
@@ -133,7 +134,7 @@ def _add_stack(subparsers: Any) -> None:
                    help="pupil grid in pixels (default 128; 384-512 for --scale 1)")
     p.add_argument("--ideal", action="store_true",
                    help="an ideal instrument (default: a real rig's imperfections)")
-    p.add_argument("--out", default="out/stack", metavar="DIR",
+    p.add_argument("--out", default="out/stack", metavar="DIR", type=output_dir("--out"),
                    help="output folder for stack.png and stack.npy (default out/stack)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_stack)

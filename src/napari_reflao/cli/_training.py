@@ -8,15 +8,19 @@ from typing import TYPE_CHECKING, Any
 
 from napari_reflao.cli._common import (
     EXIT_OK,
+    check_output_dir,
     command_record,
     float_above,
     float_at_least,
     given_options,
     int_at_least,
     is_rank0,
+    output_dir,
+    output_file,
     print_json,
     progress_bar,
     simulator_parts,
+    torch_device,
 )
 
 # the torch-free part of napari_reflao.network: the presets, without the networks
@@ -103,7 +107,7 @@ def _add_train(subparsers: Any) -> None:
                    help="keep a moving average of the weights, decay D per step (e.g. 0.999: "
                         "about the last 1000 steps); validation and the saved models use it")
     _add_simulator_options(p)
-    p.add_argument("--out", default=None, metavar="DIR",
+    p.add_argument("--out", default=None, metavar="DIR", type=output_dir("--out"),
                    help="run directory (default runs/<preset>-<arch>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--json", action="store_true",
@@ -141,6 +145,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         train,
     )
 
+    torch_device(args.device)  # a device this torch has, before any work
     arch_options: dict[str, Any] = {}
     if args.padding is not None:
         if args.arch != "paper":
@@ -176,6 +181,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         precision=args.precision, ema_decay=args.ema,
     )
     out = Path(args.out) if args.out is not None else Path("runs") / f"{args.preset}-{args.arch}"
+    check_output_dir(out)  # the default too (--out was checked when parsed)
     talk = is_rank0() and not args.json
     bar: Any = None
     done: Any = None
@@ -257,8 +263,8 @@ def _add_evaluate(subparsers: Any) -> None:
     p.add_argument("--batch-size", type=int_at_least(1), default=64, metavar="B",
                    help="samples per forward pass (default 64)")
     p.add_argument("--device", default=None, metavar="DEV", help="cpu, cuda... (default cpu)")
-    p.add_argument("--figure", default=None, metavar="F.png",
-                   help="write the error histograms to this image")
+    p.add_argument("--figure", default=None, metavar="F.png", type=output_file("--figure"),
+                   help="write the error histograms to this image (its folder must exist)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)
 
@@ -266,9 +272,11 @@ def _add_evaluate(subparsers: Any) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
-    from napari_reflao.evaluation import evaluate_model, histogram_figure
+    from napari_reflao.evaluation import evaluate_model
+    from napari_reflao.figures import histogram_figure
     from napari_reflao.network import load_model, resolve_model_path
 
+    torch_device(args.device)  # a device this torch has, before any work
     path = resolve_model_path(args.model)
     model, spec = load_model(path, device=args.device)
     info: dict[str, Any] = {"model": str(path), "preset": spec.preset,

@@ -6,6 +6,22 @@ device modules only when it reaches them, and merely *logs* device initialisatio
 ``#py pyDevice`` modules and classes, C++ adapters on the search path, and environment checks a
 device class offers, such as the Meadowlark SLM's Blink SDK), then loads it, then refuses a
 configuration in which a Python device failed to initialise.
+
+Bad files give bounded messages: a :class:`ConfigError` lists every problem in ``problems`` but
+its message shows the first :data:`MAX_PROBLEMS_SHOWN` (each at most
+:data:`MAX_PROBLEM_CHARS` characters, quoted lines cut short) and counts the rest, so a
+megabyte of garbage is a few lines of error, not megabytes. A file over :data:`MAX_CONFIG_BYTES`
+is refused unread.
+
+Encodings: MMCore reads a config as bytes and passes them through; pymmcore-plus 0.18.1's
+UniMMCore decodes it with ``Path.read_text()``, i.e. this system's locale encoding (UTF-8 on
+Linux and macOS, usually Windows-1252 on Windows), and would stop on a Windows-written ``µ``
+(byte 0xB5) with a bare ``UnicodeDecodeError``. :func:`validate_config` reads bytes: a line that
+does not decode as the core will decode it is a problem ``file:line: not UTF-8 text (byte 0xb5
+at column 21: 'µ' in Windows-1252) ...`` that says how to convert the file, and the rest of the
+file is still checked (decoded as Windows-1252, Latin-1 for its five undefined bytes). The file
+is refused rather than transcoded: UniMMCore loads a config from its path only, and loading a
+transcoded copy would record the copy's path as the system configuration of every acquisition.
 """
 
 from __future__ import annotations
@@ -21,7 +37,22 @@ from pymmcore_plus import CFGCommand, DeviceInitializationState
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-__all__ = ["ConfigError", "ConfigProblem", "load_config", "validate_config"]
+__all__ = [
+    "MAX_CONFIG_BYTES",
+    "MAX_PROBLEMS_SHOWN",
+    "MAX_PROBLEM_CHARS",
+    "ConfigError",
+    "ConfigProblem",
+    "load_config",
+    "validate_config",
+]
+
+MAX_CONFIG_BYTES = 16 << 20
+"""Largest config file read (16 MiB); Micro-Manager configs are a few kB."""
+MAX_PROBLEMS_SHOWN = 10
+"""Problems a :class:`ConfigError` message shows; the others are counted."""
+MAX_PROBLEM_CHARS = 1000
+"""Longest problem line of a :class:`ConfigError` message (longer ones are cut, marked ...)."""
 
 _PY_PREFIX = "#py "
 _ARITY: dict[str, tuple[int, ...]] = {
@@ -59,11 +90,98 @@ class ConfigProblem:
 
 
 class ConfigError(ValueError):
-    """A config file cannot be loaded; ``problems`` lists each ``file:line: problem``."""
+    """A config file cannot be loaded; ``problems`` lists each ``file:line: problem``.
+
+    The message shows the first :data:`MAX_PROBLEMS_SHOWN` problems, one a line, each cut to
+    :data:`MAX_PROBLEM_CHARS` characters, then how many more there are.
+    """
 
     def __init__(self, problems: Sequence[ConfigProblem]) -> None:
         self.problems = tuple(problems)
-        super().__init__("\n".join(str(p) for p in self.problems))
+        shown = [_cut(str(p), MAX_PROBLEM_CHARS) for p in self.problems[:MAX_PROBLEMS_SHOWN]]
+        more = len(self.problems) - len(shown)
+        if more > 0:
+            shown.append(f"... and {more} more problem{'s' if more > 1 else ''} in the file")
+        super().__init__("\n".join(shown))
+
+
+def _cut(text: str, limit: int) -> str:
+    """``text`` cut to ``limit`` characters, the cut marked ``...``."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _quote(text: str, limit: int = 60) -> str:
+    """``repr(text)`` for a message, cut to about ``limit`` characters."""
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + f"... ({len(text)} chars)"
+
+
+_FALLBACK_ENCODING = "cp1252"  # what Micro-Manager on Windows writes; latin-1 for its gaps
+
+
+def _core_encoding() -> str:
+    """The encoding UniMMCore decodes a config with (``Path.read_text()``: the locale's)."""
+    import locale
+
+    return locale.getpreferredencoding(False)
+
+
+def _read_config(path: Path) -> tuple[str | None, list[ConfigProblem]]:
+    """A config's text and the problems of reading it (size, encoding), naming file and line.
+
+    The text is ``None`` when the file cannot be read at all; lines that do not decode as the
+    core will decode them are problems, and the text then decodes them as Windows-1252 so the
+    rest of the file can still be checked.
+    """
+    name = str(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            return None, [
+                ConfigProblem(
+                    name,
+                    0,
+                    f"the file is {size / 2**20:.1f} MiB, over the {MAX_CONFIG_BYTES >> 20} "
+                    "MiB limit: not a Micro-Manager config (those are a few kB)",
+                )
+            ]
+        data = path.read_bytes()
+    except OSError as exc:
+        return None, [ConfigProblem(name, 0, f"cannot read the file: {exc.strerror or exc}")]
+    encoding = _core_encoding()
+    try:
+        return data.decode(encoding), []
+    except UnicodeDecodeError:
+        pass
+    problems = []
+    lines = []
+    # latin-1 maps bytes to characters one to one: the lines split as the core splits them
+    for n, raw in enumerate(data.decode("latin-1").splitlines(keepends=True), start=1):
+        b = raw.encode("latin-1")
+        try:
+            lines.append(b.decode(encoding))
+            continue
+        except UnicodeDecodeError as exc:
+            byte, col = b[exc.start], exc.start + 1
+            char = _windows_text(bytes([byte]))
+        problems.append(
+            ConfigProblem(
+                name,
+                n,
+                f"not {encoding} text (byte 0x{byte:02x} at column {col}: {char!r} in "
+                f"Windows-1252); pymmcore-plus reads configs as {encoding}: re-save it as "
+                f"{encoding} (iconv -f cp1252 -t utf-8 old.cfg > new.cfg)",
+            )
+        )
+        lines.append(_windows_text(b))
+    return "".join(lines), problems
+
+
+def _windows_text(b: bytes) -> str:
+    """``b`` decoded as Windows-1252, or Latin-1 where it uses one of cp1252's undefined bytes."""
+    try:
+        return b.decode(_FALLBACK_ENCODING)
+    except UnicodeDecodeError:
+        return b.decode("latin-1")
 
 
 def _lines(text: str) -> list[tuple[int, str]]:
@@ -122,8 +240,10 @@ def validate_config(path: str | Path, core: Any = None) -> list[ConfigProblem]:
     name = str(p)
     if not p.is_file():
         return [ConfigProblem(name, 0, "config file does not exist")]
-    lines = _lines(p.read_text())
-    problems: list[ConfigProblem] = []
+    text, problems = _read_config(p)
+    if text is None:
+        return problems
+    lines = _lines(text)
     labels: dict[str, int] = {"Core": 0}
     py_classes: dict[str, tuple[int, Any]] = {}
     pre_init: dict[str, dict[str, str]] = {}
@@ -141,15 +261,15 @@ def validate_config(path: str | Path, core: Any = None) -> list[ConfigProblem]:
     for n, line in lines:
         cmd, *args = line.split(",")
         if cmd not in commands:
-            bad(n, f"unknown command {cmd!r} (expected one of {', '.join(sorted(commands))})")
+            bad(n, f"unknown command {_quote(cmd)} (expected one of {', '.join(sorted(commands))})")
             continue
         if cmd in _REMOVED:
-            bad(n, f"the {cmd!r} command has been removed from the config format")
+            bad(n, f"the {_quote(cmd)} command has been removed from the config format")
             continue
         arity = _ARITY.get(cmd)
         if arity and len(args) not in arity:
             want = " or ".join(str(a) for a in arity)
-            bad(n, f"{cmd} takes {want} comma-separated arguments, got {len(args)}: {line!r}")
+            bad(n, f"{cmd} takes {want} comma-separated arguments, got {len(args)}: {_quote(line)}")
             continue
         if cmd in ("Device", "pyDevice"):
             label, lib, dev = (a.strip() for a in args)
@@ -157,7 +277,7 @@ def validate_config(path: str | Path, core: Any = None) -> list[ConfigProblem]:
                 bad(n, f"{cmd} line with an empty device label")
                 continue
             if label in labels:
-                bad(n, f"device label {label!r} already used on line {labels[label]}")
+                bad(n, f"device label {_quote(label)} already used on line {labels[label]}")
                 continue
             labels[label] = n
             if cmd == "pyDevice":
@@ -171,8 +291,8 @@ def validate_config(path: str | Path, core: Any = None) -> list[ConfigProblem]:
                     paths = ", ".join(core.getDeviceAdapterSearchPaths()) or "none"
                     bad(
                         n,
-                        f"device adapter {lib!r} (for {label!r}) is not on the adapter search "
-                        f"path ({paths}); install Micro-Manager with that adapter and call "
+                        f"device adapter {_quote(lib)} (for {_quote(label)}) is not on the adapter "
+                        f"search path ({paths}); install Micro-Manager with that adapter and call "
                         "core.setDeviceAdapterSearchPaths([...]) (or pymmcore-plus's "
                         "'mmcore install')",
                     )
@@ -180,41 +300,43 @@ def validate_config(path: str | Path, core: Any = None) -> list[ConfigProblem]:
                     try:
                         available = tuple(core.getAvailableDevices(lib))
                     except Exception as e:
-                        bad(n, f"device adapter {lib!r} cannot be loaded: {e}")
+                        bad(n, f"device adapter {_quote(lib)} cannot be loaded: {e}")
                     else:
                         if dev not in available:
                             bad(
                                 n,
-                                f"adapter {lib!r} has no device {dev!r} "
+                                f"adapter {_quote(lib)} has no device {_quote(dev)} "
                                 f"(it has: {', '.join(available)})",
                             )
         elif cmd in ("Property", "Label", "Delay", "FocusDirection"):
             dev_label = args[0].strip()
             if dev_label not in labels:
-                bad(n, f"{cmd} refers to device {dev_label!r}, which no earlier line defines")
+                bad(n, f"{cmd} refers to device {_quote(dev_label)}, which no earlier line defines")
             elif cmd == "Property" and len(args) == 3:
                 pre_init.setdefault(dev_label, {})[args[1].strip()] = args[2].strip()
             if cmd == "Label" and not args[1].strip().lstrip("-").isdigit():
-                bad(n, f"Label state must be an integer, got {args[1]!r}")
+                bad(n, f"Label state must be an integer, got {_quote(args[1])}")
             if cmd == "Delay" and not _is_number(args[1]):
-                bad(n, f"Delay must be a number of milliseconds, got {args[1]!r}")
+                bad(n, f"Delay must be a number of milliseconds, got {_quote(args[1])}")
         elif cmd == "Parent":
             for lbl in args:
                 if lbl.strip() not in labels:
                     bad(
-                        n, f"Parent refers to device {lbl.strip()!r}, which no earlier line defines"
+                        n,
+                        f"Parent refers to device {_quote(lbl.strip())}, which no earlier line "
+                        "defines",
                     )
         elif cmd == "ConfigGroup" and len(args) in (4, 5) and args[2].strip() not in labels:
-            bad(n, f"ConfigGroup refers to device {args[2].strip()!r}, which no line defines")
+            bad(n, f"ConfigGroup refers to device {_quote(args[2].strip())}, which no line defines")
         elif cmd in ("PixelSize_um",) and not _is_number(args[1]):
-            bad(n, f"PixelSize_um must be a number, got {args[1]!r}")
+            bad(n, f"PixelSize_um must be a number, got {_quote(args[1])}")
 
     for label, (n, cls) in py_classes.items():
         check = getattr(cls, "check_environment", None)
         if callable(check):
             msg = check(pre_init.get(label, {}))
             if msg:
-                bad(n, f"device {label!r}: {msg}")
+                bad(n, f"device {_quote(label)}: {msg}")
     problems.sort(key=lambda q: q.line)
     return problems
 
@@ -255,6 +377,7 @@ def load_config(core: Any, path: str | Path, *, adapter_paths: Sequence[str] | N
     problems = validate_config(p, core)
     if problems:
         raise ConfigError(problems)
+    text, _ = _read_config(p)
     try:
         core.loadSystemConfiguration(str(p))
     except Exception as e:
@@ -272,7 +395,7 @@ def load_config(core: Any, path: str | Path, *, adapter_paths: Sequence[str] | N
     if failed:
         lines = {
             ln.split(",")[1].strip(): n
-            for n, ln in _lines(p.read_text())
+            for n, ln in _lines(text or "")
             if ln.startswith("pyDevice,")
         }
         problems = []

@@ -18,11 +18,24 @@ acquisition sleeps that long first).
 
 Property setters emit ``core.events.propertyChanged`` themselves: pymmcore-plus 0.18.1 does not
 emit it for Python devices.
+
+Frames through the core: UniMMCore 0.18.1's ``setSLMImage`` casts the caller's array with
+``np.asarray(pixels, dtype=<the device's dtype>)`` *before* ``set_image`` sees it (a float frame
+of 300.7 arrives as 44, a uint16 1000 as 232), and ``setSLMPixelsTo`` fills with
+``np.full(shape, level, dtype=uint8)``; the device only holds a proxy of the core, so it cannot
+change that call. What it can see: the core enters the device (``with slm:``) between receiving
+the argument and casting it. :meth:`ReflaoSLM.__enter__` reads the original argument from that
+caller (``setSLMImage`` / ``setSLMPixelsTo`` of pymmcore-plus, local ``args``) and refuses a bad
+frame (:func:`napari_reflao.slm.check_frame`) or grey level
+(:func:`napari_reflao.slm.check_grey_level`) before anything is cast or loaded. Should a later
+pymmcore-plus rename those, the check is skipped there (``tests/test_bad_input.py`` fails then),
+and ``set_image`` still checks what it receives.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import time
 from abc import abstractmethod
 from dataclasses import replace
@@ -31,10 +44,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymmcore_plus.experimental.unicore import SLMDevice
 
-from napari_reflao.slm import SLMGeometry, SLMLayout, check_frame
+from napari_reflao.slm import SLMGeometry, SLMLayout, check_frame, check_grey_level
 
 if TYPE_CHECKING:
     from collections.abc import Callable
+    from types import FrameType
+    from typing import Self
 
     from numpy.typing import DTypeLike
 
@@ -103,6 +118,33 @@ class ReflaoSLM(SLMDevice):
             property_type=float,
         )
 
+    def __enter__(self) -> Self:
+        """Lock the device, as every core call does; first refuse a bad frame the core would cast.
+
+        Raises
+        ------
+        ValueError
+            When the core's ``setSLMImage`` / ``setSLMPixelsTo`` was given a frame or grey level
+            this SLM cannot show as is (see the module docstring); the device is not locked.
+        """
+        self._check_core_argument(sys._getframe(1))
+        return super().__enter__()
+
+    def _check_core_argument(self, caller: FrameType) -> None:
+        name = caller.f_code.co_name
+        if name not in ("setSLMImage", "setSLMPixelsTo"):
+            return
+        if not str(caller.f_globals.get("__name__", "")).startswith("pymmcore_plus."):
+            return
+        args = caller.f_locals.get("args")
+        if not isinstance(args, tuple) or not args:
+            return
+        if name == "setSLMImage":  # args: (pixels,), the label already taken off
+            check_frame(args[-1], self.shape())
+        else:  # args: ([label,] level) or ([label,] red, green, blue)
+            for level in args[1:] if len(args) in (2, 4) else args:
+                check_grey_level(level)
+
     # ------------------------------------------------------------------ helpers
     def _emit(self, name: str, value: Any) -> None:
         """Tell the core's listeners that property ``name`` changed (0.18.1 does not)."""
@@ -153,7 +195,14 @@ class ReflaoSLM(SLMDevice):
         return np.uint8
 
     def set_image(self, pixels: np.ndarray) -> None:
-        """Load a frame (uint8, 1152 x 1920); it shows after :meth:`display_image`."""
+        """Load a frame (uint8, 1152 x 1920); it shows after :meth:`display_image`.
+
+        Raises
+        ------
+        ValueError
+            For a frame :func:`napari_reflao.slm.check_frame` refuses (not uint8 grey levels or
+            integers 0..255, or the wrong shape).
+        """
         f = check_frame(pixels, self.shape()).copy()
         f.setflags(write=False)  # a private, read-only copy: the bench may keep it as is
         self._loaded = f

@@ -10,6 +10,7 @@ metadata and the tensor shapes.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -22,7 +23,7 @@ from torch import nn
 
 from napari_reflao._util import sha256_file
 from napari_reflao.network._architectures import _unwrap, build_from_spec
-from napari_reflao.network.spec import ModelSpec
+from napari_reflao.network.spec import LIMITS, ModelSpec
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
@@ -40,6 +41,7 @@ __all__ = [
 WEIGHTS_FILE = "model.safetensors"
 METADATA_FILE = "model.json"
 _HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding the spec JSON
+_MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history included)
 
 SHIPPED_MODELS: tuple[str, ...] = ("network2", "network3")
 """Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
@@ -84,7 +86,9 @@ def save_model(model: nn.Module, spec: ModelSpec, path: str | os.PathLike[str]) 
         weights = tmp / WEIGHTS_FILE
         save_file(tensors, str(weights), metadata={_HEADER_KEY: json.dumps(meta)})
         meta["weights_sha256"] = sha256_file(weights)
-        (tmp / METADATA_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n")
+        (tmp / METADATA_FILE).write_text(
+            json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+        )
         if path.exists():
             if not (path / METADATA_FILE).is_file() and any(path.iterdir()):
                 raise ValueError(f"{path} exists and is not a model directory; not replacing it")
@@ -101,11 +105,24 @@ def save_model(model: nn.Module, spec: ModelSpec, path: str | os.PathLike[str]) 
 
 
 def _check_tensors(spec: ModelSpec, shapes: Mapping[str, tuple[int, ...]], where: str) -> None:
-    """Refuse tensors that do not fit the network described by ``spec``."""
+    """Refuse tensors that do not fit the network described by ``spec``.
+
+    The network is built on torch's meta device (shapes only, no memory), and refused beyond
+    ``LIMITS["parameters"]`` weights before anything is allocated.
+    """
     try:
-        expected = {k: tuple(v.shape) for k, v in build_from_spec(spec).state_dict().items()}
+        with torch.device("meta"):
+            module = build_from_spec(spec)
     except ValueError as exc:
         raise ModelFileError(f"cannot build the network described by the metadata: {exc}") from None
+    expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    n_weights = sum(math.prod(s) for s in expected.values())
+    if n_weights > LIMITS["parameters"]:
+        raise ModelFileError(
+            f"the metadata describes a network of {n_weights:.3g} weights, beyond the limit of "
+            f"{LIMITS['parameters']:.3g} ({4 * LIMITS['parameters'] >> 30} GiB of float32): "
+            f"input_shape {list(spec.input_shape)}, arch_options {spec.arch_options}"
+        )
     missing = sorted(set(expected) - set(shapes))
     unexpected = sorted(set(shapes) - set(expected))
     if missing or unexpected:
@@ -133,9 +150,22 @@ def _check_tensors(spec: ModelSpec, shapes: Mapping[str, tuple[int, ...]], where
 
 def _read_metadata(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text()
+        size = path.stat().st_size
+        if size > _MAX_METADATA_BYTES:
+            raise ModelFileError(
+                f"{path} is {size / 2**20:.0f} MiB, beyond the {_MAX_METADATA_BYTES >> 20} MiB a "
+                "model.json can be (napari-reflao writes a few kB): not a model's metadata"
+            )
+        data = path.read_bytes()
     except OSError as exc:
         raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")  # JSON is UTF-8 (RFC 8259); napari-reflao writes ASCII
+    except UnicodeDecodeError as exc:
+        raise ModelFileError(
+            f"{path} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}): "
+            "not the model.json napari-reflao wrote (edited in another encoding?)"
+        ) from None
     try:
         meta = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -200,12 +230,12 @@ def load_model(
         weights, meta = path, {}
     else:
         raise ModelFileError(f"no model at {path}")
-    try:
+    unreadable = (SafetensorError, OSError, ValueError, RuntimeError)
+    try:  # the header only: sizes are checked before any tensor is read
         with safe_open(str(weights), framework="pt") as f:
             header = f.metadata() or {}
             shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
-            tensors = {k: f.get_tensor(k) for k in shapes}
-    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+    except unreadable as exc:
         raise ModelFileError(
             f"{weights} is not a readable safetensors file (truncated or corrupted?): {exc}"
         ) from None
@@ -242,6 +272,13 @@ def load_model(
             f"model {path} takes input shape {spec.input_shape}, expected {tuple(input_shape)}"
         )
     _check_tensors(spec, shapes, str(weights))
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            tensors = {k: f.get_tensor(k) for k in shapes}
+    except unreadable as exc:
+        raise ModelFileError(
+            f"{weights} is not a readable safetensors file (truncated or corrupted?): {exc}"
+        ) from None
     module = build_from_spec(spec)
     expected = module.state_dict()
     for k, t in tensors.items():

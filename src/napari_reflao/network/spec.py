@@ -28,6 +28,7 @@ __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "INPUT_NORMALISATIONS",
+    "LIMITS",
     "OUTPUT_PATHS",
     "PRESETS",
     "PRESET_KINDS",
@@ -80,15 +81,68 @@ PRESET_KINDS: dict[str, str] = {name: p.kind for name, p in PRESETS.items()}
 """Preset name -> the dataset kind (:data:`~napari_reflao.datasets.DATASET_KINDS`) it trains on."""
 
 
+LIMITS: dict[str, int] = {
+    "input_planes": 16,
+    "input_side_px": 4096,
+    "n_modes": 1000,
+    "dense": 65536,
+    "width": 4096,
+    "head_pool": 64,
+    "blocks": 64,
+    "stages": 8,
+    "parameters": 1 << 30,
+}
+"""Sane upper bounds of a model's declared sizes, checked before anything is allocated.
+
+A model file states the sizes of the network it holds (``input_shape``, ``n_modes``, layer
+widths in ``arch_options``); a corrupt or hostile file could otherwise make the loader build
+a network of terabytes. The bounds are far above any network of this project (the paper's:
+``(3, 192, 192)`` inputs, ``J = 28``, a 3072-wide dense layer; a 640 x 480 camera is the
+largest image): ``input_planes`` and ``input_side_px`` bound ``input_shape``, ``n_modes`` is
+``J``, ``dense`` (paper CNN), ``width`` / ``head_pool`` / ``blocks`` per stage / ``stages``
+(ResNet) bound ``arch_options``; ``parameters`` bounds the weights of the network in all
+(4 GiB of float32; the paper CNN has 5.6 million), checked by the loader on a network built
+without memory (torch's meta device)."""
+
+
 def _check_input_shape(shape: Sequence[int]) -> tuple[int, int, int]:
-    """``shape`` as ``(planes, height_px, width_px)`` of positive integers, else ``ValueError``."""
+    """``shape`` as ``(planes, height_px, width_px)`` of positive integers, else ``ValueError``.
+
+    Also refuses sizes beyond :data:`LIMITS` (``input_planes``, ``input_side_px``), naming the
+    limit: a network for them would not fit in memory.
+    """
     try:
         t = tuple(int(s) for s in shape)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"input_shape must be (planes, height, width), got {shape!r}") from None
     if len(t) != 3 or min(t) < 1 or any(int(s) != s for s in shape):
         raise ValueError(f"input_shape must be three positive integers (P, M, M), got {shape!r}")
+    if t[0] > LIMITS["input_planes"] or max(t[1:]) > LIMITS["input_side_px"]:
+        raise ValueError(
+            f"input_shape {list(t)} exceeds the limits of {LIMITS['input_planes']} planes and "
+            f"{LIMITS['input_side_px']} pixels per side (this project's stacks are 3 x 192 x 192)"
+        )
     return t[0], t[1], t[2]
+
+
+def _check_arch_sizes(options: Mapping[str, Any]) -> None:
+    """Refuse layer sizes in ``arch_options`` beyond :data:`LIMITS` (types: the architecture's)."""
+    for key in ("dense", "width", "head_pool"):
+        v = options.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v > LIMITS[key]:
+            raise ValueError(f"arch_options.{key} = {v!r} exceeds the limit of {LIMITS[key]}")
+    blocks = options.get("blocks")
+    if isinstance(blocks, (list, tuple)):
+        if len(blocks) > LIMITS["stages"]:
+            raise ValueError(
+                f"arch_options.blocks has {len(blocks)} stages, the limit is {LIMITS['stages']}"
+            )
+        for b in blocks:
+            if isinstance(b, (int, float)) and not isinstance(b, bool) and b > LIMITS["blocks"]:
+                raise ValueError(
+                    f"arch_options.blocks holds {b!r} blocks in a stage, the limit is "
+                    f"{LIMITS['blocks']}"
+                )
 
 
 @dataclass(frozen=True)
@@ -146,6 +200,8 @@ class ModelSpec:
         n = self.n_modes
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
             raise ValueError(f"n_modes must be an integer >= 2, got {n!r}")
+        if n > LIMITS["n_modes"]:
+            raise ValueError(f"n_modes = {n} exceeds the limit of {LIMITS['n_modes']} modes")
         object.__setattr__(self, "n_modes", int(n))
         outputs = tuple(self.outputs)
         if (
@@ -182,6 +238,7 @@ class ModelSpec:
                 json.dumps(value, allow_nan=False)
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"ModelSpec.{name} is not plain JSON data: {exc}") from None
+        _check_arch_sizes(self.arch_options)
 
     @property
     def n_outputs(self) -> int:

@@ -3,7 +3,13 @@
 Import from here, not from the underscore modules.
 """
 
-from napari_reflao.optics.forward import ForwardModel, PhaseStepError, max_phase_step
+from napari_reflao.optics.forward import (
+    ForwardModel,
+    InsufficientMemoryError,
+    PhaseStepError,
+    available_memory_bytes,
+    max_phase_step,
+)
 from napari_reflao.optics.metrics import (
     bead_image,
     bead_peak_signal,
@@ -43,10 +49,12 @@ __all__ = [
     "CameraModel",
     "ForwardModel",
     "Imperfections",
+    "InsufficientMemoryError",
     "OpticalParams",
     "PhaseStepError",
     "Registration",
     "Sample",
+    "available_memory_bytes",
     "bead_image",
     "bead_peak_signal",
     "excitation_psf",

@@ -41,9 +41,95 @@ from napari_reflao.optics.pupil import (
 )
 from napari_reflao.optics.zernike import phase_map, zernike
 
-__all__ = ["ForwardModel", "PhaseStepError", "max_phase_step"]
+__all__ = [
+    "ForwardModel",
+    "InsufficientMemoryError",
+    "PhaseStepError",
+    "available_memory_bytes",
+    "max_phase_step",
+]
 
 Array = Any
+
+
+class InsufficientMemoryError(MemoryError, ValueError):
+    """A forward model whose grids would not fit in the memory this machine has free.
+
+    A :class:`MemoryError` (it is one, only raised before allocating) and a :class:`ValueError`
+    (bad input for this machine: ``except ValueError`` of a caller that reports bad input
+    catches it too). Raised by :class:`ForwardModel` before anything is allocated.
+    """
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this process could still allocate, bytes; ``None`` where it cannot be told.
+
+    Linux: ``MemAvailable`` of ``/proc/meminfo`` (free memory plus the reclaimable caches),
+    bounded by a cgroup v2 limit (``/sys/fs/cgroup/memory.max`` minus ``memory.current``, a
+    container's); elsewhere the free physical pages (``os.sysconf``).
+    """
+    import os
+
+    avail: int | None = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError):
+        avail = None
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (AttributeError, OSError, ValueError):
+            return None
+    try:
+        with open("/sys/fs/cgroup/memory.max", encoding="ascii") as f:
+            limit = f.read().strip()
+        with open("/sys/fs/cgroup/memory.current", encoding="ascii") as f:
+            used = int(f.read().strip())
+        if limit != "max":
+            avail = min(avail, max(0, int(limit) - used))
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+def _estimate_memory_bytes(
+    params: OpticalParams,
+    imperfections: Imperfections,
+    n_modes: int,
+    batch: int = 1,
+    copy_bytes: int = 0,
+) -> int:
+    """Peak memory (bytes) of a forward model: its constants, then ``batch`` stacks at once.
+
+    Fitted to tracemalloc peaks (N = 256, 512; within ~10 %): building the model holds each
+    SLM basis (``J`` float64 maps, the excitation one on the beam grid ``(beam_fill N)^2`` when
+    off-conjugate) plus one transient copy and a few pupil maps; rendering holds about
+    ``8 + 17 B`` complex128 pupil-sized arrays (fields, FFT buffers, layer propagation) and the
+    camera outputs. ``copy_bytes`` per pixel and mode: backend copies of the bases (torch,
+    single precision).
+    """
+    n2 = float(params.pupil_size_px) ** 2
+    j = int(n_modes)
+    exc_area = n2
+    if imperfections.exc_slm_offset_mm != 0.0:
+        exc_area = (min(2.0, imperfections.beam_fill) * params.pupil_size_px) ** 2
+    bases = 8 * (j * (n2 + exc_area) + j * n2 + 4 * n2) + copy_bytes * j * (n2 + exc_area)
+    p, m = params.n_planes, params.camera_size_px
+    cameras = 3 * 16 * params.pupil_size_px * p * m + batch * 3 * p * m * m * 8
+    working = 16 * n2 * (8 + 17 * batch)
+    return int(bases + cameras + working)
+
+
+def _format_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{n:.0f} B"
+        n /= 1024
+    raise AssertionError  # pragma: no cover
 
 
 class PhaseStepError(ValueError):
@@ -102,6 +188,13 @@ class ForwardModel:
     check_sampling
         Refuse phases that change by more than pi between neighbouring pupil pixels.
 
+    Raises
+    ------
+    InsufficientMemoryError
+        Before allocating anything, when the model and one stack would need more memory than
+        this machine has free (:meth:`estimate_memory_bytes`, :func:`available_memory_bytes`);
+        the message gives the estimate and the largest ``pupil_size_px`` that fits.
+
     Notes
     -----
     All coefficient arguments are ``(J,)`` or ``(B, J)`` arrays in radians; shorter vectors are
@@ -126,6 +219,7 @@ class ForwardModel:
         self.n_modes = int(n_modes)
         self.check_sampling = check_sampling
         self.xp = make_backend(backend, precision, device)
+        self._check_memory()
         p = self.params
         n = p.pupil_size_px
         self._n = n
@@ -147,6 +241,87 @@ class ForwardModel:
         self._cache: OrderedDict[Any, Any] = OrderedDict()
         #: FFT threads per camera transform; ``None``: 2 for a batch, 1 for a single stack
         self.fft_workers: int | None = None
+
+    # ------------------------------------------------------------------ memory
+    @staticmethod
+    def estimate_memory_bytes(
+        params: OpticalParams | None = None,
+        imperfections: Imperfections | None = None,
+        n_modes: int = 28,
+        batch: int = 1,
+    ) -> int:
+        """Approximate peak memory (bytes) of a model and ``batch`` stacks rendered at once.
+
+        Computed from the sizes alone, before anything is allocated: about
+        ``(8 (J (2 + a) + 4) + 16 (8 + 17 B)) N^2`` bytes for an ``N``-pixel pupil grid, ``J``
+        modes and a batch of ``B`` (``a = 1``; 1.56 with an off-conjugate excitation SLM, whose
+        basis lives on the larger beam grid). Typical imperfections, 28 modes, one stack:
+        ~25 MiB at N = 128, ~320 MiB at N = 512, ~11 TiB at N = 100000.
+
+        Parameters
+        ----------
+        params, imperfections, n_modes
+            As for :class:`ForwardModel` (defaults: the default optics, typical
+            imperfections, 28 modes).
+        batch
+            Stacks rendered in one call (a dataset's batch size).
+        """
+        return _estimate_memory_bytes(
+            params if params is not None else OpticalParams(),
+            imperfections if imperfections is not None else Imperfections.typical(),
+            n_modes,
+            batch,
+        )
+
+    def memory_bytes(self, batch: int = 1) -> int:
+        """Approximate peak memory (bytes) of this model rendering ``batch`` stacks at once.
+
+        See :meth:`estimate_memory_bytes`; a caller that renders large batches (a dataset)
+        can compare ``memory_bytes(batch_size)`` with :func:`available_memory_bytes`.
+        """
+        return _estimate_memory_bytes(
+            self.params, self.imperfections, self.n_modes, batch, self._copy_bytes()
+        )
+
+    def _copy_bytes(self) -> int:
+        """Bytes per basis value the backend keeps besides the numpy plan (0: none)."""
+        single = getattr(self.xp, "precision", "double") == "single"
+        if self.xp.name == "numpy" and not single:
+            return 0
+        return 4 if single else 8
+
+    def _check_memory(self) -> None:
+        """Refuse, before allocating, a model that cannot fit in the free memory."""
+        need = self.memory_bytes(1)
+        avail = available_memory_bytes()
+        if avail is None or need <= avail:
+            return
+        n = self.params.pupil_size_px
+        fit = 0
+        lo, hi = 8, n // 2  # half-sizes: pupil_size_px is even
+        while lo <= hi:
+            mid = (lo + hi) // 2
+            try:
+                trial = self.params.with_(pupil_size_px=2 * mid)
+            except ValueError:  # a camera field the smaller grid cannot hold
+                lo = mid + 1
+                continue
+            size = _estimate_memory_bytes(
+                trial, self.imperfections, self.n_modes, 1, self._copy_bytes()
+            )
+            if size <= avail:
+                fit, lo = 2 * mid, mid + 1
+            else:
+                hi = mid - 1
+        advice = (
+            f"use pupil_size_px (--pupil-size) <= {fit}"
+            if fit
+            else "free some memory or use a smaller camera_size_px (--camera-size)"
+        )
+        raise InsufficientMemoryError(
+            f"pupil grid {n} px needs ~{_format_bytes(need)} ({self.n_modes} modes), this "
+            f"machine has {_format_bytes(avail)} free: {advice}"
+        )
 
     # ------------------------------------------------------------------ constants
     def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:

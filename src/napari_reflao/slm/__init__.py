@@ -9,13 +9,14 @@ excitation path and a right half for the detection path (:data:`HALVES`).
   frames in a few milliseconds (what an acquisition uses).
 - :func:`phase_from_frame`, :func:`half_field_at`, :func:`coefficients_from_frame` -- read a
   frame back.
-- :func:`coefficient_vector`, :func:`check_frame` -- the one check of a coefficient vector and of
-  a frame, shared by every path to the SLM.
+- :func:`coefficient_vector`, :func:`check_frame`, :func:`check_grey_level` -- the one check of
+  a coefficient vector, of a frame (uint8, or integers 0..255) and of a uniform grey level,
+  shared by every path to the SLM.
 
 Import from here, not from the underscore modules.
 """
 
-from napari_reflao.slm._checks import check_frame, coefficient_vector
+from napari_reflao.slm._checks import check_frame, check_grey_level, coefficient_vector
 from napari_reflao.slm._fast import FastPatternRenderer
 from napari_reflao.slm._layout import HALVES, SLMGeometry, SLMLayout
 from napari_reflao.slm._readback import coefficients_from_frame, half_field_at, phase_from_frame
@@ -28,6 +29,7 @@ __all__ = [
     "SLMGeometry",
     "SLMLayout",
     "check_frame",
+    "check_grey_level",
     "coefficient_vector",
     "coefficients_from_frame",
     "frame_from_coefficients",

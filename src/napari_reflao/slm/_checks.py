@@ -48,9 +48,14 @@ def coefficient_vector(c: Any, n_modes: int, name: str = "coefficients") -> np.n
 def check_frame(frame: Any, shape: tuple[int, int]) -> np.ndarray:
     """Validate an SLM frame: ``shape`` ``(rows, cols)`` uint8 grey levels.
 
-    Every path to an SLM (the devices, the simulated bench, :class:`~napari_reflao.acquisition.
-    Microscope`, the read-back functions) checks frames here, so each refuses the same frames
-    with the same words.
+    Every path to an SLM (the devices, through ``core.setSLMImage`` too, the simulated bench,
+    :class:`~napari_reflao.acquisition.Microscope`, the read-back functions) checks frames here,
+    so each refuses the same frames with the same words.
+
+    The rule: uint8, or an integer array whose values all lie in 0..255 (converted exactly).
+    Everything else is refused, never cast: a float array (a phase map in radians would become
+    grey levels 0..6; 300.7 would wrap to 44), bool, complex, or integers outside 0..255
+    (Micro-Manager would wrap 1000 to 232).
 
     Parameters
     ----------
@@ -62,16 +67,16 @@ def check_frame(frame: Any, shape: tuple[int, int]) -> np.ndarray:
     Returns
     -------
     ndarray
-        ``frame`` as an ndarray (not copied).
+        ``frame`` as an ndarray: not copied when it is uint8, else a uint8 copy.
 
     Raises
     ------
     ValueError
-        Naming the wrong dtype or shape. A float phase map is refused, never cast: pymmcore-plus
-        would cast it to uint8 silently.
+        Naming the wrong dtype, the values out of range, or the wrong shape.
     """
     f = np.asarray(frame)
-    if f.dtype != np.uint8:
+    integer = f.dtype.kind in "iu"
+    if f.dtype != np.uint8 and not integer:
         raise ValueError(
             f"SLM frame must be uint8 grey levels, got dtype {f.dtype}; convert phases with "
             "napari_reflao.slm.PatternRenderer / frame_from_coefficients"
@@ -80,4 +85,37 @@ def check_frame(frame: Any, shape: tuple[int, int]) -> np.ndarray:
         raise ValueError(
             f"SLM frame has shape {f.shape}, expected {tuple(shape)} (height, width) for this SLM"
         )
+    if f.dtype != np.uint8:
+        low, high = (int(v) for v in (f.min(), f.max())) if f.size else (0, 0)
+        if low < 0 or high > 255:
+            raise ValueError(
+                f"SLM frame must be uint8 grey levels 0..255, got {f.dtype} values "
+                f"{low}..{high}; the SLM would show them modulo 256 (wrap phases before "
+                "converting to grey levels)"
+            )
+        f = f.astype(np.uint8)
     return f
+
+
+def check_grey_level(value: Any) -> int:
+    """One grey level for a uniform frame (``core.setSLMPixelsTo``): an integer in 0..255.
+
+    Parameters
+    ----------
+    value
+        The level as given.
+
+    Returns
+    -------
+    int
+        The level.
+
+    Raises
+    ------
+    ValueError
+        For a non-integer (``128.5``, ``True``) or a level outside 0..255.
+    """
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not ok or not 0 <= int(value) <= 255:
+        raise ValueError(f"SLM grey level must be an integer in 0..255, got {value!r}")
+    return int(value)

@@ -5,6 +5,14 @@ within one grey level on ~1e-4 of the pixels), fast enough for an acquisition th
 pattern every settle window: per-geometry constants (:func:`_half_plan`) are built once and
 shared, the two halves are drawn on two threads (:func:`_frame_pool`), and a half shown a moment
 ago is copied instead of drawn.
+
+Any number of modes: the Chebyshev coefficients of a degree-``n`` Zernike on the pupil grow
+about 3.5x per degree (~6e2 at n = 6, 28 modes; ~1e6 at n = 13, 100 modes), so float32 products
+cancel beyond about degree 10 (66 modes): a half whose rounding bound exceeds
+:data:`_FLOAT32_MAX_ERROR_GREY` is drawn in float64 (as fast, to the eye). Where even the
+float64 fit is not exact (beyond ~230 modes) the half falls back to the reference basis of
+:class:`~napari_reflao.slm.PatternRenderer` (``4 (J - 1)`` bytes per pixel and half: 1.3 GB
+and ~0.6 s a frame at 300 modes): slower, never wrong.
 """
 
 from __future__ import annotations
@@ -27,6 +35,12 @@ if TYPE_CHECKING:
 _RIM = 1 << 14  # rim-angle table size of FastPatternRenderer
 _RECENT_HALVES = 2  # halves kept per side: a fixed half, or the last two of a revert
 _BAND_ROWS = 192  # rows drawn at a time: 192 x 960 float32 = 737 kB, inside a core's L2
+# float32 rounding of the polynomial product, grey levels per radian of coefficient, above which a
+# half is drawn in float64 (on the default geometry: degree 10, 66 modes: 0.28; degree 11: 0.53)
+_FLOAT32_MAX_ERROR_GREY = 0.4
+# fit residual (grey levels per radian of coefficient) above which the polynomial form is not
+# used at all: the half is drawn from the reference basis
+_FIT_MAX_ERROR_GREY = 1e-3
 
 
 class FastPatternRenderer(PatternRenderer):
@@ -51,6 +65,11 @@ class FastPatternRenderer(PatternRenderer):
     The last two halves drawn on each side are kept: a half whose coefficients did not change
     (the flat excitation of a detection dataset, the fixed detection half of a guide-star loop,
     a revert) is copied, not drawn again.
+
+    Many modes: beyond degree ~10 (66 modes) the product is drawn in float64, and where the
+    polynomial fit itself is not exact (beyond ~230 modes) the half is drawn from the cached
+    reference basis of :class:`PatternRenderer`: any number of modes gives the reference frame
+    to within one grey level.
     """
 
     def __init__(self, layout: SLMLayout | None = None, n_modes: int = 28) -> None:
@@ -75,11 +94,17 @@ class FastPatternRenderer(PatternRenderer):
             recent.insert(0, (coef.tobytes(), drawn))
             del recent[_RECENT_HALVES:]
 
-    def _plan(self, half: str) -> tuple[Any, ...]:
+    def _plan(self, half: str) -> tuple[Any, ...] | None:
+        """The half's polynomial constants, or ``None``: draw it from the reference basis."""
         if half not in self._plans:
             geometry = self.layout.geometry(half)
             self._plans[half] = _half_plan(geometry, self.layout.half_shape, self.n_modes)
         return self._plans[half]
+
+    def _prepare(self, half: str) -> None:
+        """Build what drawing ``half`` needs (on the caller's thread, not the worker's)."""
+        if self._plan(half) is None:
+            self._half_basis(half)
 
     def _coefficients(self, half: str, c: Any) -> np.ndarray:
         """Checked coefficients of one half -> modes ``Z_2 .. Z_J`` in grey levels."""
@@ -92,14 +117,21 @@ class FastPatternRenderer(PatternRenderer):
         from the polynomial product to the 8-bit write.
         """
         lay = self.layout
-        tensor, cheb_u, cheb_v, bands, rim = self._plan(half)
-        p = (tensor @ coef).astype(np.float32)  # p[a, b] of T_a(u) T_b(v), grey levels
-        right = p.T @ cheb_u.T  # (deg + 1, cols)
-        t = rim @ coef
-        t0 = t[:-1].astype(np.float32)
-        dt = np.diff(t).astype(np.float32)
         grey_2pi = lay.geometry(half).grey_2pi
         out = frame[:, lay.window(half)]
+        plan = self._plan(half)
+        if plan is None:  # no exact polynomial form: the reference basis (PatternRenderer)
+            levels = (coef.astype(np.float32) @ self._half_basis(half)).reshape(lay.half_shape)
+            levels = np.rint(levels).astype(np.int32)
+            out[:] = levels if grey_2pi == 256 else np.remainder(levels, grey_2pi)
+            return
+        tensor, cheb_u, cheb_v, bands, rim = plan
+        dtype = cheb_u.dtype  # float32, or float64 where float32 would cancel
+        p = (tensor @ coef).astype(dtype)  # p[a, b] of T_a(u) T_b(v), grey levels
+        right = p.T @ cheb_u.T  # (deg + 1, cols)
+        t = rim @ coef
+        t0 = t[:-1].astype(dtype)
+        dt = np.diff(t).astype(dtype)
         # K = 7 products: on one BLAS thread (two wait for a core on a busy machine)
         with one_blas_thread():
             for r0, r1, outside, i0, w in bands:
@@ -129,7 +161,7 @@ class FastPatternRenderer(PatternRenderer):
                 frame[:, lay.window(half)] = drawn
             else:
                 jobs.append((half, coef))
-                self._plan(half)  # built here, not on the worker
+                self._prepare(half)  # built here, not on the worker
         if len(jobs) == 2:
             other = _frame_pool().submit(self._draw_half, frame, *jobs[0])
             try:
@@ -170,8 +202,13 @@ def _frame_pool() -> ThreadPoolExecutor:
 
 
 @lru_cache(maxsize=4)
-def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tuple[Any, ...]:
-    """Constants of one SLM half for :class:`FastPatternRenderer` (4 kept, shared)."""
+def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tuple[Any, ...] | None:
+    """Constants of one SLM half for :class:`FastPatternRenderer` (4 kept, shared).
+
+    ``None`` where the polynomial form is not exact to :data:`_FIT_MAX_ERROR_GREY` (very many
+    modes: the fit is ill-conditioned): the renderer then draws from the reference basis. The
+    factors are float64 where float32 rounding could reach :data:`_FLOAT32_MAX_ERROR_GREY`.
+    """
     rows, cols = half_shape
     modes = range(2, n_modes + 1)
     deg = max(noll_to_nm(j)[0] for j in modes)
@@ -190,14 +227,17 @@ def _half_plan(g: SLMGeometry, half_shape: tuple[int, int], n_modes: int) -> tup
     a = np.stack([cu[:, i] * cv[:, k] for i, k in pairs], axis=1)
     z = np.stack([zernike(j, rho, th) for j in modes], axis=1)
     sol, *_ = np.linalg.lstsq(a, z, rcond=None)
-    err = float(np.abs(a @ sol - z).max())
-    if err > 1e-8:  # pragma: no cover - a polynomial is fitted exactly
-        raise RuntimeError(f"polynomial pattern fit failed (error {err:.2e})")
+    grey_per_rad = g.grey_2pi / (2 * np.pi)
+    if float(np.abs(a @ sol - z).max()) * grey_per_rad > _FIT_MAX_ERROR_GREY:
+        return None  # a polynomial in exact arithmetic, but not in float64 at this degree
     tensor = np.zeros((deg + 1, deg + 1, len(modes)))
     for k, (i, m) in enumerate(pairs):
         tensor[i, m] = sol[k]
-    cheb_u = np.polynomial.chebyshev.chebvander(u / s, deg).astype(np.float32)
-    cheb_v = np.polynomial.chebyshev.chebvander(v / s, deg).astype(np.float32)
+    # |T_a| <= 1 on the grid's square: the partial sums are at most max|tensor| per radian
+    float32_error = float(np.abs(tensor).max()) * grey_per_rad * float(np.finfo(np.float32).eps)
+    dtype = np.float32 if float32_error <= _FLOAT32_MAX_ERROR_GREY else np.float64
+    cheb_u = np.polynomial.chebyshev.chebvander(u / s, deg).astype(dtype)
+    cheb_v = np.polynomial.chebyshev.chebvander(v / s, deg).astype(dtype)
     yy, xx = np.mgrid[0:rows, 0:cols]
     x, y = g.pixel_to_pattern(xx, yy)
     outside_2d = np.hypot(x, y) >= 1.0
