@@ -1,0 +1,350 @@
+"""Robustness of the correction: any strength, any spectrum, on held-out samples (issues 15, 16).
+
+Usage::
+
+    python benchmarks/bench_robustness.py [--n 20] [--cases even layer guide]
+        [--spectra recipe smooth tissue] [--rms 0.25 0.5 1.0 1.5 2.2 3.0]
+        [--methods one_shot closed_loop] [--first-seed 7000]
+        [--json benchmarks/results/robustness.json] [--figure docs/images/robustness.png]
+
+Everything runs through ``mm_config/reflao_sim.cfg`` in UniMMCore (SLM, three cameras, noise):
+the sample is put on the bench through its device properties (``AberrationSpectrum``,
+``AberrationRMS_rad``, ``AberrationSeed``, ``AberrationParity``, ``LayerDistance_um``,
+``Reflector``), seeds ``first_seed ..`` that no training set uses (training draws come from
+``SeedSequence(seed, spawn_key=(i,))`` of seeds 0-200). Cases:
+
+``even``
+    Beads on a mirror, a pupil-plane aberration of even modes only (a mirror doubles them and
+    cancels the odd ones), mirror network (``--mirror-model``, network2).
+``layer``
+    Beads on a mirror under a layer 0.5 mm above it, all modes (the paper's planar sample),
+    mirror network.
+``guide``
+    Guide stars and beads in agarose under the same layer, guide-star network
+    (``--guide-model``, network3) with the point-scatterer mapping.
+
+Spectra (:mod:`napari_reflao.optics.spectra`): ``recipe`` (the paper's training recipe, tip and
+tilt included), ``smooth`` (falling with radial order, no tip/tilt), ``tissue`` (spherical,
+astigmatism, coma). Strengths: RMS wavefront of the sample in radians.
+
+Methods, each from a flat SLM:
+
+``one_shot``
+    Three stacks (mirror / guide star at z = -2, 0, +2 um), predictions averaged, correction
+    displayed once: 9 camera frames.
+``closed_loop``
+    At most 3 iterations of that 3-stack estimate (the Corrector's loop; mirror mode corrects
+    both halves), stopping when the predicted residual stops falling.
+
+Figures of merit, from the bench's true optics (:class:`napari_reflao.truth.BenchTruth`): the
+two-photon signal of a fluorescent plane relative to diffraction limited (tilt-invariant; what
+the paper validates with) and the on-axis Strehl ratio, before and after; per cell the median
+and quartiles, the fraction of samples made worse (two-photon after < before) and the frames
+used (camera frames; two-photon frames once a method takes them).
+
+The run is resumable: every finished sample is written to the JSON at once (atomically), and a
+re-run skips what the file holds for the same settings. ``--summary-only`` re-reads the JSON
+and rewrites the figure and the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+Z_OFFSETS_UM = (-2.0, 0.0, 2.0)
+CASES = {  # name: (Reflector, AberrationParity, LayerDistance_um, network role)
+    "even": ("Beads on mirror", "Even", 0.0, "mirror"),
+    "layer": ("Beads on mirror", "All", 500.0, "mirror"),
+    "guide": ("Beads in agarose", "All", 500.0, "guide"),
+}
+SPECTRA = ("recipe", "smooth", "tissue")
+STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
+METHODS = ("one_shot", "closed_loop")
+
+
+def _key(case: str, spectrum: str, rms: float, seed: int) -> str:
+    return f"{case}/{spectrum}/{rms:g}/{seed}"
+
+
+class Rig:
+    """The simulated rig, a sample put on it through the bench's properties, and its truth."""
+
+    def __init__(self, config: str) -> None:
+        from napari_reflao.acquisition import from_config
+        from napari_reflao.devices import bench_of
+        from napari_reflao.truth import BenchTruth
+
+        self.mic = from_config(config)
+        self.core, self.label = self.mic.core, self.mic.bench
+        self.bench = bench_of(self.core)
+        self.truth = BenchTruth(self.bench)
+        self.fine = BenchTruth(self.bench, pupil_size_px=256)  # for patterns N cannot sample
+
+    def set_sample(self, case: str, spectrum: str, rms: float, seed: int,
+                   pupil_px: int = 128) -> None:
+        """Put the sample on the bench, rendered on a ``pupil_px`` pupil grid."""
+        self.core.setProperty(self.label, "AberrationRMS_rad", 0.0)
+        self.core.setProperty(self.label, "PupilSize_px", int(pupil_px))
+        self._set_sample(case, spectrum, rms, seed)
+
+    def _set_sample(self, case: str, spectrum: str, rms: float, seed: int) -> None:
+        reflector, parity, distance, _ = CASES[case]
+        c, lab = self.core, self.label
+        c.setProperty(lab, "AberrationRMS_rad", 0.0)  # no layer while the others change
+        c.setProperty(lab, "AberrationScale", 0.0)
+        c.setProperty(lab, "Reflector", reflector)
+        c.setProperty(lab, "AberrationParity", parity)
+        c.setProperty(lab, "LayerDistance_um", float(distance))
+        c.setProperty(lab, "AberrationSpectrum", spectrum.capitalize())
+        c.setProperty(lab, "AberrationSeed", int(seed))
+        c.setProperty(lab, "MirrorZ_um", 0.0)
+        c.setProperty(lab, "AberrationRMS_rad", float(rms))
+
+    def focus(self, exc_rad: Any) -> tuple[float, float]:
+        """(Strehl, two-photon signal) of the true excitation focus with ``exc_rad`` shown."""
+        from napari_reflao.optics.forward import PhaseStepError
+
+        try:
+            t = self.truth(exc_rad)
+        except PhaseStepError:
+            t = self.fine(exc_rad)
+        return t.strehl, t.two_photon
+
+
+def run_method(rig: Rig, corrector: Any, method: str) -> dict[str, Any]:
+    """One method from a flat SLM; the true focus after it and the frames it took."""
+    rig.mic.display(None, None)
+    t0 = time.perf_counter()
+    if method == "one_shot":
+        corrector.correct(list(Z_OFFSETS_UM))
+        stacks = len(Z_OFFSETS_UM)
+    elif method == "closed_loop":
+        stacks = corrector.closed_loop(3, z_offsets_um=list(Z_OFFSETS_UM)).stacks_used
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    wall = time.perf_counter() - t0
+    s, t = rig.focus(rig.mic.exc_rad)
+    return {"strehl_after": s, "two_photon_after": t,
+            "camera_frames": stacks * rig.mic.n_planes, "two_photon_frames": 0,
+            "frames": stacks * rig.mic.n_planes, "wall_s": wall}
+
+
+def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: list[str],
+               sample: tuple[str, str, float, int]) -> dict[str, Any]:
+    """The methods not yet run on one sample (``row``: what an earlier run measured, or None).
+
+    A sample whose phase (with the mirror's defocus at z = +/-2 um) changes by more than pi
+    between pixels of the bench's 128 px pupil grid cannot be simulated there: it is rendered
+    on a 256 px grid (4x the cost), as a finer-sampled optics of the same rig.
+    """
+    from napari_reflao.optics.forward import PhaseStepError
+
+    case, spectrum, rms, seed = sample
+    for pupil_px in (128, 256):
+        try:
+            rig.set_sample(case, spectrum, rms, seed, pupil_px)
+            out = dict(row) if row is not None else None
+            if out is None:
+                s0, t0 = rig.focus(None)
+                out = {"case": case, "spectrum": spectrum, "rms_rad": rms, "seed": seed,
+                       "strehl_before": s0, "two_photon_before": t0}
+            for m in methods:
+                out[m] = run_method(rig, corrector, m)
+                out[m]["pupil_px"] = pupil_px
+            return out
+        except PhaseStepError:
+            if pupil_px == 256:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _load(path: Path) -> dict[str, Any]:
+    if path.exists():
+        return json.loads(path.read_text())
+    return {"rows": {}}
+
+
+def _save(path: Path, result: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    os.replace(tmp, path)
+
+
+def summarise(result: dict[str, Any]) -> dict[str, Any]:
+    """Per (case, spectrum, strength, method): medians, quartiles, fraction made worse, frames."""
+    cells: dict[str, dict[str, Any]] = {}
+    groups: dict[tuple[str, str, float], list[dict[str, Any]]] = {}
+    for row in result["rows"].values():
+        groups.setdefault((row["case"], row["spectrum"], row["rms_rad"]), []).append(row)
+    for (case, spectrum, rms), rows in sorted(groups.items()):
+        before = np.array([r["two_photon_before"] for r in rows])
+        cell: dict[str, Any] = {
+            "n": len(rows),
+            "two_photon_before": _stats(before),
+            "strehl_before": _stats(np.array([r["strehl_before"] for r in rows])),
+        }
+        for m in result.get("methods", METHODS):
+            got = [r for r in rows if m in r]
+            if not got:
+                continue
+            after = np.array([r[m]["two_photon_after"] for r in got])
+            b = np.array([r["two_photon_before"] for r in got])
+            cell[m] = {
+                "n": len(got),
+                "two_photon_after": _stats(after),
+                "strehl_after": _stats(np.array([r[m]["strehl_after"] for r in got])),
+                "fraction_worse": float(np.mean(after < b)),
+                "frames_median": float(np.median([r[m]["frames"] for r in got])),
+            }
+        cells[f"{case}/{spectrum}/{rms:g}"] = cell
+    return cells
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    q1, med, q3 = np.quantile(x, [0.25, 0.5, 0.75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3)}
+
+
+def figure(result: dict[str, Any], path: Path) -> None:
+    """Two-photon signal after against strength: one panel per case, a line per method/spectrum."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = result["summary"]
+    cases = [c for c in CASES if any(k.startswith(c + "/") for k in cells)]
+    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4), squeeze=False,
+                             sharey=True)
+    styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
+    colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "hybrid": "C2"}
+    for ax, case in zip(axes[0], cases, strict=True):
+        for spectrum in SPECTRA:
+            keys = sorted((float(k.split("/")[2]), k) for k in cells
+                          if k.startswith(f"{case}/{spectrum}/"))
+            if not keys:
+                continue
+            x = [r for r, _ in keys]
+            ax.plot(x, [cells[k]["two_photon_before"]["median"] for _, k in keys],
+                    styles[spectrum], color=colours["before"], lw=1)
+            for m in result.get("methods", METHODS):
+                ys = [cells[k][m]["two_photon_after"]["median"] if m in cells[k] else np.nan
+                      for _, k in keys]
+                ax.plot(x, ys, styles[spectrum], color=colours.get(m, "k"), marker="o", ms=3,
+                        label=f"{m}, {spectrum}")
+        ax.axhline(0.8, color="k", lw=0.5, ls="-.")
+        ax.set_title({"even": "mirror, even modes, pupil plane", "layer": "mirror, 0.5 mm layer",
+                      "guide": "guide stars, 0.5 mm layer"}[case])
+        ax.set_xlabel("sample aberration, RMS (rad)")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("two-photon signal of a plane (median; grey: before)")
+    axes[0][-1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def table(result: dict[str, Any]) -> str:
+    """Markdown table: before -> after (median, [quartiles]), fraction worse, frames."""
+    methods = result.get("methods", METHODS)
+    lines = ["| case | spectrum | RMS (rad) | n | two-photon before | "
+             + " | ".join(f"{m} after (worse, frames)" for m in methods) + " |",
+             "|---|---|---|---|---|" + "---|" * len(methods)]
+    for k, cell in result["summary"].items():
+        case, spectrum, rms = k.split("/")
+        b = cell["two_photon_before"]
+        row = f"| {case} | {spectrum} | {rms} | {cell['n']} | {b['median']:.2f} |"
+        for m in methods:
+            if m not in cell:
+                row += " |"
+                continue
+            a = cell[m]["two_photon_after"]
+            row += (f" {a['median']:.2f} [{a['q1']:.2f}, {a['q3']:.2f}] "
+                    f"({100 * cell[m]['fraction_worse']:.0f} %, {cell[m]['frames_median']:.0f}) |")
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(ROOT / "mm_config" / "reflao_sim.cfg"))
+    p.add_argument("--n", type=int, default=20, help="held-out samples per cell")
+    p.add_argument("--first-seed", type=int, default=7000)
+    p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    p.add_argument("--spectra", nargs="+", default=list(SPECTRA), choices=list(SPECTRA))
+    p.add_argument("--rms", type=float, nargs="+", default=list(STRENGTHS_RAD),
+                   help="sample strengths, RMS wavefront in radians")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--mirror-model", default="network2")
+    p.add_argument("--guide-model", default="network3")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "robustness.json"))
+    p.add_argument("--figure", default=str(ROOT / "docs" / "images" / "robustness.png"))
+    p.add_argument("--summary-only", action="store_true",
+                   help="only re-summarise the JSON and redraw the figure")
+    args = p.parse_args()
+    path = Path(args.json)
+    result = _load(path)
+    settings = {"mirror_model": args.mirror_model, "guide_model": args.guide_model,
+                "z_offsets_um": list(Z_OFFSETS_UM), "config": Path(args.config).name}
+    if result.get("settings", settings) != settings:
+        raise SystemExit(f"{path} holds a run with other settings ({result['settings']}): "
+                         "pass another --json, or delete it")
+    result["settings"] = settings
+    result["methods"] = sorted(set(result.get("methods", [])) | set(args.methods),
+                               key=lambda m: METHODS.index(m))
+    if not args.summary_only:
+        import torch
+
+        from napari_reflao.correction import Corrector
+
+        torch.set_num_threads(args.threads)
+        rig = Rig(args.config)
+        result["machine"] = (f"{platform.node()} {platform.processor() or platform.machine()}, "
+                             f"{os.cpu_count()} CPUs")
+        result["date"] = time.strftime("%Y-%m-%d")
+        t_start = time.perf_counter()
+        try:
+            nets = {}
+            if {"even", "layer"} & set(args.cases):
+                nets["mirror"] = Corrector.from_model(rig.mic, args.mirror_model, mode="mirror")
+            if "guide" in args.cases:
+                nets["guide"] = Corrector.from_model(rig.mic, args.guide_model,
+                                                     mode="guide_star", mapping="point")
+            for case in args.cases:
+                for spectrum in args.spectra:
+                    for rms in args.rms:
+                        for seed in range(args.first_seed, args.first_seed + args.n):
+                            key = _key(case, spectrum, rms, seed)
+                            row = result["rows"].get(key)
+                            todo = [m for m in args.methods if row is None or m not in row]
+                            if not todo:
+                                continue
+                            row = run_sample(rig, nets[CASES[case][3]], row, todo,
+                                             (case, spectrum, rms, seed))
+                            result["rows"][key] = row
+                            _save(path, result)
+                        print(f"{case} {spectrum} {rms:g} rad: done "
+                              f"({time.perf_counter() - t_start:.0f} s)", flush=True)
+        finally:
+            rig.mic.close()
+    result["summary"] = summarise(result)
+    _save(path, result)
+    figure(result, Path(args.figure))
+    print(table(result))
+
+
+if __name__ == "__main__":
+    main()
