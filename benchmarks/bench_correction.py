@@ -29,7 +29,7 @@ Ours, in every case (``OURS``): one shot from 1 stack; one shot from 3 stacks (z
 um, predictions averaged as in the paper); the closed loop of at most 3 iterations of 1 stack.
 
 The baseline, in the same run and on the same aberrations, is classical modal sensorless AO
-(:func:`napari_reflao.sensorless.modal_sensorless`: Z4..Z28, ``2N + 1`` = 51 measurements per
+(:func:`napari_reflao.correction.modal_sensorless`: Z4..Z28, ``2N + 1`` = 51 measurements per
 round plus the accept check, bias ``--bias-rad`` (1 rad), parabola on the log signal) with the
 two-photon signal of a fluorescent plane as the metric, one two-photon frame per measurement,
 for ``--rounds`` rounds. "frames to match" is the number of measurements after which sensorless
@@ -80,7 +80,7 @@ def _parity_rms(residual: np.ndarray) -> tuple[float, float, float]:
 
 
 class FineWhenNeeded:
-    """Bench metrics that fall back to a 256 px pupil for patterns 128 px cannot sample.
+    """Bench truth that falls back to a 256 px pupil for patterns 128 px cannot sample.
 
     Sensorless steps can pile up to phase slopes above pi per pupil pixel at N = 128; a real SLM
     displays them (wrapped) and the simulator refuses them (``PhaseStepError``), so those few
@@ -88,28 +88,25 @@ class FineWhenNeeded:
     """
 
     def __init__(self, bench: Any) -> None:
-        from napari_reflao.demo import BenchMetrics
+        from napari_reflao.truth import BenchTruth
 
-        self.coarse = BenchMetrics(bench)
+        self.coarse = BenchTruth(bench)
         self.bench = bench
         self.fine: Any = None
         self.n_fine = 0
 
     def __call__(self, exc_rad: Any) -> tuple[float, float]:
-        from napari_reflao.optics import ForwardModel
-        from napari_reflao.optics.forward import PhaseStepError
-        from napari_reflao.optics.metrics import excitation_strehl, two_photon_signal
+        from napari_reflao.optics import PhaseStepError
+        from napari_reflao.truth import BenchTruth
 
         try:
-            return self.coarse(exc_rad)
+            m = self.coarse(exc_rad)
         except PhaseStepError:
             if self.fine is None:
-                params = self.bench.params.with_(pupil_size_px=256)
-                self.fine = ForwardModel(params, self.bench.imperfections, 28)
+                self.fine = BenchTruth(self.bench, pupil_size_px=256)
             self.n_fine += 1
-            m, s = self.fine, self.coarse.sample
-            return (float(excitation_strehl(m, exc_rad, s)),
-                    float(two_photon_signal(m, exc_rad, s)))
+            m = self.fine(exc_rad)
+        return m.strehl, m.two_photon
 
 
 class Bench:
@@ -138,7 +135,7 @@ class Bench:
 def sensorless_run(metrics: Any, rounds: int, target_strehl: list[float],
                    bias_rad: float = 1.0) -> dict[str, Any]:
     """Modal sensorless AO, round by round; frames at which each target Strehl is reached."""
-    from napari_reflao.sensorless import modal_sensorless
+    from napari_reflao.correction import modal_sensorless
 
     seen: dict[bytes, float] = {}
     frames = 0

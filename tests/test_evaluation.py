@@ -6,11 +6,8 @@ import matplotlib
 import numpy as np
 import pytest
 
-from napari_reflao.evaluation import (
-    evaluate_predictions,
-    histogram_figure,
-    random_derangement,
-)
+from napari_reflao.evaluation import evaluate_predictions, random_derangement
+from napari_reflao.figures import histogram_figure
 from napari_reflao.optics.zernike import parity
 
 

@@ -11,15 +11,13 @@ For every held-out sample and every output path (excitation, detection) of a mod
 - the MAE **per mode** (``Z1..ZJ``; piston 0) and **per inversion parity** (even ``m``: modes
   doubled by a mirror; odd ``m``: modes cancelled; :func:`~napari_reflao.optics.zernike.parity`).
 
-:func:`evaluate_predictions` works on arrays, :func:`evaluate_model` runs a model over batches,
-:func:`histogram_figure` draws the histograms (matplotlib's object API with the Agg canvas: no
-pyplot, no global backend change, safe inside napari).
+:func:`evaluate_predictions` works on arrays, :func:`evaluate_model` runs a model over batches;
+:func:`napari_reflao.figures.histogram_figure` draws the histograms.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -31,7 +29,6 @@ if TYPE_CHECKING:
     from collections.abc import Iterable, Mapping
 
     import torch
-    from matplotlib.figure import Figure
 
     from napari_reflao.network import ModelSpec
 
@@ -40,7 +37,6 @@ __all__ = [
     "PathEvaluation",
     "evaluate_model",
     "evaluate_predictions",
-    "histogram_figure",
     "random_derangement",
 ]
 
@@ -293,53 +289,3 @@ def evaluate_model(
         joined, np.concatenate(targets), seed=seed, data_kind=data_kind, model_kind=spec.kind,
         info=info,
     )
-
-
-def histogram_figure(
-    report: EvaluationReport,
-    path: str | os.PathLike[str] | None = None,
-    *,
-    bins: int = 50,
-    title: str | None = None,
-) -> Figure:
-    """The paper's error histograms: per-sample MAE vs random pairing, one panel per path.
-
-    Parameters
-    ----------
-    report
-        From :func:`evaluate_predictions` / :func:`evaluate_model`.
-    path
-        Where to save the figure (PNG, PDF, SVG... by extension); ``None``: not saved.
-    bins
-        Histogram bins (shared by both histograms of a panel).
-    title
-        Figure title.
-
-    Returns
-    -------
-    matplotlib.figure.Figure
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    panels = report.paths()
-    fig = Figure(figsize=(4.2 * len(panels), 3.4), layout="constrained")
-    FigureCanvasAgg(fig)
-    names = {"exc": "excitation", "det": "detection"}
-    for k, p in enumerate(panels):
-        ax = fig.add_subplot(1, len(panels), k + 1)
-        finite = p.random_pairing_mae[np.isfinite(p.random_pairing_mae)]
-        hi = max(float(p.mae.max()), float(finite.max()) if finite.size else 0.0, 1e-6)
-        edges = np.linspace(0.0, hi * 1.02, bins + 1).tolist()
-        if finite.size:
-            ax.hist(finite, bins=edges, color="0.6", alpha=0.8, label="random pairing")
-        ax.hist(p.mae, bins=edges, color="C0", alpha=0.6, label="prediction")
-        ax.axvline(float(np.median(p.mae)), color="C0", lw=1, ls="--")
-        ax.set_xlabel("MAE per sample (rad)")
-        ax.set_ylabel("samples")
-        ax.set_title(f"{names[p.path]}: median {np.median(p.mae):.3f} rad")
-        ax.legend(frameon=False, fontsize="small")
-    fig.suptitle(title or f"{report.n_samples} held-out samples, Z2..Z{report.n_modes}")
-    if path is not None:
-        fig.savefig(os.fspath(path), dpi=120)
-    return fig

@@ -55,7 +55,7 @@ def core(monkeypatch: pytest.MonkeyPatch, qtbot: object) -> Iterator[object]:
 @pytest.fixture
 def sim_core(core: object) -> object:
     """The fresh core with the simulated rig loaded (through the rig, as the widget does)."""
-    from napari_reflao._widgets._rig import rig_for
+    from napari_reflao.rig import rig_for
 
     rig_for(core).load_config(SIM_CFG)
     return core

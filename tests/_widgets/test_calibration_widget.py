@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from napari_reflao._widgets import CalibrationWidget
-from napari_reflao.calibration import load_matrix
+from napari_reflao.correction import load_matrix
 
 
 def test_centring_finds_and_sets_the_pupil_centre(sim_core, qtbot, wait_idle, errors):

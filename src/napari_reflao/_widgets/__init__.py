@@ -1,8 +1,9 @@
 """napari dock widgets and sample data (Qt / magicgui live here only).
 
 Each widget takes ``napari_viewer`` (napari passes it) and ``mmcore=`` (default: the shared
-pymmcore-plus core), and calls the same functions a script would: ``napari_reflao.acquisition``,
-``datasets``, ``training``, ``network``, ``correction`` and ``calibration``.
+pymmcore-plus core), is a thin view of the core's :class:`~napari_reflao.rig.Rig` (the Qt-free
+state the widgets of one core share) and calls the same functions a script would:
+``napari_reflao.acquisition``, ``datasets``, ``training``, ``network`` and ``correction``.
 """
 
 from napari_reflao._widgets._calibration import CalibrationWidget
@@ -10,7 +11,6 @@ from napari_reflao._widgets._correction import CorrectionWidget
 from napari_reflao._widgets._dataset import DatasetWidget
 from napari_reflao._widgets._focus_stack import FocusStackWidget
 from napari_reflao._widgets._microscope import MicroscopeWidget
-from napari_reflao._widgets._rig import Rig, rig_for
 from napari_reflao._widgets._sample_data import aberrated_focus_stack, unaberrated_focus_stack
 from napari_reflao._widgets._slm import SLMWidget
 from napari_reflao._widgets._training import TrainingWidget
@@ -21,10 +21,8 @@ __all__ = [
     "DatasetWidget",
     "FocusStackWidget",
     "MicroscopeWidget",
-    "Rig",
     "SLMWidget",
     "TrainingWidget",
     "aberrated_focus_stack",
-    "rig_for",
     "unaberrated_focus_stack",
 ]

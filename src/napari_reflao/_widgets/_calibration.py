@@ -8,28 +8,29 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from qtpy.QtWidgets import (
     QComboBox,
-    QDoubleSpinBox,
-    QFileDialog,
-    QFormLayout,
-    QGridLayout,
     QGroupBox,
     QHBoxLayout,
     QLabel,
     QLineEdit,
     QProgressBar,
-    QPushButton,
-    QSpinBox,
     QVBoxLayout,
-    QWidget,
 )
 
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import gui_slot, status_label
+from napari_reflao._widgets._common import (
+    button,
+    float_box,
+    form,
+    gui_slot,
+    hbox,
+    int_box,
+    path_row,
+    status_label,
+)
 from napari_reflao._widgets._plots import HeatmapCanvas
-from napari_reflao._widgets._rig import RigMicroscope
 
 if TYPE_CHECKING:
-    import napari
+    from collections.abc import Callable
 
     from napari_reflao._widgets._tasks import Task
 
@@ -54,118 +55,79 @@ def deviation_from_parity(matrix: np.ndarray) -> float:
 class CalibrationWidget(ReflaoWidget):
     """Centre each SLM half on the pupil and measure the correspondence matrix.
 
-    *Centring* (``napari_reflao.calibration.centre_slm_half``) scans a centre-symmetric pattern
+    *Centring* (``napari_reflao.correction.centre_slm_half``) scans a centre-symmetric pattern
     across one half until the reflected focus is point-symmetric and leaves the half's centre
     at the value found; the centres can also be typed in. *Correspondence* displays random
     excitation modulations on a mirror and reads them with a detection network (Network 3):
     the least-squares matrix ``d = M e`` is drawn as a heatmap (an inverting reflector gives
-    ``diag((-1)^m)``) and becomes the Correction widget's guide-star mapping.
+    ``diag((-1)^m)``) and becomes the Correction widget's guide-star mapping. Both run on the
+    rig's microscope and hold the rig's lock for their whole length.
     """
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+    def _build(self) -> None:
         # ---- centring
         self.half = QComboBox()
         for key, text in HALVES.items():
             self.half.addItem(text, key)
         self.half.currentIndexChanged.connect(self._show_centre)
-        self.centre_x = QDoubleSpinBox()
-        self.centre_y = QDoubleSpinBox()
+        self.centre_x = float_box(-10000.0, 10000.0, 0.0, suffix=" px", tracking=False)
+        self.centre_y = float_box(-10000.0, 10000.0, 0.0, suffix=" px", tracking=False)
         for w in (self.centre_x, self.centre_y):
-            w.setRange(-10000.0, 10000.0)
-            w.setDecimals(2)
-            w.setSuffix(" px")
-            w.setKeyboardTracking(False)
             w.valueChanged.connect(self._set_centre)
         centre_row = QHBoxLayout()
         centre_row.addWidget(QLabel("x"))
         centre_row.addWidget(self.centre_x)
         centre_row.addWidget(QLabel("y"))
         centre_row.addWidget(self.centre_y)
-        self.search = QDoubleSpinBox()
-        self.search.setRange(1.0, 500.0)
-        self.search.setValue(24.0)
-        self.search.setSuffix(" px")
-        self.steps = QSpinBox()
-        self.steps.setRange(3, 51)
-        self.steps.setSingleStep(2)
-        self.steps.setValue(9)
-        self.rounds = QSpinBox()
-        self.rounds.setRange(1, 10)
-        self.rounds.setValue(2)
-        self.amplitude = QDoubleSpinBox()
-        self.amplitude.setRange(0.1, 50.0)
-        self.amplitude.setValue(4.0)
-        self.amplitude.setSuffix(" rad")
-        self.centre_button = QPushButton("Centre")
-        self.centre_button.clicked.connect(self.centre)
-        cform = QFormLayout()
-        cform.addRow("Half", self.half)
-        cform.addRow("Pupil centre", centre_row)
-        cform.addRow("Search ±", self.search)
-        cform.addRow("Steps per line", self.steps)
-        cform.addRow("Rounds", self.rounds)
-        cform.addRow("Pattern (Z11)", self.amplitude)
-        cform.addRow("", self.centre_button)
+        self.search = float_box(1.0, 500.0, 24.0, suffix=" px")
+        self.steps = int_box(3, 51, 9, step=2)
+        self.rounds = int_box(1, 10, 2)
+        self.amplitude = float_box(0.1, 50.0, 4.0, suffix=" rad")
+        self.centre_button = button("Centre", self.centre)
         self.centring_status = status_label()
         cbox = QGroupBox("SLM centring")
         cl = QVBoxLayout(cbox)
-        cl.addLayout(cform)
+        cl.addLayout(form(
+            ("Half", self.half),
+            ("Pupil centre", centre_row),
+            ("Search ±", self.search),
+            ("Steps per line", self.steps),
+            ("Rounds", self.rounds),
+            ("Pattern (Z11)", self.amplitude),
+            ("", self.centre_button),
+        ))
         cl.addWidget(self.centring_status)
 
         # ---- correspondence
         self.model = QLineEdit("network3")
         self.model.setToolTip("a detection network (preset network3): model folder or name")
-        browse = QPushButton("…")
-        browse.clicked.connect(self._browse)
-        model_row = QHBoxLayout()
-        model_row.addWidget(self.model, 1)
-        model_row.addWidget(browse)
-        self.modulations = QSpinBox()
-        self.modulations.setRange(2, 100_000)
-        self.modulations.setValue(200)
-        self.scale = QDoubleSpinBox()
-        self.scale.setRange(0.01, 3.0)
-        self.scale.setDecimals(3)
-        self.scale.setValue(0.25)
-        self.seed = QSpinBox()
-        self.seed.setRange(0, 2**31 - 1)
-        self.measure_button = QPushButton("Measure")
-        self.measure_button.clicked.connect(self.measure)
-        self.save_button = QPushButton("Save…")
-        self.save_button.clicked.connect(self._save_dialog)
-        self.load_button = QPushButton("Load…")
-        self.load_button.clicked.connect(self._load_dialog)
-        mform = QFormLayout()
-        mform.addRow("Network 3", model_row)
-        mform.addRow("Modulations", self.modulations)
-        mform.addRow("Recipe scale", self.scale)
-        mform.addRow("Seed", self.seed)
-        mbuttons = QGridLayout()
-        mbuttons.addWidget(self.measure_button, 0, 0)
-        mbuttons.addWidget(self.save_button, 0, 1)
-        mbuttons.addWidget(self.load_button, 0, 2)
+        self.modulations = int_box(2, 100_000, 200)
+        self.scale = float_box(0.01, 3.0, 0.25, decimals=3)
+        self.seed = int_box(0, 2**31 - 1, 0)
+        self.measure_button = button("Measure", self.measure)
+        self.save_button = button("Save…", lambda: self.with_file(
+            "Saving the matrix", self.save, "Save matrix", "JSON (*.json)",
+            save_as="correspondence.json"))
+        self.load_button = button("Load…", lambda: self.with_file(
+            "Loading the matrix", self.load, "Load matrix", "JSON (*.json)"))
         self.heatmap = HeatmapCanvas(self)
         self.matrix_status = status_label()
         mbox = QGroupBox("Correspondence matrix")
         ml = QVBoxLayout(mbox)
-        ml.addLayout(mform)
-        ml.addLayout(mbuttons)
+        ml.addLayout(form(
+            ("Network 3", path_row(self.model, "Network 3 model folder")),
+            ("Modulations", self.modulations),
+            ("Recipe scale", self.scale),
+            ("Seed", self.seed),
+        ))
+        ml.addLayout(hbox(self.measure_button, self.save_button, self.load_button))
         ml.addWidget(self.heatmap, 1)
         ml.addWidget(self.matrix_status)
 
         self.progress = QProgressBar()
-        self.cancel_button = QPushButton("Cancel")
-        self.cancel_button.clicked.connect(self.runner.cancel)
-        bottom = QHBoxLayout()
-        bottom.addWidget(self.progress, 1)
-        bottom.addWidget(self.cancel_button)
+        self.cancel_button = button("Cancel", self.runner.cancel)
+        bottom = hbox(self.cancel_button)
+        bottom.insertWidget(0, self.progress, 1)
 
         lay = self.box
         lay.addWidget(cbox)
@@ -228,46 +190,29 @@ class CalibrationWidget(ReflaoWidget):
         if scope is None:
             return
         px, py = _CENTRE[self.half.currentData()]
-        try:
-            with self.rig.lock:
-                self.core.setProperty(scope.slm, px, self.centre_x.value())
-                self.core.setProperty(scope.slm, py, self.centre_y.value())
-        except Exception as e:
-            from napari.utils.notifications import show_error
 
-            from napari_reflao._widgets._tasks import describe_error
+        def write() -> None:
+            self.core.setProperty(scope.slm, px, self.centre_x.value())
+            self.core.setProperty(scope.slm, py, self.centre_y.value())
 
-            show_error(f"Setting the pupil centre failed: {describe_error(e)}")
-            self._show_centre()
-
-    def _browse(self) -> None:
-        path = QFileDialog.getExistingDirectory(self, "Network 3 model folder", self.model.text())
-        if path:
-            self.model.setText(path)
+        self.on_devices("Setting the pupil centre", write, self._show_centre)
 
     # ------------------------------------------------------------------ centring
     def centre(self) -> None:
         """Centre the chosen half on the pupil (worker thread)."""
-        from napari_reflao.calibration import centre_slm_half
+        from napari_reflao.correction import centre_slm_half
 
         half = self.half.currentData()
         kwargs: dict[str, Any] = {"search_px": self.search.value(), "steps": self.steps.value() | 1,
                   "rounds": self.rounds.value(), "amplitude_rad": self.amplitude.value()}
-        total = 2 + 2 * kwargs["rounds"] * kwargs["steps"]
         rig = self.rig
 
         def body(task: Task) -> Any:
-            count = [0]
+            with rig.lock:
+                return centre_slm_half(rig.require_microscope(), half,
+                                       progress=_reporter(task), **kwargs)
 
-            def step(what: str) -> None:
-                task.check()
-                if what == "snap":
-                    count[0] += 1
-                    task.report((count[0], total))
-
-            return centre_slm_half(RigMicroscope(rig, step), half, **kwargs)
-
-        self.progress.setRange(0, total)
+        self.progress.setRange(0, 0)  # busy until the first stack says how many come
         self.progress.setValue(0)
         self.centring_status.setText(f"centring the {HALVES[half]} half …")
         self.runner.start(f"Centring the {half} SLM half", body, on_progress=self._progress,
@@ -292,7 +237,7 @@ class CalibrationWidget(ReflaoWidget):
     # ------------------------------------------------------------------ correspondence
     def measure(self) -> None:
         """Measure the correspondence matrix with a detection network (worker thread)."""
-        from napari_reflao.calibration import measure_correspondence
+        from napari_reflao.correction import measure_correspondence
 
         name = self.model.text().strip() or "network3"
         k, scale, seed = self.modulations.value(), self.scale.value(), self.seed.value()
@@ -311,14 +256,11 @@ class CalibrationWidget(ReflaoWidget):
             def predict_det(stacks: np.ndarray) -> np.ndarray:
                 return np.asarray(predict(net, spec, stacks)["det"])
 
-            def progress(done: int, total: int) -> None:
-                task.check()
-                task.report((done, total))
-
-            m, _exc, _det = measure_correspondence(
-                RigMicroscope(rig, lambda what: task.check()), predict_det, k,
-                n_modes=spec.n_modes, scale=scale, seed=seed, progress=progress,
-            )
+            with rig.lock:
+                m, _exc, _det = measure_correspondence(
+                    rig.require_microscope(), predict_det, k, n_modes=spec.n_modes, scale=scale,
+                    seed=seed, progress=_reporter(task),
+                )
             return m
 
         self.progress.setRange(0, k)
@@ -344,8 +286,8 @@ class CalibrationWidget(ReflaoWidget):
         )
 
     def save(self, path: str | Path) -> Path:
-        """Save the matrix (JSON, ``napari_reflao.calibration.save_matrix``)."""
-        from napari_reflao.calibration import save_matrix
+        """Save the matrix (JSON, ``napari_reflao.correction.save_matrix``)."""
+        from napari_reflao.correction import save_matrix
 
         if self.matrix is None:
             raise ValueError("no correspondence matrix to save: measure or load one first")
@@ -353,28 +295,16 @@ class CalibrationWidget(ReflaoWidget):
 
     def load(self, path: str | Path) -> None:
         """Load a matrix written by :meth:`save` / ``save_matrix``."""
-        from napari_reflao.calibration import load_matrix
+        from napari_reflao.correction import load_matrix
 
         self.set_matrix(load_matrix(path), f"from {Path(path).name}")
 
-    def _save_dialog(self) -> None:
-        path, _ = QFileDialog.getSaveFileName(self, "Save matrix", "correspondence.json",
-                                              "JSON (*.json)")
-        if path:
-            self._guarded("Saving the matrix", self.save, path)
 
-    def _load_dialog(self) -> None:
-        path, _ = QFileDialog.getOpenFileName(self, "Load matrix", "", "JSON (*.json)")
-        if path:
-            self._guarded("Loading the matrix", self.load, path)
+def _reporter(task: Task) -> Callable[[int, int], None]:
+    """A calibration's ``progress(done, total)`` hook: to the progress bar, and where to stop."""
 
-    @staticmethod
-    def _guarded(what: str, fn: Any, *args: Any) -> None:
-        try:
-            fn(*args)
-        except Exception as e:
-            from napari.utils.notifications import show_error
+    def progress(done: int, total: int) -> None:
+        task.check()
+        task.report((done, total))
 
-            from napari_reflao._widgets._tasks import describe_error
-
-            show_error(f"{what} failed: {describe_error(e)}")
+    return progress

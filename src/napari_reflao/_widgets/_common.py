@@ -1,4 +1,7 @@
-"""Small pieces every widget uses: the default core, config lookup, layers updated in place."""
+"""Small pieces every widget uses: the default core, config lookup, layers updated in place.
+
+Also the controls every form repeats: number boxes, buttons, path rows, forms.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +13,20 @@ from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 from qtpy.QtCore import Qt
-from qtpy.QtWidgets import QFrame, QLabel, QSizePolicy, QWidget
+from qtpy.QtWidgets import (
+    QDoubleSpinBox,
+    QFileDialog,
+    QFormLayout,
+    QFrame,
+    QHBoxLayout,
+    QLabel,
+    QLayout,
+    QLineEdit,
+    QPushButton,
+    QSizePolicy,
+    QSpinBox,
+    QWidget,
+)
 from superqt.utils import ensure_main_thread
 
 if TYPE_CHECKING:
@@ -20,10 +36,16 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_CONFIG",
+    "button",
     "connect_core",
     "default_core",
     "find_config",
+    "float_box",
+    "form",
     "gui_slot",
+    "hbox",
+    "int_box",
+    "path_row",
     "phase_image",
     "place",
     "show_image",
@@ -197,3 +219,95 @@ def status_label(text: str = "") -> QLabel:
     label.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.MinimumExpanding)
     label.setFrameShape(QFrame.Shape.NoFrame)
     return label
+
+
+def int_box(
+    lo: int, hi: int, value: int, *, step: int = 1, suffix: str = "", off: str = "",
+    tooltip: str = "", tracking: bool = True,
+) -> QSpinBox:
+    """An integer box on ``[lo, hi]`` showing ``value``.
+
+    ``off``: the text shown at ``lo`` (e.g. "off" for a patience of 0); ``tracking=False``:
+    ``valueChanged`` only once the typing is done (for a box that drives a device).
+    """
+    return _number_box(QSpinBox(), lo, hi, value, step, suffix, off, tooltip, tracking)
+
+
+def float_box(
+    lo: float, hi: float, value: float, *, decimals: int = 2, step: float = 1.0,
+    suffix: str = "", off: str = "", tooltip: str = "", tracking: bool = True,
+) -> QDoubleSpinBox:
+    """A number box on ``[lo, hi]`` with ``decimals`` showing ``value`` (see :func:`int_box`)."""
+    box = QDoubleSpinBox()
+    box.setDecimals(decimals)  # first: the range and the value are rounded to it
+    return _number_box(box, lo, hi, value, step, suffix, off, tooltip, tracking)
+
+
+_Box = TypeVar("_Box", QSpinBox, QDoubleSpinBox)
+
+
+def _number_box(
+    box: _Box, lo: Any, hi: Any, value: Any, step: Any, suffix: str, off: str, tooltip: str,
+    tracking: bool,
+) -> _Box:
+    box.setRange(lo, hi)
+    box.setSingleStep(step)
+    box.setValue(value)
+    if suffix:
+        box.setSuffix(suffix)
+    if off:
+        box.setSpecialValueText(off)
+    if tooltip:
+        box.setToolTip(tooltip)
+    box.setKeyboardTracking(tracking)
+    return box
+
+
+def button(text: str, slot: Callable[[], Any], tooltip: str = "") -> QPushButton:
+    """A push button that calls ``slot()`` when clicked."""
+    b = QPushButton(text)
+    if tooltip:
+        b.setToolTip(tooltip)
+    b.clicked.connect(lambda *_: slot())
+    return b
+
+
+def hbox(*widgets: QWidget) -> QHBoxLayout:
+    """The widgets side by side."""
+    layout = QHBoxLayout()
+    for w in widgets:
+        layout.addWidget(w)
+    return layout
+
+
+def form(*rows: tuple[str, QWidget | QLayout]) -> QFormLayout:
+    """A form of ``(label, field)`` rows (a field is a widget or a layout)."""
+    layout = QFormLayout()
+    for label, field in rows:
+        layout.addRow(label, field)
+    return layout
+
+
+def path_row(
+    edit: QLineEdit, title: str, *extra: QWidget, file_filter: str | None = None,
+    on_chosen: Callable[[str], None] | None = None,
+) -> QHBoxLayout:
+    """A path box with a "…" button that puts the choice of a folder dialog in the box.
+
+    With ``file_filter`` (e.g. ``"Config (*.cfg);;All (*)"``) the dialog picks a file; ``extra``
+    widgets follow the button; ``on_chosen(path)`` is called after a choice (not after typing).
+    """
+
+    def choose() -> None:
+        if file_filter is None:
+            path = QFileDialog.getExistingDirectory(edit, title, edit.text())
+        else:
+            path, _ = QFileDialog.getOpenFileName(edit, title, edit.text(), file_filter)
+        if path:
+            edit.setText(path)
+            if on_chosen is not None:
+                on_chosen(path)
+
+    row = hbox(button("…", choose, "choose a file" if file_filter else "choose a folder"), *extra)
+    row.insertWidget(0, edit, 1)
+    return row

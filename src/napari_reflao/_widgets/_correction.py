@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -10,24 +9,22 @@ import numpy as np
 from qtpy.QtWidgets import (
     QCheckBox,
     QComboBox,
-    QDoubleSpinBox,
-    QFileDialog,
-    QFormLayout,
     QGridLayout,
-    QHBoxLayout,
     QHeaderView,
     QLineEdit,
-    QPushButton,
-    QSpinBox,
     QTableWidget,
     QTableWidgetItem,
-    QWidget,
 )
 
 from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import (
+    button,
+    float_box,
+    form,
     gui_slot,
     header,
+    int_box,
+    path_row,
     place,
     show_image,
     status_label,
@@ -35,16 +32,14 @@ from napari_reflao._widgets._common import (
 )
 from napari_reflao._widgets._focus_stack import show_stack
 from napari_reflao._widgets._plots import BarCanvas
-from napari_reflao._widgets._rig import RigMicroscope
 from napari_reflao._widgets._slm import show_phase_pair
 
 if TYPE_CHECKING:
-    import napari
-
-    from napari_reflao._widgets._rig import Rig
     from napari_reflao._widgets._tasks import Task
+    from napari_reflao.correction import Corrector
+    from napari_reflao.truth import BenchTruth, FocusTruth
 
-__all__ = ["CorrectionWidget", "FocusMetrics", "focus_metrics"]
+__all__ = ["CorrectionWidget"]
 
 DEFAULT_MODEL = "network2"
 MODES = {"mirror": "mirror (network 1 / 2)", "guide_star": "guide star (network 3)"}
@@ -54,58 +49,6 @@ _FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 la
 _FOCUS_ZOOM = 4  # shown 128 px wide
 
 
-@dataclass(frozen=True)
-class FocusMetrics:
-    """The excitation focus at the sample, from the simulated bench's ground truth.
-
-    Attributes
-    ----------
-    strehl
-        On-axis Strehl ratio (intensity relative to the diffraction-limited peak).
-    two_photon
-        Two-photon signal of a fluorescent plane relative to diffraction limited.
-    psf
-        Excitation intensity around focus (relative to the diffraction-limited peak).
-    """
-
-    strehl: float
-    two_photon: float
-    psf: np.ndarray
-
-
-_MODELS: dict[tuple[Any, ...], Any] = {}
-
-
-def focus_metrics(rig: Rig, exc_rad: np.ndarray) -> FocusMetrics | None:
-    """Excitation-focus figures of merit on the simulated bench (``None`` on a real rig).
-
-    The bench's coefficient-driven reference model (its true imperfections) with its sample:
-    what the two-photon focus of the displayed excitation pattern would be.
-    """
-    from napari_reflao.optics import excitation_psf, excitation_strehl, two_photon_signal
-
-    bench = rig.bench
-    if bench is None:
-        return None
-    key = (bench.params, bench.imperfections, rig.n_modes)
-    model = _MODELS.get(key)
-    if model is None:
-        _MODELS.clear()
-        model = _MODELS[key] = bench.reference_model(rig.n_modes, precision="single")
-    sample = bench.sample
-    exc = np.zeros(rig.n_modes)
-    c = np.asarray(exc_rad, float)[: rig.n_modes]
-    exc[: c.size] = c
-    psf = excitation_psf(model, exc, sample)
-    n = psf.shape[-1]
-    lo = (n - _FOCUS_CROP_PX) // 2
-    return FocusMetrics(
-        float(excitation_strehl(model, exc, sample)),
-        float(two_photon_signal(model, exc, sample)),
-        np.ascontiguousarray(psf[lo : lo + _FOCUS_CROP_PX, lo : lo + _FOCUS_CROP_PX], np.float32),
-    )
-
-
 class CorrectionWidget(ReflaoWidget):
     """Estimate aberrations with a trained network and correct the excitation focus.
 
@@ -113,62 +56,44 @@ class CorrectionWidget(ReflaoWidget):
     and a bar chart); *Apply* displays the negated excitation prediction on top of what the SLM
     shows (and the detection one with *correct detection too*); *Revert* goes back one step;
     *Closed loop* repeats until the predicted residual stops falling
-    (``napari_reflao.correction.Corrector``). On the simulated bench the excitation focus
-    before and after, its Strehl ratio and two-photon signal come from the ground truth.
+    (``napari_reflao.correction.Corrector``, on the rig's microscope: what the SLM shows is
+    the microscope's record, so a pattern set in the SLM widget is what the next correction
+    adds to). Each action holds the rig's lock for its whole length. On the simulated bench the
+    excitation focus before and after, its Strehl ratio and two-photon signal come from the
+    ground truth (``napari_reflao.truth.BenchTruth``).
     """
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+    def _build(self) -> None:
         self.model = QLineEdit(self.rig.last_model or DEFAULT_MODEL)
         self.model.setToolTip("a model folder, or a shipped model name (network2, network3)")
-        browse = QPushButton("…")
-        browse.clicked.connect(self._browse)
-        model_row = QHBoxLayout()
-        model_row.addWidget(self.model, 1)
-        model_row.addWidget(browse)
         self.mode = QComboBox()
         for key, text in MODES.items():
             self.mode.addItem(text, key)
         self.mapping = QComboBox()
         self.mapping.addItem("point guide star (identity)", "point")
         self.mapping.addItem("correspondence matrix (Calibration)", "matrix")
-        self.gain = QDoubleSpinBox()
-        self.gain.setRange(0.05, 1.5)
-        self.gain.setSingleStep(0.1)
-        self.gain.setValue(1.0)
-        self.iterations = QSpinBox()
-        self.iterations.setRange(1, 100)
-        self.iterations.setValue(5)
+        self.gain = float_box(0.05, 1.5, 1.0, step=0.1)
+        self.iterations = int_box(1, 100, 5)
         self.detection = QCheckBox("correct detection too")
         self.detection.setToolTip(
             "Apply: also correct the detection half. The closed loop always corrects it in "
             "mirror mode with a network that predicts it (network 1 / 2), so that each stack "
             "stays like the ones the network was trained on."
         )
-        form = QFormLayout()
-        form.addRow("Model", model_row)
-        form.addRow("Mode", self.mode)
-        form.addRow("Guide-star mapping", self.mapping)
-        form.addRow("Gain", self.gain)
-        form.addRow("Loop iterations", self.iterations)
-        form.addRow("", self.detection)
+        fields = form(
+            ("Model", path_row(self.model, "Model folder")),
+            ("Mode", self.mode),
+            ("Guide-star mapping", self.mapping),
+            ("Gain", self.gain),
+            ("Loop iterations", self.iterations),
+            ("", self.detection),
+        )
 
-        self.predict_button = QPushButton("Predict")
-        self.predict_button.clicked.connect(self.predict)
-        self.apply_button = QPushButton("Apply")
-        self.apply_button.clicked.connect(self.apply)
-        self.revert_button = QPushButton("Revert")
-        self.revert_button.clicked.connect(self.revert)
-        self.loop_button = QPushButton("Closed loop")
-        self.loop_button.clicked.connect(self.closed_loop)
-        self.cancel_button = QPushButton("Cancel")
-        self.cancel_button.clicked.connect(self.runner.cancel)
+        self.predict_button = button("Predict", self.predict)
+        self.apply_button = button("Apply", self.apply)
+        self.revert_button = button("Revert", self.revert)
+        self.loop_button = button("Closed loop", self.closed_loop)
+        self.cancel_button = button("Cancel", self.runner.cancel)
         grid = QGridLayout()
         for k, b in enumerate((self.predict_button, self.apply_button, self.revert_button)):
             grid.addWidget(b, 0, k)
@@ -187,7 +112,7 @@ class CorrectionWidget(ReflaoWidget):
         self.status = status_label()
 
         lay = self.box
-        lay.addLayout(form)
+        lay.addLayout(fields)
         lay.addLayout(grid)
         lay.addWidget(self.bars, 1)
         lay.addWidget(self.metrics)
@@ -195,10 +120,11 @@ class CorrectionWidget(ReflaoWidget):
 
         self.estimate: Any = None
         self.loop_result: Any = None
-        self.before: FocusMetrics | None = None
-        self.after: FocusMetrics | None = None
-        self._corrector: Any = None
+        self.before: FocusTruth | None = None
+        self.after: FocusTruth | None = None
+        self._corrector: Corrector | None = None
         self._corrector_key: tuple[Any, ...] | None = None
+        self._truth: BenchTruth | None = None
         self.mode.currentIndexChanged.connect(self._mode_changed)
         self.connect_signal(self.rig.model_ready, self._on_model_ready)
         self.connect_signal(self.rig.microscope_changed, self._on_microscope)
@@ -206,11 +132,6 @@ class CorrectionWidget(ReflaoWidget):
         self._on_busy(False)
 
     # ------------------------------------------------------------------ fields
-    def _browse(self) -> None:
-        path = QFileDialog.getExistingDirectory(self, "Model folder", self.model.text())
-        if path:
-            self.model.setText(path)
-
     def _mode_changed(self) -> None:
         self.mapping.setEnabled(self.mode.currentData() == "guide_star")
 
@@ -233,17 +154,17 @@ class CorrectionWidget(ReflaoWidget):
         self.cancel_button.setEnabled(busy)
 
     # ------------------------------------------------------------------ corrector
-    def _corrector_for(
-        self, form: dict[str, Any], task: Task | None, report: bool = False
-    ) -> Any:
-        """The Corrector for the form's model and mode, in step with the rig's SLM state.
+    def _corrector_for(self, form: dict[str, Any]) -> Corrector:
+        """The Corrector for the form's model and mode on the rig's microscope.
 
-        Loaded on first use and kept (with its undo steps); runs on the worker thread.
+        Loaded on first use and kept (with its undo steps) while the model file, the mode and
+        the microscope stay the same; runs on the worker thread.
         """
         from napari_reflao.correction import Corrector
         from napari_reflao.network import resolve_model_path
 
         rig = self.rig
+        scope = rig.require_microscope()
         path = Path(resolve_model_path(form["model"]))
         mode, mapping = form["mode"], form["mapping"]
         matrix = rig.correspondence if mode == "guide_star" and mapping == "matrix" else None
@@ -254,23 +175,24 @@ class CorrectionWidget(ReflaoWidget):
             )
         files = list(path.glob("*")) if path.is_dir() else [path] if path.exists() else []
         stamp = max((f.stat().st_mtime_ns for f in files), default=0)  # retrained: reload
-        key = (str(path.resolve()), stamp, mode, mapping, id(matrix))
+        key = (id(scope), str(path.resolve()), stamp, mode, mapping, id(matrix))
         if self._corrector is None or self._corrector_key != key:
             self._corrector = Corrector.from_model(
-                RigMicroscope(rig), str(path), mode=mode, mapping=mapping, matrix=matrix
+                scope, str(path), mode=mode, mapping=mapping, matrix=matrix
             )
             self._corrector_key = key
-        corr = self._corrector
-        hook = None
-        if task is not None:
-            def hook(what: str) -> None:
-                task.check()
-                if report and what == "display":
-                    task.report(("display", rig.exc_rad, focus_metrics(rig, rig.exc_rad)))
-        corr.microscope = RigMicroscope(rig, hook)
-        j = corr.n_modes
-        corr.exc_rad, corr.det_rad = rig.exc_rad[:j], rig.det_rad[:j]
-        return corr
+        return self._corrector
+
+    def _focus(self, exc_rad: np.ndarray) -> FocusTruth | None:
+        """The true excitation focus with ``exc_rad`` shown (``None`` on a real rig)."""
+        from napari_reflao.truth import BenchTruth
+
+        bench = self.rig.bench
+        if bench is None:
+            return None
+        if self._truth is None or self._truth.bench is not bench:
+            self._truth = BenchTruth(bench, self.rig.n_modes)
+        return self._truth(exc_rad, focus_px=_FOCUS_CROP_PX)
 
     def _snapshot_form(self) -> dict[str, Any]:
         """The form's values, read on the GUI thread for a worker to use."""
@@ -287,15 +209,15 @@ class CorrectionWidget(ReflaoWidget):
         form, rig = self._snapshot_form(), self.rig
 
         def body(task: Task) -> Any:
-            corr = self._corrector_for(form, task)
-            stack = corr.acquire()
-            estimate = corr.estimate(stack)
-            return estimate, stack[0], focus_metrics(rig, rig.exc_rad)
+            corr = self._corrector_for(form)
+            with rig.lock:
+                stack, shown = corr.acquire(), rig.exc_rad
+            return corr.estimate(stack), stack[0], self._focus(shown)
 
         self.status.setText("predicting …")
         self.runner.start("Prediction", body, on_done=self._predicted)
 
-    def _predicted(self, result: tuple[Any, np.ndarray, FocusMetrics | None]) -> None:
+    def _predicted(self, result: tuple[Any, np.ndarray, FocusTruth | None]) -> None:
         estimate, stack, before = result
         self.estimate, self.before, self.after = estimate, before, None
         show_stack(self.viewer, stack)
@@ -309,7 +231,7 @@ class CorrectionWidget(ReflaoWidget):
         self._set_metrics(0, before, rms)
         self._set_metrics(1, None, None)
         if before is not None:
-            self._show_focus(0, before)
+            self._show_focus()
         self.status.setText(
             f"predicted: excitation RMS {rms:.3f} rad"
             + ("" if det is None else f", detection RMS {np.sqrt(np.sum(det[1:] ** 2)):.3f} rad")
@@ -318,7 +240,7 @@ class CorrectionWidget(ReflaoWidget):
         self._on_busy(False)
 
     def apply(self) -> None:
-        """Display the negated prediction on top of the SLM state (worker thread)."""
+        """Display the negated prediction on top of what the SLM shows (worker thread)."""
         if self.estimate is None:
             from napari.utils.notifications import show_error
 
@@ -327,23 +249,25 @@ class CorrectionWidget(ReflaoWidget):
         estimate, rig, form = self.estimate, self.rig, self._snapshot_form()
 
         def body(task: Task) -> Any:
-            corr = self._corrector_for(form, task)
-            corr.apply(estimate, detection=form["detection"], gain=form["gain"])
-            return focus_metrics(rig, rig.exc_rad)
+            corr = self._corrector_for(form)
+            with rig.lock:
+                shown = corr.apply(estimate, detection=form["detection"], gain=form["gain"])
+            return self._focus(shown)
 
         self.runner.start("Applying the correction", body,
                           on_done=lambda m: self._now(m, "correction applied"))
 
     def revert(self) -> None:
         """Display the state before the last apply (worker thread)."""
-        if self._corrector is None:
-            return
         corr, rig = self._corrector, self.rig
+        if corr is None:
+            return
 
         def body(task: Task) -> Any:
-            corr.microscope = RigMicroscope(rig)
-            corr.revert()
-            return focus_metrics(rig, rig.exc_rad)
+            with rig.lock:
+                corr.revert()
+                shown = rig.exc_rad
+            return self._focus(shown)
 
         self.runner.start("Reverting the correction", body,
                           on_done=lambda m: self._now(m, "reverted to the previous SLM state"))
@@ -353,30 +277,36 @@ class CorrectionWidget(ReflaoWidget):
         rig, form = self.rig, self._snapshot_form()
 
         def body(task: Task) -> Any:
-            corr = self._corrector_for(form, task, report=True)
-            before = focus_metrics(rig, rig.exc_rad)
-            task.report(("start", rig.exc_rad, before))
-            result = corr.closed_loop(
-                form["iterations"], gain=form["gain"],
-                detection=True if form["detection"] else None,  # None: the network's default
-            )
-            return result, focus_metrics(rig, rig.exc_rad)
+            corr = self._corrector_for(form)
+
+            def progress(done: int, total: int) -> None:
+                task.report(("update", self._focus(rig.exc_rad)))
+                task.check()
+
+            with rig.lock:
+                task.report(("start", self._focus(rig.exc_rad)))
+                result = corr.closed_loop(
+                    form["iterations"], gain=form["gain"],
+                    detection=True if form["detection"] else None,  # None: the network's default
+                    progress=progress,
+                )
+            return result, self._focus(result.correction_rad)
 
         self.status.setText("closed loop …")
         self.runner.start("Closed-loop correction", body, on_progress=self._loop_step,
                           on_done=self._loop_done)
 
-    def _loop_step(self, item: tuple[str, np.ndarray, FocusMetrics | None]) -> None:
-        what, _exc, metrics = item
+    def _loop_step(self, item: tuple[str, FocusTruth | None]) -> None:
+        what, metrics = item
         if what == "start":
             self.before, self.after = metrics, None
             self._set_metrics(0, metrics, None)
             if metrics is not None:
-                self._show_focus(0, metrics)
+                self._show_focus()
         else:
             self._now(metrics, "closed loop: correction updated")
 
-    def _loop_done(self, result: tuple[Any, FocusMetrics | None]) -> None:
+    def _loop_done(self, result: tuple[Any, FocusTruth | None]) -> None:
         loop, metrics = result
         self.loop_result = loop
         self._now(metrics, "")
@@ -389,11 +319,11 @@ class CorrectionWidget(ReflaoWidget):
         )
 
     # ------------------------------------------------------------------ display
-    def _now(self, metrics: FocusMetrics | None, message: str) -> None:
+    def _now(self, metrics: FocusTruth | None, message: str) -> None:
         self.after = metrics
         self._set_metrics(1, metrics, None)
         if metrics is not None:
-            self._show_focus(1, metrics)
+            self._show_focus()
         if message:
             if metrics is not None and self.before is not None:
                 message += (
@@ -404,7 +334,7 @@ class CorrectionWidget(ReflaoWidget):
             self.status.setText(message)
         self._on_busy(False)
 
-    def _set_metrics(self, column: int, m: FocusMetrics | None, rms: float | None) -> None:
+    def _set_metrics(self, column: int, m: FocusTruth | None, rms: float | None) -> None:
         values = [
             "n/a" if m is None else f"{m.strehl:.3f}",
             "n/a" if m is None else f"{m.two_photon:.3f}",
@@ -413,15 +343,16 @@ class CorrectionWidget(ReflaoWidget):
         for row, text in enumerate(values):
             self.metrics.setItem(row, column, QTableWidgetItem(text))
 
-    def _show_focus(self, index: int, m: FocusMetrics) -> None:
+    def _show_focus(self) -> None:
         """Excitation focus layers (before / after) on one intensity scale."""
-        shown = [x for x in (self.before, self.after) if x is not None]
-        top = max(float(max(x.psf.max() for x in shown)), 1e-6) if shown else 1.0
-        for k, x in enumerate((self.before, self.after)):
-            if x is None:
+        pair = (self.before, self.after)
+        shown = [x.focus for x in pair if x is not None and x.focus is not None]
+        top = max(max(float(f.max()) for f in shown), 1e-6) if shown else 1.0
+        for k, x in enumerate(pair):
+            if x is None or x.focus is None:
                 continue
             show_image(
-                self.viewer, FOCUS_LAYERS[k], x.psf, colormap="magma",
+                self.viewer, FOCUS_LAYERS[k], x.focus, colormap="magma",
                 contrast_limits=(0.0, top), scale=(_FOCUS_ZOOM, _FOCUS_ZOOM),
                 translate=place("focus", 0, k * (_FOCUS_ZOOM * _FOCUS_CROP_PX + 8)),
             )

@@ -8,27 +8,26 @@ from typing import TYPE_CHECKING, Any
 from qtpy.QtWidgets import (
     QCheckBox,
     QComboBox,
-    QDoubleSpinBox,
-    QFileDialog,
-    QFormLayout,
-    QHBoxLayout,
-    QLineEdit,
     QProgressBar,
-    QPushButton,
-    QSpinBox,
-    QWidget,
 )
 
-from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import status_label, wrap_path
+from napari_reflao._widgets._base import ResumableWidget
+from napari_reflao._widgets._common import (
+    float_box,
+    form,
+    int_box,
+    status_label,
+    wrap_path,
+)
 from napari_reflao.datasets import DATASET_KINDS, DEFAULT_CHUNK_SIZE
 
 if TYPE_CHECKING:
-    import napari
+    from collections.abc import Iterable, Iterator
+
     import numpy as np
 
-    from napari_reflao._widgets._rig import Rig
     from napari_reflao._widgets._tasks import Task
+    from napari_reflao.rig import Rig
 
 __all__ = ["DatasetWidget"]
 
@@ -44,10 +43,13 @@ _KIND_HELP = {
 
 
 class _LockedAcquisition:
-    """The microscope for ``iter_generate(backend="devices")``.
+    """The microscope for ``iter_generate(backend="devices")``, sharing the devices fairly.
 
-    Under the rig's lock; quiet (the rig's SLM state is restored at the end rather than updated
-    per sample); cancellable between samples; counting snaps for a finer progress bar.
+    A chunk of samples is acquired under the rig's lock (:meth:`acquire`, the microscope's
+    pipelined batch: each sample's display and snap are never split by another widget), and
+    the lock is free between chunks, so a live view or an SLM edit is not locked out of a run
+    that takes hours. Cancellable between samples; counting snaps for a finer progress bar. The
+    microscope's record (and the SLM widget) is updated once per chunk.
     """
 
     def __init__(self, rig: Rig, task: Task) -> None:
@@ -60,6 +62,20 @@ class _LockedAcquisition:
     def describe(self) -> dict[str, Any]:
         return self._scope.describe()
 
+    def acquire(self, pairs: Iterable[Any]) -> Iterator[np.ndarray]:
+        self._task.check()
+        with self._rig.lock:
+            stacks = self._scope.acquire(pairs)
+            try:
+                for stack in stacks:
+                    self._count()
+                    yield stack
+                    self._task.check()
+            finally:  # the microscope's generator records what the SLM shows as it closes
+                close = getattr(stacks, "close", None)
+                if close is not None:
+                    close()
+
     def display(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
         self._task.check()
         with self._rig.lock:
@@ -68,12 +84,15 @@ class _LockedAcquisition:
     def snap_stack(self) -> np.ndarray:
         with self._rig.lock:
             stack = self._scope.snap_stack()
-        self.snaps += 1
-        self._task.report(("snap", self.snaps))
+        self._count()
         return stack
 
+    def _count(self) -> None:
+        self.snaps += 1
+        self._task.report(("snap", self.snaps))
 
-class DatasetWidget(ReflaoWidget):
+
+class DatasetWidget(ResumableWidget):
     """Generate (or resume) a dataset store of focus stacks and their SLM coefficients.
 
     *Microscope* drives the loaded devices (each sample displayed on the SLM, then snapped),
@@ -82,74 +101,40 @@ class DatasetWidget(ReflaoWidget):
     must match; the store refuses otherwise, naming what differs).
     """
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+    def _build(self) -> None:
         self.kind = QComboBox()
         for k in DATASET_KINDS:
             self.kind.addItem(k)
             self.kind.setItemData(self.kind.count() - 1, _KIND_HELP.get(k, ""), 3)  # tooltip
-        self.count = QSpinBox()
-        self.count.setRange(1, 10_000_000)
-        self.count.setValue(1000)
-        self.scale = QDoubleSpinBox()
-        self.scale.setRange(0.0, 3.0)
-        self.scale.setDecimals(3)
-        self.scale.setSingleStep(0.05)
-        self.scale.setValue(0.25)
-        self.scale.setToolTip("recipe scale: 1 = the paper's recipe (5.98 rad RMS, needs a "
-                              "256-pixel pupil grid); 0.25 is the default")
-        self.seed = QSpinBox()
-        self.seed.setRange(0, 2**31 - 1)
-        self.modes = QSpinBox()
-        self.modes.setRange(2, 66)
-        self.modes.setValue(self.rig.n_modes)
-        self.modes.setToolTip("Zernike modes per path J (Z1..ZJ)")
-        self.chunk = QSpinBox()
-        self.chunk.setRange(1, 100_000)
-        self.chunk.setValue(DEFAULT_CHUNK_SIZE)
-        self.chunk.setToolTip("samples per atomic append (resume granularity)")
+        self.count = int_box(1, 10_000_000, 1000)
+        self.scale = float_box(0.0, 3.0, 0.25, decimals=3, step=0.05,
+                               tooltip="recipe scale: 1 = the paper's recipe (5.98 rad RMS, needs "
+                               "a 256-pixel pupil grid); 0.25 is the default")
+        self.seed = int_box(0, 2**31 - 1, 0)
+        self.modes = int_box(2, 66, self.rig.n_modes, tooltip="Zernike modes per path J (Z1..ZJ)")
+        self.chunk = int_box(1, 100_000, DEFAULT_CHUNK_SIZE,
+                             tooltip="samples per atomic append (resume granularity)")
         self.backend = QComboBox()
         for key, text in BACKEND_LABELS.items():
             self.backend.addItem(text, key)
-        self.output = QLineEdit(str(Path.cwd() / "data" / "independent.zarr"))
-        self._output_edited = False
-        self.output.textEdited.connect(lambda _: setattr(self, "_output_edited", True))
+        output = self._output_row(str(Path.cwd() / "data" / "independent.zarr"),
+                                  "Dataset folder")
         self.kind.currentTextChanged.connect(self._kind_changed)
-        browse = QPushButton("…")
-        browse.clicked.connect(self._browse)
-        out_row = QHBoxLayout()
-        out_row.addWidget(self.output, 1)
-        out_row.addWidget(browse)
         self.overwrite = QCheckBox("overwrite an existing store")
+        fields = form(
+            ("Kind", self.kind),
+            ("Samples", self.count),
+            ("Recipe scale", self.scale),
+            ("Seed", self.seed),
+            ("Modes J", self.modes),
+            ("Chunk", self.chunk),
+            ("Backend", self.backend),
+            ("Output", output),
+            ("", self.overwrite),
+        )
 
-        form = QFormLayout()
-        form.addRow("Kind", self.kind)
-        form.addRow("Samples", self.count)
-        form.addRow("Recipe scale", self.scale)
-        form.addRow("Seed", self.seed)
-        form.addRow("Modes J", self.modes)
-        form.addRow("Chunk", self.chunk)
-        form.addRow("Backend", self.backend)
-        form.addRow("Output", out_row)
-        form.addRow("", self.overwrite)
-
-        self.generate_button = QPushButton("Generate")
-        self.generate_button.clicked.connect(lambda: self.generate(resume=False))
-        self.resume_button = QPushButton("Resume")
-        self.resume_button.setToolTip("continue the store at the output path")
-        self.resume_button.clicked.connect(lambda: self.generate(resume=True))
-        self.cancel_button = QPushButton("Cancel")
-        self.cancel_button.setEnabled(False)
-        self.cancel_button.clicked.connect(self.runner.cancel)
-        buttons = QHBoxLayout()
-        for b in (self.generate_button, self.resume_button, self.cancel_button):
-            buttons.addWidget(b)
+        buttons = self._run_buttons("Generate", self.generate,
+                                    "continue the store at the output path")
         self.progress = QProgressBar()
         self.progress.setFormat("%v / %m samples")
         self.status = status_label()
@@ -157,26 +142,16 @@ class DatasetWidget(ReflaoWidget):
         self._done = 0
 
         lay = self.box
-        lay.addLayout(form)
+        lay.addLayout(fields)
         lay.addLayout(buttons)
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
         lay.addStretch(1)
 
     def _kind_changed(self, kind: str) -> None:
-        if not self._output_edited:
+        if not self.output_edited:
             self.output.setText(str(Path(self.output.text()).with_name(f"{kind}.zarr")))
 
-    def _browse(self) -> None:
-        path = QFileDialog.getExistingDirectory(self, "Dataset folder", self.output.text())
-        if path:
-            self.output.setText(path)
-            self._output_edited = True
-
-    def _on_busy(self, busy: bool) -> None:
-        self.generate_button.setEnabled(not busy)
-        self.resume_button.setEnabled(not busy)
-        self.cancel_button.setEnabled(busy)
 
     # ------------------------------------------------------------------ generation
     def generate(self, *, resume: bool = False) -> None:

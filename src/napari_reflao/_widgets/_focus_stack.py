@@ -8,16 +8,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from qtpy.QtWidgets import (
     QCheckBox,
-    QDoubleSpinBox,
-    QFormLayout,
-    QHBoxLayout,
     QPushButton,
-    QSpinBox,
-    QWidget,
 )
 
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import gui_slot, place, show_image, status_label
+from napari_reflao._widgets._common import (
+    button,
+    float_box,
+    form,
+    gui_slot,
+    hbox,
+    int_box,
+    place,
+    show_image,
+    status_label,
+)
 
 if TYPE_CHECKING:
     import napari
@@ -55,50 +60,30 @@ class FocusStackWidget(ReflaoWidget):
     stack so its brightest pixel reads 240 counts (the bench's ``ExposureMode``).
     """
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
-        self.snap_button = QPushButton("Snap")
-        self.snap_button.clicked.connect(self.snap)
+    def _build(self) -> None:
+        self.snap_button = button("Snap", self.snap)
         self.live_button = QPushButton("Live")
         self.live_button.setCheckable(True)
         self.live_button.toggled.connect(self._toggle_live)
-        buttons = QHBoxLayout()
-        buttons.addWidget(self.snap_button)
-        buttons.addWidget(self.live_button)
-
-        self.exposure = QDoubleSpinBox()
-        self.exposure.setRange(0.001, 10000.0)
-        self.exposure.setDecimals(3)
-        self.exposure.setSuffix(" ms")
-        self.exposure.setKeyboardTracking(False)
+        self.exposure = float_box(0.001, 10000.0, 0.001, decimals=3, suffix=" ms", tracking=False)
         self.exposure.valueChanged.connect(self._set_exposure)
         self.auto_exposure = QCheckBox("auto (brightest pixel at 240 counts)")
         self.auto_exposure.toggled.connect(self._set_auto)
-        self.interval = QSpinBox()
-        self.interval.setRange(0, 5000)
-        self.interval.setValue(50)
-        self.interval.setSuffix(" ms")
-        self.interval.setToolTip("pause between live frames")
+        self.interval = int_box(0, 5000, 50, suffix=" ms", tooltip="pause between live frames")
         self._live = {"interval_s": 0.05}  # read by the live worker (no Qt calls off-thread)
         self.interval.valueChanged.connect(
             lambda v: self._live.__setitem__("interval_s", v / 1e3)
         )
-        form = QFormLayout()
-        form.addRow("Exposure", self.exposure)
-        form.addRow("", self.auto_exposure)
-        form.addRow("Live interval", self.interval)
 
         self.status = status_label()
         self.last_stack: np.ndarray | None = None
         lay = self.box
-        lay.addLayout(buttons)
-        lay.addLayout(form)
+        lay.addLayout(hbox(self.snap_button, self.live_button))
+        lay.addLayout(form(
+            ("Exposure", self.exposure),
+            ("", self.auto_exposure),
+            ("Live interval", self.interval),
+        ))
         lay.addWidget(self.status)
         lay.addStretch(1)
 
@@ -152,23 +137,22 @@ class FocusStackWidget(ReflaoWidget):
         scope = self.rig.microscope
         if scope is None:
             return
-        try:
-            with self.rig.lock:
-                for cam in scope.cameras:
-                    self.core.setExposure(cam, float(value))
-        except Exception as e:
-            from napari.utils.notifications import show_error
 
-            from napari_reflao._widgets._tasks import describe_error
+        def write() -> None:
+            for cam in scope.cameras:
+                self.core.setExposure(cam, float(value))
 
-            show_error(f"Setting the exposure failed: {describe_error(e)}")
+        self.on_devices("Setting the exposure", write, self._refresh)
 
     def _set_auto(self, on: bool) -> None:
         scope = self.rig.microscope
-        if scope is None or scope.bench is None:
+        bench = scope.bench if scope is not None else None
+        if bench is None:
             return
-        with self.rig.lock:
-            self.core.setProperty(scope.bench, "ExposureMode", "Auto" if on else "Manual")
+
+        mode = "Auto" if on else "Manual"
+        self.on_devices("Setting the exposure mode",
+                        lambda: self.core.setProperty(bench, "ExposureMode", mode), self._refresh)
 
     def _on_busy(self, busy: bool) -> None:
         self.snap_button.setEnabled(not busy and self.rig.microscope is not None)

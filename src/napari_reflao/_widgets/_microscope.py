@@ -4,19 +4,16 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from qtpy.QtWidgets import (
     QCheckBox,
     QComboBox,
     QDoubleSpinBox,
-    QFileDialog,
     QFormLayout,
     QGroupBox,
-    QHBoxLayout,
     QHeaderView,
     QLineEdit,
-    QPushButton,
     QSpinBox,
     QTableWidget,
     QTableWidgetItem,
@@ -26,15 +23,17 @@ from qtpy.QtWidgets import (
 from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import (
     DEFAULT_CONFIG,
+    button,
     find_config,
+    float_box,
     gui_slot,
     header,
+    int_box,
+    path_row,
     status_label,
     wrap_path,
 )
-
-if TYPE_CHECKING:
-    import napari
+from napari_reflao._widgets._tasks import show_failure
 
 __all__ = ["MicroscopeWidget"]
 
@@ -58,34 +57,22 @@ class MicroscopeWidget(ReflaoWidget):
     also when someone else (napari-micromanager) loads a config into the same core. With the
     simulated bench, the sample (reflector, aberration strength and seed, layer distance,
     reflector position, symmetry breaking, noise) is edited here through its properties.
+
+    Its own option ``config`` (a keyword after ``mmcore``) is the config shown in the box at
+    first (default: the simulated rig's, :func:`~napari_reflao._widgets._common.find_config`).
     """
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-        config: str | Path | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+    def _build(self, config: str | Path | None = None) -> None:
         found = find_config(str(config)) if config is not None else find_config()
         self.config_edit = QLineEdit(str(found or config or DEFAULT_CONFIG))
         self.config_edit.setToolTip(
             "Micro-Manager config file; the default is the all-simulated rig "
             f"({DEFAULT_CONFIG}, looked up in the working directory and the package)"
         )
-        browse = QPushButton("…")
-        browse.setToolTip("choose a config file")
-        browse.clicked.connect(self._browse)
-        self.load_button = QPushButton("Load")
-        self.load_button.clicked.connect(self.load)
-        row = QHBoxLayout()
-        row.addWidget(self.config_edit, 1)
-        row.addWidget(browse)
-        row.addWidget(self.load_button)
+        self.load_button = button("Load", self.load)
         cfg_box = QGroupBox("Configuration")
-        cfg_box.setLayout(row)
+        cfg_box.setLayout(path_row(self.config_edit, "Micro-Manager config", self.load_button,
+                                   file_filter="Config (*.cfg);;All (*)"))
 
         self.status = status_label()
         self.devices = QTableWidget(0, 4)
@@ -113,13 +100,6 @@ class MicroscopeWidget(ReflaoWidget):
         self._refresh()
 
     # ------------------------------------------------------------------ actions
-    def _browse(self) -> None:
-        path, _ = QFileDialog.getOpenFileName(
-            self, "Micro-Manager config", self.config_edit.text(), "Config (*.cfg);;All (*)"
-        )
-        if path:
-            self.config_edit.setText(path)
-
     def load(self, path: str | Path | None = None) -> None:
         """Load ``path`` (default: the path in the box) on a worker thread."""
         if isinstance(path, (str, Path)):
@@ -139,12 +119,8 @@ class MicroscopeWidget(ReflaoWidget):
         )
 
     def _load_failed(self, exc: BaseException) -> None:
-        from napari.utils.notifications import show_error
-
-        from napari_reflao._widgets._tasks import describe_error
-
         self.status.setText(f"<b>not loaded</b>: {wrap_path(exc)}")
-        show_error(f"Loading the config failed: {describe_error(exc)}")
+        show_failure("Loading the config", exc)
         self._refresh()
 
     def _on_busy(self, busy: bool) -> None:
@@ -220,16 +196,12 @@ class MicroscopeWidget(ReflaoWidget):
                 hi = core.getPropertyUpperLimit(bench, prop)
                 spin: QDoubleSpinBox | QSpinBox
                 if kind == "float":
-                    spin = QDoubleSpinBox()
-                    spin.setDecimals(3)
-                    spin.setSingleStep(0.05 if prop == "AberrationScale" else 1.0)
-                    spin.setRange(float(lo), float(hi))
-                    spin.setValue(float(value))
+                    step = 0.05 if prop == "AberrationScale" else 1.0
+                    spin = float_box(float(lo), float(hi), float(value), decimals=3, step=step,
+                                     tracking=False)
                 else:
-                    spin = QSpinBox()
-                    spin.setRange(int(lo), min(int(hi), 2**31 - 1))
-                    spin.setValue(int(float(value)))
-                spin.setKeyboardTracking(False)
+                    spin = int_box(int(lo), min(int(hi), 2**31 - 1), int(float(value)),
+                                   tracking=False)
                 spin.valueChanged.connect(lambda v, p=prop: self._set_bench(p, v))
                 w = spin
             self._sample_controls[prop] = w
@@ -237,18 +209,14 @@ class MicroscopeWidget(ReflaoWidget):
 
     def _set_bench(self, prop: str, value: Any) -> None:
         scope = self.rig.microscope
-        if scope is None or scope.bench is None:
+        bench = scope.bench if scope is not None else None
+        if bench is None:
             return
-        try:
-            with self.rig.lock:
-                self.core.setProperty(scope.bench, prop, value)
-        except Exception as e:
-            from napari.utils.notifications import show_error
-
-            from napari_reflao._widgets._tasks import describe_error
-
-            show_error(f"Setting {scope.bench}.{prop} = {value!r} failed: {describe_error(e)}")
-            self._on_property(scope.bench, prop, self.core.getProperty(scope.bench, prop))
+        self.on_devices(
+            f"Setting {bench}.{prop} = {value!r}",
+            lambda: self.core.setProperty(bench, prop, value),
+            lambda: self._on_property(bench, prop, self.core.getProperty(bench, prop)),
+        )
 
     @gui_slot
     def _on_property(self, device: str, prop: str, value: Any) -> None:

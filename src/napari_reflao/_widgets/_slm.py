@@ -11,17 +11,16 @@ from qtpy.QtCore import Qt
 from qtpy.QtWidgets import (
     QCheckBox,
     QDoubleSpinBox,
-    QFileDialog,
     QGridLayout,
     QHeaderView,
-    QPushButton,
     QTableWidget,
     QTableWidgetItem,
-    QWidget,
 )
 
 from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import (
+    button,
+    float_box,
     gui_slot,
     header,
     phase_image,
@@ -30,6 +29,7 @@ from napari_reflao._widgets._common import (
     status_label,
 )
 from napari_reflao.optics import noll_to_nm
+from napari_reflao.slm import coefficient_vector
 
 if TYPE_CHECKING:
     import napari
@@ -46,6 +46,7 @@ __all__ = [
 PHASE_COLORMAP = "twilight"
 """Cyclic colormap for wrapped phase (0 and 2 pi look the same)."""
 PHASE_SIZE_PX = 128
+HALF_NAMES = ("exc_rad", "det_rad")
 _NAMES = {
     2: "tip", 3: "tilt", 4: "defocus", 5: "oblique astigmatism", 6: "vertical astigmatism",
     7: "vertical coma", 8: "horizontal coma", 9: "vertical trefoil", 10: "oblique trefoil",
@@ -129,21 +130,15 @@ def load_coefficients(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 class SLMWidget(ReflaoWidget):
     """Edit and display Zernike coefficients (Noll, radians) on both SLM halves.
 
-    The layers ``SLM: excitation phase`` and ``SLM: detection phase`` always show what the
-    widgets last displayed (also a correction applied elsewhere): the phase over the pupil,
-    wrapped to ``[0, 2 pi)``, with a cyclic colormap.
+    The editor and the layers ``SLM: excitation phase`` and ``SLM: detection phase`` follow
+    what the SLM shows (the microscope's record: also a correction applied elsewhere, or a
+    script's ``rig.microscope.display``): the phase over the pupil, wrapped to ``[0, 2 pi)``,
+    with a cyclic colormap.
     """
 
     layer_names = ("SLM: excitation phase", "SLM: detection phase")
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+    def _build(self) -> None:
         n = self.rig.n_modes
         self.table = QTableWidget(n - 1, 3)
         self.table.setHorizontalHeaderLabels(["mode", "excitation (rad)", "detection (rad)"])
@@ -156,28 +151,21 @@ class SLMWidget(ReflaoWidget):
             item.setFlags(item.flags() & ~Qt.ItemFlag.ItemIsEditable)
             self.table.setItem(r, 0, item)
             for half in (0, 1):
-                spin = QDoubleSpinBox()
-                spin.setRange(-50.0, 50.0)
-                spin.setDecimals(3)
-                spin.setSingleStep(0.1)
-                spin.setKeyboardTracking(False)
+                spin = float_box(-50.0, 50.0, 0.0, decimals=3, step=0.1, tracking=False)
                 spin.valueChanged.connect(self._edited)
                 self.table.setCellWidget(r, half + 1, spin)
                 self._spins[(half, j)] = spin
 
-        self.apply_button = QPushButton("Apply")
-        self.apply_button.setToolTip("display the coefficients on the SLM")
-        self.apply_button.clicked.connect(self.apply)
-        self.zero_button = QPushButton("Zero")
-        self.zero_button.setToolTip("flat SLM on both halves")
-        self.zero_button.clicked.connect(self.zero)
-        self.read_button = QPushButton("Read back")
-        self.read_button.setToolTip("fit the coefficients to the frame the SLM holds")
-        self.read_button.clicked.connect(self.read_back)
-        self.load_button = QPushButton("Load…")
-        self.load_button.clicked.connect(self._load_dialog)
-        self.save_button = QPushButton("Save…")
-        self.save_button.clicked.connect(self._save_dialog)
+        self.apply_button = button("Apply", self.apply, "display the coefficients on the SLM")
+        self.zero_button = button("Zero", self.zero, "flat SLM on both halves")
+        self.read_button = button("Read back", self.read_back,
+                                  "fit the coefficients to the frame the SLM holds")
+        self.load_button = button("Load…", lambda: self.with_file(
+            "Loading coefficients", self.load, "Load SLM coefficients",
+            "Coefficients (*.json *.npy)"))
+        self.save_button = button("Save…", lambda: self.with_file(
+            "Saving coefficients", self.save, "Save SLM coefficients",
+            "JSON (*.json);;NumPy (*.npy)", save_as="slm.json"))
         self.live_apply = QCheckBox("apply on edit")
         grid = QGridLayout()
         for k, b in enumerate((self.apply_button, self.zero_button, self.read_button)):
@@ -210,10 +198,7 @@ class SLMWidget(ReflaoWidget):
         """Fill the editor (does not display; see :meth:`apply`)."""
         n = self.rig.n_modes
         for half, c in ((0, exc_rad), (1, det_rad)):
-            v = np.zeros(n)
-            if c is not None:
-                a = np.asarray(c, float).ravel()
-                v[: min(n, a.size)] = a[:n]
+            v = coefficient_vector(c, n, HALF_NAMES[half])
             for j in range(2, n + 1):
                 spin = self._spins[(half, j)]
                 spin.blockSignals(True)
@@ -287,31 +272,6 @@ class SLMWidget(ReflaoWidget):
         self.status.setText(f"loaded {Path(path).name}")
         if apply and self.rig.microscope is not None:
             self.apply()
-
-    def _save_dialog(self) -> None:
-        path, _ = QFileDialog.getSaveFileName(
-            self, "Save SLM coefficients", "slm.json", "JSON (*.json);;NumPy (*.npy)"
-        )
-        if path:
-            self._guarded("Saving coefficients", self.save, path)
-
-    def _load_dialog(self) -> None:
-        path, _ = QFileDialog.getOpenFileName(
-            self, "Load SLM coefficients", "", "Coefficients (*.json *.npy)"
-        )
-        if path:
-            self._guarded("Loading coefficients", self.load, path)
-
-    @staticmethod
-    def _guarded(what: str, fn: Any, *args: Any) -> None:
-        try:
-            fn(*args)
-        except Exception as e:
-            from napari.utils.notifications import show_error
-
-            from napari_reflao._widgets._tasks import describe_error
-
-            show_error(f"{what} failed: {describe_error(e)}")
 
     # ------------------------------------------------------------------ state
     @gui_slot

@@ -36,7 +36,7 @@ from qtpy.QtCore import QObject, Signal  # type: ignore[attr-defined]
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator
 
-__all__ = ["Task", "TaskCancelled", "TaskRunner", "describe_error"]
+__all__ = ["Task", "TaskCancelled", "TaskRunner", "describe_error", "show_failure"]
 
 logger = logging.getLogger(__name__)
 
@@ -57,6 +57,11 @@ def describe_error(exc: BaseException) -> str:
             seen.add(text)
         cause = cause.__cause__ or cause.__context__
     return "; ".join(parts)
+
+
+def show_failure(what: str, exc: BaseException) -> None:
+    """A napari error notification ``"<what> failed: <cause>"`` (the one wording of failures)."""
+    show_error(f"{what} failed: {describe_error(exc)}")
 
 
 class Task:
@@ -229,7 +234,7 @@ class TaskRunner(QObject):  # type: ignore[misc]
                 if handlers.get("error") is not None:
                     handlers["error"](outcome.error)
                 else:
-                    show_error(f"{name} failed: {describe_error(outcome.error)}")
+                    show_failure(name, outcome.error)
             elif outcome.cancelled:
                 if handlers.get("cancelled") is not None:
                     handlers["cancelled"]()

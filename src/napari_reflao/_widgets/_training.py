@@ -9,33 +9,32 @@ from typing import TYPE_CHECKING, Any
 
 from qtpy.QtWidgets import (
     QComboBox,
-    QDoubleSpinBox,
-    QFileDialog,
-    QFormLayout,
-    QHBoxLayout,
     QLineEdit,
     QProgressBar,
-    QPushButton,
-    QSpinBox,
-    QWidget,
 )
 
-from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import gui_slot, status_label, wrap_path
+from napari_reflao._widgets._base import ResumableWidget
+from napari_reflao._widgets._common import (
+    float_box,
+    form,
+    gui_slot,
+    int_box,
+    path_row,
+    status_label,
+    wrap_path,
+)
 from napari_reflao._widgets._plots import LossCanvas
+from napari_reflao.network.spec import ARCHITECTURE_NAMES, PRESET_KINDS
 
 if TYPE_CHECKING:
-    import napari
 
     from napari_reflao._widgets._tasks import Task
 
 __all__ = ["TrainingWidget"]
 
-PRESET_KINDS = {"network1": "independent", "network2": "coupled", "network3": "detection"}
-ARCHITECTURES = ("paper", "resnet")
 
 
-class TrainingWidget(ReflaoWidget):
+class TrainingWidget(ResumableWidget):
     """Train Network 1, 2 or 3 on a dataset store (``napari_reflao.training.train``).
 
     The loss of every optimisation step and the validation MAE of every epoch (radians) are
@@ -44,96 +43,52 @@ class TrainingWidget(ReflaoWidget):
     history. A finished model becomes the Correction widget's default.
     """
 
-    def __init__(
-        self,
-        napari_viewer: napari.viewer.Viewer | None = None,
-        *,
-        mmcore: Any = None,
-        parent: QWidget | None = None,
-    ) -> None:
-        super().__init__(napari_viewer, mmcore=mmcore, parent=parent)
+    def _build(self) -> None:
         self.dataset = QLineEdit(self.rig.last_dataset or "")
         self.dataset.setPlaceholderText("dataset store (a .zarr folder)")
         self.dataset.editingFinished.connect(self._dataset_changed)
-        browse = QPushButton("…")
-        browse.clicked.connect(self._browse_dataset)
-        data_row = QHBoxLayout()
-        data_row.addWidget(self.dataset, 1)
-        data_row.addWidget(browse)
         self.preset = QComboBox()
         self.preset.addItems(list(PRESET_KINDS))
         self.preset.setToolTip("network1: independent, network2: coupled (mirror), "
                                "network3: detection only (guide stars)")
         self.architecture = QComboBox()
-        self.architecture.addItems(list(ARCHITECTURES))
+        self.architecture.addItems(list(ARCHITECTURE_NAMES))
         self.options = QLineEdit()
         self.options.setPlaceholderText('architecture options as JSON, e.g. {"dense": 512}')
-        self.epochs = QSpinBox()
-        self.epochs.setRange(1, 100_000)
-        self.epochs.setValue(10)
-        self.batch = QSpinBox()
-        self.batch.setRange(1, 4096)
-        self.batch.setValue(64)
-        self.lr = QDoubleSpinBox()
-        self.lr.setDecimals(6)
-        self.lr.setRange(1e-6, 1.0)
-        self.lr.setSingleStep(1e-4)
-        self.lr.setValue(1e-4)
-        self.patience = QSpinBox()
-        self.patience.setRange(0, 1000)
-        self.patience.setValue(5)
-        self.patience.setSpecialValueText("off")
-        self.patience.setToolTip("early stopping after this many epochs without improvement "
-                                 "(0: off)")
+        self.epochs = int_box(1, 100_000, 10)
+        self.batch = int_box(1, 4096, 64)
+        self.lr = float_box(1e-6, 1.0, 1e-4, decimals=6, step=1e-4)
+        self.patience = int_box(0, 1000, 5, off="off", tooltip="early stopping after this many "
+                                "epochs without improvement (0: off)")
         self.precision = QComboBox()
         self.precision.addItems(["float32", "bfloat16"])
         self.precision.setToolTip(
             "bfloat16: mixed precision, 2-3x faster on CPUs with AVX-512 BF16 / AMX and on "
             "Ampere+ GPUs (slower elsewhere); the saved model is float32 either way"
         )
-        self.ema = QDoubleSpinBox()
-        self.ema.setDecimals(4)
-        self.ema.setRange(0.0, 0.9999)
-        self.ema.setSingleStep(0.001)
-        self.ema.setValue(0.0)
-        self.ema.setSpecialValueText("off")
-        self.ema.setToolTip("moving average of the weights, decay per step (e.g. 0.999); "
-                            "validation and the saved model use it (0: off)")
-        self.output = QLineEdit(str(Path.cwd() / "runs" / "network1-paper"))
-        self._output_edited = False
-        self.output.textEdited.connect(lambda _: setattr(self, "_output_edited", True))
+        self.ema = float_box(0.0, 0.9999, 0.0, decimals=4, step=0.001, off="off",
+                             tooltip="moving average of the weights, decay per step (e.g. "
+                             "0.999); validation and the saved model use it (0: off)")
+        output = self._output_row(str(Path.cwd() / "runs" / "network1-paper"), "Run folder")
         self.preset.currentTextChanged.connect(self._default_output)
         self.architecture.currentTextChanged.connect(self._default_output)
-        out_browse = QPushButton("…")
-        out_browse.clicked.connect(self._browse_output)
-        out_row = QHBoxLayout()
-        out_row.addWidget(self.output, 1)
-        out_row.addWidget(out_browse)
 
-        form = QFormLayout()
-        form.addRow("Dataset", data_row)
-        form.addRow("Preset", self.preset)
-        form.addRow("Architecture", self.architecture)
-        form.addRow("Options", self.options)
-        form.addRow("Epochs", self.epochs)
-        form.addRow("Batch size", self.batch)
-        form.addRow("Learning rate", self.lr)
-        form.addRow("Patience", self.patience)
-        form.addRow("Precision", self.precision)
-        form.addRow("Weight average", self.ema)
-        form.addRow("Run folder", out_row)
-
-        self.train_button = QPushButton("Train")
-        self.train_button.clicked.connect(lambda: self.train(resume=False))
-        self.resume_button = QPushButton("Resume")
-        self.resume_button.setToolTip("continue the run in the run folder from its checkpoint")
-        self.resume_button.clicked.connect(lambda: self.train(resume=True))
-        self.cancel_button = QPushButton("Cancel")
-        self.cancel_button.setEnabled(False)
-        self.cancel_button.clicked.connect(self.runner.cancel)
-        buttons = QHBoxLayout()
-        for b in (self.train_button, self.resume_button, self.cancel_button):
-            buttons.addWidget(b)
+        fields = form(
+            ("Dataset", path_row(self.dataset, "Dataset store",
+                                 on_chosen=lambda _: self._dataset_changed())),
+            ("Preset", self.preset),
+            ("Architecture", self.architecture),
+            ("Options", self.options),
+            ("Epochs", self.epochs),
+            ("Batch size", self.batch),
+            ("Learning rate", self.lr),
+            ("Patience", self.patience),
+            ("Precision", self.precision),
+            ("Weight average", self.ema),
+            ("Run folder", output),
+        )
+        buttons = self._run_buttons("Train", self.train,
+                                    "continue the run in the run folder from its checkpoint")
         self.progress = QProgressBar()
         self.progress.setFormat("epoch %v / %m")
         self.step_progress = QProgressBar()
@@ -143,7 +98,7 @@ class TrainingWidget(ReflaoWidget):
         self.result: Any = None
 
         lay = self.box
-        lay.addLayout(form)
+        lay.addLayout(fields)
         lay.addLayout(buttons)
         lay.addWidget(self.progress)
         lay.addWidget(self.step_progress)
@@ -155,18 +110,6 @@ class TrainingWidget(ReflaoWidget):
             self._dataset_changed()
 
     # ------------------------------------------------------------------ fields
-    def _browse_dataset(self) -> None:
-        path = QFileDialog.getExistingDirectory(self, "Dataset store", self.dataset.text())
-        if path:
-            self.dataset.setText(path)
-            self._dataset_changed()
-
-    def _browse_output(self) -> None:
-        path = QFileDialog.getExistingDirectory(self, "Run folder", self.output.text())
-        if path:
-            self.output.setText(path)
-            self._output_edited = True
-
     @gui_slot
     def _on_dataset_ready(self, path: str) -> None:
         self.dataset.setText(path)
@@ -187,17 +130,12 @@ class TrainingWidget(ReflaoWidget):
         self._default_output()
 
     def _default_output(self) -> None:
-        if self._output_edited:
+        if self.output_edited:
             return
         name = f"{self.preset.currentText()}-{self.architecture.currentText()}"
         data = self.dataset.text().strip()
         base = Path(data).parent / "runs" if data else Path.cwd() / "runs"
         self.output.setText(str(base / name))
-
-    def _on_busy(self, busy: bool) -> None:
-        self.train_button.setEnabled(not busy)
-        self.resume_button.setEnabled(not busy)
-        self.cancel_button.setEnabled(busy)
 
     def config(self) -> Any:
         """The :class:`~napari_reflao.training.TrainConfig` of the form."""

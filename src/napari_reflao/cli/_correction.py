@@ -7,7 +7,15 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from napari_reflao.cli._common import EXIT_OK, finite_float, float_above, float_at_least, print_json
+from napari_reflao.cli._common import (
+    EXIT_OK,
+    finite_float,
+    float_above,
+    float_at_least,
+    int_at_least,
+    output_dir,
+    print_json,
+)
 
 if TYPE_CHECKING:
     import argparse
@@ -57,7 +65,8 @@ def _add_demo(subparsers: Any) -> None:
     p.add_argument("--z-offsets-um", type=finite_float, nargs="*", default=[-2.0, 0.0, 2.0],
                    metavar="Z", help="reflector positions whose predictions are averaged "
                    "(default -2 0 2; none: one stack at focus)")
-    p.add_argument("--out", default="out/demo", metavar="DIR", help="figures (default out/demo)")
+    p.add_argument("--out", default="out/demo", metavar="DIR", type=output_dir("--out"),
+                   help="figures (default out/demo)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_demo)
 
@@ -118,7 +127,7 @@ def _add_correct(subparsers: Any) -> None:
                    help="correspondence matrix for --mapping matrix (reflao calibrate matrix)")
     p.add_argument("--z-offsets-um", type=finite_float, nargs="*", default=None, metavar="Z",
                    help="average the predictions of stacks at these reflector offsets")
-    p.add_argument("--closed-loop", type=int, default=0, metavar="N",
+    p.add_argument("--closed-loop", type=int_at_least(0), default=0, metavar="N",
                    help="up to N closed-loop iterations (default 0: one correction)")
     p.add_argument("--rounds", type=int, default=2, metavar="R",
                    help="--method sensorless: rounds of 2N+1 measurements (default 2)")
@@ -150,8 +159,6 @@ def _bench_or_none(mic: Any) -> Any:
 def _cmd_correct(args: argparse.Namespace) -> int:
     import time
 
-    import numpy as np
-
     t0 = time.perf_counter()
     mic = _open_microscope(args.config)
     try:
@@ -165,30 +172,29 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                              seed=args.sample_seed, layer_distance_um=500.0)
         truth = None
         if bench is not None:
-            from napari_reflao.demo import BenchMetrics
+            from napari_reflao.truth import BenchTruth
 
-            truth = BenchMetrics(bench)
+            truth = BenchTruth(bench)
 
         out: dict[str, Any] = {"method": args.method}
         if args.method == "sensorless":
             if truth is None:
                 raise ValueError(
                     "modal sensorless AO needs a two-photon signal: the simulated rig computes "
-                    "it; on a real rig call napari_reflao.sensorless.modal_sensorless(measure) "
+                    "it; on a real rig call napari_reflao.correction.modal_sensorless(measure) "
                     "with your PMT signal"
                 )
-            from napari_reflao.sensorless import modal_sensorless
+            from napari_reflao.correction import modal_sensorless
 
             def measure(c: Any) -> float:
                 mic.display(c, None)
-                return truth(c)[1]
+                return truth(c).two_photon
 
             res = modal_sensorless(measure, 28, bias_rad=0.5, rounds=args.rounds)
             correction = res.correction_rad
             out.update(measurements=res.measurements, stacks_used=0)
         else:
-            from napari_reflao.calibration import load_matrix
-            from napari_reflao.correction import Corrector
+            from napari_reflao.correction import Corrector, load_matrix
 
             matrix = load_matrix(args.matrix) if args.matrix else None
             corr = Corrector.from_model(
@@ -207,9 +213,9 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             correction = corr.exc_rad
         out["correction_rad"] = [float(v) for v in correction]
         if truth is not None:
-            (sb, tb), (sa, ta) = truth(np.zeros(28)), truth(correction)
-            out.update(strehl_before=sb, strehl_after=sa, two_photon_before=tb,
-                       two_photon_after=ta)
+            before, after = truth(None), truth(correction)
+            out.update(strehl_before=before.strehl, strehl_after=after.strehl,
+                       two_photon_before=before.two_photon, two_photon_after=after.two_photon)
         out["elapsed_s"] = time.perf_counter() - t0
     finally:
         mic.close()
@@ -245,7 +251,7 @@ def _add_calibrate(subparsers: Any) -> None:
                    help="matrix: detection network (default network3)")
     p.add_argument("-k", "--modulations", type=int, default=200, metavar="K",
                    help="matrix: number of random modulations (default 200; the paper: 10000)")
-    p.add_argument("--out", default="out/calibration", metavar="DIR",
+    p.add_argument("--out", default="out/calibration", metavar="DIR", type=output_dir("--out"),
                    help="matrix: folder for matrix.json and matrix.png (default out/calibration)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_calibrate)
@@ -255,12 +261,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from dataclasses import asdict
     from pathlib import Path
 
-    from napari_reflao.calibration import (
-        centre_slm_half,
-        matrix_figure,
-        measure_correspondence,
-        save_matrix,
-    )
+    from napari_reflao.correction import centre_slm_half, measure_correspondence, save_matrix
+    from napari_reflao.figures import matrix_figure
 
     mic = _open_microscope(args.config)
     try:

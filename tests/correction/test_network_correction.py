@@ -21,6 +21,14 @@ class FakeScope:
         self.fail_display = fail_display
         self.snaps = 0
 
+    @property
+    def exc_rad(self):  # the record of what the SLM shows, as the Microscope keeps it
+        return self.exc.copy()
+
+    @property
+    def det_rad(self):
+        return self.det.copy()
+
     def display(self, exc, det):
         if self.fail_display:
             raise RuntimeError("SLM refused the frame")
@@ -145,3 +153,21 @@ def test_a_mirror_like_guide_star_halves_the_doubled_even_modes_and_drops_odd_on
     seen = par * s + s  # the return carries the inverted excitation pass: 2 s_even
     e = excitation_from_detection(seen, "mirror")
     assert np.allclose(e[par > 0], s[par > 0]) and np.allclose(e[par < 0], 0)
+
+
+def test_the_corrector_state_is_the_microscope_record_so_displays_elsewhere_are_seen():
+    scope = FakeScope(aberration())
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    elsewhere = np.zeros(J)
+    elsewhere[5] = 0.4  # shown by a script or the SLM widget, not by the corrector
+    scope.display(elsewhere, None)
+    np.testing.assert_array_equal(corr.exc_rad, elsewhere)
+    est = corr.estimate(corr.acquire())
+    assert np.allclose(est.exc_rad, aberration() + elsewhere)  # the network sees it too
+    corr.apply(est)
+    assert np.allclose(scope.exc, elsewhere - est.exc_rad)  # on top of what is shown
+    assert np.allclose(scope.exc, -aberration())
+    corr.revert()
+    np.testing.assert_array_equal(scope.exc, elsewhere)  # undo returns to the record before
+    with pytest.raises(AttributeError):
+        corr.exc_rad = np.zeros(J)  # read-only: there is no second copy to set

@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
 
-from napari_reflao.calibration import (
+from napari_reflao.correction import (
     asymmetry,
     centre_slm_half,
     correspondence_matrix,
     load_matrix,
-    matrix_figure,
     save_matrix,
 )
+from napari_reflao.figures import matrix_figure
 from napari_reflao.optics import parity_vector
 
 
@@ -71,7 +71,7 @@ def test_centring_finds_a_deliberate_pupil_offset_within_2_px():
 def test_asymmetry_does_not_jump_between_snaps_of_the_same_pattern():
     # camera noise moves the centroid across half-pixel boundaries; the metric must not jump
     from napari_reflao.acquisition import from_config
-    from napari_reflao.calibration import centre_symmetric_pattern
+    from napari_reflao.correction import centre_symmetric_pattern
     from napari_reflao.devices import bench_of
     from napari_reflao.optics import Imperfections
 

@@ -1,4 +1,4 @@
-"""Estimate aberrations from reflected focus stacks, correct the excitation focus, close the loop.
+"""Network correction: estimate aberrations from reflected focus stacks, correct, close the loop.
 
 The network sees the *total* phase the light meets: the sample's aberration plus what the SLM
 displays. With a correction ``c`` on the excitation half, a stack predicts ``p ~ s + c`` and the
@@ -23,6 +23,11 @@ Two modes:
     silver-coated sphere) under a sample aberration ``s`` crossed twice: ``d = (-1)^m s + s``, so
     even modes arrive doubled and odd modes cancel; the excitation estimate is the even part of
     ``d`` halved, and odd modes are not observable (``benchmarks/guide_star_mapping.py``).
+
+What the SLM shows is the microscope's record (:attr:`Microscope.exc_rad
+<napari_reflao.acquisition.Microscope.exc_rad>`): a :class:`Corrector` reads it before every
+update and keeps only its undo steps, so a display made elsewhere (a widget, a script) is the
+state its next correction starts from.
 """
 
 from __future__ import annotations
@@ -34,8 +39,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from napari_reflao.slm import coefficient_vector
+
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Callable, Sequence
 
 __all__ = [
     "GUIDE_STAR_MAPPINGS",
@@ -52,17 +59,27 @@ GUIDE_STAR_MAPPINGS = ("point", "matrix", "mirror")
 
 
 class StackMicroscope(Protocol):
-    """What the correction needs of a microscope (``napari_reflao.acquisition.Microscope``)."""
+    """What the correction needs of a microscope (``napari_reflao.acquisition.Microscope``).
 
-    def display(self, exc_rad: Any, det_rad: Any) -> None: ...  # noqa: D102
+    ``display(exc_rad, det_rad)`` shows coefficients (radians; ``None`` a flat half) and
+    ``exc_rad`` / ``det_rad`` are what each half shows (``(J,)`` radians).
+    """
 
-    def snap_stack(self) -> np.ndarray: ...  # noqa: D102
+    @property
+    def exc_rad(self) -> np.ndarray: ...
+
+    @property
+    def det_rad(self) -> np.ndarray: ...
+
+    def display(self, exc_rad: Any, det_rad: Any) -> None: ...
+
+    def snap_stack(self) -> np.ndarray: ...
 
 
 class Predictor(Protocol):
     """Maps focus stacks ``(B, P, M, M)`` uint8 to ``{"exc": (B, J) | None, "det": ...}``."""
 
-    def __call__(self, stacks: np.ndarray) -> dict[str, np.ndarray | None]: ...  # noqa: D102
+    def __call__(self, stacks: np.ndarray) -> dict[str, np.ndarray | None]: ...
 
 
 def check_stack(stack: np.ndarray, *, saturation_fraction: float = 0.01) -> list[str]:
@@ -129,7 +146,7 @@ def excitation_from_detection(
     if matrix is None:
         raise ValueError(
             "mapping='matrix' needs the correspondence matrix: run `reflao calibrate` "
-            "(napari_reflao.calibration.correspondence_matrix) and pass it"
+            "(napari_reflao.correction.measure_correspondence) and pass it"
         )
     m = np.asarray(matrix, dtype=float)
     if m.shape != (d.size, d.size):
@@ -205,8 +222,10 @@ class Corrector:
     Parameters
     ----------
     microscope
-        Has ``display(exc_rad, det_rad)`` and ``snap_stack()`` (and ``snap_stacks(z_um)`` for
-        multi-plane estimates), e.g. :class:`napari_reflao.acquisition.Microscope`.
+        Has ``display(exc_rad, det_rad)``, ``snap_stack()`` and the record ``exc_rad`` /
+        ``det_rad`` of what it shows (and ``snap_stacks(z_um)`` for multi-plane estimates),
+        e.g. :class:`napari_reflao.acquisition.Microscope`: the corrector's state is that
+        record, read before every update.
     predictor
         Stacks -> predictions; build one from a model file with :meth:`from_model`.
     mode
@@ -216,6 +235,8 @@ class Corrector:
         Guide-star mapping, see :func:`excitation_from_detection`.
     n_modes
         Length ``J`` of the coefficient vectors.
+    outputs
+        The predictor's outputs (``"exc"``, ``"det"``).
     """
 
     def __init__(
@@ -246,9 +267,25 @@ class Corrector:
         self.mapping = mapping
         self.matrix = matrix
         self.n_modes = n_modes
-        self.exc_rad = np.zeros(n_modes)  # what this corrector has displayed
-        self.det_rad = np.zeros(n_modes)
-        self._undo: list[tuple[np.ndarray, np.ndarray]] = []
+        self._undo: list[tuple[np.ndarray, np.ndarray]] = []  # (exc, det) shown before each step
+
+    @property
+    def exc_rad(self) -> np.ndarray:
+        """What the excitation half shows: the microscope's record (radians, a copy).
+
+        At least ``n_modes`` long (zero-padded); modes beyond ``J`` the SLM shows are kept, and
+        corrections are added on top of them.
+        """
+        return self._shown(self.microscope.exc_rad, "exc_rad")
+
+    @property
+    def det_rad(self) -> np.ndarray:
+        """What the detection half shows (see :attr:`exc_rad`)."""
+        return self._shown(self.microscope.det_rad, "det_rad")
+
+    def _shown(self, record: Any, name: str) -> np.ndarray:
+        c = np.asarray(record, dtype=float)
+        return coefficient_vector(c, max(c.size, self.n_modes), name)
 
     @classmethod
     def from_model(
@@ -303,18 +340,15 @@ class Corrector:
             assert det_mean is not None
             # the detection prediction includes what the detection half displays; the sample's
             # share is what maps onto the excitation path
+            n = det_mean.size
             exc_mean = excitation_from_detection(
-                det_mean - self.det_rad[: det_mean.size], self.mapping, self.matrix
-            ) + self.exc_rad[: det_mean.size]
+                det_mean - coefficient_vector(self.det_rad, n), self.mapping, self.matrix
+            ) + coefficient_vector(self.exc_rad, n)
         exc_mean = np.asarray(exc_mean, dtype=float).copy()
         exc_mean[0] = 0.0
         return Estimate(exc_mean, det_mean, {"exc": exc, "det": det})
 
     # ------------------------------------------------------------------ correct
-    def _display(self, exc: np.ndarray, det: np.ndarray) -> None:
-        self.microscope.display(exc, det)
-        self.exc_rad, self.det_rad = exc.copy(), det.copy()
-
     def apply(
         self, estimate: Estimate, *, detection: bool = False, gain: float = 1.0
     ) -> np.ndarray:
@@ -326,28 +360,31 @@ class Corrector:
         """
         if not (math.isfinite(gain) and 0 < gain <= 1.5):
             raise ValueError(f"gain must be in (0, 1.5], got {gain}")
-        new_exc = self.exc_rad - gain * _pad(estimate.exc_rad, self.n_modes)
-        new_det = self.det_rad.copy()
+        exc, det = self.exc_rad, self.det_rad
+        n = max(exc.size, det.size)
+        exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
+        new_exc = exc - gain * coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad")
+        new_det = det.copy()
         if detection:
             if estimate.det_rad is None:
                 raise ValueError("this network has no detection output to correct with")
-            new_det = self.det_rad - gain * _pad(estimate.det_rad, self.n_modes)
-        new_exc[0] = new_det[0] = 0.0
-        previous = (self.exc_rad.copy(), self.det_rad.copy())
-        self._display(new_exc, new_det)  # raises before changing state if the SLM refuses
-        self._undo.append(previous)
+            new_det = det - gain * coefficient_vector(estimate.det_rad, n, "estimate.det_rad")
+        self.microscope.display(new_exc, new_det)  # raises before the record changes if refused
+        self._undo.append((exc, det))
         return new_exc
 
     def revert(self) -> None:
         """Display the state before the last :meth:`apply` (no-op when there is none)."""
         if self._undo:
-            exc, det = self._undo.pop()
-            self._display(exc, det)
+            exc, det = self._undo[-1]
+            self.microscope.display(exc, det)
+            self._undo.pop()
 
     def reset(self) -> None:
-        """Flat SLM on both halves."""
-        self._undo.append((self.exc_rad.copy(), self.det_rad.copy()))
-        self._display(np.zeros(self.n_modes), np.zeros(self.n_modes))
+        """Flat SLM on both halves (undone by :meth:`revert`)."""
+        previous = (self.exc_rad, self.det_rad)
+        self.microscope.display(None, None)
+        self._undo.append(previous)
 
     def correct(
         self, z_offsets_um: Sequence[float] | None = None, *, detection: bool = False
@@ -365,6 +402,7 @@ class Corrector:
         gain: float = 1.0,
         min_improvement: float = 0.05,
         detection: bool | None = None,
+        progress: Callable[[int, int], None] | None = None,
     ) -> LoopResult:
         """Iterate acquire -> predict -> correct until the predicted residual stops falling.
 
@@ -382,6 +420,9 @@ class Corrector:
         the training distribution. In guide-star mode (a detection-only network) the loop leaves
         the detection half alone unless asked: a point-like guide star re-emits the same
         wavefront however well the excitation is corrected.
+
+        ``progress(updates, max_iterations)`` is called after each update is displayed; an
+        exception it raises stops the loop there (the SLM keeps that update).
         """
         if max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
@@ -404,12 +445,6 @@ class Corrector:
             residuals.append(residual)
             self.apply(est, detection=detection, gain=gain)
             iterations += 1
-        return LoopResult(self.exc_rad.copy(), residuals, iterations, stacks,
-                          time.perf_counter() - t0)
-
-
-def _pad(c: np.ndarray, n: int) -> np.ndarray:
-    out = np.zeros(n)
-    c = np.asarray(c, dtype=float)
-    out[: min(n, c.size)] = c[:n]
-    return out
+            if progress is not None:
+                progress(iterations, max_iterations)
+        return LoopResult(self.exc_rad, residuals, iterations, stacks, time.perf_counter() - t0)

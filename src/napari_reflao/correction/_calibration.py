@@ -10,6 +10,11 @@
   modulations only) as detection aberrations ``d_k``. The least-squares ``M`` with ``d = M e``
   (``J x J``) is what the paper's guide-star mode uses. For an inverting reflector the physics
   predicts ``M = diag((-1)^m)``.
+
+Both take the microscope itself (:class:`~napari_reflao.acquisition.Microscope`: ``display``,
+``snap_stack``, ``layout``, ``core``, ``slm``) and leave the SLM flat; their ``progress`` hook is
+called after each stack (and may raise to stop). The heatmap of a matrix is
+:func:`napari_reflao.figures.matrix_figure`.
 """
 
 from __future__ import annotations
@@ -31,7 +36,6 @@ __all__ = [
     "centre_symmetric_pattern",
     "correspondence_matrix",
     "load_matrix",
-    "matrix_figure",
     "measure_correspondence",
     "save_matrix",
 ]
@@ -126,6 +130,7 @@ def centre_slm_half(
     rounds: int = 2,
     amplitude_rad: float = 4.0,
     set_centre: Callable[[str, float, float], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> CentringResult:
     """Find the pupil centre of one SLM half with a centre-symmetric pattern.
 
@@ -147,6 +152,9 @@ def centre_slm_half(
         Strength of the centre-symmetric pattern.
     set_centre
         ``set_centre(half, x_px, y_px)``; default: the SLM device properties.
+    progress
+        ``progress(stacks, total)`` after each stack (``total = 2 + 2 * rounds * steps``); an
+        exception it raises stops the scan there.
 
     Returns
     -------
@@ -169,6 +177,7 @@ def centre_slm_half(
     x0, y0 = geo.centre_x_px, geo.centre_y_px
     n_modes = 28
     pattern = centre_symmetric_pattern(n_modes, amplitude_rad)
+    total = 2 + 2 * rounds * steps
     used = 0
 
     def measure(x: float, y: float) -> float:
@@ -179,7 +188,10 @@ def centre_slm_half(
         else:
             microscope.display(None, pattern)
         used += 1
-        return asymmetry(microscope.snap_stack())
+        value = asymmetry(microscope.snap_stack())
+        if progress is not None:
+            progress(used, total)
+        return value
 
     before = measure(x0, y0)
     cx, cy = x0, y0
@@ -191,7 +203,7 @@ def centre_slm_half(
         cy = _vertex(ys, np.array([measure(cx, y) for y in ys]))
         width /= 4.0
     after = measure(cx, cy)
-    microscope.display(np.zeros(n_modes), np.zeros(n_modes))
+    microscope.display(None, None)
     return CentringResult(half, (cx, cy), (cx - x0, cy - y0), before, after, used)
 
 
@@ -243,7 +255,28 @@ def measure_correspondence(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Display random excitation modulations on a mirror and read them as detection aberrations.
 
-    Returns ``(M, exc (K, J), det (K, J))``; the SLM is flat afterwards.
+    Parameters
+    ----------
+    microscope
+        A :class:`napari_reflao.acquisition.Microscope` (``display``, ``snap_stack``) with a
+        mirror at the sample plane.
+    predict_det
+        Stacks ``(K, P, M, M)`` -> detection aberrations ``(K, J)`` (radians), e.g. Network 3.
+    n_modulations
+        ``K``, at least ``n_modes``.
+    n_modes
+        ``J`` of the modulations and the matrix.
+    scale
+        Strength of the modulations: the paper's recipe times ``scale``.
+    seed
+        Seed of the modulations (the ``"independent"`` dataset recipe).
+    progress
+        ``progress(done, K)`` after each stack; an exception it raises stops the measurement.
+
+    Returns
+    -------
+    tuple
+        ``(M (J, J), exc (K, J), det (K, J))``, radians; the SLM is flat afterwards.
     """
     from napari_reflao.datasets import draw_modulations
 
@@ -257,7 +290,7 @@ def measure_correspondence(
         stacks.append(np.asarray(microscope.snap_stack()))
         if progress is not None:
             progress(i + 1, n_modulations)
-    microscope.display(np.zeros(n_modes), np.zeros(n_modes))
+    microscope.display(None, None)
     det = np.asarray(predict_det(np.stack(stacks)), dtype=float)[:, :n_modes]
     return correspondence_matrix(exc, det), exc, det
 
@@ -289,24 +322,3 @@ def load_matrix(path: str | Path, n_modes: int | None = None) -> np.ndarray:
             "modes: calibrate again with this network"
         )
     return m
-
-
-def matrix_figure(matrix: np.ndarray, path: str | Path, title: str = "") -> None:
-    """Heatmap of a correspondence matrix (PNG), modes Z2..ZJ."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    m = np.asarray(matrix)[1:, 1:]
-    j = m.shape[0] + 1
-    fig, ax = plt.subplots(figsize=(6, 5))
-    im = ax.imshow(m, cmap="RdBu_r", vmin=-1.2, vmax=1.2,
-                   extent=(1.5, j + 0.5, j + 0.5, 1.5))
-    ax.set_xlabel("excitation mode (Noll j)")
-    ax.set_ylabel("detection mode (Noll j)")
-    ax.set_title(title or "excitation -> detection correspondence")
-    fig.colorbar(im, ax=ax, label="d_i / e_j")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from napari_reflao.correction import modal_sensorless
 from napari_reflao.optics import ForwardModel, Imperfections, OpticalParams, Sample
 from napari_reflao.optics.metrics import two_photon_signal
-from napari_reflao.sensorless import modal_sensorless
 
 J = 11
 

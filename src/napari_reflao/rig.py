@@ -1,0 +1,294 @@
+"""What the widgets of one core share: the microscope, one lock, the latest results.
+
+The core owns the hardware state (pymmcore-widgets' rule) and the
+:class:`~napari_reflao.acquisition.Microscope` is the one record of what each SLM half shows. A
+:class:`Rig` adds only what neither knows: the microscope built on the core (rebuilt whenever a
+config is loaded, also by napari-micromanager), one lock for the devices, and the latest
+dataset, model and correspondence matrix, so that one widget's output is the next one's
+default. There is one rig per core (:func:`rig_for`), kept on the core itself so that it lives
+exactly as long. It is Qt-free; the widgets in ``napari_reflao._widgets`` are thin views of it.
+
+- **What the SLM shows.** :attr:`Rig.exc_rad` / :attr:`Rig.det_rad` read the microscope's
+  record, and :attr:`Rig.slm_changed` relays :attr:`Microscope.slm_changed
+  <napari_reflao.acquisition.Microscope.slm_changed>` (re-connected when the microscope is
+  rebuilt). The rig keeps no copy: a display through the rig, a widget, a
+  :class:`~napari_reflao.correction.Corrector` or a script on ``rig.microscope`` is seen alike.
+  ``None`` is a flat half everywhere, as in :meth:`Microscope.display
+  <napari_reflao.acquisition.Microscope.display>`.
+- **The lock.** A task that uses the devices takes :attr:`Rig.lock` for its whole length (a
+  correction, a centring, a correspondence measurement), so nothing else displays between its
+  display and its snap; :meth:`display`, :meth:`snap_stack` and :meth:`read_back` take it per
+  call. The correction and calibration functions get the microscope itself and report progress
+  through their own ``progress`` hooks, which is also where a task can be cancelled. A control
+  on the GUI thread uses :meth:`hold` with a short wait, so that it never freezes the GUI
+  behind a long task.
+
+Signals are psygnal signals and may be emitted from any thread: a Qt slot must hop to the GUI
+thread itself (``superqt.utils.ensure_main_thread``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from psygnal import Signal
+
+from napari_reflao.acquisition import Microscope
+from napari_reflao.devices import bench_of, load_config
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from napari_reflao.devices import SimulatedBench
+
+__all__ = ["DEFAULT_MODES", "DevicesBusyError", "NoMicroscopeError", "Rig", "rig_for"]
+
+DEFAULT_MODES = 28
+_ATTR = "_napari_reflao_rig"
+
+
+class NoMicroscopeError(ValueError):
+    """The core has no napari-reflao microscope (no config with an SLM and cameras loaded)."""
+
+
+class DevicesBusyError(RuntimeError):
+    """A task holds the devices longer than the caller of :meth:`Rig.hold` would wait."""
+
+
+def rig_for(core: Any) -> Rig:
+    """The :class:`Rig` of ``core`` (created on first use, stored on the core)."""
+    rig = getattr(core, _ATTR, None)
+    if rig is None:
+        rig = Rig(core)
+        setattr(core, _ATTR, rig)
+    return rig
+
+
+class Rig:
+    """Shared state of the widgets on one core.
+
+    Parameters
+    ----------
+    core
+        The pymmcore-plus core (a ``UniMMCore`` for the simulated devices).
+    n_modes
+        Zernike modes ``J`` the microscope starts with and the SLM editor shows.
+
+    Attributes
+    ----------
+    lock
+        Re-entrant lock held while the devices are used (see the module docstring).
+    config_path
+        The config file loaded through :meth:`load_config`, or ``None``.
+    last_dataset, last_model, correspondence
+        The latest dataset store path, trained model path and correspondence matrix ``(J, J)``
+        produced by a widget (defaults for the next one), or ``None``.
+    """
+
+    microscope_changed = Signal()
+    """A config was loaded or unloaded: :attr:`microscope` changed (maybe to ``None``)."""
+    slm_changed = Signal(object, object)
+    """``(exc_rad, det_rad)`` now shown (``(J,)`` radians each): the microscope's signal,
+    relayed; also emitted with the new record when the microscope is rebuilt."""
+    dataset_ready = Signal(str)
+    model_ready = Signal(str)
+    correspondence_ready = Signal(object)
+
+    def __init__(self, core: Any, n_modes: int = DEFAULT_MODES) -> None:
+        self.core = core
+        self.n_modes = int(n_modes)
+        self.lock = threading.RLock()
+        self._microscope: Microscope | None = None
+        self._problem = "no config loaded"
+        self.config_path: str | None = None
+        self.last_dataset: str | None = None
+        self.last_model: str | None = None
+        self.correspondence: np.ndarray | None = None
+        self._notices = itertools.count(1)  # systemConfigurationLoaded notifications, numbered
+        self._last_notice = 0
+        self._built_for = 0  # the last notice the current microscope accounts for
+        core.events.systemConfigurationLoaded.connect(self._on_config_loaded)
+        if len(core.getLoadedDevices()) > 1:  # a config was loaded before we came
+            self._rebuild()
+
+    # ------------------------------------------------------------------ microscope
+    @property
+    def microscope(self) -> Microscope | None:
+        """The microscope on this core, or ``None`` (see :attr:`problem`)."""
+        return self._microscope
+
+    @property
+    def problem(self) -> str:
+        """Why there is no microscope ("" when there is one)."""
+        return "" if self._microscope is not None else self._problem
+
+    def require_microscope(self) -> Microscope:
+        """The microscope, or :class:`NoMicroscopeError` saying what to do."""
+        if self._microscope is None:
+            raise NoMicroscopeError(
+                f"no microscope ({self._problem}): load a config in the napari-reflao "
+                "Microscope widget first"
+            )
+        return self._microscope
+
+    def load_config(self, path: str | Path) -> Microscope:
+        """Validate and load a Micro-Manager config into the core; build the microscope.
+
+        Raises
+        ------
+        napari_reflao.devices.ConfigError
+            ``file:line: problem`` for a config that cannot load.
+        NoMicroscopeError
+            The config loaded but has no SLM or no camera.
+        """
+        p = Path(path).expanduser().resolve()
+        if not hasattr(self.core, "isPyDevice"):
+            raise NoMicroscopeError(
+                f"the core is a {type(self.core).__name__}, which cannot load Python devices "
+                "('#py' lines); napari-reflao needs a pymmcore_plus.experimental.unicore.UniMMCore "
+                "(create the widgets first, or pass mmcore=UniMMCore())"
+            )
+        with self.lock:
+            self._set_microscope(None)
+            self.config_path = str(p)  # for the microscope the load's notice builds
+            before = self._last_notice
+            try:
+                load_config(self.core, p)  # emits systemConfigurationLoaded -> _rebuild
+            except Exception:
+                self.config_path = None
+                self._problem = f"loading {p.name} failed"
+                self.microscope_changed.emit()
+                raise
+            if self._built_for > before:  # rebuilt on the load's own notice
+                scope = self._microscope
+            else:
+                scope = self._rebuild()
+        if scope is None:
+            raise NoMicroscopeError(f"{p}: {self._problem}")
+        return scope
+
+    def _on_config_loaded(self) -> None:
+        # pymmcore-plus delivers this signal twice per load, once from its callback thread,
+        # possibly while load_config holds the lock and waits for the same signal (psygnal
+        # serialises its emissions): never wait for the lock here, rebuild once per load.
+        notice = self._last_notice = next(self._notices)
+        if self.lock.acquire(blocking=False):
+            try:
+                self._rebuild_for(notice)
+            finally:
+                self.lock.release()
+        else:  # a load or a task holds the devices: rebuild when it lets go
+            threading.Thread(target=self._rebuild_when_free, args=(notice,), daemon=True).start()
+
+    def _rebuild_when_free(self, notice: int) -> None:
+        with self.lock:
+            self._rebuild_for(notice)
+
+    def _rebuild_for(self, notice: int) -> None:
+        if self._built_for < notice:  # no rebuild since this notice came
+            self._rebuild()
+
+    def _rebuild(self) -> Microscope | None:
+        with self.lock:
+            self._built_for = self._last_notice
+            try:
+                scope: Microscope | None = Microscope(self.core, n_modes=self.n_modes)
+            except Exception as e:  # no SLM / camera: not an error until someone needs it
+                scope = None
+                self._problem = str(e)
+            if scope is not None and self.config_path is not None:
+                scope.config_path = self.config_path
+            self._set_microscope(scope)
+        self.microscope_changed.emit()
+        self.slm_changed.emit(self.exc_rad, self.det_rad)  # a new microscope shows a flat frame
+        return scope
+
+    def _set_microscope(self, scope: Microscope | None) -> None:
+        """Use ``scope`` from now on, relaying its signal instead of the previous one's."""
+        old = self._microscope
+        if old is not None:
+            old.slm_changed.disconnect(self._relay_slm)
+        self._microscope = scope
+        if scope is not None:
+            scope.slm_changed.connect(self._relay_slm)
+
+    def _relay_slm(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
+        self.slm_changed.emit(exc_rad, det_rad)
+
+    @property
+    def bench(self) -> SimulatedBench | None:
+        """The simulated bench behind the devices (ground truth), or ``None`` on a real rig."""
+        scope = self._microscope
+        if scope is None or scope.bench is None:
+            return None
+        try:
+            return bench_of(self.core, scope.bench)
+        except RuntimeError:
+            return None
+
+    # ------------------------------------------------------------------ devices
+    @contextlib.contextmanager
+    def hold(self, wait_s: float | None = None) -> Iterator[None]:
+        """Hold :attr:`lock` for a block, waiting at most ``wait_s`` seconds (``None``: no limit).
+
+        Raises
+        ------
+        DevicesBusyError
+            When a task keeps the devices for longer than ``wait_s``.
+        """
+        if not self.lock.acquire(timeout=-1 if wait_s is None else max(float(wait_s), 0.0)):
+            raise DevicesBusyError(
+                "the devices are in use by a running task (a correction, calibration or dataset): "
+                "try again when it has finished, or cancel it"
+            )
+        try:
+            yield
+        finally:
+            self.lock.release()
+
+    @property
+    def exc_rad(self) -> np.ndarray:
+        """Coefficients the excitation half shows: ``(J,)`` radians, a copy of the record.
+
+        The microscope's record; zeros without a microscope.
+        """
+        scope = self._microscope
+        return np.zeros(self.n_modes) if scope is None else scope.exc_rad
+
+    @property
+    def det_rad(self) -> np.ndarray:
+        """Coefficients the detection half shows (``(J,)`` radians; see :attr:`exc_rad`)."""
+        scope = self._microscope
+        return np.zeros(self.n_modes) if scope is None else scope.det_rad
+
+    def display(self, exc_rad: Any, det_rad: Any) -> None:
+        """Show coefficients (radians) on both halves under the lock and wait until settled.
+
+        ``None`` is a flat half; to keep a half, pass what it shows (``rig.det_rad``).
+        """
+        scope = self.require_microscope()
+        with self.lock:
+            scope.display(exc_rad, det_rad)
+
+    def read_back(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fit the coefficients to the frame the SLM holds (set behind the microscope's back).
+
+        The frame is shown again through :meth:`Microscope.display_frame
+        <napari_reflao.acquisition.Microscope.display_frame>`, which makes the fit the
+        microscope's record. Python SLM devices only. Returns ``(exc_rad, det_rad)``.
+        """
+        scope = self.require_microscope()
+        with self.lock:
+            scope.display_frame(np.asarray(self.core.getSLMImage(scope.slm)))
+            return scope.exc_rad, scope.det_rad
+
+    def snap_stack(self) -> np.ndarray:
+        """One focus stack ``(P, M, M)`` uint8 (under the lock)."""
+        scope = self.require_microscope()
+        with self.lock:
+            return scope.snap_stack()
