@@ -74,6 +74,26 @@ def test_sensing_prints_a_table_by_default(capsys: pytest.CaptureFixture[str]) -
     assert "Sensing analysis" in out and "separ" in out and "median" in out
 
 
+def test_sensing_says_full_rank_but_noise_amplification_above_the_threshold(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # typical imperfections: every mode distinguishable in principle, none separable at 0.1
+    assert main(["sensing", *TINY]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "Full rank (10 of 10, no null space)" in text
+    assert "distinguishable in principle" in text
+    assert "But no mode reaches separability 0.1" in text
+    assert "amplify the camera noise on a coefficient, is" in text
+    assert "above the 10x the threshold allows, so 0 of 10 count as separable" in text
+    d = _json(capsys, ["sensing", *TINY, "--json"])
+    assert d["rank"] == 10 and not any(m["separable"] for m in d["modes"])
+    assert d["conclusion"].startswith("Full rank (10 of 10")
+    # the ideal instrument: rank-deficient, nothing to separate at all
+    d = _json(capsys, ["sensing", *TINY, "--ideal", "--json"])
+    assert d["conclusion"].startswith("Rank 5 of 10: 5 combinations")
+    assert "more than a million (separability ~0)" in d["conclusion"]
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -153,7 +173,8 @@ def test_a_bad_option_value_names_the_option_and_its_bound(
 _HELP_OF_EVERY_COMMAND = """
 import contextlib, io, sys
 from napari_reflao.cli import main
-commands = ("sensing", "stack", "simulate", "train", "evaluate", "demo", "correct", "calibrate")
+commands = ("sensing", "stack", "simulate", "check", "train", "evaluate", "demo", "correct",
+            "calibrate")
 with contextlib.redirect_stdout(io.StringIO()):
     assert main(["--help"]) == 0
     for command in commands:

@@ -1,4 +1,4 @@
-"""``reflao simulate``: datasets from the command line, run in-process."""
+"""``reflao simulate`` and ``reflao check``: datasets from the command line, run in-process."""
 
 from __future__ import annotations
 
@@ -98,3 +98,89 @@ def test_simulate_devices_backend_records_the_simulated_rig(tmp_path, capsys):
     a = store.attrs
     assert a["config"] == str(cfg.resolve()) and len(a["config_sha256"]) == 64
     assert a["acquisition"]["stack_shape"] == list(images.shape[1:])
+
+
+# ----------------------------------------------------------------------------- check and repair
+def _tiny_store(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Path:
+    """30 samples in chunks of 8 (as tests/datasets/test_bad_stores.py): 4 chunks."""
+    out = tmp_path / "d.zarr"
+    _simulate(capsys, "--kind", "independent", "-n", "30", "--chunk-size", "8", "--seed", "7",
+              "--out", str(out), *TINY)
+    return out
+
+
+def test_a_lost_shard_is_found_by_check_and_repaired_by_simulate_repair(tmp_path, capsys):
+    store = _tiny_store(tmp_path, capsys)
+    assert main(["check", str(store)]) == 0
+    assert "30 samples in 4 chunks, all present and decoding" in capsys.readouterr().out
+    before = (store / "images/c/1/0/0/0").read_bytes()
+    (store / "images/c/1/0/0/0").unlink()
+
+    assert main(["check", str(store)]) == 2  # damaged: exit 2, the damage on stdout
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    assert "images/c/1/0/0/0 (samples 8-15) is missing" in out
+    assert f"run `reflao simulate --resume --repair --out {store}`" in out
+    assert main(["check", str(store), "--json"]) == 2
+    d = json.loads(capsys.readouterr().out)
+    assert d["ok"] is False and d["bad_chunks"] == [1] and d["damaged_samples"] == 8
+    assert d["problems"][0]["key"] == "images/c/1/0/0/0" and d["command"]["name"] == "check"
+
+    # no --kind, no -n: the store's own parameters
+    assert main(["simulate", "--resume", "--repair", "--out", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert "repaired: re-rendered chunk 1 (8 samples)" in out and "30/30 samples" in out
+    assert (store / "images/c/1/0/0/0").read_bytes() == before  # the same bytes again
+    assert main(["check", str(store)]) == 0
+    assert "all present and decoding" in capsys.readouterr().out
+
+
+def test_check_lists_every_damaged_file_and_repair_reports_them(tmp_path, capsys):
+    store = _tiny_store(tmp_path, capsys)
+    (store / "images/c/1/0/0/0").unlink()
+    (store / "coefficients/c/3/0/0").unlink()
+    assert main(["check", str(store)]) == 2
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{store}: damaged, 2 files (14 of 30 samples")
+    assert lines[1:] == ["  images/c/1/0/0/0 (samples 8-15) is missing",
+                         "  coefficients/c/3/0/0 (samples 24-29) is missing"]
+    # --repair implies --resume; with --kind and -n it repairs, then continues the store
+    d = _simulate(capsys, "--repair", "--kind", "independent", "-n", "30", "--seed", "7",
+                  "--out", str(store), *TINY)
+    assert d["repaired_chunks"] == [1, 3] and d["n_repaired"] == 14 and d["n_completed"] == 30
+    assert main(["check", str(store), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["ok"] is True
+
+
+def test_repair_refuses_overwrite_and_half_a_description(tmp_path, capsys):
+    store = str(tmp_path / "d.zarr")
+    assert main(["simulate", "--repair", "--overwrite", "--out", store]) == 2
+    assert "give one of them" in capsys.readouterr().err
+    assert main(["simulate", "--repair", "--kind", "coupled", "--out", store]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "required: -n/--n-samples" in err
+    assert main(["simulate", "--out", store]) == 2  # without --repair both stay required
+    assert "required: --kind, -n/--n-samples" in capsys.readouterr().err
+    assert main(["simulate", "--repair", "--out", store, "--pupil-size", "32"]) == 2
+    assert "reads the optics and the layout from the store" in capsys.readouterr().err
+    assert main(["simulate", "--repair", "--out", store]) == 2
+    assert f"dataset store {store} does not exist" in capsys.readouterr().err
+    assert main(["check", store]) == 2
+    assert f"dataset store {store} does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "d.zarr").exists()
+
+
+def test_check_and_simulate_show_progress_on_a_terminal_only(tmp_path, capsys, monkeypatch):
+    from napari_reflao.cli import _common
+
+    store = _tiny_store(tmp_path, capsys)
+    monkeypatch.setattr(_common, "_on_terminal", lambda: True)
+    assert main(["check", str(store)]) == 0
+    captured = capsys.readouterr()
+    assert "check: " in captured.err and "/4 [" in captured.err  # chunks, on stderr
+    assert "check" not in captured.out.replace(str(store), "")
+    assert main(["check", str(store), "--json"]) == 0  # --json: no bar
+    assert capsys.readouterr().err == ""
+    monkeypatch.setattr(_common, "_on_terminal", lambda: False)  # piped
+    assert main(["check", str(store)]) == 0
+    assert capsys.readouterr().err == ""

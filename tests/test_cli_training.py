@@ -116,3 +116,42 @@ def test_bad_input_is_one_line_and_exit_code_2(capsys, tmp_path, monkeypatch):
     assert main(["train", "--preset", "network1", "--on-the-fly", "--arch", "resnet",
                  "--padding", "same"]) == 2
     assert "--padding applies to --arch paper only" in capsys.readouterr().err
+
+
+def test_evaluate_shows_progress_on_a_terminal_and_rounds_to_the_milliradian(
+    capsys, trained, monkeypatch
+):
+    import re
+
+    from napari_reflao.cli import _common
+
+    monkeypatch.setattr(_common, "_on_terminal", lambda: True)
+    argv = ["evaluate", "--model", f"{trained}/model", "--simulate", "12", "--batch-size", "4"]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert "evaluate: " in captured.err and "/12 [" in captured.err  # samples, on stderr
+    lines = captured.out.splitlines()
+    assert lines[0].endswith("in radians")
+    for row in (ln.split() for ln in lines if ln.split()[:1] in (["exc"], ["det"])):
+        assert all(re.fullmatch(r"\d+\.\d{3}|-", v) for v in row[1:]), row
+    assert main([*argv, "--json"]) == 0  # --json: no bar
+    assert capsys.readouterr().err == ""
+
+
+def test_evaluate_simulate_renders_the_samples_the_validation_set_holds(capsys, trained):
+    # --simulate renders batch by batch (for its progress bar): the same samples 0..N-1
+    import torch
+
+    from napari_reflao.evaluation import evaluate_model
+    from napari_reflao.network import load_model
+    from napari_reflao.training import SimulatorSource
+
+    d = _json(capsys, ["evaluate", "--model", f"{trained}/model", "--simulate", "10",
+                       "--batch-size", "4", "--seed", "3", "--json"])
+    model, spec = load_model(f"{trained}/model")
+    sim = SimulatorSource.from_optical_params(spec.optical_params, spec.kind, spec.n_modes,
+                                              seed=3, val_size=10)
+    sim.setup(torch.device("cpu"), 0, 1)
+    report = evaluate_model(model, spec, sim.val_batches(4), batch_size=4, seed=3)
+    assert d["mae_exc"] == pytest.approx(report.to_dict()["mae_exc"], rel=1e-6)
+    assert d["mae_det"] == pytest.approx(report.to_dict()["mae_det"], rel=1e-6)

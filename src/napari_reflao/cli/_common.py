@@ -363,6 +363,82 @@ def command_record(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def progress_wanted(args: argparse.Namespace) -> bool:
+    """Whether a command shows progress bars: on a terminal, without ``--json``, on rank 0.
+
+    A bar goes to stderr; it is drawn only when both stdout and stderr are a terminal, so that
+    ``reflao evaluate ... > results.txt`` or ``| tee`` gets the results alone.
+
+    Parameters
+    ----------
+    args
+        The parsed arguments (``json`` is read when the command has that option).
+
+    Returns
+    -------
+    bool
+        True for an interactive run.
+    """
+    if getattr(args, "json", False) or not is_rank0():
+        return False
+    return _on_terminal()
+
+
+def _on_terminal() -> bool:
+    return sys.stdout.isatty() and sys.stderr.isatty()
+
+
+class Progress:
+    """A ``progress(done, total)`` callback that draws a tqdm bar, or nothing when ``show`` is off.
+
+    The bar opens on the first call (tqdm is imported then) and follows ``done``; ``total`` may
+    change between calls. Use it as a context manager, so that the bar is closed before the
+    results are printed.
+
+    Parameters
+    ----------
+    show
+        Draw the bar (:func:`progress_wanted`); off, every call is a no-op.
+    desc, unit
+        The bar's label and unit (``"stack"``, ``"sample"``...).
+    leave
+        Keep the finished bar on the terminal (default: erase it, the results follow).
+    """
+
+    def __init__(self, show: bool, *, desc: str, unit: str, leave: bool = False) -> None:
+        self.show = show
+        self.desc = desc
+        self.unit = unit
+        self.leave = leave
+        self._bar: Any = None
+
+    def __call__(self, done: int, total: int) -> None:
+        """Move the bar to ``done`` of ``total``."""
+        if not self.show:
+            return
+        if self._bar is None:
+            self._bar = progress_bar(total=total, initial=done, unit=self.unit, desc=self.desc,
+                                     leave=self.leave)
+            return
+        if self._bar.total != total:
+            self._bar.total = total
+        self._bar.update(done - self._bar.n)
+
+    def close(self) -> None:
+        """Close the bar (if one was drawn); a later call draws a new one."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def __enter__(self) -> Progress:
+        """The callback itself."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Close the bar, whether the work ended or failed."""
+        self.close()
+
+
 def progress_bar(**options: Any) -> Any:
     """A tqdm progress bar on stderr, so that stdout keeps only the results.
 

@@ -1,4 +1,8 @@
-"""``reflao simulate``: a training dataset into a resumable zarr store."""
+"""``reflao simulate`` and ``reflao check``: training datasets in resumable zarr stores.
+
+``simulate`` generates (``--resume``: continues, ``--repair``: re-renders damaged chunks of) a
+store; ``check`` walks a whole store and says whether every chunk is present and decodes.
+"""
 
 from __future__ import annotations
 
@@ -7,12 +11,14 @@ from typing import TYPE_CHECKING, Any
 
 from napari_reflao.cli._common import (
     EXIT_OK,
+    EXIT_USAGE,
+    Progress,
     command_record,
     float_at_least,
     given_options,
     output_dir,
     print_json,
-    progress_bar,
+    progress_wanted,
     simulator_parts,
 )
 
@@ -24,7 +30,7 @@ if TYPE_CHECKING:
 
 
 def register(subparsers: Any) -> None:
-    """Add ``reflao simulate`` to the ``reflao`` parser, in this order.
+    """Add ``reflao simulate`` and ``reflao check`` to the ``reflao`` parser, in this order.
 
     Parameters
     ----------
@@ -32,6 +38,7 @@ def register(subparsers: Any) -> None:
         What ``add_subparsers()`` of the ``reflao`` parser returned.
     """
     _add_simulate(subparsers)
+    _add_check(subparsers)
 
 
 def _add_simulate(subparsers: Any) -> None:
@@ -44,13 +51,18 @@ def _add_simulate(subparsers: Any) -> None:
             "--backend direct renders with the forward model (default optics: 128 px pupil, "
             "192 px cameras, typical imperfections, mirror, camera noise on); --backend devices "
             "drives the microscope of a Micro-Manager config. An interrupted run keeps every "
-            "completed chunk; run again with --resume to finish it."
+            "completed chunk; run again with --resume to finish it. A damaged store (see "
+            "`reflao check`): --resume --repair re-renders exactly its damaged chunks from "
+            "(seed, index); without --kind and -n it reads everything from the store and only "
+            "repairs."
         ),
     )
-    p.add_argument("--kind", required=True, choices=DATASET_KINDS,
-                   help="independent (Network 1), coupled (Network 2) or detection (Network 3)")
-    p.add_argument("-n", "--n-samples", dest="n_samples", type=int, required=True, metavar="N",
-                   help="samples in the dataset")
+    # required unless --repair (checked in _cmd_simulate, with argparse's message)
+    p.add_argument("--kind", default=None, choices=DATASET_KINDS,
+                   help="independent (Network 1), coupled (Network 2) or detection (Network 3); "
+                        "required unless --repair")
+    p.add_argument("-n", "--n-samples", dest="n_samples", type=int, default=None, metavar="N",
+                   help="samples in the dataset; required unless --repair")
     p.add_argument("--out", required=True, metavar="PATH", type=output_dir("--out"),
                    help="directory of the zarr store")
     p.add_argument("--scale", type=float_at_least(0), default=0.25, metavar="S",
@@ -84,6 +96,11 @@ def _add_simulate(subparsers: Any) -> None:
                        help="continue the store at --out from its completed samples")
     again.add_argument("--overwrite", action="store_true",
                        help="replace an existing store at --out")
+    p.add_argument("--repair", action="store_true",
+                   help="with --resume (implied): first re-render the damaged chunks and rebuild "
+                        "damaged metadata of the store at --out (reflao check lists them); "
+                        "without --kind and -n, repair only, with the store's own parameters "
+                        "(a devices store needs --config)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (path, counts, timings) and no progress bar")
     p.set_defaults(func=_cmd_simulate)
@@ -103,6 +120,17 @@ def _acquisition_from_config(config: str) -> Any:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from napari_reflao.datasets import generate_dataset
 
+    if args.repair and args.overwrite:
+        raise ValueError("--repair re-renders the damaged chunks of the store at --out, "
+                         "--overwrite replaces it: give one of them")
+    missing = [o for o, v in (("--kind", args.kind), ("-n/--n-samples", args.n_samples))
+               if v is None]
+    if args.repair and len(missing) == 2:
+        return _repair_only(args)
+    if missing:
+        raise ValueError(f"the following arguments are required: {', '.join(missing)} "
+                         "(see reflao simulate --help)")
+
     options: dict[str, Any] = {}
     acquisition = None
     if args.backend == "devices":
@@ -120,33 +148,21 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             raise ValueError("--config is only used with --backend devices")
         options.update(simulator_parts(args))
 
-    bar: Any = None
-    show_bar = not args.json and sys.stderr.isatty()
-
-    def progress(done: int, total: int) -> None:
-        nonlocal bar
-        if not show_bar:
-            return
-        if bar is None:
-            bar = progress_bar(total=total, initial=done, unit="sample", desc="simulate")
-        bar.update(done - bar.n)
-
     try:
-        report = generate_dataset(
-            args.out, kind=args.kind, n_samples=args.n_samples, scale=args.scale,
-            seed=args.seed, n_modes=args.modes, coupling=args.coupling,
-            batch_size=args.batch_size, chunk_size=args.chunk_size, backend=args.backend,
-            resume=args.resume, overwrite=args.overwrite, progress=progress, **options,
-        )
+        with Progress(progress_wanted(args), desc="simulate", unit="sample",
+                      leave=True) as progress:
+            report = generate_dataset(
+                args.out, kind=args.kind, n_samples=args.n_samples, scale=args.scale,
+                seed=args.seed, n_modes=args.modes, coupling=args.coupling,
+                batch_size=args.batch_size, chunk_size=args.chunk_size, backend=args.backend,
+                resume=args.resume or args.repair, overwrite=args.overwrite,
+                repair=args.repair, progress=progress, **options,
+            )
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
         print(f"reflao simulate: completed chunks are kept in {args.out}; "
               "run again with --resume to finish", file=sys.stderr)
         raise
     finally:
-        if bar is not None:
-            bar.close()
         if acquisition is not None:  # unload the devices the config loaded
             acquisition.close()
     out = report.to_dict()
@@ -159,6 +175,89 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             f"{out['n_generated']} generated in {out['elapsed_s']:.1f} s "
             f"({out['samples_per_s']:.0f} samples/s)"
         )
+        if args.repair:
+            print(f"  {_repaired_text(report)}")
     return EXIT_OK
 
 
+def _repair_only(args: argparse.Namespace) -> int:
+    """``simulate --repair --out STORE`` without --kind / -n: repair with the store's parameters."""
+    from napari_reflao.datasets import repair_store
+
+    not_here = given_options(args, "--pupil-size", "--camera-size", "--ideal", "--noiseless",
+                             "--chunk-size")
+    if not_here:
+        raise ValueError(f"{', '.join(not_here)}: a repair reads the optics and the layout from "
+                         "the store; give --kind and -n to repair and then continue a store")
+    acquisition = None
+    if args.config is not None:  # a devices store: re-acquire on this microscope
+        acquisition = _acquisition_from_config(args.config)
+    try:
+        with Progress(progress_wanted(args), desc="repair", unit="sample") as progress:
+            report = repair_store(args.out, acquisition=acquisition, config=args.config,
+                                  progress=progress)
+    finally:
+        if acquisition is not None:
+            acquisition.close()
+    if args.json:
+        out = report.to_dict()
+        out["command"] = command_record(args)
+        print_json(out)
+    else:
+        print(f"{report.path}: {_repaired_text(report)}; {report.n_completed}/"
+              f"{report.n_samples} samples ({report.kind}), {report.elapsed_s:.1f} s")
+    return EXIT_OK
+
+
+def _repaired_text(report: Any) -> str:
+    """What a repair redid, in words: chunks and their samples, rebuilt metadata."""
+    parts = []
+    if report.repaired_chunks:
+        chunks = ", ".join(str(k) for k in report.repaired_chunks)
+        plural = "s" if len(report.repaired_chunks) > 1 else ""
+        parts.append(f"re-rendered chunk{plural} {chunks} ({report.n_repaired} samples)")
+    if report.repaired_metadata:
+        parts.append("rebuilt " + ", ".join(f"{name}/zarr.json"
+                                            for name in report.repaired_metadata))
+    return "repaired: " + "; ".join(parts) if parts else "nothing to repair"
+
+
+def _add_check(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "check",
+        help="verify a dataset store: every chunk present and decoding (exit 2 if damaged)",
+        description=(
+            "Walk a whole dataset store (reading and decoding all its data once, about as long "
+            "as an epoch): the attributes, each array's metadata, every counted chunk of images "
+            "and coefficients present, decoding to the right shape and type, every sample "
+            "written, coefficients finite. Prints one line, 'all present and decoding' or the "
+            "damage and the command that repairs it (reflao simulate --resume --repair), then "
+            "every damaged file. Exit code 0 for a sound store, 2 for a damaged one."
+        ),
+    )
+    p.add_argument("store", metavar="STORE", help="directory of the zarr store")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (ok, problems, bad chunks, the repair command)")
+    p.set_defaults(func=_cmd_check)
+
+
+_MAX_LISTED = 20  # damaged files listed under the summary (the JSON has them all)
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from napari_reflao.datasets import verify_store
+
+    with Progress(progress_wanted(args), desc="check", unit="chunk") as progress:
+        report = verify_store(args.store, progress=progress)
+    if args.json:
+        out = report.to_dict()
+        out["command"] = command_record(args)
+        print_json(out)
+    else:
+        print(report.summary())
+        if len(report.problems) > 1:
+            for problem in report.problems[:_MAX_LISTED]:
+                print(f"  {problem}")
+            if len(report.problems) > _MAX_LISTED:
+                print(f"  ... and {len(report.problems) - _MAX_LISTED} more (--json lists all)")
+    return EXIT_OK if report.ok else EXIT_USAGE

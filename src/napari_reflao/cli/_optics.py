@@ -37,7 +37,10 @@ def _add_sensing(subparsers: Any) -> None:
         description=(
             "Jacobian of the noise-free camera stack with respect to the excitation and detection "
             "SLM coefficients, at one operating point: singular values, null space, and per mode "
-            "its sensitivity, separability and Cramer-Rao bound, per inversion parity. "
+            "its sensitivity, separability and Cramer-Rao bound, per inversion parity, and "
+            "what they show: full rank means every mode is distinguishable in principle; a mode "
+            "counts as separable only when 1/separability, the noise amplification the other "
+            "unknowns cause, is at most 1/threshold (10x). "
             "Larger grids and more modes are slower: the default (64 px pupil, 96 px camera, "
             "15 modes) takes about a second; --pupil-size 128 --camera-size 192 --modes 28 a few "
             "seconds."
@@ -96,6 +99,7 @@ def _cmd_sensing(args: argparse.Namespace) -> int:
     report = sensing_analysis(model, exc, det, sample, threshold=threshold)
     if args.json:
         out = report.to_dict()
+        out["conclusion"] = report.conclusion()  # the table's last paragraph, in words
         out["command"] = command_record(args)
         print_json(out)
     else:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 from napari_reflao.cli._common import (
     EXIT_OK,
+    Progress,
     check_output_dir,
     command_record,
     float_above,
@@ -19,6 +20,7 @@ from napari_reflao.cli._common import (
     output_file,
     print_json,
     progress_bar,
+    progress_wanted,
     simulator_parts,
     torch_device,
 )
@@ -187,7 +189,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     done: Any = None
     try:
         for event in train(config, data, out, resume=args.resume):
-            if isinstance(event, StepProgress) and talk and sys.stderr.isatty():
+            if isinstance(event, StepProgress) and talk and progress_wanted(args):
                 if bar is None:
                     bar = progress_bar(total=event.steps_per_epoch, initial=event.step - 1,
                                        unit="step", desc=f"epoch {event.epoch + 1}/{config.epochs}",
@@ -304,11 +306,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             spec.optical_params, spec.kind, spec.n_modes, seed=args.seed, val_size=args.simulate,
         )
         sim.setup(torch.device(args.device or "cpu"), 0, 1)
-        batches = sim.val_batches(args.batch_size)
+        n = args.simulate
+        # sim.val_batches(B) renders all N samples before the first batch: render each batch
+        # when it is needed instead (the same samples 0..N-1), so the bar moves while it works
+        batches = (sim.render(s, min(args.batch_size, n - s))
+                   for s in range(0, n, args.batch_size))
         data_kind = spec.kind
         info["data"] = {"simulated": args.simulate, "seed": args.seed}
-    report = evaluate_model(model, spec, batches, batch_size=args.batch_size,
-                            seed=args.seed, data_kind=data_kind, info=info)
+    with Progress(progress_wanted(args), desc="evaluate", unit="sample") as progress:
+        report = evaluate_model(model, spec, _counted(batches, n, progress),
+                                batch_size=args.batch_size, seed=args.seed,
+                                data_kind=data_kind, info=info)
     if args.figure is not None:
         histogram_figure(report, args.figure)
     d = report.to_dict()
@@ -319,22 +327,35 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         print(f"{report.n_samples} samples ({data_kind}), model {path} "
               f"({spec.preset or spec.kind}, {spec.architecture}); "
-              f"MAE over Z2..Z{spec.n_modes}, radians")
+              f"mean absolute error per sample over Z2..Z{spec.n_modes}, in radians")
         print(f"  {'path':4}  {'MAE':>7}  {'median':>7}  {'random':>7}  {'zero':>7}  "
               f"{'even m':>7}  {'odd m':>7}")
         for name in ("exc", "det"):
             if d[f"mae_{name}"] is None:
                 continue
-            print(f"  {name:4}  {d[f'mae_{name}']:7.4f}  {d[f'median_mae_{name}']:7.4f}  "
+            print(f"  {name:4}  {_fmt(d[f'mae_{name}'])}  {_fmt(d[f'median_mae_{name}'])}  "
                   f"{_fmt(d[f'random_pairing_mae_{name}'])}  "
-                  f"{d[f'zero_prediction_mae_{name}']:7.4f}  "
+                  f"{_fmt(d[f'zero_prediction_mae_{name}'])}  "
                   f"{_fmt(d[f'mae_even_{name}'])}  {_fmt(d[f'mae_odd_{name}'])}")
+        print("  random: each prediction against another sample's target; zero: predicting "
+              "no aberration")
         if args.figure is not None:
             print(f"  figure: {args.figure}")
     return EXIT_OK
 
 
 def _fmt(v: float | None) -> str:
-    return f"{v:7.4f}" if v is not None else f"{'-':>7}"
+    """Radians to the milliradian (a network's errors are 0.05-1 rad), or ``-``."""
+    return f"{v:7.3f}" if v is not None else f"{'-':>7}"
+
+
+def _counted(batches: Any, total: int, progress: Any) -> Any:
+    """``batches``, reporting ``progress(samples_done, total)`` as each one is taken."""
+    progress(0, total)
+    done = 0
+    for images, coeffs in batches:
+        yield images, coeffs
+        done += len(images)
+        progress(min(done, total), total)
 
 

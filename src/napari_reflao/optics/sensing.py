@@ -59,6 +59,7 @@ the exc and det columns then share their differencing error exactly).
 from __future__ import annotations
 
 import math
+import textwrap
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -387,8 +388,67 @@ class SensingReport:
         """Plain, JSON-serialisable dict (non-finite numbers become ``None``)."""
         return {k: to_plain(getattr(self, k), nonfinite="null") for k in self.__dataclass_fields__}
 
+    def conclusion(self) -> str:
+        """What the numbers show, in words: identifiability (rank), then noise amplification.
+
+        Full rank says that every mode changes the stack in its own way (distinguishable in
+        principle); the separability says at what cost: ``1 / separability`` is the factor by
+        which the other unknowns amplify the camera noise on a coefficient, and a mode counts
+        as separable when that factor is at most ``1 / threshold``.
+
+        Returns
+        -------
+        str
+            Two or three sentences, ending in the one-stack bounds on the split (``crb``) and on
+            the combined return phase (``crb1``).
+        """
+        k = len(self.modes)
+        sep = np.array([m.separability for m in self.modes], dtype=float)
+        amp = 1.0 / np.maximum(sep, 1e-300)
+        n_ok = sum(m.separable for m in self.modes)
+        limit = 1.0 / self.threshold if self.threshold > 0 else math.inf
+        if self.null_space_dim > 0:
+            first = (
+                f"Rank {self.rank} of {k}: {self.null_space_dim} combinations of excitation and "
+                "detection coefficients leave the stack unchanged (the null space), so along "
+                "them the cameras cannot tell the two paths apart at all."
+            )
+        else:
+            first = (
+                f"Full rank ({self.rank} of {k}, no null space): every excitation and detection "
+                "mode changes the stack in its own way, so all are distinguishable in principle."
+            )
+        if amp.min() > 1e6:
+            spread = "more than a million (separability ~0)"
+        else:
+            spread = (f"{_times(float(amp.min()))} to {_times(float(amp.max()))} "
+                      f"(median {_times(float(np.median(amp)))})")
+        if n_ok == k:
+            second = (f"All {k} modes are separable: 1/separability, the factor by which the "
+                      "other unknowns amplify the camera noise on a coefficient, is "
+                      f"{spread}, within the {limit:g}x the threshold allows.")
+        elif n_ok == 0:
+            second = (f"{'But n' if self.null_space_dim == 0 else 'N'}o mode reaches "
+                      f"separability {self.threshold:g}: 1/separability, the factor by which "
+                      "the other unknowns amplify the camera noise on a coefficient, is "
+                      f"{spread}, above the {limit:g}x the threshold allows, so 0 of {k} count "
+                      "as separable.")
+        else:
+            second = (f"{n_ok} of {k} modes reach separability {self.threshold:g} (noise "
+                      f"amplification <= {limit:g}x); over all modes the other unknowns amplify "
+                      f"the camera noise {spread}.")
+        crb = [m.crb_rad for m in self.modes if m.crb_rad is not None]
+        crb1 = [m.crb_one_path_rad for m in self.modes if m.crb_one_path_rad is not None]
+        third = ""
+        if crb1 and self.null_space_dim == 0 and len(crb) == k:
+            third = (f" One 8-bit stack pins the combined return phase to "
+                     f"{1e3 * float(np.median(crb1)):.2g} mrad (crb1, median) but the "
+                     f"excitation/detection split only to {min(crb):.2g}-{max(crb):.2g} rad "
+                     "(crb).")
+        return f"{first} {second}{third}"
+
     def to_text(self) -> str:
-        """Human-readable table: one line per mode, then the per-parity summary."""
+        """Human-readable table: one line per mode, the per-parity summary, the conclusion."""
         k = len(self.columns)
         sv = np.asarray(self.singular_values)
         rel = sv / sv[0] if sv.size and sv[0] > 0 else sv
@@ -435,7 +495,16 @@ class SensingReport:
                 f"  {num(s.median_crb_rad):>10s}  {num(s.median_crb_one_path_rad):>11s}"
                 f"  {s.n_separable:5d}/{len(s.modes)}"
             )
+        lines += ["", *textwrap.wrap(self.conclusion(), 96, initial_indent="  ",
+                                     subsequent_indent="  ")]
         return "\n".join(lines)
+
+
+def _times(v: float) -> str:
+    """A noise amplification factor to two digits: ``1.4x``, ``610x``, ``22000x``, ``>1e6x``."""
+    if v > 1e6:
+        return ">1e6x"
+    return f"{v:.2g}x" if v < 100 else f"{float(f'{v:.2g}'):.0f}x"
 
 
 def _config_lines(config: dict[str, Any]) -> list[str]:
