@@ -209,7 +209,8 @@ def test_the_weight_average_is_validated_saved_and_resumed_exactly(defocus_data,
     # one step from known weights w0 to w1: the average is 0.75 w0 + 0.25 w1, BN statistics too
     one = _run(_config(epochs=1, steps_per_epoch=1, ema_decay=0.75,
                        init_from=str(start.model_path)), defocus_data, tmp_path / "b")
-    w1 = {k[6:]: v for k, v in _checkpoint_tensors(tmp_path / "b").items() if k.startswith("model.")}
+    w1 = {k[6:]: v for k, v in _checkpoint_tensors(tmp_path / "b").items()
+          if k.startswith("model.")}
     saved = load_file(Path(one.model_path) / "model.safetensors")
     meta, _, _ = load_checkpoint(tmp_path / "b")
     assert set(saved) == set(w0) == set(w1) == set(meta["ema_state"])

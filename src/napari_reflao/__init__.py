@@ -39,7 +39,24 @@ _FACE = {
     "modal_sensorless": "napari_reflao.correction",
 }
 
-__all__ = ["__version__", *sorted(_FACE)]
+__all__ = [
+    "Corrector",
+    "ForwardModel",
+    "Imperfections",
+    "Microscope",
+    "OpticalParams",
+    "Sample",
+    "TrainConfig",
+    "__version__",
+    "evaluate_model",
+    "from_config",
+    "generate_dataset",
+    "load_model",
+    "modal_sensorless",
+    "open_store",
+    "predict",
+    "train",
+]
 
 if TYPE_CHECKING:
     from napari_reflao.acquisition import Microscope, from_config
