@@ -4,7 +4,8 @@ Usage::
 
     python benchmarks/bench_robustness.py [--n 20] [--cases even layer guide]
         [--spectra recipe smooth tissue] [--rms 0.25 0.5 1.0 1.5 2.2 3.0]
-        [--methods one_shot closed_loop] [--first-seed 7000]
+        [--methods one_shot one_shot_even closed_loop hybrid sensorless_same_budget
+                   curvature_same_budget sensorless_converged] [--first-seed 7000]
         [--json benchmarks/results/robustness.json] [--figure docs/images/robustness.png]
 
 Everything runs through ``mm_config/reflao_sim.cfg`` in UniMMCore (SLM, three cameras, noise):
@@ -32,9 +33,29 @@ Methods, each from a flat SLM:
 ``one_shot``
     Three stacks (mirror / guide star at z = -2, 0, +2 um), predictions averaged, correction
     displayed once: 9 camera frames.
+``one_shot_even``
+    The same three stacks, but only the modes one stack can see are applied (mirror: the even
+    modes, ``napari_reflao.correction.visible_modes``): what mirror mode does without a
+    two-photon detector (issue 16).
 ``closed_loop``
     At most 3 iterations of that 3-stack estimate (the Corrector's loop; mirror mode corrects
     both halves), stopping when the predicted residual stops falling.
+``hybrid``
+    ``napari_reflao.correction.hybrid_correct`` with its defaults (issue 16): one stack at
+    focus, its even modes applied (both halves), the blind odd modes Z7-Z10 and Z16-Z21
+    searched on the two-photon detector's frames (``TwoPhoton``: shot noise, 100 ms frames;
+    ``N + 2`` frames per round, 3 rounds), a last stack for the even modes, a guard frame
+    before and after; at most 45 frames in all. Mirror cases only, as the three below.
+``sensorless_same_budget``
+    Classical modal sensorless AO alone (``2N + 1`` per round, log-parabola, bias 0.7 rad) from
+    a flat SLM with the frames the hybrid used on the same sample (45 if it did not run): the
+    lowest modes Z4.. that one round of that budget can hold.
+``curvature_same_budget``
+    The hybrid's own search (``N + 2``, calibrated curvature) alone, Z4-Z28 from a flat SLM,
+    with the same budget: what the network shot adds.
+``sensorless_converged``
+    Modal sensorless AO over Z4-Z28 (bias 0.7 rad) until a round raises the metric by less
+    than 2 % (at most 8 rounds of 51 frames).
 
 Figures of merit, from the bench's true optics (:class:`napari_reflao.truth.BenchTruth`): the
 two-photon signal of a fluorescent plane relative to diffraction limited (tilt-invariant; what
@@ -68,7 +89,11 @@ CASES = {  # name: (Reflector, AberrationParity, LayerDistance_um, network role)
 }
 SPECTRA = ("recipe", "smooth", "tissue")
 STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
-METHODS = ("one_shot", "closed_loop")
+METHODS = ("one_shot", "one_shot_even", "closed_loop", "hybrid", "sensorless_same_budget",
+           "curvature_same_budget", "sensorless_converged")
+TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
+                      "sensorless_converged")
+HYBRID_BUDGET = 45  # frames in all (issue 16)
 
 
 def _key(case: str, spectrum: str, rms: float, seed: int) -> str:
@@ -120,22 +145,77 @@ class Rig:
         return t.strehl, t.two_photon
 
 
-def run_method(rig: Rig, corrector: Any, method: str) -> dict[str, Any]:
-    """One method from a flat SLM; the true focus after it and the frames it took."""
+def _sensorless_alone(rig: Rig, method: str, budget: int) -> None:
+    """Sensorless AO from a flat SLM on the two-photon detector's frames (see the docstring)."""
+    from napari_reflao.correction._hybrid import DEFAULT_CURVATURE
+    from napari_reflao.correction._search import curvature_sensorless
+    from napari_reflao.correction._sensorless import modal_sensorless
+    from napari_reflao.correction._twophoton import TwoPhotonSignal
+
+    signal = TwoPhotonSignal(rig.mic)
+    n = 28
+    if method == "sensorless_same_budget":
+        # one round of 2N + 1 plus the accept check must fit: N = (budget - 2) // 2 modes
+        modes = list(range(4, min(n, 3 + (budget - 2) // 2) + 1))
+        res = modal_sensorless(signal, n, modes, bias_rad=0.7, rounds=1)
+    elif method == "curvature_same_budget":
+        k = np.full(n, np.nan)
+        for j, v in DEFAULT_CURVATURE.items():
+            k[j - 1] = v
+        res = curvature_sensorless(signal, k, n, list(range(4, n + 1)), bias_rad=0.7,
+                                   rounds=8, max_measurements=budget)
+    else:  # converged: rounds until the metric stops rising by 2 %
+        start = None
+        for _ in range(8):
+            res = modal_sensorless(signal, n, bias_rad=0.7, rounds=1, start_rad=start)
+            start = res.correction_rad
+            if res.metric_history[-1] < 1.02 * res.metric_history[0]:
+                break
+    rig.mic.display(res.correction_rad, None)  # the search may end on a rejected probe
+
+
+def run_method(rig: Rig, corrector: Any, method: str,
+               row: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One method from a flat SLM; the true focus after it and every frame it took.
+
+    The frames are the microscope's own counts (camera frames of every stack, two-photon
+    frames); ``rig_time_s`` is what a real rig needs for them at the devices' stated times
+    (SLM settle, camera exposure, 100 ms two-photon frames, 20 ms per axial move).
+    """
     rig.mic.display(None, None)
+    before = rig.mic.counts
     t0 = time.perf_counter()
+    extra: dict[str, Any] = {}
     if method == "one_shot":
         corrector.correct(list(Z_OFFSETS_UM))
-        stacks = len(Z_OFFSETS_UM)
+    elif method == "one_shot_even":
+        from napari_reflao.correction._hybrid import apply_visible
+
+        est = corrector.estimate(corrector.acquire(list(Z_OFFSETS_UM)))
+        extra["left_alone"] = list(apply_visible(corrector, est)[1])
     elif method == "closed_loop":
-        stacks = corrector.closed_loop(3, z_offsets_um=list(Z_OFFSETS_UM)).stacks_used
+        corrector.closed_loop(3, z_offsets_um=list(Z_OFFSETS_UM))
+    elif method == "hybrid":
+        from napari_reflao.correction._hybrid import hybrid_correct
+        from napari_reflao.correction._twophoton import TwoPhotonSignal
+
+        res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET)
+        extra["search_frames"] = res.search.measurements
+    elif method in TWO_PHOTON_METHODS:
+        budget = HYBRID_BUDGET
+        if row is not None and "hybrid" in row:
+            budget = int(row["hybrid"]["frames"])
+        _sensorless_alone(rig, method, budget)
+        extra["budget"] = budget
     else:
         raise ValueError(f"unknown method {method!r}")
     wall = time.perf_counter() - t0
+    used = rig.mic.counts - before
     s, t = rig.focus(rig.mic.exc_rad)
     return {"strehl_after": s, "two_photon_after": t,
-            "camera_frames": stacks * rig.mic.n_planes, "two_photon_frames": 0,
-            "frames": stacks * rig.mic.n_planes, "wall_s": wall}
+            "camera_frames": used.camera_frames, "two_photon_frames": used.two_photon_frames,
+            "frames": used.frames, "rig_time_s": rig.mic.rig_time_s(used), "wall_s": wall,
+            **extra}
 
 
 def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: list[str],
@@ -158,7 +238,9 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
                 out = {"case": case, "spectrum": spectrum, "rms_rad": rms, "seed": seed,
                        "strehl_before": s0, "two_photon_before": t0}
             for m in methods:
-                out[m] = run_method(rig, corrector, m)
+                if m in TWO_PHOTON_METHODS and CASES[case][3] != "mirror":
+                    continue  # the hybrid is mirror mode's (issue 16)
+                out[m] = run_method(rig, corrector, m, out)
                 out[m]["pupil_px"] = pupil_px
             return out
         except PhaseStepError:
@@ -205,7 +287,13 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
                 "strehl_after": _stats(np.array([r[m]["strehl_after"] for r in got])),
                 "fraction_worse": float(np.mean(after < b)),
                 "frames_median": float(np.median([r[m]["frames"] for r in got])),
+                "frames_max": int(max(r[m]["frames"] for r in got)),
+                "two_photon_frames_median": float(np.median([r[m].get("two_photon_frames", 0)
+                                                             for r in got])),
             }
+            if all("rig_time_s" in r[m] for r in got):
+                cell[m]["rig_time_s_median"] = float(np.median([r[m]["rig_time_s"]
+                                                                for r in got]))
         cells[f"{case}/{spectrum}/{rms:g}"] = cell
     return cells
 
@@ -227,7 +315,9 @@ def figure(result: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4), squeeze=False,
                              sharey=True)
     styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
-    colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "hybrid": "C2"}
+    colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "hybrid": "C2",
+               "one_shot_even": "C9", "sensorless_same_budget": "C3",
+               "curvature_same_budget": "C5", "sensorless_converged": "C4"}
     for ax, case in zip(axes[0], cases, strict=True):
         for spectrum in SPECTRA:
             keys = sorted((float(k.split("/")[2]), k) for k in cells

@@ -417,3 +417,74 @@ def test_every_path_to_the_slm_refuses_a_bad_frame_with_the_same_words(scope) ->
                 path(bad)
             messages.add(str(info.value))
         assert len(messages) == 1, messages
+
+
+# ---------------------------------------------------------------- two-photon detector, counts
+def test_the_two_photon_detector_is_found_and_is_not_a_stack_camera(scope) -> None:
+    assert scope.two_photon == "TwoPhoton"
+    assert "TwoPhoton" not in scope.cameras and scope.n_planes == 3
+    assert scope.describe()["two_photon"] == "TwoPhoton"
+    assert Microscope(scope.core, two_photon=False).two_photon is None
+    with pytest.raises(ValueError, match="not a loaded camera"):
+        Microscope(scope.core, two_photon="PMT")
+    with pytest.raises(ValueError, match="two-photon detector; it cannot also be"):
+        Microscope(scope.core, cameras=["CamFocus", "TwoPhoton"])
+    with pytest.raises(ValueError, match="no two-photon detector"):
+        Microscope(scope.core, two_photon=False).snap_two_photon()
+
+
+def test_snap_two_photon_images_the_beads_under_the_displayed_excitation(scope) -> None:
+    scope.core.setProperty("Bench", "Reflector", "Beads on mirror")
+    scope.core.setProperty("TwoPhoton", "Brightness_photons_per_ms", 1000.0)
+    scope.display(None, None)
+    flat = scope.snap_two_photon()
+    assert flat.shape == (128, 128) and flat.dtype == np.uint16
+    exc = np.zeros(J)
+    exc[10] = 1.0  # spherical aberration
+    scope.display(exc, None)
+    aberrated = scope.snap_two_photon()
+    model = bench_of(scope.core).reference_model(n_modes=J)
+    from napari_reflao.optics import two_photon_signal
+
+    want = two_photon_signal(model, exc, bench_of(scope.core).sample) / two_photon_signal(
+        model, None, bench_of(scope.core).sample)
+    assert aberrated.sum(dtype=float) / flat.sum(dtype=float) == pytest.approx(want, rel=3e-3)
+
+
+def test_every_display_stack_frame_and_move_is_counted(scope) -> None:
+    from napari_reflao.acquisition import FrameCounts
+
+    start = scope.counts
+    scope.display(*coefficients(50))
+    scope.snap_stack()
+    scope.snap_stacks([-1.0, 1.0])  # two stacks, two moves and one back
+    list(scope.acquire([coefficients(51), coefficients(52)]))
+    scope.core.setProperty("Bench", "Reflector", "Beads on mirror")
+    scope.snap_two_photon()
+    used = scope.counts - start
+    assert used == FrameCounts(camera_frames=15, stacks=5, two_photon_frames=1, slm_displays=3,
+                               z_moves=3)
+    assert used.frames == 16
+    with pytest.raises(ValueError, match="not an earlier reading"):
+        start - scope.counts
+
+
+def test_the_rig_time_adds_the_stated_times_of_what_was_done(scope) -> None:
+    from napari_reflao.acquisition import FrameCounts, RigTiming
+
+    scope.core.setExposure("TwoPhoton", 250.0)
+    scope.core.setExposure("CamBefore", 3.0)
+    timing = scope.timing
+    assert timing == RigTiming(settle_ms=2.0, camera_exposure_ms=3.0, two_photon_frame_ms=250.0,
+                               z_move_ms=20.0)
+    counts = FrameCounts(camera_frames=9, stacks=3, two_photon_frames=30, slm_displays=33,
+                         z_moves=4)
+    # 33 x 2 + 3 x 3 + 30 x 250 + 4 x 20 ms
+    assert scope.rig_time_s(counts) == pytest.approx((66 + 9 + 7500 + 80) / 1e3)
+    assert Microscope(scope.core, two_photon_frame_ms=80.0).timing.two_photon_frame_ms == 80.0
+    d = counts.to_dict(timing)
+    assert d["frames"] == 39 and d["rig_time_s"] == pytest.approx(counts.rig_time_s(timing))
+    json.dumps(d)
+    for bad in ({"slm_displays": -1}, {"stacks": 1.5}):
+        with pytest.raises(ValueError):
+            FrameCounts(**bad)  # type: ignore[arg-type]

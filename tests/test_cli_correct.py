@@ -1,4 +1,9 @@
+"""``reflao correct`` and ``reflao calibrate`` on the simulated rig, run in-process."""
+
+from __future__ import annotations
+
 import json
+from pathlib import Path
 
 import pytest
 
@@ -50,3 +55,230 @@ def test_calibrate_matrix_writes_the_matrix_and_its_figure(untrained_network3, t
     out = json.loads(capsys.readouterr().out)
     assert len(out["diagonal"]) == 28
     assert (tmp_path / "matrix.json").exists() and (tmp_path / "matrix.png").exists()
+
+
+# ----------------------------------------------------------------------------- the sample
+@pytest.fixture(scope="module")
+def untrained_network2(tmp_path_factory):
+    path = tmp_path_factory.mktemp("m") / "network2"
+    spec = spec_for_preset("network2")
+    save_model(build_from_spec(spec), spec, path)
+    return path
+
+
+def test_correct_without_a_sample_puts_the_demos_sample_on_an_empty_bench(
+    untrained_network3, capsys
+):
+    # the default config's bench holds no aberration: correcting it could only make it worse
+    argv = ["correct", "--guide-star", "--model", str(untrained_network3)]
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sample"] == {"source": "default", "seed": 0, "scale": 0.25,
+                             "layer_distance_um": 500.0, "reflector": "Beads in agarose"}
+    assert out["strehl_before"] < 0.2  # the demo's layer: 1.5 rad RMS
+    assert main(argv) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("sample: the bench held no aberration, so the demo's sample was put "
+                            "on it: a layer 500 um above guide stars and beads in agarose, "
+                            "recipe x 0.25, seed 0")
+
+
+def test_correct_keeps_an_aberration_the_config_put_on_the_bench(
+    untrained_network3, tmp_path, capsys
+):
+    cfg = Path(__file__).parents[1] / "mm_config" / "reflao_sim.cfg"
+    text = cfg.read_text() + "#py Property,Bench,AberrationScale,0.1\n"
+    (tmp_path / "aberrated.cfg").write_text(text)
+    argv = ["correct", "--guide-star", "--model", str(untrained_network3), "--config",
+            str(tmp_path / "aberrated.cfg"), "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sample"]["source"] == "bench" and out["strehl_before"] < 0.95
+
+
+def test_sample_options_need_the_simulated_rig(capsys, monkeypatch):
+    from napari_reflao.cli import _correction
+
+    monkeypatch.setattr(_correction, "_bench_or_none", lambda mic: None)  # as on a real rig
+    assert main(["correct", "--sample-scale", "0.1"]) == 2
+    assert "--sample-seed and --sample-scale need the simulated rig" in capsys.readouterr().err
+    assert main(["correct", "--method", "sensorless", "--revert-if-worse"]) == 2
+    assert "--revert-if-worse applies to --method network" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- worse: said, undone
+def _growing_predictions(monkeypatch) -> list:
+    """A network whose predicted aberration grows with every stack: 0.1, 0.2... rad of Z5."""
+    import numpy as np
+
+    import napari_reflao.network
+    from napari_reflao.acquisition import Microscope
+
+    calls: list[int] = []
+
+    def predict(net, spec, stacks, **kwargs):
+        calls.append(len(stacks))
+        c = np.zeros((len(stacks), spec.n_modes))
+        c[:, 4] = 0.1 * len(calls)
+        return {"exc": c, "det": c.copy()}
+
+    displayed: list = []
+    original = Microscope.display
+
+    def display(self, exc_rad, det_rad):
+        displayed.append(None if exc_rad is None else np.array(exc_rad, dtype=float))
+        original(self, exc_rad, det_rad)
+
+    monkeypatch.setattr(napari_reflao.network, "predict", predict)
+    monkeypatch.setattr(Microscope, "display", display)
+    return displayed
+
+
+def test_a_correction_the_stacks_say_made_things_worse_is_reported(
+    untrained_network2, monkeypatch, capsys
+):
+    _growing_predictions(monkeypatch)
+    argv = ["correct", "--model", str(untrained_network2), "--sample-scale", "0", "--json"]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert out["predicted_residual_before_rad"] == pytest.approx(0.1)
+    assert out["predicted_residual_after_rad"] == pytest.approx(0.2)
+    assert out["check_stacks"] == 1 and out["reverted"] is False
+    grew, truth = out["warnings"]
+    assert grew.startswith("the predicted residual grew from 0.100 to 0.200 rad RMS")
+    assert "it stays on the SLM (--revert-if-worse takes such a correction off)" in grew
+    assert "true optics say the correction (displayed) lowers the Strehl ratio from 1.000" in truth
+    assert out["strehl_after"] < out["strehl_before"]
+    # on stderr too, one line each, whatever the output format
+    assert captured.err.count("reflao correct: warning: ") == 2
+
+
+def test_revert_if_worse_puts_back_what_the_slm_showed(untrained_network2, monkeypatch, capsys):
+    import numpy as np
+
+    displayed = _growing_predictions(monkeypatch)
+    argv = ["correct", "--model", str(untrained_network2), "--sample-scale", "0",
+            "--revert-if-worse"]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert "correction (network) computed, then taken off the SLM again:" in captured.out
+    assert "predicted residual 0.100 -> 0.200 rad RMS (from the reflected stacks)" in captured.out
+    assert "it is taken off again (--revert-if-worse)" in captured.err
+    corrected = [c for c in displayed if c is not None and np.any(c)]
+    assert corrected and corrected[0][4] == pytest.approx(-0.1)  # applied, then...
+    assert not np.any(displayed[-1])  # ... the flat SLM it started from, shown again
+
+
+def test_a_correction_that_helps_is_kept_without_warnings(untrained_network2, monkeypatch,
+                                                          capsys):
+    import numpy as np
+
+    import napari_reflao.network
+
+    residuals = iter([0.3, 0.05])  # what the stacks show before and after the correction
+
+    def predict(net, spec, stacks, **kwargs):
+        c = np.zeros((len(stacks), spec.n_modes))
+        c[:, 4] = next(residuals)
+        return {"exc": c, "det": c.copy()}
+
+    monkeypatch.setattr(napari_reflao.network, "predict", predict)
+    argv = ["correct", "--model", str(untrained_network2), "--revert-if-worse", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["predicted_residual_before_rad"] == pytest.approx(0.3)
+    assert out["predicted_residual_after_rad"] == pytest.approx(0.05)
+    assert out["reverted"] is False and not any("residual" in w for w in out["warnings"])
+
+
+# ----------------------------------------------------------------------------- calibrate output
+def test_calibrate_centre_prints_pixels_to_a_tenth_with_units():
+    import argparse
+
+    from napari_reflao.cli._correction import _calibration_text
+
+    out = {"half": "exc", "centre_px": (471.84131231581426, 583.7410194503656),
+           "moved_px": (-8.158687684185743, 7.741019450365622), "asymmetry_before": 0.30123,
+           "asymmetry_after": 0.19687, "stacks_used": 38, "elapsed_s": 13.04}
+    text = _calibration_text(argparse.Namespace(what="centre"), out)
+    assert text.splitlines() == [
+        "SLM centring of the excitation half: 38 focus stacks, 13.0 s",
+        "  pupil centre  x 471.8 px, y 583.7 px (SLM pixels in the half's window; set on the "
+        "SLM device)",
+        "  moved by      x -8.2 px, y +7.7 px",
+        "  asymmetry     0.301 -> 0.197 (of the in-focus image; 0 = point-symmetric)",
+    ]
+
+
+def test_calibrate_matrix_rounds_the_diagonal_and_shows_progress_on_a_terminal(
+    untrained_network3, tmp_path, capsys, monkeypatch
+):
+    from napari_reflao.cli import _common
+
+    monkeypatch.setattr(_common, "_on_terminal", lambda: True)
+    argv = ["calibrate", "matrix", "--model", str(untrained_network3), "-k", "30",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert "matrix: " in captured.err and "/30 [" in captured.err  # stacks, on stderr
+    lines = captured.out.splitlines()
+    assert lines[0].startswith("correspondence matrix from 30 excitation modulations read by")
+    assert lines[1] == f"  matrix        {tmp_path / 'matrix.json'}"
+    values = " ".join(lines[4:]).split()
+    assert len(values) == 27 and all(len(v.split(".")[1]) == 2 for v in values)
+
+
+# ----------------------------------------------------------------------------- issue 16
+def _config_without_two_photon(tmp_path: Path) -> Path:
+    cfg = Path(__file__).parents[1] / "mm_config" / "reflao_sim.cfg"
+    lines = [ln for ln in cfg.read_text().splitlines() if "TwoPhoton" not in ln]
+    path = tmp_path / "no_two_photon.cfg"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_mirror_mode_applies_only_the_even_modes_and_says_which_it_left(
+    untrained_network2, capsys
+):
+    from napari_reflao.optics import parity_vector
+
+    argv = ["correct", "--model", str(untrained_network2), "--sample-seed", "2"]
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    odd = [j for j in range(2, 29) if parity_vector(28)[j - 1] < 0]
+    assert out["left_alone"] == odd
+    assert all(out["correction_rad"][j - 1] == 0.0 for j in odd)  # it started from a flat SLM
+    assert (out["camera_frames"], out["two_photon_frames"]) == (6, 0)  # the stack + its check
+    assert main([*argv, "--all-modes", "--json"]) == 0
+    assert "left_alone" not in json.loads(capsys.readouterr().out)
+    assert main(argv) == 0
+    assert "left alone (a reflected stack cannot see them" in capsys.readouterr().out
+
+
+def test_sensorless_correction_runs_on_the_detectors_frames_and_counts_them(capsys):
+    argv = ["correct", "--method", "sensorless", "--sample-seed", "3", "--rounds", "1", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["two_photon_detector"] == "TwoPhoton"
+    assert out["two_photon_frames"] == out["measurements"] and out["camera_frames"] == 0
+    # 100 ms two-photon frames and a 10 ms settle for each SLM setting
+    assert out["rig_time_s"] == pytest.approx(out["measurements"] * 0.11, rel=0.05)
+
+
+def test_sensorless_and_hybrid_need_a_two_photon_detector(tmp_path, capsys):
+    cfg = _config_without_two_photon(tmp_path)
+    for method in ("sensorless", "hybrid"):
+        assert main(["correct", "--method", method, "--config", str(cfg)]) == 2
+        assert "needs a two-photon detector in the config" in capsys.readouterr().err
+
+
+def test_the_hybrid_with_the_shipped_network_corrects_what_a_mirror_hides(capsys):
+    argv = ["correct", "--method", "hybrid", "--sample-seed", "0", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["two_photon_after"] > 0.8 > out["two_photon_before"]
+    assert out["frames"] <= 45 and out["camera_frames"] == 6  # one stack per network shot
+    assert out["two_photon_frames"] == out["measurements"] + 2  # the search and two guards
+    assert out["search_modes"] == [7, 8, 9, 10, 16, 17, 18, 19, 20, 21]
+    assert out["rig_time_s"] > 0.1 * out["two_photon_frames"]

@@ -19,7 +19,7 @@ def test_demo_runs_end_to_end_through_the_devices(untrained, tmp_path):
     assert 0 < res.strehl_before < 0.5  # the layer at scale 0.25 is a strong aberration
     assert res.rms_before_rad == pytest.approx(1.49, abs=0.02)  # the recipe's RMS x 0.25
     assert np.isfinite(res.strehl_after) and np.isfinite(res.two_photon_gain)
-    assert (tmp_path / "demo.png").stat().st_size > 20_000
+    assert (tmp_path / "demo-mirror.png").stat().st_size > 20_000  # named after the mode
     d = res.to_dict()
     for key in ("strehl_before", "strehl_after", "two_photon_gain", "rms_before_rad",
                 "rms_after_rad", "frames_used", "elapsed_s"):
@@ -53,3 +53,71 @@ def test_the_guide_star_experiment_with_the_shipped_network_corrects_too():
     assert res.model == "network3" and res.mode == "guide_star"
     assert res.strehl_before < 0.2 and res.strehl_after > 0.4, res.to_dict()
     assert res.rms_after_rad < 0.6 * res.rms_before_rad
+
+
+@pytest.fixture(scope="module")
+def untrained3(tmp_path_factory):
+    path = tmp_path_factory.mktemp("m") / "untrained-network3"
+    spec = spec_for_preset("network3")
+    save_model(build_from_spec(spec), spec, path)
+    return path
+
+
+def test_each_mode_keeps_its_own_figure_and_says_where_it_went(untrained, untrained3, tmp_path,
+                                                                capsys):
+    import json
+
+    from napari_reflao.cli import main
+
+    common = ["--z-offsets-um", "--out", str(tmp_path), "--json"]
+    assert main(["demo", "--model", str(untrained), *common]) == 0
+    mirror = json.loads(capsys.readouterr().out)
+    assert mirror["figures"] == [str(tmp_path / "demo-mirror.png")]
+    before = (tmp_path / "demo-mirror.png").read_bytes()
+    assert main(["demo", "--guide-star", "--model", str(untrained3), *common]) == 0
+    guide_star = json.loads(capsys.readouterr().out)
+    assert guide_star["figures"] == [str(tmp_path / "demo-guide-star.png")]
+    assert (tmp_path / "demo-mirror.png").read_bytes() == before  # not overwritten
+    assert main(["demo", "--model", str(untrained), *common[:-1]]) == 0
+    assert f"  figure             {tmp_path / 'demo-mirror.png'}" in capsys.readouterr().out
+
+
+def test_the_demo_reports_its_steps(untrained, tmp_path, capsys, monkeypatch):
+    from napari_reflao.cli import _common, main
+
+    steps: list[tuple[int, int]] = []
+    run_demo(seed=1, model=str(untrained), out=None, z_offsets_um=(), progress=lambda *a:
+             steps.append(a))
+    assert steps == [(1, 4), (2, 4), (3, 4), (4, 4)]  # no figure: four steps
+    monkeypatch.setattr(_common, "_on_terminal", lambda: True)
+    assert main(["demo", "--model", str(untrained), "--z-offsets-um", "--out",
+                 str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "demo: " in err and "/5 [" in err  # a bar on a terminal, on stderr
+
+
+def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_path,
+                                                                monkeypatch):
+    from matplotlib.figure import Figure
+
+    figures: list[Figure] = []
+    savefig = Figure.savefig
+
+    def keep(self, *args, **kwargs):
+        figures.append(self)
+        return savefig(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    run_demo(seed=1, model=str(untrained), out=tmp_path, z_offsets_um=())
+    (fig,) = figures
+    images = [ax for ax in fig.axes if ax.get_images() and ax.get_label() != "<colorbar>"]
+    bars = [ax for ax in fig.axes if ax.get_label() == "<colorbar>"]
+    assert len(images) == 4 and len(bars) == 4
+    titles = [ax.get_title() for ax in images]
+    assert all("peak " in t for t in titles), titles
+    # the two foci each on their own scale, the two bead images on one: the titles say which
+    assert [("own scale (not shared)" in t, "scale shared with" in t) for t in titles] == [
+        (True, False), (True, False), (False, True), (False, True)]
+    focus, beads = images[:2], images[2:]
+    assert focus[0].get_images()[0].get_clim() != focus[1].get_images()[0].get_clim()
+    assert beads[0].get_images()[0].get_clim() == beads[1].get_images()[0].get_clim()

@@ -16,13 +16,17 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-__all__ = ["DemoResult", "default_config_path", "run_demo", "set_bench_sample"]
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+__all__ = ["DEMO_METHODS", "DemoResult", "choose_method", "default_config_path", "run_demo",
+           "set_bench_sample"]
 
 
 def default_config_path() -> Path:
@@ -78,19 +82,62 @@ class DemoResult:
     elapsed_s: float
     model: str
     figures: list[str]
+    method: str = "network"
+    two_photon_frames: int = 0
+    rig_time_s: float = 0.0
+    left_alone: list[int] = field(default_factory=list)
+    searched: list[int] = field(default_factory=list)
 
     @property
     def two_photon_gain(self) -> float:
         """Two-photon signal after / before."""
         return self.two_photon_after / max(self.two_photon_before, 1e-12)
 
+    @property
+    def frames_total(self) -> int:
+        """Every frame: camera frames (``frames_used``) plus two-photon frames."""
+        return self.frames_used + self.two_photon_frames
+
+    @property
+    def meets_target(self) -> bool:
+        """Issue 16's target: two-photon signal >= 0.8 after, with <= 45 frames in all."""
+        return self.two_photon_after >= TARGET_TWO_PHOTON and self.frames_total <= TARGET_FRAMES
+
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready dict (includes ``two_photon_gain``)."""
+        """Plain JSON-ready dict (includes ``two_photon_gain``, ``frames_total``, the target)."""
         from dataclasses import asdict
 
         d = asdict(self)
         d["two_photon_gain"] = self.two_photon_gain
+        d["frames_total"] = self.frames_total
+        d["meets_target"] = self.meets_target
         return d
+
+
+TARGET_TWO_PHOTON = 0.8
+TARGET_FRAMES = 45
+DEMO_METHODS = ("auto", "network", "hybrid")
+
+
+def choose_method(method: str, microscope: Any, guide_star: bool) -> str:
+    """The correction the demo runs: ``"auto"`` is the best on the benchmark for the hardware.
+
+    In mirror mode with a two-photon detector that is the hybrid (docs/benchmarks.md: 0.8-0.97
+    median two-photon signal after, where the network alone gives 0.3-0.6); without a detector,
+    or for guide stars, the network alone.
+    """
+    if method not in DEMO_METHODS:
+        raise ValueError(f"method must be one of {DEMO_METHODS}, got {method!r}")
+    has_detector = getattr(microscope, "two_photon", None) is not None
+    if method == "auto":
+        return "hybrid" if has_detector and not guide_star else "network"
+    if method == "hybrid" and not has_detector:
+        raise ValueError("the hybrid correction needs a two-photon detector in the config "
+                         "(a camera labelled 'TwoPhoton', docs/hardware.md)")
+    if method == "hybrid" and guide_star:
+        raise ValueError("the hybrid correction is for mirror mode; guide stars show every "
+                         "mode to the network (use method='network')")
+    return method
 
 
 def run_demo(
@@ -104,6 +151,8 @@ def run_demo(
     z_offsets_um: tuple[float, ...] = (-2.0, 0.0, 2.0),
     out: str | Path | None = "out/demo",
     figures: bool = True,
+    progress: Callable[[int, int], Any] | None = None,
+    method: str = "network",
 ) -> DemoResult:
     """Run the simulated AO experiment end to end; see the module docstring.
 
@@ -125,12 +174,31 @@ def run_demo(
     z_offsets_um
         Axial positions of the reflector for the stacks whose predictions are averaged.
     out
-        Folder for the figures (``None``: no files).
+        Folder for the figures (``None``: no files). The figure is named after the mode,
+        ``demo-mirror.png`` or ``demo-guide-star.png``, so a run of the other mode into the
+        same folder does not overwrite it.
     figures
         Write figures to ``out``.
+    progress
+        Called as ``progress(steps_done, steps)`` after each step: microscope and sample ready,
+        network loaded, stacks acquired and the correction displayed, two-photon validation,
+        figure written (4 steps without a figure, else 5).
+    method
+        ``"network"`` (default): one shot of the network from the stacks at ``z_offsets_um``;
+        in mirror mode it applies only the even modes a reflected stack can see and leaves the
+        odd ones (``left_alone``). ``"hybrid"`` (mirror mode, needs the two-photon detector):
+        :func:`~napari_reflao.correction.hybrid_correct` with its defaults (one stack per
+        network shot, the odd modes searched on two-photon frames, <= 45 frames).
+        ``"auto"``: the best on the benchmark for the hardware present (:func:`choose_method`;
+        what ``reflao demo`` runs).
     """
     from napari_reflao.acquisition import from_config
-    from napari_reflao.correction import Corrector
+    from napari_reflao.correction import (
+        Corrector,
+        TwoPhotonSignal,
+        hybrid_correct,
+        visible_modes,
+    )
     from napari_reflao.devices import bench_of
     from napari_reflao.optics import parity_vector
     from napari_reflao.truth import BenchTruth
@@ -139,20 +207,44 @@ def run_demo(
         raise ValueError(f"seed must be >= 0, got {seed}")
     t0 = time.perf_counter()
     name = model or ("network3" if guide_star else "network2")
+    mode = "guide_star" if guide_star else "mirror"
+    steps = 5 if figures and out is not None else 4
+    done = 0
+
+    def step() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, steps)
+
     mic = from_config(config if config is not None else default_config_path())
     try:
         bench = bench_of(mic.core)
         set_bench_sample(mic, guide_star=guide_star, scale=scale, seed=seed,
                          layer_distance_um=layer_distance_um)
+        step()
         layer = bench.sample.layer_rad
         if layer is None:  # scale 0: no layer
             layer = np.zeros(28)
+        chosen = choose_method(method, mic, guide_star)
+        # mirror mode: a stack cannot see the odd modes; the network's guess of them adds error
+        visible = None if guide_star or chosen == "hybrid" else visible_modes("mirror")
         corrector = Corrector.from_model(
-            mic, name, mode="guide_star" if guide_star else "mirror", mapping="point"
+            mic, name, mode="guide_star" if guide_star else "mirror", mapping="point",
+            modes=visible,
         )
-        offsets = tuple(z_offsets_um) if z_offsets_um else None
-        estimate = corrector.correct(list(offsets) if offsets else None)
-        stacks_used = max(1, estimate.n_stacks)
+        step()
+        counted = mic.counts
+        searched: list[int] = []
+        if chosen == "hybrid":
+            hybrid = hybrid_correct(corrector, TwoPhotonSignal(mic))
+            searched = list(hybrid.search_modes)
+        else:
+            offsets = tuple(z_offsets_um) if z_offsets_um else None
+            corrector.correct(list(offsets) if offsets else None)
+        step()
+        used = mic.counts - counted
+        stacks_used = used.stacks
         correction = corrector.exc_rad
         # two-photon validation on the same sample, with the bench's true optics
         truth = BenchTruth(bench)
@@ -161,17 +253,20 @@ def run_demo(
         residual = after.residual_rad
         even = np.sqrt(np.sum(residual[1:][par[1:] > 0] ** 2))
         odd = np.sqrt(np.sum(residual[1:][par[1:] < 0] ** 2))
+        step()
         written: list[str] = []
         if figures and out is not None:
             from napari_reflao.figures import demo_figure
 
             folder = Path(out)
             folder.mkdir(parents=True, exist_ok=True)
-            demo_figure(folder / "demo.png", truth.model, truth.sample, layer, correction,
+            figure = folder / f"demo-{mode.replace('_', '-')}.png"  # one per mode
+            demo_figure(figure, truth.model, truth.sample, layer, correction,
                         (before.strehl, after.strehl), (before.two_photon, after.two_photon))
-            written = [str(folder / "demo.png")]
+            written = [str(figure)]
+            step()
         return DemoResult(
-            mode="guide_star" if guide_star else "mirror",
+            mode=mode,
             seed=seed,
             scale=scale,
             layer_distance_um=layer_distance_um,
@@ -183,11 +278,16 @@ def run_demo(
             rms_after_rad=after.rms_rad,
             residual_rms_even_rad=float(even),
             residual_rms_odd_rad=float(odd),
-            frames_used=stacks_used * mic.n_planes,
+            frames_used=used.camera_frames,
             stacks_used=stacks_used,
             elapsed_s=time.perf_counter() - t0,
             model=str(name),
             figures=written,
+            method=chosen,
+            two_photon_frames=used.two_photon_frames,
+            rig_time_s=mic.rig_time_s(used),
+            left_alone=[] if visible is None else [j for j in range(2, 29) if j not in visible],
+            searched=searched,
         )
     finally:
         mic.close()

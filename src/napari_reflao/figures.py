@@ -193,6 +193,10 @@ def demo_figure(
     profile through both; bottom: two-photon images of twelve beads before and after, and the
     sample's excitation aberration against the estimate (the negated correction).
 
+    Every image has a colour bar and its peak value in its title. The two focus images each
+    have their own scale (the "before" focus is too faint to see on the "after" one's); the two
+    bead images share one, so that their brightness compares honestly, and the titles say so.
+
     Parameters
     ----------
     path
@@ -220,25 +224,30 @@ def demo_figure(
     beads = rng.uniform(-10, 10, (12, 2))
     img0 = bead_image(model, np.zeros(28), beads, 24.0, 0.25, sample)
     img1 = bead_image(model, correction_rad, beads, 24.0, 0.25, sample)
-    vmax = max(img0.max(), img1.max())
-    fig, ax = plt.subplots(2, 3, figsize=(12, 7.5))
+    vmax = max(img0.max(), img1.max(), 1e-9)
+    fig, ax = plt.subplots(2, 3, figsize=(13.5, 8.2))
     ext = (u[0] * lam, u[-1] * lam, u[-1] * lam, u[0] * lam)
-    ax[0, 0].imshow(psf0, cmap="magma", extent=ext, vmin=0, vmax=max(psf0.max(), 1e-9))
-    ax[0, 0].set_title(f"focus at the sample, before (Strehl {s0:.2f})")
-    ax[0, 1].imshow(psf1, cmap="magma", extent=ext, vmin=0, vmax=max(psf1.max(), 1e-9))
-    ax[0, 1].set_title(f"after correction (Strehl {s1:.2f})")
+    focus_label = "I / I_diffraction-limited"
+    for a, psf, title in ((ax[0, 0], psf0, f"focus at the sample, before: Strehl {s0:.2f}"),
+                          (ax[0, 1], psf1, f"after correction: Strehl {s1:.2f}")):
+        im = a.imshow(psf, cmap="magma", extent=ext, vmin=0, vmax=max(psf.max(), 1e-9))
+        a.set_title(f"{title}\nown scale (not shared), peak {psf.max():.2f}", fontsize=10)
+        fig.colorbar(im, ax=a, fraction=0.046, pad=0.03, label=focus_label)
     mid = len(u) // 2
     ax[0, 2].plot(u * lam, psf0[mid], label="before")
     ax[0, 2].plot(u * lam, psf1[mid], label="after")
     ax[0, 2].set_xlabel("x (um)")
-    ax[0, 2].set_ylabel("I / I_diffraction-limited")
+    ax[0, 2].set_ylabel(focus_label)
     ax[0, 2].legend()
     ax[0, 2].set_title("line profile through the focus")
     e = 12.0
-    ax[1, 0].imshow(img0, cmap="gray", vmin=0, vmax=vmax, extent=(-e, e, e, -e))
-    ax[1, 0].set_title(f"two-photon beads, before (signal {t0:.2f})")
-    ax[1, 1].imshow(img1, cmap="gray", vmin=0, vmax=vmax, extent=(-e, e, e, -e))
-    ax[1, 1].set_title(f"after (signal {t1:.2f}, gain {t1 / max(t0, 1e-12):.1f}x)")
+    for a, img, title, other in (
+        (ax[1, 0], img0, f"two-photon beads, before: signal {t0:.2f}", "after"),
+        (ax[1, 1], img1, f"after: signal {t1:.2f}, gain {t1 / max(t0, 1e-12):.1f}x", "before"),
+    ):
+        im = a.imshow(img, cmap="gray", vmin=0, vmax=vmax, extent=(-e, e, e, -e))
+        a.set_title(f"{title}\nscale shared with '{other}', peak {img.max():.2f}", fontsize=10)
+        fig.colorbar(im, ax=a, fraction=0.046, pad=0.03, label="signal / unaberrated bead peak")
     j = np.arange(2, 29)
     ax[1, 2].bar(j - 0.2, layer_rad[1:], width=0.4, label="sample (layer)")
     ax[1, 2].bar(j + 0.2, -correction_rad[1:], width=0.4, label="estimated (-correction)")

@@ -99,3 +99,42 @@ def test_the_default_shipped_model_improves_the_focus(viewer, sim_core, qtbot, w
     assert w.before is not None and w.after is not None
     assert w.before.strehl < 0.2 and w.after.strehl > 2.5 * w.before.strehl
     assert w.after.two_photon > 3 * w.before.two_photon
+
+
+def test_correct_runs_the_hybrid_on_a_rig_with_a_two_photon_detector(
+    aberrated, tiny_models, qtbot, wait_idle, errors
+):
+    aberrated.setProperty("Bench", "Reflector", "Beads on mirror")  # what fluoresces
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.model.setText(str(tiny_models["network2"]))
+    assert w.method.currentData() == "auto"
+    w.correct()
+    wait_idle(w)
+    assert not errors
+    res = w.correction_result
+    assert res.search_modes == (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    assert "hybrid" in w.status.text() and "two-photon frames" in w.status.text()
+    # the table counts every frame of the correction, and its time on a rig
+    assert int(w.metrics.item(3, 1).text()) == res.counts.camera_frames == 6
+    assert int(w.metrics.item(4, 1).text()) == res.counts.two_photon_frames > 10
+    assert float(w.metrics.item(5, 1).text()) == pytest.approx(res.rig_time_s, abs=0.01)
+    assert res.counts.frames <= 45
+    # an untrained network cannot help, the guard keeps the focus at least as it was
+    assert w.after.two_photon >= w.before.two_photon - 0.01
+
+
+def test_the_network_alone_in_mirror_mode_names_the_modes_it_left(
+    aberrated, tiny_models, qtbot, wait_idle, errors
+):
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.model.setText(str(tiny_models["network2"]))
+    w.method.setCurrentIndex(w.method.findData("network"))
+    w.correct()
+    wait_idle(w)
+    assert not errors
+    assert "left alone (a reflected stack cannot see them): Z2 Z3 Z7 Z8 Z9 Z10" in w.status.text()
+    odd = [1, 2, 6, 7, 8, 9, 15, 16, 17, 18, 19, 20]
+    np.testing.assert_array_equal(w.rig.exc_rad[odd], 0.0)  # from a flat SLM: untouched
+    assert w.metrics.item(3, 1).text() == "3" and w.metrics.item(4, 1).text() == "0"

@@ -19,9 +19,10 @@ def test_loading_the_default_config_lists_the_devices(viewer, core, qtbot, error
     assert Path(w.config_edit.text()) == sim_cfg.resolve()
     w.load()
     wait_idle(w)
-    qtbot.waitUntil(lambda: w.devices.rowCount() == 5)
+    qtbot.waitUntil(lambda: w.devices.rowCount() == 6)
     labels = {w.devices.item(r, 0).text() for r in range(w.devices.rowCount())}
-    assert labels == {"Bench", "SLM", "CamBefore", "CamFocus", "CamBehind"}
+    # the sim config's two-photon detector (issue 16) is a device of the rig too
+    assert labels == {"Bench", "SLM", "CamBefore", "CamFocus", "CamBehind", "TwoPhoton"}
     assert "CamBefore, CamFocus, CamBehind" in w.status.text()
     assert w.rig.microscope is not None and w.rig.microscope.stack_shape == (3, 192, 192)
     assert not errors

@@ -11,7 +11,12 @@ from pymmcore_plus import DeviceInitializationState
 from pymmcore_plus.experimental.unicore import UniMMCore
 
 from napari_reflao.acquisition import Microscope
-from napari_reflao.devices import ConfigError, load_config, validate_config
+from napari_reflao.devices import (
+    ConfigError,
+    announce_current_devices,
+    load_config,
+    validate_config,
+)
 
 CONFIGS = Path(__file__).parents[2] / "mm_config"
 
@@ -138,3 +143,19 @@ def test_a_device_that_fails_to_initialise_is_reported(
     monkeypatch.setattr(MeadowlarkSLM, "check_environment", classmethod(lambda cls, p=None: None))
     with pytest.raises(ConfigError, match=rf"{path}:1: device 'SLM' failed to initialise: .*SDK"):
         load_config(core, path)
+
+
+def test_a_load_announces_the_python_devices_it_made_current(core) -> None:
+    # UniMMCore announces a Python camera as propertyChanged("Core", "Camera", ""): whoever
+    # follows that event (napari-micromanager's exposure box) would track no camera
+    seen: list[tuple[str, str, str]] = []
+    core.events.propertyChanged.connect(lambda dev, prop, value: seen.append((dev, prop, value)))
+    load_config(core, CONFIGS / "reflao_sim.cfg")
+    last = {prop: value for dev, prop, value in seen if dev == "Core"}
+    assert last["Camera"] == "CamFocus" and last["SLM"] == "SLM"
+    # a C++ camera announces itself: nothing to add
+    plain = UniMMCore()
+    plain.setDeviceAdapterSearchPaths([mm_test_adapters.device_adapter_path()])
+    plain.loadSystemConfiguration(str(CONFIGS / "reflao_demo_adapters.cfg"))
+    assert "Camera" not in announce_current_devices(plain)
+    plain.unloadAllDevices()

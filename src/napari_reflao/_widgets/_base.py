@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from qtpy.QtCore import QEvent
 from qtpy.QtWidgets import QLineEdit, QVBoxLayout, QWidget
 
 from napari_reflao._widgets._common import button, connect_core, default_core, hbox, path_row
+from napari_reflao._widgets._docking import follow_dock
+from napari_reflao._widgets._micromanager import keep_roles_announced
 from napari_reflao._widgets._tasks import TaskRunner, show_failure
 from napari_reflao.rig import rig_for
 
@@ -57,6 +60,7 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         self.viewer = napari_viewer
         self.core = mmcore if mmcore is not None else default_core()
         self.rig = rig_for(self.core)
+        keep_roles_announced(self.core)  # for napari-micromanager's exposure box on this core
         self.runner = TaskRunner(self, busy_changed=self._on_busy)
         self.box = QVBoxLayout(self)
         """The widget's vertical layout."""
@@ -65,6 +69,16 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
 
     def _build(self) -> None:
         """Create the controls, add them to :attr:`box` and connect the signals."""
+
+    def event(self, e: QEvent | None) -> bool:
+        """Qt's event handler; put into a dock, the widget joins its siblings' tabs there.
+
+        See :mod:`napari_reflao._widgets._docking` (napari docks a widget opened from the
+        Plugins menu below the others, never in tabs).
+        """
+        if e is not None and e.type() == QEvent.Type.ParentChange:
+            follow_dock(self)
+        return bool(super().event(e))
 
     def connect_signal(self, signal: Any, slot: Any) -> None:
         """Connect a core or rig signal to a method of this widget until it is destroyed."""

@@ -162,6 +162,8 @@ class CalibrationWidget(ReflaoWidget):
         if scope is None:
             self.centring_status.setText(f"no microscope: {self.rig.problem}")
             return
+        if self.centring_status.text().startswith("no microscope"):  # a config was loaded
+            self.centring_status.setText(f"SLM {scope.slm}: ready to centre")
         g = scope.layout.geometry(self.half.currentData())
         for w, v in ((self.centre_x, g.centre_x_px), (self.centre_y, g.centre_y_px)):
             w.blockSignals(True)

@@ -29,6 +29,8 @@ from qtpy.QtWidgets import (
 )
 from superqt.utils import ensure_main_thread
 
+from napari_reflao._widgets._view import keeper_for
+
 if TYPE_CHECKING:
     from collections.abc import Callable
 
@@ -152,7 +154,8 @@ def show_image(
     """Put ``data`` into the image layer ``name``, in place; add the layer if it is missing.
 
     ``kwargs`` (colormap, contrast limits, translate, scale...) are used when the layer is
-    created; ``contrast_limits`` and ``metadata`` are also applied to an existing layer.
+    created; ``contrast_limits`` and ``metadata`` are also applied to an existing layer. A new
+    layer out of sight fits the view to every layer (:mod:`~napari_reflao._widgets._view`).
     """
     if viewer is None:
         return None
@@ -166,7 +169,11 @@ def show_image(
                 layer.metadata.update(kwargs["metadata"])
             return layer
         viewer.layers.remove(layer)
-    return viewer.add_image(data, name=name, **kwargs)
+    keeper = keeper_for(viewer)
+    with keeper.ours():  # napari fits the view to the first layer of an empty viewer itself
+        layer = viewer.add_image(data, name=name, **kwargs)
+    keeper.reveal(layer)  # a layer out of sight: fit the view to every layer
+    return layer
 
 
 _PHASE_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}

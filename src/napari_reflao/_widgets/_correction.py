@@ -41,8 +41,19 @@ if TYPE_CHECKING:
 
 __all__ = ["CorrectionWidget"]
 
+
+def _modes(modes: Any) -> str:
+    return " ".join(f"Z{j}" for j in modes) or "none"
+
 DEFAULT_MODEL = "network2"
 MODES = {"mirror": "mirror (network 1 / 2)", "guide_star": "guide star (network 3)"}
+METHODS = {
+    "auto": "best for this rig (mirror + two-photon detector: hybrid)",
+    "hybrid": "hybrid: network + two-photon search of the odd modes",
+    "network": "network alone (mirror: the even modes)",
+}
+METRIC_ROWS = ("excitation Strehl", "two-photon signal", "predicted RMS (rad)", "camera frames",
+               "two-photon frames", "rig time (s)")
 PREDICTION_LAYERS = ("prediction: excitation phase", "prediction: detection phase")
 FOCUS_LAYERS = ("excitation focus: before", "excitation focus: after")
 _FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 lambda / NA wide
@@ -61,6 +72,13 @@ class CorrectionWidget(ReflaoWidget):
     adds to). Each action holds the rig's lock for its whole length. On the simulated bench the
     excitation focus before and after, its Strehl ratio and two-photon signal come from the
     ground truth (``napari_reflao.truth.BenchTruth``).
+
+    *Correct* runs the method chosen under *Method* from what the SLM shows: by default the best
+    on the benchmark for the hardware present (docs/benchmarks.md): in mirror mode with a
+    two-photon detector the hybrid correction (``napari_reflao.correction.hybrid_correct``: the
+    network for the even modes, two-photon frames for the odd ones a mirror hides), else the
+    network alone, which in mirror mode leaves the odd modes as they are (and says so). The
+    table counts every frame the last action took, and the time a rig needs for them.
     """
 
     def _build(self) -> None:
@@ -72,6 +90,13 @@ class CorrectionWidget(ReflaoWidget):
         self.mapping = QComboBox()
         self.mapping.addItem("point guide star (identity)", "point")
         self.mapping.addItem("correspondence matrix (Calibration)", "matrix")
+        self.method = QComboBox()
+        for key, text in METHODS.items():
+            self.method.addItem(text, key)
+        self.method.setToolTip(
+            "what Correct runs; auto: the hybrid in mirror mode when the config has a two-photon "
+            "detector, else the network alone"
+        )
         self.gain = float_box(0.05, 1.5, 1.0, step=0.1)
         self.iterations = int_box(1, 100, 5)
         self.detection = QCheckBox("correct detection too")
@@ -84,6 +109,7 @@ class CorrectionWidget(ReflaoWidget):
             ("Model", path_row(self.model, "Model folder")),
             ("Mode", self.mode),
             ("Guide-star mapping", self.mapping),
+            ("Method", self.method),
             ("Gain", self.gain),
             ("Loop iterations", self.iterations),
             ("", self.detection),
@@ -93,22 +119,22 @@ class CorrectionWidget(ReflaoWidget):
         self.apply_button = button("Apply", self.apply)
         self.revert_button = button("Revert", self.revert)
         self.loop_button = button("Closed loop", self.closed_loop)
+        self.correct_button = button("Correct", self.correct)
         self.cancel_button = button("Cancel", self.runner.cancel)
         grid = QGridLayout()
         for k, b in enumerate((self.predict_button, self.apply_button, self.revert_button)):
             grid.addWidget(b, 0, k)
-        grid.addWidget(self.loop_button, 1, 0, 1, 2)
+        grid.addWidget(self.correct_button, 1, 0)
+        grid.addWidget(self.loop_button, 1, 1)
         grid.addWidget(self.cancel_button, 1, 2)
 
         self.bars = BarCanvas(self, "predicted aberration")
-        self.metrics = QTableWidget(3, 2)
+        self.metrics = QTableWidget(len(METRIC_ROWS), 2)
         self.metrics.setHorizontalHeaderLabels(["before", "after"])
-        self.metrics.setVerticalHeaderLabels(
-            ["excitation Strehl", "two-photon signal", "predicted RMS (rad)"]
-        )
+        self.metrics.setVerticalHeaderLabels(list(METRIC_ROWS))
         header(self.metrics).setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
         self.metrics.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
-        self.metrics.setFixedHeight(124)
+        self.metrics.setFixedHeight(214)
         self.status = status_label()
 
         lay = self.box
@@ -120,6 +146,7 @@ class CorrectionWidget(ReflaoWidget):
 
         self.estimate: Any = None
         self.loop_result: Any = None
+        self.correction_result: Any = None
         self.before: FocusTruth | None = None
         self.after: FocusTruth | None = None
         self._corrector: Corrector | None = None
@@ -147,7 +174,7 @@ class CorrectionWidget(ReflaoWidget):
 
     def _on_busy(self, busy: bool) -> None:
         ok = self.rig.microscope is not None
-        for b in (self.predict_button, self.loop_button):
+        for b in (self.predict_button, self.loop_button, self.correct_button):
             b.setEnabled(ok and not busy)
         self.apply_button.setEnabled(ok and not busy and self.estimate is not None)
         self.revert_button.setEnabled(ok and not busy and self._corrector is not None)
@@ -200,8 +227,13 @@ class CorrectionWidget(ReflaoWidget):
             "model": self.model.text().strip() or DEFAULT_MODEL,
             "mode": self.mode.currentData(), "mapping": self.mapping.currentData(),
             "gain": self.gain.value(), "iterations": self.iterations.value(),
-            "detection": self.detection.isChecked(),
+            "detection": self.detection.isChecked(), "method": self.method.currentData(),
         }
+
+    def _counted(self, scope: Any, start: Any) -> tuple[Any, float]:
+        """Frames since ``start`` (the microscope's counts) and their time on a rig (s)."""
+        used = scope.counts - start
+        return used, scope.rig_time_s(used)
 
     # ------------------------------------------------------------------ actions
     def predict(self) -> None:
@@ -210,15 +242,19 @@ class CorrectionWidget(ReflaoWidget):
 
         def body(task: Task) -> Any:
             corr = self._corrector_for(form)
+            scope = rig.require_microscope()
             with rig.lock:
+                start = scope.counts
                 stack, shown = corr.acquire(), rig.exc_rad
-            return corr.estimate(stack), stack[0], self._focus(shown)
+                frames = self._counted(scope, start)
+            return corr.estimate(stack), stack[0], self._focus(shown), frames
 
         self.status.setText("predicting …")
         self.runner.start("Prediction", body, on_done=self._predicted)
 
-    def _predicted(self, result: tuple[Any, np.ndarray, FocusTruth | None]) -> None:
-        estimate, stack, before = result
+    def _predicted(self, result: tuple[Any, np.ndarray, FocusTruth | None, Any]) -> None:
+        estimate, stack, before, frames = result
+        self._set_frames(*frames)
         self.estimate, self.before, self.after = estimate, before, None
         show_stack(self.viewer, stack)
         det = estimate.det_rad
@@ -283,14 +319,17 @@ class CorrectionWidget(ReflaoWidget):
                 task.report(("update", self._focus(rig.exc_rad)))
                 task.check()
 
+            scope = rig.require_microscope()
             with rig.lock:
+                start = scope.counts
                 task.report(("start", self._focus(rig.exc_rad)))
                 result = corr.closed_loop(
                     form["iterations"], gain=form["gain"],
                     detection=True if form["detection"] else None,  # None: the network's default
                     progress=progress,
                 )
-            return result, self._focus(result.correction_rad)
+                frames = self._counted(scope, start)
+            return result, self._focus(result.correction_rad), frames
 
         self.status.setText("closed loop …")
         self.runner.start("Closed-loop correction", body, on_progress=self._loop_step,
@@ -306,9 +345,10 @@ class CorrectionWidget(ReflaoWidget):
         else:
             self._now(metrics, "closed loop: correction updated")
 
-    def _loop_done(self, result: tuple[Any, FocusTruth | None]) -> None:
-        loop, metrics = result
+    def _loop_done(self, result: tuple[Any, FocusTruth | None, Any]) -> None:
+        loop, metrics, frames = result
         self.loop_result = loop
+        self._set_frames(*frames)
         self._now(metrics, "")
         res = ", ".join(f"{r:.3f}" for r in loop.residual_rms_rad)
         self.bars.show_coefficients({"excitation correction": loop.correction_rad},
@@ -318,7 +358,72 @@ class CorrectionWidget(ReflaoWidget):
             f"{loop.elapsed_s:.1f} s; predicted residual RMS per iteration: {res} rad"
         )
 
+    def correct(self) -> None:
+        """Run the chosen method (*Method*) from what the SLM shows (worker thread)."""
+        rig, form = self.rig, self._snapshot_form()
+
+        def body(task: Task) -> Any:
+            from napari_reflao.correction import (
+                TwoPhotonSignal,
+                apply_visible,
+                hybrid_correct,
+            )
+
+            corr = self._corrector_for(form)
+            scope = rig.require_microscope()
+            method = form["method"]
+            if method == "auto":
+                method = ("hybrid" if scope.two_photon is not None and form["mode"] == "mirror"
+                          else "network")
+            if method == "hybrid" and scope.two_photon is None:
+                raise ValueError("the hybrid correction needs a two-photon detector in the config "
+                                 "(a camera labelled 'TwoPhoton', docs/hardware.md)")
+            if method == "hybrid" and form["mode"] != "mirror":
+                raise ValueError("the hybrid correction is for mirror mode: a guide star shows "
+                                 "every mode to the network (choose the network alone)")
+            with rig.lock:
+                start = scope.counts
+                task.report(("start", self._focus(rig.exc_rad)))
+                if method == "hybrid":
+                    result = hybrid_correct(corr, TwoPhotonSignal(scope))
+                    note = ("hybrid: the network for " + _modes(result.network_modes)
+                            + "; two-photon search of " + _modes(result.search_modes))
+                else:
+                    est = corr.estimate(corr.acquire())
+                    if form["mode"] == "mirror":
+                        _, left = apply_visible(corr, est, detection=form["detection"])
+                        note = ("network alone; left alone (a reflected stack cannot see them): "
+                                + _modes(left))
+                    else:
+                        corr.apply(est, detection=form["detection"])
+                        note = "network alone"
+                    result = est
+                frames = self._counted(scope, start)
+            return result, self._focus(rig.exc_rad), frames, note
+
+        self.status.setText("correcting …")
+        self.runner.start("Correction", body, on_progress=self._loop_step,
+                          on_done=self._corrected)
+
+    def _corrected(self, result: tuple[Any, FocusTruth | None, Any, str]) -> None:
+        res, metrics, frames, note = result
+        self.correction_result = res
+        self._set_frames(*frames)
+        used, rig_s = frames
+        self._now(metrics, note)
+        self.status.setText(
+            self.status.text() + f" ({used.camera_frames} camera + {used.two_photon_frames} "
+            f"two-photon frames, {rig_s:.1f} s on a rig)"
+        )
+
     # ------------------------------------------------------------------ display
+    def _set_frames(self, used: Any, rig_s: float) -> None:
+        """The last action's frames (camera, two-photon) and its rig time, in the table."""
+        for row, text in ((3, str(used.camera_frames)), (4, str(used.two_photon_frames)),
+                          (5, f"{rig_s:.2f}")):
+            self.metrics.setItem(row, 1, QTableWidgetItem(text))
+            self.metrics.setItem(row, 0, QTableWidgetItem(""))
+
     def _now(self, metrics: FocusTruth | None, message: str) -> None:
         self.after = metrics
         self._set_metrics(1, metrics, None)

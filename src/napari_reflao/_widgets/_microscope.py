@@ -33,6 +33,7 @@ from napari_reflao._widgets._common import (
     status_label,
     wrap_path,
 )
+from napari_reflao._widgets._micromanager import show_in_config_boxes
 from napari_reflao._widgets._tasks import show_failure
 
 __all__ = ["MicroscopeWidget"]
@@ -114,9 +115,13 @@ class MicroscopeWidget(ReflaoWidget):
 
         self.runner.start(
             f"Loading config {cfg.name}", body,
-            on_done=lambda scope: self._refresh(),
+            on_done=lambda scope: self._loaded(cfg),
             on_error=self._load_failed,
         )
+
+    def _loaded(self, cfg: Path) -> None:
+        self._refresh()
+        show_in_config_boxes(self.core, self.core.systemConfigurationFile() or cfg)
 
     def _load_failed(self, exc: BaseException) -> None:
         self.status.setText(f"<b>not loaded</b>: {wrap_path(exc)}")
@@ -158,7 +163,11 @@ class MicroscopeWidget(ReflaoWidget):
             p, m, _ = scope.stack_shape
             cams = ", ".join(scope.cameras) + (" (multi-channel)" if scope.multi_channel else "")
             w, h = core.getSLMWidth(scope.slm), core.getSLMHeight(scope.slm)
-            cfg = Path(self.rig.config_path).name if self.rig.config_path else "(loaded elsewhere)"
+            # the core's record: also a config loaded elsewhere (napari-micromanager, a script)
+            loaded = core.systemConfigurationFile() or self.rig.config_path
+            if loaded and not self.runner.is_busy:
+                self.config_edit.setText(str(loaded))
+            cfg = Path(loaded).name if loaded else "(config file unknown)"
             self.status.setText(
                 f"<b>{cfg}</b><br>SLM <b>{scope.slm}</b> {w} \u00d7 {h} px (left: excitation, "
                 f"right: detection)<br>cameras <b>{cams}</b>: stack {p} \u00d7 {m} \u00d7 {m} px"

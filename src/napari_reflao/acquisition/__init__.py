@@ -27,10 +27,25 @@ A :class:`Microscope` wraps a pymmcore-plus core loaded from a config (simulated
   :class:`StackMDAEngine` (waits for the SLM, snaps every camera), so pymmcore-plus writers and
   handlers apply.
 
+- **Two-photon detector.** :meth:`Microscope.snap_two_photon` snaps one frame of the camera
+  that is the two-photon detector (``TwoPhoton`` in the config, :attr:`Microscope.two_photon`):
+  the image-quality signal of sensorless and hybrid correction.
+- **Counts.** :attr:`Microscope.counts` (:class:`FrameCounts`) counts every display, stack,
+  camera frame, two-photon frame and axial move; :class:`RigTiming` turns counts into the
+  time a real rig needs.
+
 A camera that fails or times out raises :class:`CameraError`, naming the camera.
 """
 
+from napari_reflao.acquisition._counts import FrameCounts, RigTiming
 from napari_reflao.acquisition._mda import StackMDAEngine
 from napari_reflao.acquisition._microscope import CameraError, Microscope, from_config
 
-__all__ = ["CameraError", "Microscope", "StackMDAEngine", "from_config"]
+__all__ = [
+    "CameraError",
+    "FrameCounts",
+    "Microscope",
+    "RigTiming",
+    "StackMDAEngine",
+    "from_config",
+]

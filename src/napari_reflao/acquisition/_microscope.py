@@ -8,6 +8,7 @@ the record, so nothing above it keeps its own copy.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
@@ -18,12 +19,13 @@ import numpy as np
 from psygnal import Signal
 from pymmcore_plus import DeviceType
 
+from napari_reflao.acquisition._counts import FrameCounts, RigTiming
 from napari_reflao.acquisition._mda import StackMDAEngine
 from napari_reflao.acquisition._notifications import (
     stop_notifications,
     stop_notifications_at_exit,
 )
-from napari_reflao.devices import GEOMETRY_PROPERTIES, load_config
+from napari_reflao.devices import GEOMETRY_PROPERTIES, TWO_PHOTON_ROLE, load_config
 from napari_reflao.slm import (
     FastPatternRenderer,
     SLMGeometry,
@@ -72,6 +74,17 @@ class Microscope:
     n_modes
         Zernike modes ``J`` the pattern renderer and the SLM record start with (both grow when
         coefficients with more modes come); at least 2.
+    two_photon
+        Label of the two-photon detector (a laser-scanning two-photon image delivered as a
+        camera, one frame per :meth:`snap_two_photon`); ``None`` (default): the camera whose
+        ``ReflaoRole`` property is ``TwoPhoton`` (the simulated one), else a camera labelled
+        ``TwoPhoton``, else none; ``False``: none. Never one of the stack cameras.
+    two_photon_frame_ms
+        Time of one two-photon frame on the rig (milliseconds), for :attr:`timing`; default the
+        detector's ``FrameTime_ms`` property if it has one, else its ``Exposure``.
+    z_move_ms
+        Time of one axial move of the reflector / focus stage (milliseconds), for
+        :attr:`timing`.
 
     Notes
     -----
@@ -84,6 +97,11 @@ class Microscope:
     :attr:`slm_changed`. Building a microscope shows a flat frame, so the record starts true
     (zeros). A display the SLM refuses leaves the record as it was. Frames sent to the core
     directly (``setSLMImage``) bypass the record.
+
+    **What it did.** :attr:`counts` counts every SLM display, focus stack, camera frame,
+    two-photon frame and axial move made through it (:class:`FrameCounts`); ``scope.counts -
+    before`` is what a piece of work took, and :meth:`rig_time_s` the time a real rig needs
+    for it at :attr:`timing`.
     """
 
     slm_changed = Signal(object, object)
@@ -99,13 +117,30 @@ class Microscope:
         stack_size_px: int | None = None,
         axis_px: tuple[float, float] | dict[str, tuple[float, float]] | None = None,
         n_modes: int = 28,
+        two_photon: str | bool | None = None,
+        two_photon_frame_ms: float | None = None,
+        z_move_ms: float = 20.0,
     ) -> None:
         self.core = core
         self.slm = slm or core.getSLMDevice()
         if not self.slm:
             raise ValueError("the core has no SLM device; load a config with an SLM")
+        self._counts = FrameCounts()
+        self._counts_lock = threading.Lock()
         self.bench = self._find_bench()
+        self.two_photon = self._find_two_photon(two_photon)
         self.cameras, self.multi_channel = self._find_cameras(cameras)
+        if self.two_photon is not None and self.two_photon in self.cameras:
+            raise ValueError(
+                f"{self.two_photon!r} is the two-photon detector; it cannot also be a focus-stack "
+                "camera (pass cameras=[...] or two_photon=...)"
+            )
+        for name, v in (("two_photon_frame_ms", two_photon_frame_ms), ("z_move_ms", z_move_ms)):
+            if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0 ms, got {v!r}")
+        self._two_photon_frame_ms = None if two_photon_frame_ms is None else float(
+            two_photon_frame_ms)
+        self._z_move_ms = float(z_move_ms)
         if stack_size_px is not None and int(stack_size_px) < 1:
             raise ValueError(f"stack_size_px must be >= 1, got {stack_size_px}")
         self._stack_size = None if stack_size_px is None else int(stack_size_px)
@@ -181,6 +216,38 @@ class Microscope:
         for label in core.getLoadedDevices():
             if label != "Core" and core.getDeviceName(label) == "SimulatedBenchDevice":
                 return str(label)
+        return None
+
+    def _find_two_photon(self, two_photon: str | bool | None) -> str | None:
+        core = self.core
+        loaded = set(core.getLoadedDevicesOfType(DeviceType.Camera))
+        if two_photon is False:
+            return None
+        if isinstance(two_photon, str):
+            if two_photon not in loaded:
+                raise ValueError(
+                    f"two_photon={two_photon!r} is not a loaded camera device "
+                    f"(cameras: {sorted(loaded)})"
+                )
+            return two_photon
+        if two_photon not in (None, True):
+            raise ValueError(
+                f"two_photon must be a camera label, None or False, got {two_photon!r}"
+            )
+        marked = sorted(c for c in loaded if core.hasProperty(c, "ReflaoRole")
+                        and core.getProperty(c, "ReflaoRole") == TWO_PHOTON_ROLE)
+        if len(marked) > 1:
+            raise ValueError(f"several cameras say they are the two-photon detector ({marked}): "
+                             "pass two_photon=<label>")
+        if marked:
+            return marked[0]
+        if TWO_PHOTON_ROLE in loaded:  # the label convention of a real rig's config
+            return TWO_PHOTON_ROLE
+        if two_photon is True:
+            raise ValueError(
+                "no two-photon detector in this config: label it 'TwoPhoton' or pass "
+                f"two_photon=<label> (cameras: {sorted(loaded)})"
+            )
         return None
 
     def _find_cameras(self, cameras: str | Sequence[str] | None) -> tuple[tuple[str, ...], bool]:
@@ -336,6 +403,7 @@ class Microscope:
         f = check_frame(frame, (core.getSLMHeight(self.slm), core.getSLMWidth(self.slm)))
         core.setSLMImage(self.slm, f)
         core.displaySLMImage(self.slm)
+        self._count(slm_displays=1)
         self.wait_for_slm()
 
     def _as_record(self, exc_rad: Any, det_rad: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -409,6 +477,7 @@ class Microscope:
                 except Exception as e:
                     phys = [core.getCameraChannelName(i) for i in range(n)]
                     raise CameraError(f"{label} ({', '.join(phys)})", str(e)) from e
+                self._count(stacks=1, camera_frames=n)
                 for i in range(n):
                     try:
                         img = core.getImage(i)
@@ -418,7 +487,7 @@ class Microscope:
             return
         previous = core.getCameraDevice()
         try:
-            for label in self.cameras:
+            for k, label in enumerate(self.cameras):
                 if core.getCameraDevice() != label:
                     core.setCameraDevice(label)
                 try:
@@ -426,6 +495,8 @@ class Microscope:
                     img = core.getImage()
                 except Exception as e:
                     raise CameraError(label, str(e)) from e
+                # the rig exposes a stack's planes together: one stack, one frame per plane
+                self._count(stacks=int(k == 0), camera_frames=1)
                 yield label, img
         finally:
             if previous and core.getCameraDevice() != previous:
@@ -464,6 +535,80 @@ class Microscope:
                 ", ".join(self.cameras), f"images are {out.dtype}, expected 8-bit (uint8)"
             )
         return out
+
+    # ------------------------------------------------------------------ two-photon detector
+    def _require_two_photon(self) -> str:
+        if self.two_photon is None:
+            raise ValueError(
+                "this microscope has no two-photon detector: add one to the config (a laser-"
+                "scanning two-photon image delivered as a camera labelled 'TwoPhoton', see "
+                "docs/hardware.md) or pass two_photon=<camera label>"
+            )
+        return self.two_photon
+
+    def snap_two_photon(self) -> np.ndarray:
+        """Snap one two-photon frame (``(rows, cols)``, as the detector delivers it).
+
+        The frame shows the sample under the excitation the SLM shows now (:meth:`display`
+        waits until it settled). Counted in :attr:`counts` (``two_photon_frames``).
+
+        Raises
+        ------
+        ValueError
+            Without a two-photon detector (:attr:`two_photon` is ``None``).
+        CameraError
+            When the detector fails or times out.
+        """
+        label = self._require_two_photon()
+        core = self.core
+        with self._camera(label):
+            try:
+                core.snapImage()
+                img = np.asarray(core.getImage())
+            except Exception as e:
+                raise CameraError(label, str(e)) from e
+        self._count(two_photon_frames=1)
+        return img
+
+    @property
+    def two_photon_frame_ms(self) -> float:
+        """Time of one two-photon frame on the rig (milliseconds; see the constructor)."""
+        if self._two_photon_frame_ms is not None:
+            return self._two_photon_frame_ms
+        label = self._require_two_photon()
+        if self.core.hasProperty(label, "FrameTime_ms"):
+            return float(self.core.getProperty(label, "FrameTime_ms"))
+        return float(self.core.getExposure(label))
+
+    # ------------------------------------------------------------------ counts
+    def _count(self, **increments: int) -> None:
+        with self._counts_lock:
+            self._counts = self._counts + FrameCounts(**increments)
+
+    @property
+    def counts(self) -> FrameCounts:
+        """Everything done through this microscope so far (:class:`FrameCounts`)."""
+        return self._counts
+
+    @property
+    def timing(self) -> RigTiming:
+        """The rig's times per action, from the devices (:class:`RigTiming`).
+
+        Settle: the SLM's ``SettleTime_ms`` (0 if it has none); camera exposure: the first
+        stack camera's ``Exposure``; two-photon frame: :attr:`two_photon_frame_ms` (0 without
+        a detector); axial move: the constructor's ``z_move_ms``.
+        """
+        core = self.core
+        settle = (float(core.getProperty(self.slm, "SettleTime_ms"))
+                  if core.hasProperty(self.slm, "SettleTime_ms") else 0.0)
+        exposure = float(core.getExposure(self.cameras[0]))
+        frame = self.two_photon_frame_ms if self.two_photon is not None else 0.0
+        return RigTiming(settle_ms=settle, camera_exposure_ms=exposure,
+                         two_photon_frame_ms=frame, z_move_ms=self._z_move_ms)
+
+    def rig_time_s(self, counts: FrameCounts) -> float:
+        """Seconds a real rig needs for ``counts`` at :attr:`timing`."""
+        return counts.rig_time_s(self.timing)
 
     def acquire(self, coefficients: Iterable[Any]) -> Iterator[np.ndarray]:
         """Display each ``(exc_rad, det_rad)`` pair in turn and yield its focus stack.
@@ -515,6 +660,7 @@ class Microscope:
                     frame, pair = pending.result()
                     core.setSLMImage(self.slm, check_frame(frame, shape))
                     core.displaySLMImage(self.slm)
+                    self._count(slm_displays=1)
                     shown = pair
                     nxt = next(pairs, None)
                     pending = None if nxt is None else pool.submit(draw, nxt)
@@ -543,6 +689,7 @@ class Microscope:
         else:
             core.setPosition(label, float(z_um))
             core.waitForDevice(label)
+        self._count(z_moves=1)
 
     def snap_stacks(self, z_offsets_um: Sequence[float]) -> np.ndarray:
         """Focus stacks at several axial positions, ``(Z, P, M, M)`` uint8.
@@ -662,6 +809,7 @@ class Microscope:
             "slm": self.slm,
             "cameras": list(self.cameras),
             "multi_channel": self.multi_channel,
+            "two_photon": self.two_photon,
             "bench": self.bench,
             "stack_shape": list(self.stack_shape),
             "axis_px": {k: list(v) for k, v in self._axis.items()},

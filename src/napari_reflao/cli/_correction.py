@@ -5,16 +5,19 @@ Each drives the microscope of a Micro-Manager config (the simulated rig by defau
 
 from __future__ import annotations
 
+import sys
 from typing import TYPE_CHECKING, Any
 
 from napari_reflao.cli._common import (
     EXIT_OK,
+    Progress,
     finite_float,
     float_above,
     float_at_least,
     int_at_least,
     output_dir,
     print_json,
+    progress_wanted,
 )
 
 if TYPE_CHECKING:
@@ -49,7 +52,11 @@ def _add_demo(subparsers: Any) -> None:
             "at --scale; --guide-star: guide stars and beads in agarose under the layer), "
             "acquires reflected focus stacks through the devices, predicts with the shipped "
             "network, corrects the excitation on the SLM and validates by two-photon physics: "
-            "prints Strehl ratio and two-photon signal before/after and writes figures."
+            "prints Strehl ratio and two-photon signal before/after and writes a figure named "
+            "after the mode (OUT/demo-mirror.png, OUT/demo-guide-star.png). In mirror mode the "
+            "default (--method auto) is the hybrid correction when the config has a two-photon "
+            "detector (the simulated rig does): the network for the even modes, two-photon "
+            "frames for the odd ones a mirror hides; every frame is counted."
         ),
     )
     p.add_argument("--seed", type=int, default=0, metavar="K", help="sample seed (default 0)")
@@ -63,10 +70,15 @@ def _add_demo(subparsers: Any) -> None:
                    help="model file or shipped name (default network2, or network3)")
     _add_config_option(p)
     p.add_argument("--z-offsets-um", type=finite_float, nargs="*", default=[-2.0, 0.0, 2.0],
-                   metavar="Z", help="reflector positions whose predictions are averaged "
-                   "(default -2 0 2; none: one stack at focus)")
+                   metavar="Z", help="--method network: reflector positions whose predictions "
+                   "are averaged (default -2 0 2; none: one stack at focus)")
+    p.add_argument("--method", choices=("auto", "network", "hybrid"), default="auto",
+                   help="auto (default): the best on the benchmark for the hardware present "
+                        "(mirror + two-photon detector: hybrid; else network); network: the "
+                        "network alone (mirror mode: the even modes only)")
     p.add_argument("--out", default="out/demo", metavar="DIR", type=output_dir("--out"),
-                   help="figures (default out/demo)")
+                   help="folder of the figure, demo-mirror.png or demo-guide-star.png: one per "
+                        "mode (default out/demo)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_demo)
 
@@ -74,16 +86,19 @@ def _add_demo(subparsers: Any) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from napari_reflao.demo import run_demo
 
-    res = run_demo(
-        seed=args.seed,
-        scale=args.scale,
-        layer_distance_um=args.layer_distance_um,
-        guide_star=args.guide_star,
-        model=args.model,
-        config=args.config,
-        z_offsets_um=tuple(args.z_offsets_um),
-        out=args.out,
-    )
+    with Progress(progress_wanted(args), desc="demo", unit="step") as progress:
+        res = run_demo(
+            seed=args.seed,
+            scale=args.scale,
+            layer_distance_um=args.layer_distance_um,
+            guide_star=args.guide_star,
+            model=args.model,
+            config=args.config,
+            z_offsets_um=tuple(args.z_offsets_um),
+            out=args.out,
+            progress=progress,
+            method=args.method,
+        )
     d = res.to_dict()
     if args.json:
         print_json(d)
@@ -97,10 +112,36 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             f"  RMS wavefront      {res.rms_before_rad:.2f} -> {res.rms_after_rad:.2f} rad "
             f"(residual even {res.residual_rms_even_rad:.2f}, odd {res.residual_rms_odd_rad:.2f})\n"
             f"  focus stacks used  {res.stacks_used} ({res.frames_used} camera frames)\n"
-            f"  figures            {', '.join(res.figures) or '-'}\n"
+            f"  two-photon frames  {res.two_photon_frames}\n"
+            f"  frames in all      {res.frames_total} ({res.rig_time_s:.1f} s on a rig at 100 ms "
+            "a two-photon frame)\n"
+            + _demo_modes_text(res)
+            + f"  target             {_demo_target_text(res)}\n"
+            f"  figure             {', '.join(res.figures) or '-'}\n"
             f"  elapsed            {res.elapsed_s:.1f} s"
         )
     return EXIT_OK
+
+
+def _demo_modes_text(res: Any) -> str:
+    """Which modes the network set, which were searched or left alone (lines, or "")."""
+    if res.method == "hybrid":
+        return ("  method             hybrid: the network for the even modes, the odd ones "
+                f"searched on two-photon frames ({' '.join(f'Z{j}' for j in res.searched)})\n")
+    if res.left_alone:
+        return ("  method             network alone; left alone (a reflected stack cannot see "
+                f"them): {' '.join(f'Z{j}' for j in res.left_alone)}\n")
+    return f"  method             {res.method}\n"
+
+
+def _demo_target_text(res: Any) -> str:
+    """Issue 16's target, met or by how much it was missed."""
+    from napari_reflao.demo import TARGET_FRAMES, TARGET_TWO_PHOTON
+
+    goal = f"two-photon signal >= {TARGET_TWO_PHOTON:g} with <= {TARGET_FRAMES} frames"
+    if res.meets_target:
+        return f"{goal}: met ({res.two_photon_after:.2f} with {res.frames_total} frames)"
+    return (f"{goal}: missed ({res.two_photon_after:.2f} with {res.frames_total} frames)")
 
 
 def _add_correct(subparsers: Any) -> None:
@@ -110,13 +151,26 @@ def _add_correct(subparsers: Any) -> None:
         description=(
             "Loads a Micro-Manager config, acquires reflected focus stacks, predicts with a "
             "network (mirror mode: network1/2; --guide-star: network3 mapped to the excitation "
-            "path) and displays the negated excitation prediction on the SLM; or runs classical "
-            "modal sensorless AO (--method sensorless; on the simulated rig the two-photon "
-            "signal is computed by the bench, on a real rig use the API with your PMT)."
+            "path) and displays the negated excitation prediction on the SLM (mirror mode: "
+            "only the even modes a reflected stack can see, unless --all-modes); or runs "
+            "classical modal sensorless AO on the config's two-photon detector (--method "
+            "sensorless), or the hybrid: one network shot for the even modes, a short search "
+            "of the odd ones on the two-photon detector (--method hybrid). Every camera and "
+            "two-photon frame is counted, with the time a real rig needs for them."
         ),
     )
     _add_config_option(p)
-    p.add_argument("--method", choices=("network", "sensorless"), default="network")
+    p.add_argument("--method", choices=("network", "sensorless", "hybrid"), default="network",
+                   help="network (default), sensorless (needs a two-photon detector) or hybrid "
+                        "(mirror mode, needs a two-photon detector; docs/correction.md)")
+    p.add_argument("--all-modes", action="store_true",
+                   help="--method network in mirror mode: apply every mode, also the odd ones "
+                        "a reflected stack cannot see (default: leave them as they are)")
+    p.add_argument("--max-frames", type=int_at_least(10), default=45, metavar="F",
+                   help="--method hybrid: camera and two-photon frames in all (default 45)")
+    p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
+                   help="--method hybrid: the search of the blind modes (default curvature: "
+                        "N+2 frames a round with a calibrated curvature)")
     p.add_argument("--model", default=None, metavar="M",
                    help="model file or shipped name (default network2, or network3)")
     p.add_argument("--guide-star", action="store_true",
@@ -129,12 +183,20 @@ def _add_correct(subparsers: Any) -> None:
                    help="average the predictions of stacks at these reflector offsets")
     p.add_argument("--closed-loop", type=int_at_least(0), default=0, metavar="N",
                    help="up to N closed-loop iterations (default 0: one correction)")
-    p.add_argument("--rounds", type=int, default=2, metavar="R",
-                   help="--method sensorless: rounds of 2N+1 measurements (default 2)")
+    p.add_argument("--rounds", type=int, default=None, metavar="R",
+                   help="--method sensorless: rounds of 2N+1 measurements (default 2); "
+                        "--method hybrid: rounds of its search (default 3)")
     p.add_argument("--sample-seed", type=int, default=None, metavar="K",
-                   help="simulated rig: first put a random layer (seed K) on the bench")
-    p.add_argument("--sample-scale", type=float_at_least(0), default=0.25, metavar="S",
-                   help="simulated rig: strength of that layer (recipe x S, default 0.25)")
+                   help="simulated rig: first put a random layer (seed K) 0.5 mm above the "
+                        "reflector on the bench (default: when the bench holds no aberration, "
+                        "the demo's sample, seed 0)")
+    p.add_argument("--sample-scale", type=float_at_least(0), default=None, metavar="S",
+                   help="simulated rig: strength of that layer (recipe x S, default 0.25; "
+                        "0: no aberration)")
+    p.add_argument("--revert-if-worse", action="store_true",
+                   help="--method network: if the stacks acquired after the correction predict "
+                        "a larger residual than before it, display what the SLM showed before "
+                        "(default: keep the correction and warn)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_correct)
 
@@ -156,20 +218,91 @@ def _bench_or_none(mic: Any) -> Any:
         return None
 
 
+# the sample `reflao demo` draws by default (its --seed, --scale, --layer-distance-um)
+_DEMO_SAMPLE = {"seed": 0, "scale": 0.25, "layer_distance_um": 500.0}
+
+
+def _put_sample(mic: Any, bench: Any, args: argparse.Namespace) -> dict[str, Any] | None:
+    """Put the sample of ``correct`` on the simulated bench; a description of it.
+
+    ``--sample-seed`` / ``--sample-scale`` draw that layer. Without them, a bench that holds no
+    aberration (the default config's: correcting it can only make it worse) gets the demo's
+    sample, and says so; an aberration the config put on the bench is kept. A real rig
+    (``bench`` is ``None``) has the sample under its objective: ``None``.
+    """
+    import numpy as np
+
+    given = args.sample_seed is not None or args.sample_scale is not None
+    if bench is None:
+        if given:
+            raise ValueError("--sample-seed and --sample-scale need the simulated rig (a bench "
+                             "device): on a real rig the sample is what lies under the objective")
+        return None
+    from napari_reflao.demo import set_bench_sample
+
+    s = bench.sample
+    aberrated = any(c is not None and np.any(np.asarray(c) != 0)
+                    for c in (s.layer_rad, s.exc_rad, s.det_rad))
+    if aberrated and not given:
+        return {"source": "bench", "reflector": mic.core.getProperty(mic.bench, "Reflector")}
+    seed = _DEMO_SAMPLE["seed"] if args.sample_seed is None else args.sample_seed
+    scale = _DEMO_SAMPLE["scale"] if args.sample_scale is None else args.sample_scale
+    set_bench_sample(mic, guide_star=args.guide_star, scale=scale, seed=seed,
+                     layer_distance_um=_DEMO_SAMPLE["layer_distance_um"])
+    return {"source": "options" if given else "default", "seed": seed, "scale": scale,
+            "layer_distance_um": _DEMO_SAMPLE["layer_distance_um"],
+            "reflector": mic.core.getProperty(mic.bench, "Reflector")}
+
+
+_REFLECTORS = {"Mirror": "a mirror", "Beads on mirror": "beads on a mirror",
+               "Beads in agarose": "guide stars and beads in agarose"}
+
+
+def _sample_text(sample: dict[str, Any]) -> str:
+    """One line on the sample ``correct`` worked on (simulated rig)."""
+    reflector = _REFLECTORS.get(sample["reflector"], sample["reflector"])
+    if sample["source"] == "bench":
+        return f"sample: the aberration the config put on the bench ({reflector})"
+    layer = (f"a layer {sample['layer_distance_um']:g} um above {reflector}, recipe x "
+             f"{sample['scale']:g}, seed {sample['seed']}" if sample["scale"] > 0 else
+             f"{reflector}, no aberration (--sample-scale 0)")
+    if sample["source"] == "default":
+        return (f"sample: the bench held no aberration, so the demo's sample was put on it: "
+                f"{layer} (choose one with --sample-seed K --sample-scale S; 0: none)")
+    return f"sample: {layer}"
+
+
+def _residual_rad(c: Any) -> float:
+    """RMS over Z2..ZJ (radians) of an estimate: the aberration the network still sees."""
+    import numpy as np
+
+    return float(np.sqrt(np.sum(np.asarray(c, dtype=float)[1:] ** 2)))
+
+
+def _check_correction(corr: Any, z: Any, before_rad: float) -> dict[str, Any]:
+    """Acquire again after a correction: its predicted residual against the one before it.
+
+    The stacks are the instrument's own signal (any rig): a residual that grew says the
+    correction made things worse.
+    """
+    est = corr.estimate(corr.acquire(z))
+    return {"predicted_residual_before_rad": before_rad,
+            "predicted_residual_after_rad": _residual_rad(est.exc_rad),
+            "check_stacks": max(1, est.n_stacks)}
+
+
 def _cmd_correct(args: argparse.Namespace) -> int:
     import time
 
     t0 = time.perf_counter()
+    if args.revert_if_worse and args.method != "network":
+        raise ValueError("--revert-if-worse applies to --method network: its check is the "
+                         "predicted residual of the reflected stacks")
     mic = _open_microscope(args.config)
     try:
         bench = _bench_or_none(mic)
-        if args.sample_seed is not None:
-            if bench is None:
-                raise ValueError("--sample-seed needs the simulated rig (a bench device)")
-            from napari_reflao.demo import set_bench_sample
-
-            set_bench_sample(mic, guide_star=args.guide_star, scale=args.sample_scale,
-                             seed=args.sample_seed, layer_distance_um=500.0)
+        sample = _put_sample(mic, bench, args)
+        warnings: list[str] = []
         truth = None
         if bench is not None:
             from napari_reflao.truth import BenchTruth
@@ -177,59 +310,140 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             truth = BenchTruth(bench)
 
         out: dict[str, Any] = {"method": args.method}
-        if args.method == "sensorless":
-            if truth is None:
+        if sample is not None:
+            out["sample"] = sample
+        counted = mic.counts  # every frame from here on is the correction's
+        if args.method in ("sensorless", "hybrid"):
+            if mic.two_photon is None:
                 raise ValueError(
-                    "modal sensorless AO needs a two-photon signal: the simulated rig computes "
-                    "it; on a real rig call napari_reflao.correction.modal_sensorless(measure) "
-                    "with your PMT signal"
+                    f"--method {args.method} needs a two-photon detector in the config (a "
+                    "laser-scanning two-photon image delivered as a camera labelled "
+                    "'TwoPhoton', see docs/hardware.md); without one use --method network"
                 )
+            from napari_reflao.correction import TwoPhotonSignal
+
+            signal = TwoPhotonSignal(mic)
+            out["two_photon_detector"] = mic.two_photon
+        if args.method == "sensorless":
             from napari_reflao.correction import modal_sensorless
 
-            def measure(c: Any) -> float:
-                mic.display(c, None)
-                return truth(c).two_photon
-
-            res = modal_sensorless(measure, 28, bias_rad=0.5, rounds=args.rounds)
+            res = modal_sensorless(signal, 28, bias_rad=0.5,
+                                   rounds=2 if args.rounds is None else args.rounds)
+            mic.display(res.correction_rad, mic.det_rad)  # it may end on a rejected probe
             correction = res.correction_rad
             out.update(measurements=res.measurements, stacks_used=0)
-        else:
-            from napari_reflao.correction import Corrector, load_matrix
+        elif args.method == "hybrid":
+            from napari_reflao.correction import Corrector, hybrid_correct
 
-            matrix = load_matrix(args.matrix) if args.matrix else None
             corr = Corrector.from_model(
                 mic, args.model or ("network3" if args.guide_star else "network2"),
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
-                matrix=matrix,
             )
+            hyb = hybrid_correct(corr, signal, z_offsets_um=args.z_offsets_um or None,
+                                 search=args.search, max_frames=args.max_frames,
+                                 rounds=3 if args.rounds is None else args.rounds)
+            correction = hyb.correction_rad
+            out.update(stacks_used=hyb.counts.stacks, measurements=hyb.search.measurements,
+                       network_modes=list(hyb.network_modes),
+                       search_modes=list(hyb.search_modes), search=args.search,
+                       metric_history=hyb.metric_history)
+        else:
+            from napari_reflao.correction import Corrector, load_matrix, visible_modes
+
+            matrix = load_matrix(args.matrix) if args.matrix else None
+            mode = "guide_star" if args.guide_star else "mirror"
+            # mirror mode: one stack cannot see the odd modes, and applying the network's guess
+            # of them adds error (docs/correction.md): leave them, and say so
+            modes = None if args.all_modes or mode != "mirror" else visible_modes(mode)
+            corr = Corrector.from_model(
+                mic, args.model or ("network3" if args.guide_star else "network2"),
+                mode=mode, mapping=args.mapping, matrix=matrix, modes=modes,
+            )
+            if modes is not None:
+                out["left_alone"] = [j for j in range(2, corr.n_modes + 1) if j not in modes]
             z = args.z_offsets_um or None
+            start = (corr.exc_rad, corr.det_rad)  # what --revert-if-worse puts back
             if args.closed_loop > 0:
-                loop = corr.closed_loop(args.closed_loop, z_offsets_um=z)
+                with Progress(progress_wanted(args), desc="closed loop",
+                              unit="iteration") as progress:
+                    loop = corr.closed_loop(args.closed_loop, z_offsets_um=z, progress=progress)
                 out.update(stacks_used=loop.stacks_used, iterations=loop.iterations,
                            predicted_residual_rms_rad=loop.residual_rms_rad)
+                first = loop.residual_rms_rad[0]
             else:
                 est = corr.correct(z)
                 out.update(stacks_used=max(1, est.n_stacks))
+                first = _residual_rad(est.exc_rad)
             correction = corr.exc_rad
+            out.update(_check_correction(corr, z, first), reverted=False)
+            if out["predicted_residual_after_rad"] > first:
+                undo = ("it is taken off again (--revert-if-worse): the SLM shows what it "
+                        "showed before" if args.revert_if_worse else
+                        "it stays on the SLM (--revert-if-worse takes such a correction off)")
+                warnings.append(
+                    f"the predicted residual grew from {first:.3f} to "
+                    f"{out['predicted_residual_after_rad']:.3f} rad RMS after the correction "
+                    f"(the reflected stacks say it made the focus worse): {undo}"
+                )
+                if args.revert_if_worse:
+                    mic.display(*start)
+                    out["reverted"] = True
         out["correction_rad"] = [float(v) for v in correction]
         if truth is not None:
             before, after = truth(None), truth(correction)
             out.update(strehl_before=before.strehl, strehl_after=after.strehl,
                        two_photon_before=before.two_photon, two_photon_after=after.two_photon)
+            if after.strehl < before.strehl:
+                kept = "taken off again" if out.get("reverted") else "displayed"
+                warnings.append(
+                    f"on the simulated rig the bench's true optics say the correction "
+                    f"({kept}) lowers the Strehl ratio from {before.strehl:.3f} to "
+                    f"{after.strehl:.3f}"
+                )
+        used = mic.counts - counted
+        out.update(camera_frames=used.camera_frames, two_photon_frames=used.two_photon_frames,
+                   frames=used.frames, rig_time_s=mic.rig_time_s(used),
+                   counts=used.to_dict(mic.timing))
+        out["warnings"] = warnings
         out["elapsed_s"] = time.perf_counter() - t0
     finally:
         mic.close()
+    for warning in warnings:  # on stderr whatever the output, so a pipe does not hide them
+        print(f"reflao correct: warning: {warning}", file=sys.stderr)
     if args.json:
         print_json(out)
     else:
-        print(f"correction ({out['method']}) displayed on the excitation half:")
+        if sample is not None:
+            print(_sample_text(sample))
+        if out.get("reverted"):
+            print(f"correction ({out['method']}) computed, then taken off the SLM again:")
+        else:
+            print(f"correction ({out['method']}) displayed on the excitation half:")
         print("  Z2..Z28 rad: " + " ".join(f"{v:+.2f}" for v in out["correction_rad"][1:]))
+        if "predicted_residual_after_rad" in out:
+            print(f"  predicted residual {out['predicted_residual_before_rad']:.3f} -> "
+                  f"{out['predicted_residual_after_rad']:.3f} rad RMS (from the reflected "
+                  "stacks)")
         if "strehl_before" in out:
             print(f"  Strehl {out['strehl_before']:.3f} -> {out['strehl_after']:.3f}, "
                   f"two-photon signal {out['two_photon_before']:.3f} -> "
                   f"{out['two_photon_after']:.3f} (simulated rig)")
-        print(f"  {out.get('stacks_used', 0)} focus stacks, "
-              f"{out.get('measurements', 0)} metric measurements, {out['elapsed_s']:.1f} s")
+        if out.get("left_alone"):
+            print("  left alone (a reflected stack cannot see them; --method hybrid measures "
+                  "them on a two-photon detector, --all-modes applies the network's guess): "
+                  + " ".join(f"Z{j}" for j in out["left_alone"]))
+        if "search_modes" in out:
+            print("  from the network: " + " ".join(f"Z{j}" for j in out["network_modes"])
+                  + "; searched on the two-photon signal: "
+                  + " ".join(f"Z{j}" for j in out["search_modes"]))
+        check = f" (+{out['check_stacks']} to check it)" if "check_stacks" in out else ""
+        n = out.get("stacks_used", 0)
+        t = out["counts"]["timing_ms"]
+        print(f"  {n} focus stack{'s' if n != 1 else ''}{check}: {out['camera_frames']} camera "
+              f"frames; {out['two_photon_frames']} two-photon frames; {out['frames']} frames in "
+              f"all, {out['rig_time_s']:.1f} s on a rig ({t['two_photon_frame_ms']:g} ms a "
+              f"two-photon frame, {t['settle_ms']:g} ms SLM settle); {out['elapsed_s']:.1f} s "
+              "here")
     return EXIT_OK
 
 
@@ -258,16 +472,20 @@ def _add_calibrate(subparsers: Any) -> None:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
+    import time
     from dataclasses import asdict
     from pathlib import Path
 
     from napari_reflao.correction import centre_slm_half, measure_correspondence, save_matrix
     from napari_reflao.figures import matrix_figure
 
+    t0 = time.perf_counter()
     mic = _open_microscope(args.config)
     try:
         if args.what == "centre":
-            out: dict[str, Any] = asdict(centre_slm_half(mic, args.half))
+            with Progress(progress_wanted(args), desc=f"centre {args.half}",
+                          unit="stack") as progress:
+                out: dict[str, Any] = asdict(centre_slm_half(mic, args.half, progress=progress))
         else:
             from napari_reflao.network import load_model, predict, resolve_model_path
 
@@ -281,8 +499,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             def predict_det(stacks: Any) -> Any:
                 return predict(net, spec, stacks)["det"]
 
-            m, _, _ = measure_correspondence(mic, predict_det, args.modulations,
-                                             n_modes=spec.n_modes)
+            with Progress(progress_wanted(args), desc="matrix", unit="stack") as progress:
+                m, _, _ = measure_correspondence(mic, predict_det, args.modulations,
+                                                 n_modes=spec.n_modes, progress=progress)
             folder = Path(args.out)
             folder.mkdir(parents=True, exist_ok=True)
             path = save_matrix(m, folder / "matrix.json", {"model": str(args.model),
@@ -292,11 +511,38 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                    "diagonal": [float(v) for v in m.diagonal()]}
     finally:
         mic.close()
+    out["elapsed_s"] = time.perf_counter() - t0
     if args.json:
         print_json(out)
     else:
-        for k, v in out.items():
-            print(f"  {k:18s} {v}")
+        print(_calibration_text(args, out))
     return EXIT_OK
+
+
+def _calibration_text(args: argparse.Namespace, out: dict[str, Any]) -> str:
+    """The table of ``calibrate``: pixels to 0.1 px, ratios to 0.01, with their units."""
+    if args.what == "centre":
+        half = "excitation" if out["half"] == "exc" else "detection"
+        (x, y), (dx, dy) = out["centre_px"], out["moved_px"]
+        return (
+            f"SLM centring of the {half} half: {out['stacks_used']} focus stacks, "
+            f"{out['elapsed_s']:.1f} s\n"
+            f"  pupil centre  x {x:.1f} px, y {y:.1f} px (SLM pixels in the half's window; "
+            "set on the SLM device)\n"
+            f"  moved by      x {dx:+.1f} px, y {dy:+.1f} px\n"
+            f"  asymmetry     {out['asymmetry_before']:.3f} -> {out['asymmetry_after']:.3f} "
+            "(of the in-focus image; 0 = point-symmetric)"
+        )
+    diagonal = out["diagonal"][1:]
+    rows = [" ".join(f"{v:+.2f}" for v in diagonal[k:k + 14]) for k in range(0, len(diagonal), 14)]
+    return "\n".join([
+        f"correspondence matrix from {args.modulations} excitation modulations read by "
+        f"{args.model}, {out['elapsed_s']:.1f} s",
+        f"  matrix        {out['matrix']}",
+        f"  figure        {out['figure']}",
+        f"  diagonal      Z2..Z{len(diagonal) + 1}, detection rad per excitation rad (a "
+        "mirror's: +1 for even m, -1 for odd m):",
+        *(f"                {row}" for row in rows),
+    ])
 
 

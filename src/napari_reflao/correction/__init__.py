@@ -8,6 +8,16 @@
 - **Modal sensorless AO** (``_sensorless``): :func:`modal_sensorless` maximises a scalar metric
   (e.g. the two-photon signal) with ``2N + 1`` measurements per round: the classical baseline,
   and the fallback where there is no reflection to sense.
+- **Two-photon signal** (``_twophoton``): :class:`TwoPhotonSignal` is the sensorless metric
+  from the instrument's two-photon detector (the frame's mean above dark, proportional to the
+  two-photon signal of a plane), counted by the microscope.
+- **Searches with a calibrated curvature** (``_search``): :func:`curvature_sensorless`
+  (``N + 2`` frames a round) and :func:`model_sensorless`; :func:`calibrate_curvature` measures
+  the curvature once.
+- **Hybrid correction** (``_hybrid``): :func:`hybrid_correct` takes one network shot for the
+  modes a reflected stack can see (:func:`visible_modes`: the even ones on a mirror) and
+  searches the blind ones (:data:`BLIND_MODES`) on the two-photon signal; :func:`apply_visible`
+  is mirror mode without a two-photon detector (the modes a stack cannot see left alone).
 - **Calibration** (``_calibration``): :func:`centre_slm_half` centres an SLM half on the pupil;
   :func:`measure_correspondence` measures the excitation<->detection matrix the guide-star mode
   can use (:func:`save_matrix`, :func:`load_matrix`).
@@ -27,6 +37,18 @@ from napari_reflao.correction._calibration import (
     measure_correspondence,
     save_matrix,
 )
+from napari_reflao.correction._hybrid import (
+    BLIND_MODES,
+    DEFAULT_CURVATURE,
+    SEARCHES,
+    HybridResult,
+    apply_visible,
+    blind_modes,
+    calibrate_blind_curvature,
+    hybrid_correct,
+    mask_estimate,
+    visible_modes,
+)
 from napari_reflao.correction._network import (
     GUIDE_STAR_MAPPINGS,
     Corrector,
@@ -37,25 +59,55 @@ from napari_reflao.correction._network import (
     check_stack,
     excitation_from_detection,
 )
+from napari_reflao.correction._search import (
+    CurvatureCalibration,
+    calibrate_curvature,
+    curvature_sensorless,
+    model_sensorless,
+)
 from napari_reflao.correction._sensorless import SensorlessResult, modal_sensorless
+from napari_reflao.correction._twophoton import (
+    DarkFrameError,
+    TwoPhotonMicroscope,
+    TwoPhotonSignal,
+    frame_metric,
+)
 
 __all__ = [
+    "BLIND_MODES",
+    "DEFAULT_CURVATURE",
     "GUIDE_STAR_MAPPINGS",
+    "SEARCHES",
     "CentringResult",
     "Corrector",
+    "CurvatureCalibration",
+    "DarkFrameError",
     "Estimate",
+    "HybridResult",
     "LoopResult",
     "Predictor",
     "SensorlessResult",
     "StackMicroscope",
+    "TwoPhotonMicroscope",
+    "TwoPhotonSignal",
+    "apply_visible",
     "asymmetry",
+    "blind_modes",
+    "calibrate_blind_curvature",
+    "calibrate_curvature",
     "centre_slm_half",
     "centre_symmetric_pattern",
     "check_stack",
     "correspondence_matrix",
+    "curvature_sensorless",
     "excitation_from_detection",
+    "frame_metric",
+    "hybrid_correct",
     "load_matrix",
+    "mask_estimate",
     "measure_correspondence",
     "modal_sensorless",
+    "model_sensorless",
     "save_matrix",
+    "visible_modes",
 ]

@@ -237,6 +237,12 @@ class Corrector:
         Length ``J`` of the coefficient vectors.
     outputs
         The predictor's outputs (``"exc"``, ``"det"``).
+    modes
+        Noll indices the excitation corrections change (``None``: all). In mirror mode a
+        stack cannot see the odd-m modes (docs/sensing.md) and applying the network's guess
+        of them adds error: pass :func:`~napari_reflao.correction.visible_modes` to leave
+        them as the SLM shows them (what ``reflao correct`` does without a two-photon
+        detector). The detection half, when corrected, gets every mode.
     """
 
     def __init__(
@@ -249,6 +255,7 @@ class Corrector:
         matrix: np.ndarray | None = None,
         n_modes: int = 28,
         outputs: Sequence[str] = ("exc", "det"),
+        modes: Sequence[int] | None = None,
     ) -> None:
         if mode not in ("mirror", "guide_star"):
             raise ValueError(f"mode must be 'mirror' or 'guide_star', got {mode!r}")
@@ -267,6 +274,7 @@ class Corrector:
         self.mapping = mapping
         self.matrix = matrix
         self.n_modes = n_modes
+        self.modes = None if modes is None else tuple(int(j) for j in modes)
         self._undo: list[tuple[np.ndarray, np.ndarray]] = []  # (exc, det) shown before each step
 
     @property
@@ -355,15 +363,17 @@ class Corrector:
         """Display the correction for ``estimate`` on top of what is displayed; return it.
 
         The excitation half gets ``current - gain * estimate.exc_rad`` (the estimate already
-        contains the current correction); with ``detection=True`` the detection half is
-        corrected likewise. The previous state is kept for :meth:`revert`.
+        contains the current correction) in the modes :attr:`modes` names (all by default);
+        with ``detection=True`` the detection half is corrected likewise. The previous state is
+        kept for :meth:`revert`.
         """
         if not (math.isfinite(gain) and 0 < gain <= 1.5):
             raise ValueError(f"gain must be in (0, 1.5], got {gain}")
         exc, det = self.exc_rad, self.det_rad
         n = max(exc.size, det.size)
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
-        new_exc = exc - gain * coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad")
+        new_exc = exc - gain * self._applied(coefficient_vector(estimate.exc_rad, n,
+                                                                "estimate.exc_rad"))
         new_det = det.copy()
         if detection:
             if estimate.det_rad is None:
@@ -386,6 +396,15 @@ class Corrector:
         self.microscope.display(None, None)
         self._undo.append(previous)
 
+    def _applied(self, exc_rad: np.ndarray) -> np.ndarray:
+        """``exc_rad`` with the modes outside :attr:`modes` zeroed (a copy)."""
+        if self.modes is None:
+            return np.array(exc_rad, dtype=float)
+        keep = np.zeros(np.size(exc_rad), dtype=bool)
+        idx = [j - 1 for j in self.modes if 1 <= j <= keep.size]
+        keep[idx] = True
+        return np.where(keep, exc_rad, 0.0)
+
     def correct(
         self, z_offsets_um: Sequence[float] | None = None, *, detection: bool = False
     ) -> Estimate:
@@ -406,7 +425,8 @@ class Corrector:
     ) -> LoopResult:
         """Iterate acquire -> predict -> correct until the predicted residual stops falling.
 
-        The predicted residual after a correction is the RMS (Z2..ZJ) of ``estimate - displayed``:
+        The predicted residual after a correction is the RMS (Z2..ZJ; only :attr:`modes` when
+        set) of ``estimate - displayed``:
         the aberration the network still sees. The loop stops when it falls by less than
         ``min_improvement`` (relative), keeping the better of the last two states.
 
@@ -435,7 +455,7 @@ class Corrector:
             stacks += est.n_stacks or 1
             if detection is None:
                 detection = self.mode == "mirror" and est.det_rad is not None
-            residual = _rms(est.exc_rad)
+            residual = _rms(self._applied(est.exc_rad))
             if residuals and residual > residuals[-1] * (1 - min_improvement):
                 if residual > residuals[-1]:
                     self.revert()  # the last update made it worse

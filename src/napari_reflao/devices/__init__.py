@@ -3,8 +3,12 @@
 - :class:`SimulatedBench` -- plain Python: renders camera images from the SLM frames displayed.
 - :class:`SimulatedBenchDevice`, :class:`SimulatedSLM`, :class:`SimulatedCamera` -- UniMMCore
   devices (``#py pyDevice`` lines of ``mm_config/reflao_sim.cfg``) sharing one bench.
+- :class:`SimulatedTwoPhotonDetector` -- the two-photon image of the bench's beads under the
+  excitation the SLM shows, as a camera (``TwoPhoton`` in ``reflao_sim.cfg``).
 - :class:`MeadowlarkSLM` -- the real SLM through the Blink SDK (``mm_config/reflao_rig.cfg``).
 - :func:`load_config` -- load a config, reporting bad lines as ``file:line: problem``.
+- :func:`announce_current_devices` -- tell the core's listeners which Python devices are
+  its camera, SLM, ... (UniMMCore announces them as ``""``; :func:`load_config` calls it).
 
 Import from here, not from the underscore modules.
 """
@@ -18,8 +22,10 @@ from napari_reflao.devices._bench import (
     symmetry_breaking,
 )
 from napari_reflao.devices._config import (
+    DEVICE_ROLES,
     ConfigError,
     ConfigProblem,
+    announce_current_devices,
     load_config,
     validate_config,
 )
@@ -30,13 +36,16 @@ from napari_reflao.devices._sim_devices import (
     SimulatedSLM,
     bench_of,
 )
+from napari_reflao.devices._sim_two_photon import TWO_PHOTON_ROLE, SimulatedTwoPhotonDetector
 from napari_reflao.devices._slm_base import GEOMETRY_PROPERTIES, ReflaoSLM
 
 __all__ = [
     "ABERRATION_PARITIES",
+    "DEVICE_ROLES",
     "GEOMETRY_PROPERTIES",
     "REFLECTORS",
     "SYMMETRY_BREAKING",
+    "TWO_PHOTON_ROLE",
     "ConfigError",
     "ConfigProblem",
     "MeadowlarkSLM",
@@ -45,6 +54,8 @@ __all__ = [
     "SimulatedBenchDevice",
     "SimulatedCamera",
     "SimulatedSLM",
+    "SimulatedTwoPhotonDetector",
+    "announce_current_devices",
     "bench_of",
     "bench_sample",
     "find_blink_sdk",

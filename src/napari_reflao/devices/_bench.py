@@ -45,6 +45,7 @@ import numpy as np
 
 from napari_reflao._blas import one_blas_thread
 from napari_reflao.optics import (
+    BeadField,
     CameraModel,
     ForwardModel,
     Imperfections,
@@ -52,6 +53,7 @@ from napari_reflao.optics import (
     Registration,
     Sample,
     parity_vector,
+    scanned_two_photon_image,
 )
 from napari_reflao.optics.spectra import SPECTRA, sample_aberration
 from napari_reflao.slm import SLMLayout, check_frame
@@ -354,6 +356,9 @@ class SimulatedBench:
         self._samplers: tuple[_HalfSampler, _HalfSampler] | None = None
         self._cache: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()
         self._dark: dict[tuple[Any, ...], np.ndarray] = {}
+        self._beads: BeadField | None = None
+        self._bead_map: np.ndarray | None = None
+        self._tp_cache: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -399,6 +404,25 @@ class SimulatedBench:
         with self._lock:
             self._sample = value
             self._invalidate(model=False)
+
+    @property
+    def beads(self) -> BeadField | None:
+        """The fluorescent beads in the focal plane (``None``: nothing fluoresces).
+
+        What the two-photon detector images (:meth:`two_photon_frame`); the reflected-light
+        cameras do not see them (their reflection is outshone by the mirror's, see
+        :func:`bench_sample`).
+        """
+        return self._beads
+
+    @beads.setter
+    def beads(self, value: BeadField | None) -> None:
+        if value is not None and not isinstance(value, BeadField):
+            raise TypeError(f"beads must be a BeadField or None, got {type(value).__name__}")
+        with self._lock:
+            if value != self._beads:
+                self._beads = value
+                self._bead_map = None
 
     @property
     def layout(self) -> SLMLayout:
@@ -447,6 +471,8 @@ class SimulatedBench:
     def _invalidate(self, *, model: bool) -> None:
         self._config_version += 1
         self._cache.clear()
+        self._tp_cache.clear()
+        self._bead_map = None  # its lattice follows the pupil grid
         if model:
             self._model = None
             self._samplers = None
@@ -522,6 +548,7 @@ class SimulatedBench:
             self._display_s = now
             self._frame_version += 1
             self._cache.clear()
+            self._tp_cache.clear()
             if self.prerender:
                 try:
                     self._intensity_for(self._frame_version, _SETTLE_BUCKETS, 1.0)
@@ -738,6 +765,96 @@ class SimulatedBench:
         out[r0 : r0 + m, c0 : c0 + m] = img
         return out
 
+    # ------------------------------------------------------------------ two-photon detector
+    @property
+    def two_photon_shape(self) -> tuple[int, int]:
+        """Shape ``(2N, 2N)`` of a two-photon frame: one focal period at ``lambda / 4 NA``."""
+        size = 2 * int(self._params.pupil_size_px)
+        return (size, size)
+
+    def two_photon_intensity(self, now_s: float | None = None) -> np.ndarray:
+        """Excitation intensity at the bead plane of the displayed frame, ``(2N, 2N)`` float32.
+
+        From the excitation half's pixels (settle blend included) through the bench's true
+        optics and the sample (layer, excitation-pass phase, reflector offset ``mirror_z_um``:
+        the beads lie on the reflector), on the full-period focal grid, relative to the
+        diffraction-limited peak. Cached per (frame version, configuration version, settle
+        bucket); read-only.
+        """
+        with self._lock:
+            bucket = self._bucket(self.settle_fraction(now_s))
+            key = (self._frame_version, self._config_version, bucket)
+            hit = self._tp_cache.get(key)
+            if hit is not None:
+                return hit
+            m = self.model
+            exc, _ = self._get_samplers()
+            w = self._bucket_weight(bucket)
+            field = exc.field(self._current) if w >= 1.0 else exc.blended_field(
+                self._previous, self._current, w)
+            with one_blas_thread():  # one frame: small products (see napari_reflao._blas)
+                e = m.to_numpy(m.excitation_field_from_field(field, self._sample))[0]
+            out = (e.real**2 + e.imag**2).astype(np.float32)
+            out.setflags(write=False)
+            self._tp_cache[key] = out
+            while len(self._tp_cache) > 4:
+                self._tp_cache.popitem(last=False)
+            return out
+
+    def two_photon_expected(self, now_s: float | None = None) -> np.ndarray:
+        """Expected two-photon frame per unit brightness, ``(2N, 2N)`` float64.
+
+        :func:`~napari_reflao.optics.scanned_two_photon_image` of :attr:`beads` under
+        :meth:`two_photon_intensity`, divided by the diffraction-limited ``sum I_0^2``: one
+        bead under a diffraction-limited focus sums to 1, and the frame sums to
+        ``K * T`` (``K`` beads, ``T`` the two-photon signal of a plane). Zeros without beads.
+        """
+        from napari_reflao.optics.metrics import _ideal_two_photon_sum
+
+        with self._lock:
+            if self._beads is None:
+                return np.zeros(self.two_photon_shape)
+            if self._bead_map is None:
+                self._bead_map = self._beads.map(self._params)
+            image = scanned_two_photon_image(self.two_photon_intensity(now_s), self._bead_map)
+            return image / _ideal_two_photon_sum(self._params)
+
+    def two_photon_frame(
+        self,
+        photons_per_bead: float,
+        *,
+        dark_counts_per_px: float = 0.0,
+        now_s: float | None = None,
+    ) -> np.ndarray:
+        """A photon-counting two-photon frame ``(2N, 2N)`` uint16 of the displayed frame.
+
+        Parameters
+        ----------
+        photons_per_bead
+            Detected photons per frame from one bead under a diffraction-limited focus
+            (brightness x frame time); an aberrated bead gives its two-photon signal times this.
+        dark_counts_per_px
+            Mean dark counts (PMT dark current, stray light) per pixel and frame.
+        now_s
+            Time of the frame (seconds, ``time.perf_counter``).
+
+        Returns
+        -------
+        ndarray uint16
+            Poisson counts (shot noise) when :attr:`camera` has noise on, else the expected
+            counts rounded; clipped at 65535.
+        """
+        p = float(photons_per_bead)
+        d = float(dark_counts_per_px)
+        if not (math.isfinite(p) and p >= 0):
+            raise ValueError(f"photons_per_bead must be a finite number >= 0, got {p!r}")
+        if not (math.isfinite(d) and d >= 0):
+            raise ValueError(f"dark_counts_per_px must be a finite number >= 0, got {d!r}")
+        with self._lock:
+            mean = self.two_photon_expected(now_s) * p + d
+            counts = self.rng.poisson(mean) if self._camera.noise else np.rint(mean)
+            return np.minimum(counts, 65535).astype(np.uint16)
+
     def describe(self) -> dict[str, Any]:
         """Plain-data summary (optics, true imperfections, camera, sample, settle time)."""
         from dataclasses import asdict
@@ -758,4 +875,5 @@ class SimulatedBench:
             "sample": plain(asdict(self._sample)),
             "layout": plain(asdict(self._layout)),
             "settle_ms": self._settle_ms,
+            "beads": None if self._beads is None else plain(asdict(self._beads)),
         }

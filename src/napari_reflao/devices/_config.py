@@ -38,11 +38,13 @@ if TYPE_CHECKING:
     from collections.abc import Sequence
 
 __all__ = [
+    "DEVICE_ROLES",
     "MAX_CONFIG_BYTES",
     "MAX_PROBLEMS_SHOWN",
     "MAX_PROBLEM_CHARS",
     "ConfigError",
     "ConfigProblem",
+    "announce_current_devices",
     "load_config",
     "validate_config",
 ]
@@ -407,6 +409,44 @@ def load_config(core: Any, path: str | Path, *, adapter_paths: Sequence[str] | N
                 )
             )
         raise ConfigError(problems)
+    announce_current_devices(core)
+
+
+DEVICE_ROLES = ("Camera", "SLM", "Shutter", "Focus", "XYStage")
+"""The core's device roles a config may give a Python device (``Property,Core,Camera,...``)."""
+
+
+def announce_current_devices(core: Any, roles: Sequence[str] = DEVICE_ROLES) -> list[str]:
+    """Announce the Python devices the core uses as its camera, SLM, ... (``propertyChanged``).
+
+    When a config makes a Python device current (``#py Property,Core,Camera,CamFocus``),
+    UniMMCore keeps it on its Python side and the C++ core announces
+    ``propertyChanged("Core", "Camera", "")``. Widgets that follow that event, such as
+    pymmcore-widgets' ``DefaultCameraExposureWidget`` (napari-micromanager's exposure box), then
+    track no camera and grey out. This emits the real label for each of ``roles`` (default:
+    camera, SLM, shutter, focus, XY stage) a Python device holds, as a C++ device's load does.
+    :func:`load_config` calls it after every load. (A core with Qt signals delivers the C++
+    core's announcements later, through the event loop: the napari-reflao widgets answer each
+    of those in turn.)
+
+    Returns
+    -------
+    list of str
+        The roles announced (e.g. ``["Camera", "SLM"]``).
+    """
+    is_py = getattr(core, "isPyDevice", None)
+    if is_py is None:  # a plain CMMCorePlus: the C++ core announced its own devices
+        return []
+    announced = []
+    for role in roles:
+        try:
+            label = getattr(core, f"get{role}Device")()
+        except Exception:  # a role this core cannot tell
+            continue
+        if label and is_py(label):
+            core.events.propertyChanged.emit("Core", role, label)
+            announced.append(role)
+    return announced
 
 
 def _init_error(core: Any, label: str) -> str:

@@ -36,7 +36,7 @@ from napari_reflao.devices._bench import (
     symmetry_breaking,
 )
 from napari_reflao.devices._slm_base import ReflaoSLM, attr_getter, method_setter
-from napari_reflao.optics import CameraModel
+from napari_reflao.optics import BeadField, CameraModel
 from napari_reflao.optics.spectra import SPECTRA
 
 if TYPE_CHECKING:
@@ -175,6 +175,11 @@ class SimulatedBenchDevice(HubDevice):
         Manual exposure: counts per millisecond of the unaberrated in-focus peak.
     PupilSize_px, StackSize_px
         Pupil grid ``N`` and the rendered plane size ``M`` (192 for the networks).
+    BeadCount, BeadSeed
+        The fluorescent beads of the ``Beads ...`` reflectors: how many, and the seed of their
+        random positions in the focal plane (:class:`~napari_reflao.optics.BeadField`); what a
+        two-photon detector (:class:`SimulatedTwoPhotonDetector`) images. The other
+        reflectors do not fluoresce.
     """
 
     def __init__(self) -> None:
@@ -194,6 +199,8 @@ class SimulatedBenchDevice(HubDevice):
         self._noise_seed = 0
         self._exposure_mode = "Auto"
         self._brightness = 24.0
+        self._bead_count = 40
+        self._bead_seed = 0
         self._key: tuple[Any, str] | None = None
         self.bench.reseed(self._noise_seed)
         names = {"Mirror": "mirror", "Guide star": "guide star"}
@@ -219,6 +226,8 @@ class SimulatedBenchDevice(HubDevice):
         self._prop("NoiseSeed", int, "_noise_seed", limits=(0, 2**31 - 1))
         self._prop("ExposureMode", str, "_exposure_mode", allowed=["Auto", "Manual"])
         self._prop("Brightness_counts_per_ms", float, "_brightness", limits=(1e-6, 1e6))
+        self._prop("BeadCount", int, "_bead_count", limits=(1, 10000))
+        self._prop("BeadSeed", int, "_bead_seed", limits=(0, 2**31 - 1))
         self.register_property(
             "PupilSize_px",
             default_value=self.bench.params.pupil_size_px,
@@ -328,6 +337,10 @@ class SimulatedBenchDevice(HubDevice):
             self._seeded = self._noise_seed
         b.manual_exposure = self._exposure_mode == "Manual"
         b.brightness_counts_per_ms = self._brightness
+        fluorescent = self._reflectors[self._reflector].startswith("beads")
+        b.beads = BeadField(self._bead_count, self._bead_seed) if fluorescent else None
+        if b.beads is not None:
+            b.beads.lattice(b.params)  # a frame too small for the bead margin is refused here
         if check and b.config_version != version:
             b.intensity()
 
@@ -339,6 +352,8 @@ class SimulatedBenchDevice(HubDevice):
                 "Simulated 1920 x 1152 phase SLM (left: excitation, right: detection)",
             ),
             ("SimulatedCamera", "Simulated 640 x 480 8-bit camera (one focus-stack plane)"),
+            ("SimulatedTwoPhotonDetector",
+             "Simulated laser-scanning two-photon image of the beads (photon counts, 16-bit)"),
         )
 
     def initialize(self) -> None:

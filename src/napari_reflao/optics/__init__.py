@@ -33,6 +33,7 @@ from napari_reflao.optics.pupil import (
     pupil_disk,
     pupil_polar,
 )
+from napari_reflao.optics.scanning import BeadField, scanned_two_photon_image
 from napari_reflao.optics.zernike import (
     fit_coefficients,
     nm_to_noll,
@@ -46,6 +47,7 @@ from napari_reflao.optics.zernike import (
 )
 
 __all__ = [
+    "BeadField",
     "CameraModel",
     "ForwardModel",
     "Imperfections",
@@ -72,6 +74,7 @@ __all__ = [
     "pupil_disk",
     "pupil_polar",
     "rms_wavefront",
+    "scanned_two_photon_image",
     "strehl_ratio",
     "two_photon_signal",
     "zernike",

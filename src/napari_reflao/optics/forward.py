@@ -647,6 +647,24 @@ class ForwardModel:
         sample = sample if sample is not None else Sample()
         return self._focus_from_pupil(self.excitation_pupil(exc_rad, sample), sample, coords)
 
+    def excitation_field_from_field(
+        self, exc_field: Any, sample: Sample | None = None, coords: np.ndarray | None = None
+    ) -> Array:
+        """Like :meth:`excitation_field`, from the excitation SLM field on :attr:`exc_slm_coords`.
+
+        What a simulated bench uses to render the two-photon focus of the pixels actually
+        displayed (the SLM reflectance sampled on the excitation grid, as for
+        :meth:`excitation_pupil_from_field`).
+
+        Returns
+        -------
+        (B, M, M) complex
+            Normalised to the unaberrated peak (``|E|^2 = 1``); default the full-period grid.
+        """
+        sample = sample if sample is not None else Sample()
+        pupil = self.excitation_pupil_from_field(exc_field, sample)
+        return self._focus_from_pupil(pupil, sample, coords)
+
     def _focus_from_pupil(self, pupil: Array, sample: Sample, coords: np.ndarray | None) -> Array:
         xp = self.xp
         u = self._u2 if coords is None else np.asarray(coords, dtype=float)

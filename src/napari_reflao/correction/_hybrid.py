@@ -1,0 +1,393 @@
+"""Hybrid correction: the network where a stack sees, two-photon frames where it cannot.
+
+On a mirror, the reflected focus stack sees the *combined* return phase
+``(-1)^m (c_exc + s) + s + c_det``: the even-``m`` modes of a sample aberration ``s`` arrive
+doubled, the odd-``m`` ones cancel (``docs/sensing.md``: Cramér-Rao bound of the odd excitation
+modes from three stacks 1.1 rad, as large as the aberration). A network's odd estimate is then
+noise, and applying it adds error. The hybrid correction therefore
+
+1. takes **one network shot** (one stack by default) and applies only the modes the stack can
+   see (:func:`visible_modes`: the even modes in mirror mode; tip and tilt are odd and not
+   applied either), leaving the others as they were;
+2. runs a **short sensorless search** on the two-photon detector's signal over the blind modes
+   only (:data:`BLIND_MODES`: the odd modes without tip/tilt, Z7-Z10 and Z16-Z21; tip and tilt do
+   not change the two-photon signal of a plane), with a curvature calibrated once
+   (:func:`~napari_reflao.correction.curvature_sensorless`, ``N + 1`` frames per round; the
+   choice was measured, ``docs/correction.md``);
+3. optionally takes **a last network shot** for the even modes, now from a stack whose odd
+   aberration is corrected (again only the visible modes).
+
+Every frame is counted by the microscope (:attr:`HybridResult.counts`): camera frames of the
+stacks and two-photon frames of the search, and :attr:`HybridResult.rig_time_s` is the time a
+real rig needs for them at its stated frame times.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from napari_reflao.correction._search import (
+    CurvatureCalibration,
+    calibrate_curvature,
+    curvature_sensorless,
+    model_sensorless,
+)
+from napari_reflao.correction._sensorless import SensorlessResult, modal_sensorless
+from napari_reflao.optics.zernike import parity_vector
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from napari_reflao.acquisition import FrameCounts, RigTiming
+    from napari_reflao.correction._network import Corrector, Estimate
+    from napari_reflao.correction._twophoton import TwoPhotonSignal
+
+__all__ = [
+    "BLIND_MODES",
+    "DEFAULT_CURVATURE",
+    "SEARCHES",
+    "HybridResult",
+    "apply_visible",
+    "blind_modes",
+    "calibrate_blind_curvature",
+    "hybrid_correct",
+    "mask_estimate",
+    "visible_modes",
+]
+
+BLIND_MODES: tuple[int, ...] = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+"""Noll indices of the odd-m modes without tip/tilt up to Z28: what a mirror hides from the
+cameras and the two-photon signal of a plane still sees."""
+
+SEARCHES = ("curvature", "modal", "model")
+"""Sensorless searches :func:`hybrid_correct` can run (``N + 1`` with a calibrated curvature,
+``2N + 1`` modal, model-based least squares)."""
+
+DEFAULT_CURVATURE: dict[int, float] = {
+    4: 1.86, 5: 1.42, 6: 1.42, 7: 1.76, 8: 1.76, 9: 1.44, 10: 1.44,
+    11: 2.00, 12: 1.86, 13: 1.86, 14: 1.48, 15: 1.48,
+    16: 1.93, 17: 1.93, 18: 1.80, 19: 1.80, 20: 1.42, 21: 1.42,
+    22: 2.12, 23: 2.02, 24: 2.02, 25: 1.81, 26: 1.81, 27: 1.40, 28: 1.40,
+}
+"""Curvature ``k_j`` of ``log(two-photon signal)`` per rad^2, Z4-Z28, calibrated once on the
+simulated rig (:func:`calibrate_curvature`: flat SLM, unaberrated bench with typical
+imperfections, beads on the mirror, bias 0.7 rad, no noise; the two modes of a cos/sin pair
+agree to 0.3 % and are averaged). The same calibration at the optimum of a 1 rad layer 0.5 mm
+above the mirror, or with shot noise, gives values within 3 %; a 1 rad bias gives 5-15 % less
+(the metric is not exactly Gaussian). A property of the objective's pupil and the metric, not of
+the sample: recalibrate on a rig with :func:`calibrate_curvature` (51 frames) and pass it."""
+
+
+def visible_modes(mode: str, n_modes: int = 28) -> tuple[int, ...]:
+    """Noll indices one reflected stack can see in ``mode``, ``Z2..ZJ``.
+
+    Parameters
+    ----------
+    mode
+        ``"mirror"``: the even-m modes (Z4-Z6, Z11-Z15, Z22-Z28 ...): a mirror doubles them;
+        the odd ones (tip/tilt included) cancel on reflection (docs/sensing.md).
+        ``"guide_star"``: all of ``Z2..ZJ`` (a point scatterer's return crosses the sample
+        once, so its wavefront carries every mode).
+    n_modes
+        ``J``.
+    """
+    if mode == "guide_star":
+        return tuple(range(2, int(n_modes) + 1))
+    if mode != "mirror":
+        raise ValueError(f"mode must be 'mirror' or 'guide_star', got {mode!r}")
+    par = parity_vector(int(n_modes))
+    return tuple(j for j in range(2, int(n_modes) + 1) if par[j - 1] > 0)
+
+
+def blind_modes(n_modes: int = 28) -> tuple[int, ...]:
+    """The odd-m modes without tip/tilt in ``Z2..ZJ`` (Z7-Z10, Z16-Z21, Z29-Z36 ...)."""
+    par = parity_vector(int(n_modes))
+    return tuple(j for j in range(4, int(n_modes) + 1) if par[j - 1] < 0)
+
+
+def mask_estimate(estimate: Estimate, modes: Sequence[int]) -> Estimate:
+    """A copy of ``estimate`` whose excitation part keeps only ``modes`` (Noll indices).
+
+    :meth:`Corrector.apply <napari_reflao.correction.Corrector.apply>` displays
+    ``current - estimate``: a mode zeroed here is left as the SLM shows it.
+    """
+    exc = np.asarray(estimate.exc_rad, dtype=float)
+    keep = np.zeros(exc.size, dtype=bool)
+    for j in modes:
+        if 1 <= int(j) <= exc.size:
+            keep[int(j) - 1] = True
+    return replace(estimate, exc_rad=np.where(keep, exc, 0.0))
+
+
+def apply_visible(
+    corrector: Corrector,
+    estimate: Estimate,
+    *,
+    modes: Sequence[int] | None = None,
+    detection: bool = False,
+) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Apply only the modes a stack can see; return the new correction and the modes left alone.
+
+    Parameters
+    ----------
+    corrector
+        Its ``mode`` chooses the visible modes (:func:`visible_modes`) unless ``modes`` is given.
+    estimate
+        The network's estimate (all modes).
+    modes
+        Noll indices to apply (default the visible ones).
+    detection
+        Also correct the detection half (all of its modes: the stack senses the return path's
+        combined phase well, docs/sensing.md ``crb1``).
+
+    Returns
+    -------
+    (correction_rad, left_alone)
+        The excitation correction now displayed, and the Noll indices in ``Z2..ZJ`` it left as
+        they were.
+    """
+    n = np.asarray(estimate.exc_rad).size
+    use = tuple(visible_modes(corrector.mode, n) if modes is None else (int(j) for j in modes))
+    new = corrector.apply(mask_estimate(estimate, use), detection=detection)
+    left = tuple(j for j in range(2, n + 1) if j not in use)
+    return new, left
+
+
+@dataclass
+class HybridResult:
+    """Outcome of :func:`hybrid_correct` (radians; counts from the microscope).
+
+    Attributes
+    ----------
+    correction_rad
+        Excitation correction left displayed, ``(J,)``.
+    network_modes
+        Noll indices taken from the network.
+    search_modes
+        Noll indices searched on the two-photon signal.
+    search
+        The search's result (its ``measurements`` are two-photon frames).
+    metric_history
+        Two-photon metric (counts per pixel above dark) at the search's start and after each
+        of its rounds; then after the last network shot, when one was taken.
+    counts
+        Everything the microscope did for this correction (camera frames, stacks, two-photon
+        frames, SLM displays, axial moves).
+    timing
+        The rig's times the wall time below is computed with.
+    elapsed_s
+        Wall time of the simulation (not the rig's).
+    estimates
+        The network estimates, in order.
+    """
+
+    correction_rad: np.ndarray
+    network_modes: tuple[int, ...]
+    search_modes: tuple[int, ...]
+    search: SensorlessResult
+    metric_history: list[float]
+    counts: FrameCounts
+    timing: RigTiming
+    elapsed_s: float
+    estimates: list[Any] = field(default_factory=list)
+
+    @property
+    def rig_time_s(self) -> float:
+        """Seconds a real rig needs for :attr:`counts` at :attr:`timing`."""
+        return self.counts.rig_time_s(self.timing)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready summary (counts, rig time, modes, metrics, correction)."""
+        return {
+            "correction_rad": [float(v) for v in self.correction_rad],
+            "network_modes": list(self.network_modes),
+            "search_modes": list(self.search_modes),
+            "metric_history": [float(v) for v in self.metric_history],
+            "counts": self.counts.to_dict(self.timing),
+            "camera_frames": self.counts.camera_frames,
+            "two_photon_frames": self.counts.two_photon_frames,
+            "frames": self.counts.frames,
+            "rig_time_s": self.rig_time_s,
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None,
+                      n_modes: int) -> np.ndarray:
+    if curvature is None:
+        curvature = DEFAULT_CURVATURE
+    if isinstance(curvature, CurvatureCalibration):
+        return curvature.vector(n_modes)
+    if isinstance(curvature, dict):
+        k = np.full(n_modes, np.nan)
+        for j, v in curvature.items():
+            if 1 <= int(j) <= n_modes:
+                k[int(j) - 1] = float(v)
+        return k
+    return np.asarray(curvature, dtype=float)
+
+
+def hybrid_correct(
+    corrector: Corrector,
+    signal: TwoPhotonSignal,
+    *,
+    z_offsets_um: Sequence[float] | None = None,
+    network_modes: Sequence[int] | None = None,
+    search_modes: Sequence[int] | None = None,
+    search: str = "curvature",
+    curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None = None,
+    bias_rad: float = 0.7,
+    rounds: int = 3,
+    max_frames: int | None = 45,
+    warm_start: bool = False,
+    final_shot: bool = True,
+    detection: bool = True,
+    guard: bool = True,
+) -> HybridResult:
+    """One network shot for the visible modes, a short sensorless search for the blind ones.
+
+    Parameters
+    ----------
+    corrector
+        A :class:`~napari_reflao.correction.Corrector` on the microscope (network2 in mirror
+        mode); its microscope counts the frames.
+    signal
+        The two-photon metric on the same microscope
+        (:class:`~napari_reflao.correction.TwoPhotonSignal`).
+    z_offsets_um
+        Reflector offsets of the network shots' stacks (default one stack at focus: three
+        camera frames).
+    network_modes
+        Noll indices applied from the network (default :func:`visible_modes` of the mode).
+    search_modes
+        Noll indices searched (default :data:`BLIND_MODES` within ``Z2..ZJ`` in mirror mode;
+        in guide-star mode, where the stack sees every mode, Z4-Z15 are refined).
+    search
+        ``"curvature"`` (``N + 1`` per round, the default), ``"modal"`` (``2N + 1``) or
+        ``"model"`` (model-based least squares).
+    curvature
+        Calibrated ``k_j`` (per rad^2) for ``"curvature"`` / ``"model"``: a
+        :class:`CurvatureCalibration`, ``{noll: k}`` or a ``(J,)`` vector; default
+        :data:`DEFAULT_CURVATURE`.
+    bias_rad
+        Bias of the search's probes (radians).
+    rounds
+        Rounds of the search (``"curvature"``, ``"modal"``); ``"curvature"`` stops earlier
+        when ``max_frames`` leaves no room for a whole round.
+    max_frames
+        Frames in all (camera frames of both shots, the guard's and the search's two-photon
+        frames); the search gets what the rest leaves (``"model"`` uses all of it). ``None``:
+        no cap.
+    warm_start
+        Start the search from the network's (weak) estimate of the searched modes instead of
+        from what the SLM shows (measured: it does not help on a mirror, docs/correction.md).
+    final_shot
+        Take a last network shot for the visible modes after the search.
+    detection
+        Also correct the detection half with the network shots (default: the second stack is
+        then like the ones the mirror network was trained on; measured, docs/correction.md).
+    guard
+        Measure the two-photon signal before the first shot and after the last one, and
+        undo a shot that lowered it (one frame each): the result is never worse than the
+        start by more than one frame's noise.
+
+    Returns
+    -------
+    HybridResult
+    """
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    mic: Any = corrector.microscope
+    t0 = time.perf_counter()
+    before = mic.counts
+    n = corrector.n_modes
+    net_modes = tuple(visible_modes(corrector.mode, n) if network_modes is None
+                      else (int(j) for j in network_modes))
+    if search_modes is None:
+        s_modes = (tuple(j for j in BLIND_MODES if j <= n) if corrector.mode == "mirror"
+                   else tuple(range(4, min(15, n) + 1)))
+    else:
+        s_modes = tuple(int(j) for j in search_modes)
+    z = None if z_offsets_um is None else list(z_offsets_um)
+    n_stack_frames = mic.n_planes * (1 if z is None else len(z))
+
+    # the guard's reference: what the SLM shows now
+    first = signal(corrector.exc_rad) if guard else None
+    est = corrector.estimate(corrector.acquire(z))
+    apply_visible(corrector, est, modes=net_modes, detection=detection)
+    estimates = [est]
+    start = corrector.exc_rad
+    size = start.size
+    if warm_start:
+        e = np.asarray(est.exc_rad, dtype=float)
+        for j in s_modes:
+            if j <= min(size, e.size):
+                start[j - 1] -= e[j - 1]  # the network's estimate of the searched modes, applied
+
+    cap = None
+    if max_frames is not None:
+        used = (mic.counts - before).frames
+        later = (n_stack_frames if final_shot else 0) + (1 if guard and final_shot else 0)
+        cap = int(max_frames) - used - later
+        if cap < len(s_modes) + 2:
+            raise ValueError(
+                f"max_frames={max_frames} leaves {cap} two-photon frames for the search of "
+                f"{len(s_modes)} modes; it needs at least {len(s_modes) + 2}"
+            )
+    if search == "modal":
+        fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(s_modes) + 1)))
+        res = modal_sensorless(signal, size, s_modes, bias_rad=bias_rad, rounds=fit,
+                               start_rad=start)
+    else:
+        k = _curvature_vector(curvature, size)
+        if cap is None:
+            cap = rounds * (len(s_modes) + 3) + 1
+        if search == "curvature":
+            res = curvature_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
+                                       rounds=rounds, start_rad=start, max_measurements=cap)
+        else:
+            res = model_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
+                                   max_measurements=cap, start_rad=start)
+    history = list(res.metric_history)
+    if first is not None and res.metric < first:
+        # the first shot lowered the signal and the search did not recover it: undo both
+        corrector.revert()
+        history.append(first)
+    else:
+        mic.display(res.correction_rad, corrector.det_rad)  # the search may end on a probe
+    if final_shot:
+        best = history[-1]
+        est2 = corrector.estimate(corrector.acquire(z))
+        apply_visible(corrector, est2, modes=net_modes, detection=detection)
+        estimates.append(est2)
+        if guard:
+            after = signal.snap()  # the SLM shows the shot's correction already
+            if after < best:
+                corrector.revert()
+            else:
+                history.append(after)
+    return HybridResult(
+        correction_rad=corrector.exc_rad,
+        network_modes=net_modes,
+        search_modes=s_modes,
+        search=res,
+        metric_history=history,
+        counts=mic.counts - before,
+        timing=mic.timing,
+        elapsed_s=time.perf_counter() - t0,
+        estimates=estimates,
+    )
+
+
+def calibrate_blind_curvature(signal: TwoPhotonSignal, n_modes: int = 28, *,
+                              bias_rad: float = 0.7) -> CurvatureCalibration:
+    """:func:`calibrate_curvature` of :data:`BLIND_MODES` with the two-photon signal, at zero.
+
+    Run it once on a well-corrected (or unaberrated) sample: ``2N + 1 = 21`` frames.
+    """
+    return calibrate_curvature(signal, n_modes, [j for j in BLIND_MODES if j <= n_modes],
+                               bias_rad=bias_rad)

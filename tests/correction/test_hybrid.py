@@ -1,0 +1,140 @@
+"""Hybrid correction: the network for the modes a mirror shows, two-photon frames for the rest."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from napari_reflao.acquisition import from_config
+from napari_reflao.correction import (
+    BLIND_MODES,
+    Corrector,
+    TwoPhotonSignal,
+    apply_visible,
+    blind_modes,
+    hybrid_correct,
+    visible_modes,
+)
+from napari_reflao.devices import bench_of
+from napari_reflao.optics import parity_vector
+from napari_reflao.truth import BenchTruth
+
+SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
+J = 15
+ODD = np.array([j for j in range(2, J + 1) if parity_vector(J)[j - 1] < 0])
+
+
+@pytest.fixture
+def scope():
+    scope = from_config(SIM_CFG, n_modes=J)
+    core = scope.core
+    core.setProperty("Bench", "StackSize_px", 64)  # small optics: fast tests
+    core.setProperty("Bench", "PupilSize_px", 64)
+    core.setProperty("Bench", "Reflector", "Beads on mirror")
+    core.setProperty("Bench", "AberrationModes", J)
+    core.setProperty("Bench", "AberrationSpectrum", "Smooth")
+    core.setProperty("Bench", "AberrationSeed", 4)
+    core.setProperty("Bench", "AberrationRMS_rad", 1.0)  # a pupil-plane layer: exact truth
+    core.setProperty("SLM", "SettleTime_ms", 1.0)
+    yield scope
+    scope.close()
+
+
+class MirrorNetwork:
+    """A 'mirror network' as a stack allows: the even modes right, the odd ones noise.
+
+    It reads the total aberration the light meets (the sample's plus what the SLM shows), as a
+    trained network does, from the simulator's truth; ``even_gain`` scales its even estimate
+    (1: right, negative: a network that makes things worse).
+    """
+
+    def __init__(self, scope, even_gain: float = 1.0) -> None:
+        self.scope = scope
+        self.truth = BenchTruth(bench_of(scope.core), n_modes=J)
+        self.even_gain = even_gain
+        self.rng = np.random.default_rng(0)
+        self.odd_guesses: list[np.ndarray] = []
+
+    def __call__(self, stacks: np.ndarray) -> dict[str, np.ndarray]:
+        total = self.truth.aberration_rad() + self.scope.exc_rad[:J]
+        est = np.where(parity_vector(J) > 0, self.even_gain * total, 0.0)
+        guess = self.rng.normal(scale=0.8, size=J)  # what a mirror cannot show: noise
+        est[ODD - 1] = guess[ODD - 1]
+        self.odd_guesses.append(guess[ODD - 1])
+        det = self.truth.aberration_rad() + self.scope.det_rad[:J]
+        return {"exc": np.tile(est, (len(stacks), 1)), "det": np.tile(det, (len(stacks), 1))}
+
+
+def test_visible_and_blind_modes_follow_the_parity_of_the_mirror() -> None:
+    assert visible_modes("mirror", 15) == (4, 5, 6, 11, 12, 13, 14, 15)
+    assert visible_modes("guide_star", 6) == (2, 3, 4, 5, 6)
+    assert blind_modes(28) == BLIND_MODES == (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    with pytest.raises(ValueError, match="mode"):
+        visible_modes("transmission")
+
+
+def test_mirror_mode_applies_only_what_a_stack_sees_and_names_the_rest(scope) -> None:
+    net = MirrorNetwork(scope)
+    corr = Corrector(scope, net, n_modes=J)
+    est = corr.estimate(corr.acquire())
+    correction, left = apply_visible(corr, est)
+    assert left == (2, 3, 7, 8, 9, 10)
+    np.testing.assert_array_equal(correction[ODD - 1], 0.0)  # the odd guess was not applied
+    truth = BenchTruth(bench_of(scope.core), n_modes=J)
+    even = np.flatnonzero(parity_vector(J) > 0)[1:]
+    np.testing.assert_allclose(correction[even], -truth.aberration_rad()[even], atol=1e-12)
+
+
+def test_the_hybrid_reaches_the_diffraction_limit_that_the_odd_guess_would_spoil(scope) -> None:
+    truth = BenchTruth(bench_of(scope.core), n_modes=J)
+    before = truth(None).two_photon
+    net = MirrorNetwork(scope)
+    corr = Corrector(scope, net, n_modes=J)
+    res = hybrid_correct(corr, TwoPhotonSignal(scope))
+    after = truth(res.correction_rad).two_photon
+    assert before < 0.4 and after > 0.93, (before, after)
+    # applying the network's odd guess would have been far worse than the search
+    with_guess = res.correction_rad.copy()
+    with_guess[ODD - 1] -= net.odd_guesses[0]
+    assert truth(with_guess).two_photon < after - 0.2
+    assert res.search_modes == (7, 8, 9, 10) and res.network_modes == visible_modes("mirror", J)
+    # every frame counted by the microscope: two stacks, the search, two guard frames
+    c = res.counts
+    assert (c.stacks, c.camera_frames) == (2, 6)
+    assert c.two_photon_frames == res.search.measurements + 2
+    assert c.frames <= 45
+    assert res.rig_time_s == pytest.approx(c.rig_time_s(scope.timing))
+    assert res.rig_time_s >= c.two_photon_frames * 0.1  # 100 ms frames
+    d = res.to_dict()
+    assert d["frames"] == c.frames and d["two_photon_frames"] == c.two_photon_frames
+
+
+def test_the_guard_never_leaves_the_focus_worse_than_it_found_it(scope) -> None:
+    truth = BenchTruth(bench_of(scope.core), n_modes=J)
+    start = np.zeros(J)
+    start[4] = 0.3
+    scope.display(start, None)
+    before = truth(start).two_photon
+    corr = Corrector(scope, MirrorNetwork(scope, even_gain=-1.0), n_modes=J)  # doubles it
+    res = hybrid_correct(corr, TwoPhotonSignal(scope), final_shot=True)
+    assert truth(res.correction_rad).two_photon >= before - 0.01
+
+
+def test_the_budget_is_a_promise(scope) -> None:
+    corr = Corrector(scope, MirrorNetwork(scope), n_modes=J)
+    res = hybrid_correct(corr, TwoPhotonSignal(scope), max_frames=24)
+    assert res.counts.frames <= 24
+    with pytest.raises(ValueError, match="leaves"):
+        hybrid_correct(corr, TwoPhotonSignal(scope), max_frames=12)
+
+
+@pytest.mark.parametrize("search", ["modal", "model"])
+def test_the_other_searches_run_in_the_hybrid_too(scope, search) -> None:
+    truth = BenchTruth(bench_of(scope.core), n_modes=J)
+    before = truth(None).two_photon
+    corr = Corrector(scope, MirrorNetwork(scope), n_modes=J)
+    res = hybrid_correct(corr, TwoPhotonSignal(scope), search=search, final_shot=False)
+    assert truth(res.correction_rad).two_photon > before + 0.3
+    assert res.counts.frames <= 45
