@@ -303,8 +303,60 @@ def _stats(x: np.ndarray) -> dict[str, float]:
     return {"median": float(med), "q1": float(q1), "q3": float(q3)}
 
 
+def frames_figure(result: dict[str, Any], path: Path) -> None:
+    """Two-photon signal after against every frame used: one panel per cell, a point per method.
+
+    What issue 16 asks of a method: the target region (>= 0.8 after, <= 45 frames) is shaded;
+    bars are the quartiles over the cell's samples, the grey line the median before.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = result["summary"]
+    methods = result.get("methods", METHODS)
+    keys = [k for k in cells if any(m in cells[k] for m in TWO_PHOTON_METHODS)]
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 3.8), squeeze=False,
+                             sharey=True)
+    colours = {"one_shot": "C0", "one_shot_even": "C9", "closed_loop": "C1", "hybrid": "C2",
+               "sensorless_same_budget": "C3", "curvature_same_budget": "C5",
+               "sensorless_converged": "C4"}
+    for ax, k in zip(axes[0], keys, strict=True):
+        cell = cells[k]
+        ax.fill_between([1, HYBRID_BUDGET], 0.8, 1.02, color="C2", alpha=0.12, lw=0,
+                        label="target")
+        ax.axhline(cell["two_photon_before"]["median"], color="0.5", lw=1, ls=":")
+        for m in methods:
+            if m not in cell:
+                continue
+            a = cell[m]["two_photon_after"]
+            x = max(cell[m]["frames_median"], 1)
+            ax.errorbar([x], [a["median"]], yerr=[[a["median"] - a["q1"]], [a["q3"] - a["median"]]],
+                        fmt="o", color=colours.get(m, "k"), capsize=3, label=m)
+        case, spectrum, rms = k.split("/")
+        ax.set_title(f"{case}, {spectrum}, {rms} rad RMS (n = {cell['n']})", fontsize=9)
+        ax.set_xscale("log")
+        ax.set_xlim(5, 600)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("frames in all (camera + two-photon)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].set_ylabel("two-photon signal of a plane after\n(median, quartiles; dotted: before)")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def figure(result: dict[str, Any], path: Path) -> None:
-    """Two-photon signal after against strength: one panel per case, a line per method/spectrum."""
+    """Two-photon signal after against strength: one panel per case, a line per method/spectrum.
+
+    A run with two-photon methods (issue 16) draws :func:`frames_figure` instead.
+    """
+    if any(m in TWO_PHOTON_METHODS for m in result.get("methods", ())):
+        frames_figure(result, path)
+        return
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -121,3 +123,39 @@ def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_pa
     focus, beads = images[:2], images[2:]
     assert focus[0].get_images()[0].get_clim() != focus[1].get_images()[0].get_clim()
     assert beads[0].get_images()[0].get_clim() == beads[1].get_images()[0].get_clim()
+
+
+def test_auto_is_the_hybrid_where_there_is_a_two_photon_detector():
+    from types import SimpleNamespace
+
+    from napari_reflao.demo import choose_method
+
+    with_detector = SimpleNamespace(two_photon="TwoPhoton")
+    without = SimpleNamespace(two_photon=None)
+    assert choose_method("auto", with_detector, guide_star=False) == "hybrid"
+    assert choose_method("auto", with_detector, guide_star=True) == "network"
+    assert choose_method("auto", without, guide_star=False) == "network"
+    with pytest.raises(ValueError, match="two-photon detector"):
+        choose_method("hybrid", without, guide_star=False)
+
+
+def test_the_network_alone_on_a_mirror_leaves_the_odd_modes_and_says_which(untrained):
+    res = run_demo(seed=1, model=str(untrained), out=None, z_offsets_um=(), method="network")
+    assert res.method == "network"
+    assert res.left_alone == [2, 3, 7, 8, 9, 10, 16, 17, 18, 19, 20, 21]
+    assert res.two_photon_frames == 0 and res.frames_total == res.frames_used == 3
+
+
+def test_reflao_demo_meets_the_target_on_its_default_seed_and_says_so(tmp_path, capsys):
+    from napari_reflao.cli import main
+
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "method             hybrid" in out
+    assert "target             two-photon signal >= 0.8 with <= 45 frames: met" in out
+    assert main(["demo", "--out", str(tmp_path), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["method"] == "hybrid" and d["meets_target"]
+    assert d["two_photon_after"] >= 0.8 and d["frames_total"] <= 45
+    assert d["frames_used"] == 6 and d["two_photon_frames"] == d["frames_total"] - 6
+    assert d["rig_time_s"] > 0.1 * d["two_photon_frames"]

@@ -76,7 +76,7 @@ def test_each_measurement_displays_the_excitation_keeps_detection_and_counts_fra
 
 def test_a_sample_that_does_not_fluoresce_is_refused_in_words(scope) -> None:
     scope.core.setProperty("Bench", "Reflector", "Mirror")
-    with pytest.raises(DarkFrameError, match="dark .*Beads on mirror"):
+    with pytest.raises(DarkFrameError, match=r"dark .*Beads on mirror"):
         TwoPhotonSignal(scope)(np.zeros(J))
 
 

@@ -72,7 +72,7 @@ def test_the_sim_config_has_a_two_photon_detector_of_one_focal_period(core) -> N
     assert frame.shape == (128, 128) and frame.dtype == np.uint16  # 2N x 2N at N = 64
 
 
-def test_a_flat_slm_on_an_unaberrated_ideal_bench_gives_the_diffraction_limited_signal(core) -> None:
+def test_a_flat_slm_on_an_ideal_unaberrated_bench_gives_the_diffraction_limit(core) -> None:
     core.setProperty("Bench", "SymmetryBreaking", "None")
     show(core, None)
     assert relative_signal(core, snap_2p(core)) == pytest.approx(1.0, abs=2e-3)  # rounding only
