@@ -159,3 +159,23 @@ def test_reflao_demo_meets_the_target_on_its_default_seed_and_says_so(tmp_path, 
     assert d["two_photon_after"] >= 0.8 and d["frames_total"] <= 45
     assert d["frames_used"] == 6 and d["two_photon_frames"] == d["frames_total"] - 6
     assert d["rig_time_s"] > 0.1 * d["two_photon_frames"]
+
+
+def test_the_demo_figure_counts_every_frame_the_instrument_took(untrained, tmp_path,
+                                                               monkeypatch):
+    from matplotlib.figure import Figure
+
+    figures: list[Figure] = []
+    savefig = Figure.savefig
+
+    def keep(self, *args, **kwargs):
+        figures.append(self)
+        return savefig(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    res = run_demo(seed=1, model=str(untrained), out=tmp_path, z_offsets_um=(), method="network")
+    (fig,) = figures
+    head = fig.get_suptitle()
+    assert "network correction" in head
+    assert f"{res.frames_used} camera + {res.two_photon_frames} two-photon frames" in head
+    assert f"= {res.frames_total}" in head and "s on a rig" in head

@@ -261,8 +261,13 @@ def run_demo(
             folder = Path(out)
             folder.mkdir(parents=True, exist_ok=True)
             figure = folder / f"demo-{mode.replace('_', '-')}.png"  # one per mode
+            frames = (f"{used.camera_frames} camera + {used.two_photon_frames} two-photon frames"
+                      f" = {used.camera_frames + used.two_photon_frames}, "
+                      f"{mic.rig_time_s(used):.1f} s on a rig")
             demo_figure(figure, truth.model, truth.sample, layer, correction,
-                        (before.strehl, after.strehl), (before.two_photon, after.two_photon))
+                        (before.strehl, after.strehl), (before.two_photon, after.two_photon),
+                        summary=f"{mode.replace('_', ' ')}, {chosen} correction, seed {seed}: "
+                                f"{frames}")
             written = [str(figure)]
             step()
         return DemoResult(

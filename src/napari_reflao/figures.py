@@ -186,6 +186,7 @@ def demo_figure(
     correction_rad: np.ndarray,
     strehl: tuple[float, float],
     two_photon: tuple[float, float],
+    summary: str = "",
 ) -> None:
     """Write the demo's before / after figure (PNG).
 
@@ -209,6 +210,9 @@ def demo_figure(
         The excitation correction displayed, ``(28,)`` radians.
     strehl, two_photon
         (before, after) Strehl ratios and two-photon signals, for the titles.
+    summary
+        The figure's headline: the method and every frame the instrument took (camera and
+        two-photon frames, rig time); empty for none.
     """
     plt = _pyplot()
     from napari_reflao.optics.metrics import bead_image, excitation_psf
@@ -257,6 +261,8 @@ def demo_figure(
     ax[1, 2].set_title("excitation aberration")
     for a in (ax[0, 0], ax[0, 1], ax[1, 0], ax[1, 1]):
         a.set_xlabel("x (um)")
+    if summary:
+        fig.suptitle(summary, fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
