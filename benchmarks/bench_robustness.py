@@ -39,7 +39,13 @@ Methods, each from a flat SLM:
     two-photon detector (issue 16).
 ``closed_loop``
     At most 3 iterations of that 3-stack estimate (the Corrector's loop; mirror mode corrects
-    both halves), stopping when the predicted residual stops falling.
+    both halves), stopping when the predicted residual stops falling. In guide-star mode the loop
+    corrects the excitation only, so every stack shows the same (detection) aberration again.
+``closed_loop_both``
+    The same loop correcting the detection half as well (``detection=True``): from the second
+    stack on, the network sees the *residual* aberration -- the small-residual stacks a
+    range-trained network has seen (issue 15, item 4). In mirror mode the same as
+    ``closed_loop``.
 ``hybrid``
     ``napari_reflao.correction.hybrid_correct`` with its defaults (issue 16): one stack at
     focus, its even modes applied (both halves), the blind odd modes Z7-Z10 and Z16-Z21
@@ -71,6 +77,7 @@ and rewrites the figure and the table.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -89,8 +96,8 @@ CASES = {  # name: (Reflector, AberrationParity, LayerDistance_um, network role)
 }
 SPECTRA = ("recipe", "smooth", "tissue")
 STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
-METHODS = ("one_shot", "one_shot_even", "closed_loop", "hybrid", "sensorless_same_budget",
-           "curvature_same_budget", "sensorless_converged")
+METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "hybrid",
+           "sensorless_same_budget", "curvature_same_budget", "sensorless_converged")
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
 HYBRID_BUDGET = 45  # frames in all (issue 16)
@@ -193,8 +200,17 @@ def run_method(rig: Rig, corrector: Any, method: str,
 
         est = corrector.estimate(corrector.acquire(list(Z_OFFSETS_UM)))
         extra["left_alone"] = list(apply_visible(corrector, est)[1])
-    elif method == "closed_loop":
-        corrector.closed_loop(3, z_offsets_um=list(Z_OFFSETS_UM))
+    elif method in ("closed_loop", "closed_loop_both"):
+        # the true two-photon signal after every update the loop displays (issue 15, item 4:
+        # no update may lower it); judged on the bench's truth, not counted as frames
+        trace: list[float] = []
+        res = corrector.closed_loop(
+            3, z_offsets_um=list(Z_OFFSETS_UM),
+            detection=True if method == "closed_loop_both" else None,
+            progress=lambda _done, _most: trace.append(rig.focus(rig.mic.exc_rad)[1]),
+        )
+        extra["two_photon_per_update"] = trace
+        extra["updates_kept"] = res.iterations
     elif method == "hybrid":
         from napari_reflao.correction._hybrid import hybrid_correct
         from napari_reflao.correction._twophoton import TwoPhotonSignal
@@ -294,8 +310,38 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
             if all("rig_time_s" in r[m] for r in got):
                 cell[m]["rig_time_s_median"] = float(np.median([r[m]["rig_time_s"]
                                                                 for r in got]))
+            if m.startswith("closed_loop"):
+                cell[m].update(_loop_checks(got, m))
         cells[f"{case}/{spectrum}/{rms:g}"] = cell
     return cells
+
+
+def _loop_checks(rows: list[dict[str, Any]], method: str = "closed_loop") -> dict[str, Any]:
+    """Issue 15, item 4: does any loop update lower the two-photon signal, and does the loop end
+    at or above the one-shot correction of the same sample?
+
+    ``fraction_update_lowers``: samples where some displayed update left a lower two-photon
+    signal than the state before it (the flat SLM before the first); ``largest_update_drop``:
+    the largest such drop (signal units, 0 if none). ``fraction_below_one_shot`` and
+    ``median_minus_one_shot``: the loop's final signal against one shot's (rows with both).
+    """
+    out: dict[str, Any] = {}
+    traced = [r for r in rows if "two_photon_per_update" in r[method]]
+    if traced:
+        drops = []
+        for r in traced:
+            seq = [r["two_photon_before"], *r[method]["two_photon_per_update"]]
+            drops.append(max([0.0, *(a - b for a, b in itertools.pairwise(seq))]))
+        out["fraction_update_lowers"] = float(np.mean(np.array(drops) > 0))
+        out["largest_update_drop"] = float(max(drops))
+    both = [r for r in rows if "one_shot" in r]
+    if both:
+        d = np.array([r[method]["two_photon_after"] - r["one_shot"]["two_photon_after"]
+                      for r in both])
+        out["fraction_below_one_shot"] = float(np.mean(d < 0))
+        out["median_minus_one_shot"] = float(np.median(d))
+        out["worst_minus_one_shot"] = float(d.min())
+    return out
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
@@ -367,7 +413,8 @@ def figure(result: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4), squeeze=False,
                              sharey=True)
     styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
-    colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "hybrid": "C2",
+    colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
+               "hybrid": "C2",
                "one_shot_even": "C9", "sensorless_same_budget": "C3",
                "curvature_same_budget": "C5", "sensorless_converged": "C4"}
     for ax, case in zip(axes[0], cases, strict=True):
@@ -392,6 +439,58 @@ def figure(result: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("two-photon signal of a plane (median; grey: before)")
     axes[0][-1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def compare_figure(baseline: dict[str, Any], result: dict[str, Any], path: Path) -> None:
+    """Two runs side by side (e.g. the recipe network against the range-trained one).
+
+    One panel per (case, spectrum): the median two-photon signal after each method against
+    strength, dashed for the baseline run, solid for this one; grey the median before; bars the
+    quartiles of this run.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    new, old = result["summary"], baseline["summary"]
+    panels = sorted({tuple(k.split("/")[:2]) for k in new})
+    methods = [m for m in result.get("methods", METHODS) if m not in TWO_PHOTON_METHODS]
+    colours = {"one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
+               "one_shot_even": "C9"}
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False,
+                             sharey=True)
+    name_new = result["settings"].get("guide_model"), result["settings"].get("mirror_model")
+    name_old = baseline["settings"].get("guide_model"), baseline["settings"].get("mirror_model")
+    for ax, (case, spectrum) in zip(axes[0], panels, strict=True):
+        keys = sorted((float(k.split("/")[2]), k) for k in new
+                      if k.startswith(f"{case}/{spectrum}/"))
+        x = [r for r, _ in keys]
+        ax.plot(x, [new[k]["two_photon_before"]["median"] for _, k in keys], color="0.6",
+                lw=1, label="before")
+        for m in methods:
+            ys_old = [old[k][m]["two_photon_after"]["median"] if k in old and m in old[k]
+                      else np.nan for _, k in keys]
+            ax.plot(x, ys_old, "--", color=colours.get(m, "k"), lw=1, label=f"{m}, baseline")
+            if all(m in new[k] for _, k in keys):
+                a = [new[k][m]["two_photon_after"] for _, k in keys]
+                med = np.array([v["median"] for v in a])
+                err = [med - [v["q1"] for v in a], [v["q3"] for v in a] - med]
+                ax.errorbar(x, med, yerr=err, fmt="-o", ms=3, capsize=2,
+                            color=colours.get(m, "k"), label=m)
+        ax.axhline(0.8, color="k", lw=0.5, ls="-.")
+        ax.set_title(f"{case}, {spectrum}", fontsize=9)
+        ax.set_xlabel("sample aberration, RMS (rad)")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    role = 0 if panels and CASES[panels[0][0]][3] == "guide" else 1
+    axes[0][0].set_ylabel(f"two-photon signal after (median, quartiles)\nsolid: {name_new[role]}, "
+                          f"dashed: {name_old[role]}")
+    axes[0][-1].legend(fontsize=6, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -436,6 +535,9 @@ def main() -> None:
     p.add_argument("--figure", default=str(ROOT / "docs" / "images" / "robustness.png"))
     p.add_argument("--summary-only", action="store_true",
                    help="only re-summarise the JSON and redraw the figure")
+    p.add_argument("--baseline", default=None, metavar="JSON",
+                   help="another run's JSON (e.g. the recipe network's): the figure compares "
+                        "the two, dashed the baseline")
     args = p.parse_args()
     path = Path(args.json)
     result = _load(path)
@@ -484,7 +586,12 @@ def main() -> None:
             rig.mic.close()
     result["summary"] = summarise(result)
     _save(path, result)
-    figure(result, Path(args.figure))
+    if args.baseline is not None:
+        baseline = json.loads(Path(args.baseline).read_text())
+        baseline["summary"] = summarise(baseline)
+        compare_figure(baseline, result, Path(args.figure))
+    else:
+        figure(result, Path(args.figure))
     print(table(result))
 
 

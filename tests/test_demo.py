@@ -16,7 +16,8 @@ def untrained(tmp_path_factory):
 
 
 def test_demo_runs_end_to_end_through_the_devices(untrained, tmp_path):
-    res = run_demo(seed=1, model=str(untrained), out=tmp_path, z_offsets_um=(-2.0, 2.0))
+    res = run_demo(method="network", seed=1, model=str(untrained), out=tmp_path,
+                   z_offsets_um=(-2.0, 2.0))
     assert res.stacks_used == 2 and res.frames_used == 6
     assert 0 < res.strehl_before < 0.5  # the layer at scale 0.25 is a strong aberration
     assert res.rms_before_rad == pytest.approx(1.49, abs=0.02)  # the recipe's RMS x 0.25
@@ -29,7 +30,7 @@ def test_demo_runs_end_to_end_through_the_devices(untrained, tmp_path):
 
 
 def test_demo_without_aberration_is_diffraction_limited_before(untrained, tmp_path):
-    res = run_demo(scale=0.0, model=str(untrained), out=None, z_offsets_um=())
+    res = run_demo(method="network", scale=0.0, model=str(untrained), out=None, z_offsets_um=())
     # 1 up to the off-conjugate SLM's edge diffraction (the rig's typical imperfections)
     assert res.strehl_before == pytest.approx(1.0, abs=1e-4)
     assert res.stacks_used == 1
@@ -41,8 +42,8 @@ def test_a_missing_model_is_a_clear_error(tmp_path):
 
 
 def test_the_main_job_with_the_shipped_network_corrects_the_excitation_focus(tmp_path):
-    # the quick start: mirror under a layer 0.5 mm above it, network2, three stacks
-    res = run_demo(seed=0, out=tmp_path)
+    # the network alone: mirror under a layer 0.5 mm above it, network2, three stacks
+    res = run_demo(method="network", seed=0, out=tmp_path)
     assert res.model == "network2" and res.frames_used == 9
     assert res.strehl_before < 0.2
     assert res.strehl_after > 2.5 * res.strehl_before, res.to_dict()
@@ -88,8 +89,8 @@ def test_the_demo_reports_its_steps(untrained, tmp_path, capsys, monkeypatch):
     from napari_reflao.cli import _common, main
 
     steps: list[tuple[int, int]] = []
-    run_demo(seed=1, model=str(untrained), out=None, z_offsets_um=(), progress=lambda *a:
-             steps.append(a))
+    run_demo(method="network", seed=1, model=str(untrained), out=None, z_offsets_um=(),
+             progress=lambda *a: steps.append(a))
     assert steps == [(1, 4), (2, 4), (3, 4), (4, 4)]  # no figure: four steps
     monkeypatch.setattr(_common, "_on_terminal", lambda: True)
     assert main(["demo", "--model", str(untrained), "--z-offsets-um", "--out",
@@ -110,7 +111,7 @@ def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_pa
         return savefig(self, *args, **kwargs)
 
     monkeypatch.setattr(Figure, "savefig", keep)
-    run_demo(seed=1, model=str(untrained), out=tmp_path, z_offsets_um=())
+    run_demo(method="network", seed=1, model=str(untrained), out=tmp_path, z_offsets_um=())
     (fig,) = figures
     images = [ax for ax in fig.axes if ax.get_images() and ax.get_label() != "<colorbar>"]
     bars = [ax for ax in fig.axes if ax.get_label() == "<colorbar>"]
@@ -123,6 +124,15 @@ def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_pa
     focus, beads = images[:2], images[2:]
     assert focus[0].get_images()[0].get_clim() != focus[1].get_images()[0].get_clim()
     assert beads[0].get_images()[0].get_clim() == beads[1].get_images()[0].get_clim()
+
+
+def test_the_api_runs_what_the_cli_runs_by_default():
+    import inspect
+
+    from napari_reflao.cli import build_parser
+
+    default = inspect.signature(run_demo).parameters["method"].default
+    assert default == build_parser().parse_args(["demo"]).method == "auto"
 
 
 def test_auto_is_the_hybrid_where_there_is_a_two_photon_detector():

@@ -289,7 +289,8 @@ def test_predict_returns_radians_per_path_with_piston_zero():
     model = _trained_looking(spec)
     x = np.random.default_rng(1).integers(0, 256, (5, *SMALL), dtype=np.uint8)
     out = predict(model, spec, x, batch_size=2)
-    assert set(out) == {"exc", "det"}
+    assert set(out) == {"exc", "det", "exc_sigma", "det_sigma"}
+    assert out["exc_sigma"] is None and out["det_sigma"] is None  # no variance head
     for name in ("exc", "det"):
         assert out[name].shape == (5, 5) and out[name].dtype == np.float32
         np.testing.assert_array_equal(out[name][:, 0], 0.0)

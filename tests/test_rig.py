@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from napari_reflao.rig import DevicesBusyError, NoMicroscopeError, rig_for
+from napari_reflao.rig import DevicesBusyError, LockedAcquisition, NoMicroscopeError, rig_for
 
 SIM_CFG = Path(__file__).resolve().parents[1] / "mm_config" / "reflao_sim.cfg"
 
@@ -102,3 +103,65 @@ def test_without_a_config_the_rig_says_what_to_do():
     assert rig.microscope is None and not rig.exc_rad.any()
     with pytest.raises(NoMicroscopeError, match="load a config"):
         rig.display(None, None)
+    with pytest.raises(NoMicroscopeError, match="load a config"):
+        LockedAcquisition(rig)
+
+
+def _lock_is_free(rig, wait_s: float = 0.0) -> bool:
+    """Whether another thread can take the rig's lock within ``wait_s`` (re-entrant in this one).
+
+    A wait: a late second config notice may rebuild the microscope under the lock meanwhile.
+    """
+    out = []
+
+    def try_lock() -> None:
+        out.append(rig.lock.acquire(timeout=wait_s))
+        if out[0]:
+            rig.lock.release()
+
+    t = threading.Thread(target=try_lock)
+    t.start()
+    t.join()
+    return out[0]
+
+
+def test_a_locked_acquisition_holds_the_lock_per_chunk_and_counts_its_snaps(rig):
+    snaps, free = [], []
+    scope = rig.microscope
+    acq = LockedAcquisition(rig, on_snap=snaps.append)
+    assert acq.stack_shape == scope.stack_shape and acq.describe() == scope.describe()
+
+    exc = np.zeros(28)
+    exc[4] = 0.5
+    pairs = [(exc, None), (-exc, None)]
+    for stack in acq.acquire(pairs):
+        assert stack.shape == acq.stack_shape and stack.dtype == np.uint8
+        free.append(_lock_is_free(rig))
+    free.append(_lock_is_free(rig, wait_s=5))
+    assert free == [False, False, True]  # held while the chunk runs, free after it
+    assert snaps == [1, 2] and acq.snaps == 2
+    np.testing.assert_array_equal(scope.exc_rad, -exc)  # the record follows once per chunk
+    acq.display(exc, None)
+    assert acq.snap_stack().shape == acq.stack_shape and snaps[-1] == 3
+    np.testing.assert_array_equal(scope.exc_rad, exc)
+
+
+def test_a_locked_acquisition_stops_between_samples_when_check_raises(rig):
+    class Cancelled(Exception):
+        pass
+
+    calls = []
+
+    def check() -> None:
+        calls.append(None)
+        if len(calls) > 2:
+            raise Cancelled
+
+    acq = LockedAcquisition(rig, check=check)
+    got = []
+    with pytest.raises(Cancelled):
+        got.extend(acq.acquire([(np.zeros(28), None)] * 5))
+    assert len(got) == 2 and acq.snaps == 2  # checked before the chunk and after each sample
+    with pytest.raises(Cancelled):
+        acq.display(None, None)
+    assert _lock_is_free(rig, wait_s=5)  # the lock was let go

@@ -11,7 +11,9 @@ from napari_reflao.slm import (
     coefficients_from_frame,
     frame_from_coefficients,
     half_field_at,
+    load_coefficients,
     phase_from_frame,
+    save_coefficients,
 )
 
 QUANTUM = 2 * np.pi / 256  # one grey level
@@ -117,3 +119,48 @@ def test_the_frame_check_refuses_a_phase_map_and_a_wrong_size():
         check_frame(frame, (1080, 1920))
     with pytest.raises(ValueError, match="uint8"):
         check_frame(frame.astype(bool), (1152, 1920))
+
+
+@pytest.mark.parametrize("suffix", [".json", ".npy"])
+def test_coefficient_files_round_trip_both_halves(tmp_path, suffix):
+    exc, det = np.zeros(28), np.zeros(28)
+    exc[10], det[3] = 2.0, -1.0
+    p = save_coefficients(tmp_path / f"c{suffix}", exc, det)
+    got_exc, got_det = load_coefficients(p)
+    np.testing.assert_array_equal(got_exc, exc)
+    np.testing.assert_array_equal(got_det, det)
+
+
+def test_a_json_coefficient_file_names_its_convention_and_keeps_extra_entries(tmp_path):
+    import json
+
+    p = save_coefficients(tmp_path / "c.json", [0.0, 1.0], [0.0, -1.0], content="prediction")
+    d = json.loads(p.read_text())
+    assert d["kind"] == "napari-reflao SLM coefficients" and "radians" in d["convention"]
+    assert d["content"] == "prediction" and d["exc_rad"] == [0.0, 1.0]
+
+
+def test_a_single_npy_vector_is_the_excitation_and_a_missing_half_is_flat(tmp_path):
+    np.save(tmp_path / "exc.npy", np.array([0.0, 0.5, 0.25]))
+    exc, det = load_coefficients(tmp_path / "exc.npy")
+    np.testing.assert_array_equal(exc, [0.0, 0.5, 0.25])
+    assert not det.any()
+    (tmp_path / "exc.json").write_text('{"exc_rad": [0, 1]}')
+    assert not load_coefficients(tmp_path / "exc.json")[1].any()
+
+
+def test_bad_coefficient_files_are_refused(tmp_path):
+    (tmp_path / "x.txt").write_text("1 2 3")
+    with pytest.raises(ValueError, match=r"\.npy or \.json"):
+        load_coefficients(tmp_path / "x.txt")
+    with pytest.raises(ValueError, match=r"\.npy or \.json"):
+        save_coefficients(tmp_path / "x.txt", [0.0], [0.0])
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(ValueError, match="not a coefficients file"):
+        load_coefficients(tmp_path / "broken.json")
+    (tmp_path / "nan.json").write_text('{"exc_rad": [0, NaN]}')
+    with pytest.raises(ValueError, match="finite"):
+        load_coefficients(tmp_path / "nan.json")
+    np.save(tmp_path / "cube.npy", np.zeros((3, 2, 2)))
+    with pytest.raises(ValueError, match=r"\(J,\) or \(2, J\)"):
+        load_coefficients(tmp_path / "cube.npy")

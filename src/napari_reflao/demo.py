@@ -6,7 +6,8 @@
    ``guide_star=True`` guide stars and beads in agarose under the layer.
 3. Acquire reflected focus stacks through the devices (at 1-3 axial positions), predict with
    the shipped network (``network2`` for the mirror, ``network3`` for guide stars), display the
-   excitation correction on the SLM.
+   excitation correction on the SLM; in mirror mode with the config's two-photon detector (the
+   default), the hybrid correction searches the odd modes a mirror hides on two-photon frames.
 4. Validate by two-photon physics on the same simulated sample
    (:class:`~napari_reflao.truth.BenchTruth`): Strehl ratio and two-photon signal of the
    excitation focus before and after, bead images, line profiles
@@ -152,7 +153,7 @@ def run_demo(
     out: str | Path | None = "out/demo",
     figures: bool = True,
     progress: Callable[[int, int], Any] | None = None,
-    method: str = "network",
+    method: str = "auto",
 ) -> DemoResult:
     """Run the simulated AO experiment end to end; see the module docstring.
 
@@ -184,13 +185,13 @@ def run_demo(
         network loaded, stacks acquired and the correction displayed, two-photon validation,
         figure written (4 steps without a figure, else 5).
     method
-        ``"network"`` (default): one shot of the network from the stacks at ``z_offsets_um``;
+        ``"network"``: one shot of the network from the stacks at ``z_offsets_um``;
         in mirror mode it applies only the even modes a reflected stack can see and leaves the
         odd ones (``left_alone``). ``"hybrid"`` (mirror mode, needs the two-photon detector):
         :func:`~napari_reflao.correction.hybrid_correct` with its defaults (one stack per
         network shot, the odd modes searched on two-photon frames, <= 45 frames).
-        ``"auto"``: the best on the benchmark for the hardware present (:func:`choose_method`;
-        what ``reflao demo`` runs).
+        ``"auto"`` (default): the best on the benchmark for the hardware present
+        (:func:`choose_method`; what ``reflao demo`` and the widget run).
     """
     from napari_reflao.acquisition import from_config
     from napari_reflao.correction import (

@@ -23,6 +23,10 @@ exactly as long. It is Qt-free; the widgets in ``napari_reflao._widgets`` are th
   on the GUI thread uses :meth:`hold` with a short wait, so that it never freezes the GUI
   behind a long task.
 
+- **Long acquisitions.** :class:`LockedAcquisition` is the microscope for
+  ``iter_generate(backend="devices", acquisition=...)``: it takes the lock per chunk of samples,
+  not for the whole run, so that a live view or an SLM edit gets the devices between chunks.
+
 Signals are psygnal signals and may be emitted from any thread: a Qt slot must hop to the GUI
 thread itself (``superqt.utils.ensure_main_thread``).
 """
@@ -42,11 +46,18 @@ from napari_reflao.acquisition import Microscope
 from napari_reflao.devices import bench_of, load_config
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Callable, Iterable, Iterator
 
     from napari_reflao.devices import SimulatedBench
 
-__all__ = ["DEFAULT_MODES", "DevicesBusyError", "NoMicroscopeError", "Rig", "rig_for"]
+__all__ = [
+    "DEFAULT_MODES",
+    "DevicesBusyError",
+    "LockedAcquisition",
+    "NoMicroscopeError",
+    "Rig",
+    "rig_for",
+]
 
 DEFAULT_MODES = 28
 _ATTR = "_napari_reflao_rig"
@@ -292,3 +303,75 @@ class Rig:
         scope = self.require_microscope()
         with self.lock:
             return scope.snap_stack()
+
+
+class LockedAcquisition:
+    """The rig's microscope for ``iter_generate(backend="devices")``, sharing the devices fairly.
+
+    A chunk of samples is acquired under :attr:`Rig.lock` (:meth:`acquire`, the microscope's
+    pipelined batch: no other display comes between a sample's display and its snap), and the
+    lock is free between chunks, so a live view or an SLM edit is not locked out of a run that
+    takes hours. The microscope's record (and so :attr:`Rig.slm_changed`) is updated once per
+    chunk.
+
+    Parameters
+    ----------
+    rig
+        The rig whose microscope acquires (:class:`NoMicroscopeError` without one).
+    check
+        Called before each chunk, display and sample; raising there (a cancel) stops the run
+        between samples.
+    on_snap
+        Called with the number of focus stacks snapped so far, after each (a progress bar's
+        finer step).
+    """
+
+    def __init__(self, rig: Rig, *, check: Callable[[], None] | None = None,
+                 on_snap: Callable[[int], None] | None = None) -> None:
+        self._rig = rig
+        self._scope = rig.require_microscope()
+        self._check = check or (lambda: None)
+        self._on_snap = on_snap or (lambda n: None)
+        self.snaps = 0
+        """Focus stacks snapped so far."""
+        self.stack_shape = self._scope.stack_shape
+        """``(P, M, M)``: the microscope's focus stack."""
+
+    def describe(self) -> dict[str, Any]:
+        """The microscope's description (what a dataset store records of its devices)."""
+        return self._scope.describe()
+
+    def acquire(self, pairs: Iterable[Any]) -> Iterator[np.ndarray]:
+        """One focus stack ``(P, M, M)`` uint8 per ``(exc_rad, det_rad)`` pair (radians), locked.
+
+        The lock is held until the generator is exhausted or closed.
+        """
+        self._check()
+        with self._rig.lock:
+            stacks = self._scope.acquire(pairs)
+            try:
+                for stack in stacks:
+                    self._count()
+                    yield stack
+                    self._check()
+            finally:  # the microscope's generator records what the SLM shows as it closes
+                close = getattr(stacks, "close", None)
+                if close is not None:
+                    close()
+
+    def display(self, exc_rad: Any, det_rad: Any) -> None:
+        """Show coefficients (``(J,)`` radians each; ``None`` a flat half) under the lock."""
+        self._check()
+        with self._rig.lock:
+            self._scope.display(exc_rad, det_rad)
+
+    def snap_stack(self) -> np.ndarray:
+        """One focus stack ``(P, M, M)`` uint8 under the lock."""
+        with self._rig.lock:
+            stack = self._scope.snap_stack()
+        self._count()
+        return stack
+
+    def _count(self) -> None:
+        self.snaps += 1
+        self._on_snap(self.snaps)

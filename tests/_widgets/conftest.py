@@ -1,4 +1,5 @@
-"""GUI test fixtures: a fresh simulated rig per test, offline icons, captured notifications."""
+"""GUI test fixtures: a fresh simulated rig per test, offline icons, captured notifications,
+remembered form values kept apart per test."""
 
 from __future__ import annotations
 
@@ -34,6 +35,17 @@ def _offline_icons(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr("superqt.iconify.svg_path", svg_path, raising=False)
     monkeypatch.setattr("pyconify.svg_path", svg_path, raising=False)
+
+
+@pytest.fixture(autouse=True)
+def remembered(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """The folder the forms remember their values in (magicgui's user cache), one per test.
+
+    Without it a value set in one test would be the next test's default (``persist=True``).
+    """
+    folder = tmp_path / "magicgui-cache"
+    monkeypatch.setattr("magicgui._util.user_cache_dir", lambda *_a, **_k: folder)
+    return folder
 
 
 @pytest.fixture

@@ -1,10 +1,14 @@
 from __future__ import annotations
 
+import json
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from napari_reflao._widgets import CorrectionWidget
-from napari_reflao._widgets._correction import FOCUS_LAYERS, PREDICTION_LAYERS
+from napari_reflao._widgets import CorrectionWidget, aberrated_focus_stack
+from napari_reflao._widgets._correction import FOCUS_LAYERS, PREDICTION_LAYERS, SNAP
+from napari_reflao.slm import save_coefficients
 
 
 @pytest.fixture
@@ -17,11 +21,12 @@ def aberrated(sim_core):
 def test_predict_apply_revert(viewer, aberrated, tiny_models, qtbot, wait_idle, errors):
     w = CorrectionWidget(viewer, mmcore=aberrated)
     viewer.window.add_dock_widget(w)
-    w.model.setText(str(tiny_models["network2"]))
+    w.params.model.value = str(tiny_models["network2"])
     start_exc = np.zeros(28)
     start_exc[4] = 0.3
     w.rig.display(start_exc, None)
-    w.predict()
+    assert w.source.value == SNAP  # a fresh snap by default
+    w.predict_button.clicked.emit(True)
     wait_idle(w)
     assert not errors
     est = w.estimate
@@ -30,13 +35,13 @@ def test_predict_apply_revert(viewer, aberrated, tiny_models, qtbot, wait_idle, 
         assert name in viewer.layers
     assert w.before is not None and 0 < w.before.two_photon < 1
     assert w.metrics.item(0, 0).text() != "n/a"
-    w.apply()
+    w.apply_button.clicked.emit(True)
     wait_idle(w)
     # the negated excitation prediction on top of what was displayed
     np.testing.assert_allclose(w.rig.exc_rad[1:], (start_exc - est.exc_rad)[1:], atol=1e-6)
     np.testing.assert_allclose(w.rig.det_rad, 0)
     assert FOCUS_LAYERS[1] in viewer.layers and w.after is not None
-    w.revert()
+    w.revert_button.clicked.emit(True)
     wait_idle(w)
     np.testing.assert_allclose(w.rig.exc_rad, start_exc)
     assert not errors
@@ -46,10 +51,10 @@ def test_closed_loop_runs_and_reports_the_residuals(aberrated, tiny_models, qtbo
                                                      errors):
     w = CorrectionWidget(mmcore=aberrated)
     qtbot.addWidget(w)
-    w.model.setText(str(tiny_models["network2"]))
-    w.iterations.setValue(2)
-    w.gain.setValue(0.5)
-    w.closed_loop()
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.max_iterations.value = 2
+    w.params.gain.value = 0.5
+    w.loop_button.clicked.emit(True)
     wait_idle(w)
     assert not errors
     assert 1 <= len(w.loop_result.residual_rms_rad) <= 3
@@ -61,13 +66,13 @@ def test_guide_star_mode_uses_the_detection_network(aberrated, tiny_models, qtbo
                                                     errors):
     w = CorrectionWidget(mmcore=aberrated)
     qtbot.addWidget(w)
-    w.model.setText(str(tiny_models["network3"]))
-    w.mode.setCurrentIndex(w.mode.findData("guide_star"))
+    w.params.model.value = str(tiny_models["network3"])
+    w.params.mode.value = "guide_star"
     w.predict()
     wait_idle(w)
     assert not errors and w.estimate.det_rad is not None
     # a detection-only network cannot run in mirror mode: said so, with the remedy
-    w.mode.setCurrentIndex(w.mode.findData("mirror"))
+    w.params.mode.value = "mirror"
     w.predict()
     wait_idle(w)
     assert errors and "guide_star" in errors[-1]
@@ -77,7 +82,7 @@ def test_a_missing_model_is_reported_with_the_cause(sim_core, qtbot, wait_idle, 
                                                     tmp_path):
     w = CorrectionWidget(mmcore=sim_core)
     qtbot.addWidget(w)
-    w.model.setText(str(tmp_path / "nothing-here"))
+    w.params.model.value = str(tmp_path / "nothing-here")
     w.predict()
     wait_idle(w)
     assert errors and "Prediction failed" in errors[-1] and "nothing-here" in errors[-1]
@@ -90,7 +95,7 @@ def test_the_default_shipped_model_improves_the_focus(viewer, sim_core, qtbot, w
         sim_core.setProperty("Bench", prop, value)
     w = CorrectionWidget(viewer, mmcore=sim_core)
     viewer.window.add_dock_widget(w)
-    assert w.model.text() == "network2"
+    assert w.params.model.value == "network2"
     w.predict()
     wait_idle(w)
     w.apply()
@@ -107,9 +112,9 @@ def test_correct_runs_the_hybrid_on_a_rig_with_a_two_photon_detector(
     aberrated.setProperty("Bench", "Reflector", "Beads on mirror")  # what fluoresces
     w = CorrectionWidget(mmcore=aberrated)
     qtbot.addWidget(w)
-    w.model.setText(str(tiny_models["network2"]))
-    assert w.method.currentData() == "auto"
-    w.correct()
+    w.params.model.value = str(tiny_models["network2"])
+    assert w.params.method.value == "auto"
+    w.correct_button.clicked.emit(True)
     wait_idle(w)
     assert not errors
     res = w.correction_result
@@ -129,8 +134,8 @@ def test_the_network_alone_in_mirror_mode_names_the_modes_it_left(
 ):
     w = CorrectionWidget(mmcore=aberrated)
     qtbot.addWidget(w)
-    w.model.setText(str(tiny_models["network2"]))
-    w.method.setCurrentIndex(w.method.findData("network"))
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.method.value = "network"
     w.correct()
     wait_idle(w)
     assert not errors
@@ -138,3 +143,132 @@ def test_the_network_alone_in_mirror_mode_names_the_modes_it_left(
     odd = [1, 2, 6, 7, 8, 9, 15, 16, 17, 18, 19, 20]
     np.testing.assert_array_equal(w.rig.exc_rad[odd], 0.0)  # from a flat SLM: untouched
     assert w.metrics.item(3, 1).text() == "3" and w.metrics.item(4, 1).text() == "0"
+
+
+def _predict_directly(model, stack):
+    """What the network says of one stack, without the widget (piston 0)."""
+    from napari_reflao.network import load_model, predict
+
+    net, spec = load_model(model)
+    pred = predict(net, spec, stack)
+    exc = np.asarray(pred["exc"], float)[0]
+    exc[0] = 0.0
+    return exc
+
+
+def test_a_focus_stack_layer_is_predicted_without_a_microscope(viewer, core, tiny_models, qtbot,
+                                                                wait_idle, errors):
+    # the sample data: one (3, M, M) layer; no config loaded, so no snap is possible
+    data, kwargs, _ = aberrated_focus_stack()[0]
+    layer = viewer.add_image(data, **kwargs)
+    viewer.add_image(np.zeros((64, 64), np.uint8), name="not a stack")
+    w = CorrectionWidget(viewer, mmcore=core)
+    viewer.window.add_dock_widget(w)
+    assert list(w.source.choices) == [SNAP, layer]  # the layer picker: stacks only
+    assert not w.predict_button.enabled  # a fresh snap needs a microscope
+    w.params.model.value = str(tiny_models["network2"])
+    w.source.value = layer
+    assert w.predict_button.enabled
+    w.predict_button.clicked.emit(True)
+    wait_idle(w)
+    assert not errors
+    np.testing.assert_allclose(w.estimate.exc_rad, _predict_directly(tiny_models["network2"], data),
+                               atol=1e-5)
+    # the phase maps beside the stack they came from, right of it and top-aligned
+    for name in PREDICTION_LAYERS:
+        phase = viewer.layers[name]
+        assert phase.translate[-1] > layer.extent.world[1][-1]
+        assert phase.translate[-2] == layer.translate[-2]
+    assert "from aberrated stack" in w.status.text()
+    assert w.metrics.item(3, 1).text() == "0"  # no frame taken
+    assert "focus stack: at focus" not in viewer.layers  # nothing was snapped
+
+
+def test_a_dataset_frame_is_predicted_at_the_slider(viewer, core, tiny_stores, tiny_models, qtbot,
+                                                     wait_idle, errors):
+    from napari_reflao.datasets import open_store
+
+    images, _ = open_store(tiny_stores["coupled"]).read(0, 4)  # (N, 3, M, M)
+    layer = viewer.add_image(images, name="dataset")
+    viewer.dims.set_current_step(0, 2)  # the third sample
+    w = CorrectionWidget(viewer, mmcore=core)
+    viewer.window.add_dock_widget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.source.value = layer
+    w.predict()
+    wait_idle(w)
+    assert not errors
+    np.testing.assert_allclose(w.estimate.exc_rad,
+                               _predict_directly(tiny_models["network2"], images[2]), atol=1e-5)
+    # the layer list changes: so do the choices
+    viewer.layers.remove(layer)
+    assert list(w.source.choices) == [SNAP]
+
+
+def test_the_uncertainty_shows_beside_the_coefficients(viewer, aberrated, tiny_models, qtbot,
+                                                        wait_idle, errors, tmp_path,
+                                                        monkeypatch):
+    from napari_reflao.correction import Corrector
+
+    exc, det = np.zeros(28), np.zeros(28)
+    exc[3], det[6] = 0.4, -0.2
+    sigma = np.full(28, 0.05)
+    sigma[0] = 0.0
+    fake = SimpleNamespace(exc_rad=exc, det_rad=det, exc_sigma_rad=sigma,
+                           det_sigma_rad=2 * sigma, per_stack={})
+    monkeypatch.setattr(Corrector, "estimate", lambda self, stacks: fake)
+    w = CorrectionWidget(viewer, mmcore=aberrated)
+    viewer.window.add_dock_widget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.predict()
+    wait_idle(w)
+    assert not errors
+    assert w.bars.errors_shown == ["excitation", "detection"]
+    assert "standard deviation" in w.status.text()
+    # saved with it, loaded back (the file widget's path)
+    w.params.file.value = tmp_path / "prediction.json"
+    w.save_button.clicked.emit(True)
+    saved = json.loads((tmp_path / "prediction.json").read_text())
+    assert saved["content"] == "prediction" and saved["det_sigma_rad"][1] == pytest.approx(0.1)
+    w.load_button.clicked.emit(True)
+    assert not errors
+    np.testing.assert_allclose(w.estimate.exc_rad, exc)
+    # an estimate without one (today's networks): plain bars
+    w.show_estimate(SimpleNamespace(exc_rad=exc, det_rad=det))
+    assert w.bars.errors_shown == []
+
+
+def test_a_correction_file_loads_as_its_negated_prediction(aberrated, qtbot, tmp_path, wait_idle,
+                                                           errors):
+    exc = np.zeros(28)
+    exc[5] = 0.7
+    p = save_coefficients(tmp_path / "slm.json", exc, np.zeros(28))  # the SLM widget's file
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.params.file.value = p
+    w.load_button.clicked.emit(True)
+    assert not errors
+    np.testing.assert_allclose(w.estimate.exc_rad, -exc)
+    w.apply_button.clicked.emit(True)  # Apply displays the correction of the file
+    wait_idle(w)
+    np.testing.assert_allclose(w.rig.exc_rad[:28], exc)
+    # nothing to save or load without a file: said so
+    w.params.set("file", "")
+    w.save_button.clicked.emit(True)
+    assert errors and "choose a file" in errors[-1]
+
+
+def test_the_widget_is_narrow(viewer, aberrated, tiny_models, qtbot, wait_idle, errors):
+    # issue 16: at ~500 px minimum the dock squeezed the canvas
+    w = CorrectionWidget(viewer, mmcore=aberrated)
+    dock = viewer.window.add_dock_widget(w)
+    viewer.window._qt_window.show()
+    assert w.minimumSizeHint().width() <= 380
+    w.params.model.value = str(tiny_models["network2"])
+    w.predict()
+    wait_idle(w)
+    w.status.setText(w.status.text() + " " + "x" * 300)  # long lines wrap
+    qtbot.wait(50)
+    assert not errors
+    assert w.minimumSizeHint().width() <= 380
+    assert dock.minimumSizeHint().width() <= 400

@@ -7,11 +7,11 @@ from napari_reflao.datasets import open_store
 
 
 def _form(w, path, n, backend="devices", kind="coupled"):
-    w.kind.setCurrentText(kind)
-    w.count.setValue(n)
-    w.chunk.setValue(2)
-    w.backend.setCurrentIndex(w.backend.findData(backend))
-    w.output.setText(str(path))
+    w.params.kind.value = kind
+    w.params.n_samples.value = n
+    w.params.chunk_size.value = 2
+    w.params.backend.value = backend
+    w.params.path.value = path
 
 
 def test_a_tiny_dataset_is_acquired_on_the_simulated_rig(sim_core, qtbot, tmp_path, wait_idle,
@@ -28,7 +28,7 @@ def test_a_tiny_dataset_is_acquired_on_the_simulated_rig(sim_core, qtbot, tmp_pa
     store = open_store(tmp_path / "d.zarr")
     assert len(store) == 4 and store.is_complete and store.kind == "coupled"
     assert store.attrs["backend"] == "devices" and store.attrs["config_sha256"]
-    assert w.progress.value() == 4 and "4 / 4 samples" in w.status.text()
+    assert w.progress.value == 4 and "4 / 4 samples" in w.status.text()
     np.testing.assert_allclose(w.rig.exc_rad, exc)  # the SLM shows what it showed before
     assert not errors
 
@@ -38,16 +38,16 @@ def test_a_cancelled_dataset_resumes_to_completion(core, qtbot, tmp_path, wait_i
     qtbot.addWidget(w)
     _form(w, tmp_path / "d.zarr", 40, backend="direct", kind="independent")
     w.generate()
-    qtbot.waitUntil(lambda: w.progress.value() >= 2, timeout=30_000)
-    w.cancel_button.click()
+    qtbot.waitUntil(lambda: w.progress.value >= 2, timeout=30_000)
+    w.cancel_button.clicked.emit(True)
     wait_idle(w)
     kept = len(open_store(tmp_path / "d.zarr"))
     assert 2 <= kept < 40 and "Resume" in w.status.text()
-    w.count.setValue(6)  # fewer than the store's 40: resume finishes the store
-    w.resume_button.click()
+    w.params.n_samples.value = 6  # fewer than the store's 40: resume finishes the store
+    w.resume_button.clicked.emit(True)
     wait_idle(w)
     store = open_store(tmp_path / "d.zarr")
-    assert store.is_complete and len(store) == 40 == w.count.value()
+    assert store.is_complete and len(store) == 40 == w.params.n_samples.value
     assert store.attrs["history"][-1]["event"] == "resumed"
 
 

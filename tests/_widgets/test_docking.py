@@ -99,7 +99,7 @@ def test_new_layers_are_in_view_without_a_reset(make_viewer, core, plugin, qtbot
     wait_idle(stack)
     assert_layers_in_view(viewer, qtbot, "snapped")
     corr = widgets["CorrectionWidget"]
-    corr.model.setText(str(tiny_models["network2"]))
+    corr.params.model.value = str(tiny_models["network2"])
     corr.predict()
     wait_idle(corr)
     corr.apply()

@@ -29,12 +29,12 @@ def test_snap_puts_the_three_planes_in_layers_updated_in_place(viewer, sim_core,
 def test_live_view_streams_until_stopped(viewer, sim_core, qtbot, wait_idle):
     w = FocusStackWidget(viewer, mmcore=sim_core)
     viewer.window.add_dock_widget(w)
-    w.interval.setValue(0)
-    w.live_button.setChecked(True)
+    w.params.interval_ms.value = 0
+    w.live_button.value = True  # pressed
     qtbot.waitUntil(lambda: "live:" in w.status.text(), timeout=10_000)
-    w.live_button.setChecked(False)
+    w.live_button.value = False
     wait_idle(w)
-    assert not w.live_button.isChecked()
+    assert not w.live_button.value
 
 
 def test_closing_the_viewer_stops_the_live_view(make_viewer, sim_core, qtbot):
@@ -51,9 +51,9 @@ def test_closing_the_viewer_stops_the_live_view(make_viewer, sim_core, qtbot):
 def test_exposure_sets_every_camera(sim_core, qtbot):
     w = FocusStackWidget(mmcore=sim_core)
     qtbot.addWidget(w)
-    w.auto_exposure.setChecked(False)
+    w.auto_exposure.value = False
     assert sim_core.getProperty("Bench", "ExposureMode") == "Manual"
-    w.exposure.setValue(3.5)
+    w.exposure.value = 3.5
     for cam in ("CamBefore", "CamFocus", "CamBehind"):
         assert sim_core.getExposure(cam) == 3.5
 

@@ -42,7 +42,7 @@ def test_every_widget_follows_a_config_loaded_elsewhere(core, qtbot, wait_idle, 
         qtbot.addWidget(w)
     before = {type(w).__name__ for w in widgets if says_no_microscope(w)}
     assert before == {"MicroscopeWidget", "FocusStackWidget", "SLMWidget", "CalibrationWidget"}
-    assert not any(c.isEnabled() for w in widgets for c in device_buttons(w))
+    assert not any(c.enabled for w in widgets for c in device_buttons(w))
 
     if loader == "the core":  # a script, a console or napari-micromanager
         core.loadSystemConfiguration(str(sim_cfg))
@@ -50,13 +50,13 @@ def test_every_widget_follows_a_config_loaded_elsewhere(core, qtbot, wait_idle, 
         widgets[0].load(sim_cfg)
         wait_idle(widgets[0])
     qtbot.waitUntil(lambda: not any(says_no_microscope(w) for w in widgets), timeout=10_000)
-    assert all(c.isEnabled() for w in widgets for c in device_buttons(w))
+    assert all(c.enabled for w in widgets for c in device_buttons(w))
     cal = widgets[-1]
-    assert cal.centre_x.value() == float(core.getProperty("SLM", "ExcCentreX_px"))
+    assert cal.centre_x.value == float(core.getProperty("SLM", "ExcCentreX_px"))
     assert "reflao_sim.cfg" in widgets[0].status.text()  # the file, whoever loaded it
     assert not errors
 
     core.unloadAllDevices()  # and back: nothing to drive
     qtbot.waitUntil(lambda: all(says_no_microscope(widgets[k]) for k in (0, 1, 2, 6)),
                     timeout=10_000)
-    assert not any(c.isEnabled() for w in widgets for c in device_buttons(w))
+    assert not any(c.enabled for w in widgets for c in device_buttons(w))

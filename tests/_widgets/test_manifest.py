@@ -55,11 +55,11 @@ def test_the_sample_stacks_show_the_aberration(make_viewer, plugin):
     viewer = make_viewer()
     viewer.open_sample("napari-reflao", "focus_stack_aberrated")
     viewer.open_sample("napari-reflao", "focus_stack_unaberrated")
-    names = [layer.name for layer in viewer.layers]
-    assert len(names) == 6 and "aberrated stack: at focus" in names
-    ab = viewer.layers["aberrated stack: at focus"].data
-    flat = viewer.layers["unaberrated stack: at focus"].data
-    assert ab.shape == flat.shape == (192, 192) and ab.dtype == np.uint8
+    assert [layer.name for layer in viewer.layers] == ["aberrated stack", "unaberrated stack"]
+    # one (3, M, M) focus stack per layer, as the Correction widget predicts from
+    stacks = [viewer.layers[n].data for n in ("aberrated stack", "unaberrated stack")]
+    assert all(s.shape == (3, 192, 192) and s.dtype == np.uint8 for s in stacks)
+    ab, flat = (s[1] for s in stacks)  # at focus
     # an aberrated focus spreads the light: the in-focus plane is far less sharp
     assert _sharpness(ab) < 0.5 * _sharpness(flat)
 

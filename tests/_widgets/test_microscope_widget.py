@@ -3,20 +3,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from napari_reflao._widgets import MicroscopeWidget
-from napari_reflao._widgets._common import DEFAULT_CONFIG, find_config
-
-
-def test_the_default_config_is_the_simulated_rig(sim_cfg):
-    assert find_config() == sim_cfg.resolve()
-    assert find_config(DEFAULT_CONFIG) == sim_cfg.resolve()
-    assert find_config("no/such.cfg") is None
 
 
 def test_loading_the_default_config_lists_the_devices(viewer, core, qtbot, errors, wait_idle,
                                                       sim_cfg):
     w = MicroscopeWidget(viewer, mmcore=core)
     viewer.window.add_dock_widget(w)
-    assert Path(w.config_edit.text()) == sim_cfg.resolve()
+    assert Path(w.params.text("config")) == sim_cfg.resolve()
     w.load()
     wait_idle(w)
     qtbot.waitUntil(lambda: w.devices.rowCount() == 6)
@@ -34,11 +27,11 @@ def test_the_sample_is_edited_through_the_bench_properties(core, qtbot, wait_idl
     w.load(sim_cfg)
     wait_idle(w)
     qtbot.waitUntil(lambda: "AberrationScale" in w._sample_controls)
-    w._sample_controls["AberrationScale"].setValue(0.2)
+    w._sample_controls["AberrationScale"].value = 0.2
     assert float(core.getProperty("Bench", "AberrationScale")) == 0.2
     # and the other way round: a property set elsewhere shows in the form
     core.setProperty("Bench", "AberrationSeed", 7)
-    qtbot.waitUntil(lambda: w._sample_controls["AberrationSeed"].value() == 7)
+    qtbot.waitUntil(lambda: w._sample_controls["AberrationSeed"].value == 7)
 
 
 def test_a_broken_config_is_reported_with_file_and_line(core, qtbot, tmp_path, errors, wait_idle):

@@ -22,6 +22,7 @@ from napari_reflao._widgets import (
     MicroscopeWidget,
     SLMWidget,
     TrainingWidget,
+    aberrated_focus_stack,
 )
 
 
@@ -52,8 +53,10 @@ def _grab(widget, path: Path) -> Path:
     from qtpy.QtCore import QRect, Qt
     from qtpy.QtWidgets import QWidget
 
-    children = widget.findChildren(QWidget, options=Qt.FindChildOption.FindDirectChildrenOnly)
-    bottom = max((c.geometry().bottom() for c in children if c.isVisible()), default=0)
+    inner = widget.gui.native  # the magicgui Container that holds every part
+    children = inner.findChildren(QWidget, options=Qt.FindChildOption.FindDirectChildrenOnly)
+    bottom = inner.y() + max((c.geometry().bottom() for c in children if c.isVisible()),
+                             default=0)
     h = min(widget.height(), max(bottom + 10, 120))
     widget.grab(QRect(0, 0, widget.width(), h)).save(str(path))
     assert_not_blank(path)
@@ -101,9 +104,9 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
     wait_idle(widgets["microscope"])
     qtbot.waitUntil(lambda: "AberrationScale" in widgets["microscope"]._sample_controls)
     sample = widgets["microscope"]._sample_controls
-    sample["AberrationScale"].setValue(0.25)  # the demo's sample: 1.5 rad RMS
-    sample["AberrationSeed"].setValue(0)
-    sample["LayerDistance_um"].setValue(500.0)
+    sample["AberrationScale"].value = 0.25  # the demo's sample: 1.5 rad RMS
+    sample["AberrationSeed"].value = 0
+    sample["LayerDistance_um"].value = 500.0
     qtbot.wait(200)
     _grab(widgets["microscope"], shots / "widget-microscope.png")
 
@@ -119,10 +122,10 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
 
     show("slm")
     slm = widgets["slm"]
-    slm._spins[(0, 5)].setValue(1.2)
-    slm._spins[(0, 8)].setValue(-0.6)
-    slm._spins[(1, 6)].setValue(0.9)
-    slm._spins[(1, 11)].setValue(0.5)
+    slm._spins[(0, 5)].value = 1.2
+    slm._spins[(0, 8)].value = -0.6
+    slm._spins[(1, 6)].value = 0.9
+    slm._spins[(1, 11)].value = 0.5
     slm.apply()
     wait_idle(slm)
     widgets["focus-stack"].snap()  # the stack through the new pattern
@@ -135,30 +138,29 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
 
     show("dataset")
     ds = widgets["dataset"]
-    ds.count.setValue(4)
-    ds.chunk.setValue(2)
-    ds.kind.setCurrentText("coupled")
-    ds.output.setText(str(tmp_path / "coupled.zarr"))
+    ds.params.n_samples.value = 4
+    ds.params.chunk_size.value = 2
+    ds.params.kind.value = "coupled"
+    ds.params.path.value = tmp_path / "coupled.zarr"
     ds.generate()
     wait_idle(ds)
     _grab(ds, shots / "widget-dataset.png")
 
     show("training")
     tr = widgets["training"]
-    tr.dataset.setText(str(tiny_stores["coupled"]))
-    tr._dataset_changed()
-    tr.options.setText(json.dumps({"dense": 64}))
-    tr.epochs.setValue(3)
-    tr.batch.setValue(2)
-    tr.patience.setValue(0)
-    tr.output.setText(str(tmp_path / "run"))
+    tr.params.dataset.value = tiny_stores["coupled"]
+    tr.params.arch_options.value = json.dumps({"dense": 64})
+    tr.params.epochs.value = 3
+    tr.params.batch_size.value = 2
+    tr.params.patience.value = 0
+    tr.params.out.value = tmp_path / "run"
     tr.train()
     wait_idle(tr, 120_000)
     _grab(tr, shots / "widget-training.png")
 
     show("correction")
     corr = widgets["correction"]
-    corr.model.setText(str(_model("network2", tiny_models["network2"])))
+    corr.params.model.value = str(_model("network2", tiny_models["network2"]))
     slm.zero()
     wait_idle(slm)
     corr.predict()
@@ -171,10 +173,24 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
     viewer.screenshot(str(shots / "napari-reflao.png"), canvas_only=False)
     assert_not_blank(shots / "napari-reflao.png", min_colours=200)
 
+    # prediction from a layer: the sample data, no snap (the phase maps land beside it)
+    for layer in list(viewer.layers):
+        viewer.layers.remove(layer)
+    data, kwargs, _ = aberrated_focus_stack()[0]
+    stack = viewer.add_image(data, **kwargs)
+    viewer.dims.set_current_step(0, 1)  # the in-focus plane
+    corr.source.value = stack
+    corr.predict()
+    wait_idle(corr)
+    viewer.reset_view()
+    qtbot.wait(300)
+    viewer.screenshot(str(shots / "gui-layer-prediction.png"), canvas_only=False)
+    assert_not_blank(shots / "gui-layer-prediction.png", min_colours=200)
+
     show("calibration")
     cal = widgets["calibration"]
-    cal.model.setText(str(_model("network3", tiny_models["network3"])))
-    cal.modulations.setValue(28)
+    cal.matrix_form.model.value = str(_model("network3", tiny_models["network3"]))
+    cal.matrix_form.n_modulations.value = 28
     cal.measure()
     wait_idle(cal, 60_000)
     _grab(cal, shots / "widget-calibration.png")

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from napari_reflao._widgets import SLMWidget
-from napari_reflao._widgets._slm import PHASE_COLORMAP, load_coefficients, save_coefficients
+from napari_reflao._widgets._slm import PHASE_COLORMAP
+from napari_reflao.slm import load_coefficients, save_coefficients
 
 
 def test_applied_coefficients_reach_the_slm_and_the_phase_layers(viewer, sim_core, qtbot,
@@ -14,8 +15,8 @@ def test_applied_coefficients_reach_the_slm_and_the_phase_layers(viewer, sim_cor
     exc_layer, det_layer = (viewer.layers[n] for n in w.layer_names)
     assert exc_layer.colormap.name == PHASE_COLORMAP
     assert np.nanmax(exc_layer.data) == 0  # flat SLM after loading (NaN outside the pupil)
-    w._spins[(0, 4)].setValue(1.5)  # excitation defocus
-    w._spins[(1, 7)].setValue(-0.8)  # detection coma
+    w._spins[(0, 4)].value = 1.5  # excitation defocus
+    w._spins[(1, 7)].value = -0.8  # detection coma
     w.apply()
     wait_idle(w)
     assert w.rig.exc_rad[3] == 1.5 and w.rig.det_rad[6] == -0.8
@@ -44,13 +45,10 @@ def test_read_back_recovers_a_pattern_displayed_by_a_script(sim_core, qtbot, wai
 
 
 @pytest.mark.parametrize("suffix", [".json", ".npy"])
-def test_coefficients_round_trip_through_files(tmp_path, suffix, core, qtbot):
+def test_the_editor_saves_and_loads_coefficient_files(tmp_path, suffix, core, qtbot):
     exc, det = np.zeros(28), np.zeros(28)
     exc[10], det[3] = 2.0, -1.0
-    p = save_coefficients(tmp_path / f"c{suffix}", exc, det)
-    e2, d2 = load_coefficients(p)
-    np.testing.assert_allclose(e2, exc)
-    np.testing.assert_allclose(d2, det)
+    p = save_coefficients(tmp_path / f"c{suffix}", exc, det)  # round trip: tests/test_slm.py
     w = SLMWidget(mmcore=core)  # no config loaded: the editor still works
     qtbot.addWidget(w)
     w.load(p, apply=False)
@@ -59,18 +57,12 @@ def test_coefficients_round_trip_through_files(tmp_path, suffix, core, qtbot):
     np.testing.assert_allclose(load_coefficients(tmp_path / f"again{suffix}")[1], det)
 
 
-def test_a_bad_coefficient_file_is_refused(tmp_path):
-    (tmp_path / "x.txt").write_text("1 2 3")
-    with pytest.raises(ValueError, match=r"\.npy or \.json"):
-        load_coefficients(tmp_path / "x.txt")
-
-
 def test_apply_on_edit_ends_with_the_latest_edit(sim_core, qtbot, wait_idle, errors):
     w = SLMWidget(mmcore=sim_core)
     qtbot.addWidget(w)
-    w.live_apply.setChecked(True)
+    w.params.apply_on_edit.value = True
     for v in (0.2, 0.4, 0.6, 0.8, 1.0):  # faster than the SLM settles
-        w._spins[(0, 4)].setValue(v)
+        w._spins[(0, 4)].value = v
     qtbot.waitUntil(lambda: not w.runner.is_busy and not w._pending, timeout=10_000)
     qtbot.wait(50)
     wait_idle(w)

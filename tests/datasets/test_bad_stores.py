@@ -33,7 +33,7 @@ from napari_reflao.datasets import (
     repair_store,
     verify_store,
 )
-from napari_reflao.datasets import _generate as generate_module
+from napari_reflao.datasets import _render as render_module
 from napari_reflao.optics import OpticalParams
 
 if TYPE_CHECKING:
@@ -360,7 +360,7 @@ def test_a_failed_read_waits_for_the_tasks_it_left_in_flight(store, caplog):
 
     from zarr.core.sync import sync
 
-    from napari_reflao.datasets._store import _settle_zarr
+    from napari_reflao.datasets._chunks import _settle_zarr
 
     async def leave_one_behind() -> asyncio.Future[None]:
         return asyncio.ensure_future(asyncio.sleep(0.2))  # as a failed gather leaves its others
@@ -567,7 +567,7 @@ def test_a_failed_overwrite_leaves_the_old_store_intact(store, reference, monkey
         with pytest.raises(ValueError, match=r"phase changes by .* \(limit pi\)"):
             generate_dataset(store, n_samples=N, overwrite=True, **{**KW, "scale": 5.0})
     elif failure == "interrupted-in-the-first-chunk":
-        monkeypatch.setattr(generate_module, "_render_chunk", _render_fails)
+        monkeypatch.setattr(render_module, "_render_chunk", _render_fails)
         with pytest.raises(KeyboardInterrupt):
             generate_dataset(store, n_samples=N, overwrite=True, **{**KW, "seed": 1})
     else:

@@ -12,8 +12,10 @@ from pymmcore_plus.experimental.unicore import UniMMCore
 
 from napari_reflao.acquisition import Microscope
 from napari_reflao.devices import (
+    DEFAULT_CONFIG,
     ConfigError,
     announce_current_devices,
+    find_config,
     load_config,
     validate_config,
 )
@@ -159,3 +161,27 @@ def test_a_load_announces_the_python_devices_it_made_current(core) -> None:
     plain.loadSystemConfiguration(str(CONFIGS / "reflao_demo_adapters.cfg"))
     assert "Camera" not in announce_current_devices(plain)
     plain.unloadAllDevices()
+
+
+def test_the_default_config_is_found_from_anywhere(tmp_path: Path, monkeypatch) -> None:
+    sim = (CONFIGS / "reflao_sim.cfg").resolve()
+    monkeypatch.delenv("NAPARI_REFLAO_CONFIG", raising=False)
+    monkeypatch.chdir(CONFIGS.parent)
+    assert find_config() == find_config(DEFAULT_CONFIG) == sim
+    monkeypatch.chdir(tmp_path)  # not under the working directory: the package's (a wheel's)
+    found = find_config()  # or the source checkout's copy
+    assert found is not None and found.read_bytes() == sim.read_bytes()
+    assert find_config("no/such.cfg") is None
+    assert find_config(tmp_path / "absent.cfg") is None
+    own = tmp_path / "mm_config" / "reflao_sim.cfg"
+    own.parent.mkdir()
+    own.write_text("# a rig of our own\n")
+    assert find_config() == own.resolve()  # the working directory comes first
+
+
+def test_the_environment_names_another_default_config(tmp_path: Path, monkeypatch) -> None:
+    cfg = tmp_path / "rig.cfg"
+    cfg.write_text("# the lab's rig\n")
+    monkeypatch.setenv("NAPARI_REFLAO_CONFIG", str(cfg))
+    assert find_config() == cfg
+    assert find_config("mm_config/reflao_demo_adapters.cfg") is not None  # a name is kept

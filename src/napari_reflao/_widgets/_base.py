@@ -1,23 +1,35 @@
-"""The shape every napari-reflao dock widget shares (pymmcore-widgets' pattern)."""
+"""The shape every napari-reflao dock widget shares (pymmcore-widgets' pattern).
+
+A Qt widget (it docks and tabs, :mod:`~napari_reflao._widgets._docking`) around one magicgui
+``Container`` (:attr:`ReflaoWidget.gui`) that holds the widget's forms, buttons and progress
+bars, and the Qt views magicgui has no widget for (plots, tables, status lines).
+"""
 
 from __future__ import annotations
 
+import contextlib
 from typing import TYPE_CHECKING, Any
 
+from magicgui.widgets import Container
 from qtpy.QtCore import QEvent
-from qtpy.QtWidgets import QLineEdit, QVBoxLayout, QWidget
+from qtpy.QtWidgets import QSizePolicy, QVBoxLayout, QWidget
 
-from napari_reflao._widgets._common import button, connect_core, default_core, hbox, path_row
+from napari_reflao._widgets._common import connect_core, default_core
 from napari_reflao._widgets._docking import follow_dock
+from napari_reflao._widgets._form import Form, align_labels, button, row
 from napari_reflao._widgets._micromanager import keep_roles_announced
 from napari_reflao._widgets._tasks import TaskRunner, show_failure
 from napari_reflao.rig import rig_for
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterable
+    from pathlib import Path
 
     import napari
-    from qtpy.QtWidgets import QHBoxLayout
+    from magicgui.widgets import PushButton
+    from magicgui.widgets.bases import Widget
+
+    from napari_reflao._forms import Param
 
 __all__ = ["GUI_WAIT_S", "ReflaoWidget", "ResumableWidget"]
 
@@ -62,9 +74,17 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         self.rig = rig_for(self.core)
         keep_roles_announced(self.core)  # for napari-micromanager's exposure box on this core
         self.runner = TaskRunner(self, busy_changed=self._on_busy)
+        self.gui = Container(labels=False)
+        """The magicgui Container every part of the widget goes into (:meth:`add`)."""
+        self.gui.margins = (0, 0, 0, 0)
+        # the dock's height (napari tops a widget of Preferred height with a stretch)
+        self.gui.native.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Expanding)
+        self._scrolled: list[Container] = []
+        self.forms: list[Form] = []
+        """The widget's forms (:meth:`form`), reset together by :meth:`reset_defaults`."""
         self.box = QVBoxLayout(self)
-        """The widget's vertical layout."""
         self.box.setContentsMargins(6, 6, 6, 6)
+        self.box.addWidget(self.gui.native)
         self._build(**options)
 
     def _build(self) -> None:
@@ -80,20 +100,19 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
             follow_dock(self)
         return bool(super().event(e))
 
+    def showEvent(self, e: Any) -> None:
+        """Qt's show event: the fields lined up in the style's font (:func:`align_labels`)."""
+        for container in (self.gui, *self._scrolled):
+            align_labels(container)
+        super().showEvent(e)
+
     def connect_signal(self, signal: Any, slot: Any) -> None:
         """Connect a core or rig signal to a method of this widget until it is destroyed."""
         connect_core(self, signal, slot)
 
     @staticmethod
     def guarded(what: str, fn: Callable[..., Any], *args: Any) -> bool:
-        """Call ``fn(*args)`` on the GUI thread; a failure becomes a notification.
-
-        Returns
-        -------
-        bool
-            ``True`` when ``fn`` returned, ``False`` when it raised (``"<what> failed: ..."``
-            was shown).
-        """
+        """Call ``fn(*args)``; ``False`` when it raised (shown as ``"<what> failed: ..."``)."""
         try:
             fn(*args)
         except Exception as e:
@@ -118,23 +137,82 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         if not self.guarded(what, held) and restore is not None:
             restore()
 
-    def with_file(
-        self, what: str, fn: Callable[[str], Any], title: str, file_filter: str, *,
-        save_as: str | None = None,
-    ) -> None:
-        """Ask for a file to open (or, with ``save_as``, to save as) and call ``fn(path)``.
+    def bind(self, widget: Widget, what: str, write: Callable[[Any], Any],
+             read: Callable[[], Any]) -> Widget:
+        """A control of device state: a change is ``write(value)`` (:meth:`on_devices`).
 
-        Nothing happens when the dialog is cancelled; a failure of ``fn`` becomes a
-        notification ``"<what> failed: ..."`` (:meth:`guarded`).
+        A failure shows ``read()`` again; nothing is remembered (the device owns the state).
         """
-        from qtpy.QtWidgets import QFileDialog
 
-        if save_as is None:
-            path, _ = QFileDialog.getOpenFileName(self, title, "", file_filter)
-        else:
-            path, _ = QFileDialog.getSaveFileName(self, title, save_as, file_filter)
-        if path:
-            self.guarded(what, fn, path)
+        def changed(value: Any) -> None:
+            self.on_devices(f"{what} = {value!r}", lambda: write(value),
+                            lambda: self.show(widget, read()))
+
+        widget.changed.connect(changed)
+        return widget
+
+    @staticmethod
+    def show(widget: Widget, value: Any) -> None:
+        """Show a device's value in its control (:meth:`bind`) without writing it back."""
+        with widget.changed.blocked(), contextlib.suppress(ValueError, TypeError):
+            widget.value = value
+
+    def add(self, *parts: Widget | QWidget, stretch: int = 0) -> None:
+        """Append magicgui widgets, or Qt views (each in a magicgui slot), to :attr:`gui`.
+
+        ``stretch``: the share of spare height the parts take (a plot: 1). A scrollable
+        Container goes in with its scroll area (magicgui would insert its content only).
+        """
+        for part in parts:
+            if isinstance(part, Container) and part.root_native_widget is not part.native:
+                self._scrolled.append(part)
+                part = part.root_native_widget
+            if isinstance(part, QWidget):
+                slot = Container(labels=False)
+                slot.margins = (0, 0, 0, 0)
+                slot.native.layout().addWidget(part)
+                part = slot
+            self.gui.append(part)
+            if stretch:
+                self.gui.native.layout().setStretch(len(self.gui) - 1, stretch)
+
+    def file_buttons(self, form: Form, what: str, save: Callable[[Path], Any],
+                     load: Callable[[Path], Any]) -> list[PushButton]:
+        """*Save*, *Load* and *Defaults*: ``save`` / ``load`` the path of ``form``'s ``file``."""
+
+        def run(verb: str, fn: Callable[[Path], Any]) -> None:
+            path = form.values()["file"]
+            if path is None:
+                show_failure(f"{verb} {what}", ValueError("choose a file first (File, …)"))
+            else:
+                self.guarded(f"{verb} {what}", fn, path)
+
+        return self.buttons(("Save", lambda: run("Saving", save)),
+                            ("Load", lambda: run("Loading", load)), reset=True)
+
+    def form(self, params: Iterable[Param], key: str) -> Form:
+        """A magicgui form of ``params``, remembered between sessions under ``key``."""
+        f = Form(params, key)
+        self.forms.append(f)
+        return f
+
+    def reset_defaults(self) -> None:
+        """Every form of the widget back to its defaults."""
+        for f in self.forms:
+            f.reset()
+
+    def buttons(self, *labelled: tuple[str, Callable[[], Any]] | PushButton,
+                reset: bool = False) -> list[PushButton]:
+        """A row of buttons (``(text, slot)`` pairs or buttons), with *Defaults* if ``reset``."""
+        made = [button(*b) if isinstance(b, tuple) else b for b in labelled]
+        if reset:
+            self.defaults_button = button(
+                "Defaults", self.reset_defaults,
+                "reset the form to its defaults (its values are remembered between sessions)")
+            """Resets the forms (:meth:`reset_defaults`)."""
+            made.append(self.defaults_button)
+        self.add(row(*made))
+        return made
 
     def _on_busy(self, busy: bool) -> None:
         """A task started (``True``) or ended: override to enable / disable controls."""
@@ -143,34 +221,43 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
 class ResumableWidget(ReflaoWidget):
     """A widget for a long job that writes into an output folder and can resume there.
 
-    The Dataset and Training widgets: an output path that follows the form until the user
-    types or chooses one (:attr:`output_edited`), and *Start* / *Resume* / *Cancel* buttons
-    enabled by the task runner.
+    The Dataset and Training widgets: a form :attr:`params` whose output path
+    (:attr:`output_field`) follows the rest of the form until the user types or chooses
+    another (:meth:`set_output`), and *Start* / *Resume* / *Cancel* buttons.
     """
 
-    def _output_row(self, default: str, title: str) -> QHBoxLayout:
-        """The output path box (:attr:`output`) with its "…" button."""
-        self.output = QLineEdit(default)
-        self.output_edited = False
-        """The user typed or chose the output path: it no longer follows the form."""
-        self.output.textEdited.connect(self._output_chosen)
-        return path_row(self.output, title, on_chosen=self._output_chosen)
+    output_field = "out"
+    """The name of the output path in :attr:`params`."""
+    params: Form
+    _followed = ""
 
-    def _output_chosen(self, _path: str) -> None:
-        self.output_edited = True
+    def set_output(self, path: object) -> None:
+        """Show the output path that follows the form, unless the user typed or chose one."""
+        if self.params.text(self.output_field) in ("", self._followed):
+            self.params.set(self.output_field, path)
+            self._followed = self.params.text(self.output_field)
 
-    def _run_buttons(self, start: str, run: Callable[..., Any], resume_tooltip: str) -> QHBoxLayout:
-        """:attr:`start_button`, :attr:`resume_button` and :attr:`cancel_button` in a row.
+    def reset_defaults(self) -> None:
+        """The form's defaults; the output path follows the form again."""
+        super().reset_defaults()
+        self._default_output()
+
+    def _default_output(self, *_: Any) -> None:
+        """Show the output path that follows the form (:meth:`set_output`)."""
+
+    def _run_buttons(self, start: str, run: Callable[..., Any], resume_tooltip: str) -> None:
+        """:attr:`start_button`, :attr:`resume_button`, :attr:`cancel_button` (and *Defaults*).
 
         They call ``run(resume=False)``, ``run(resume=True)`` and cancel the running task.
         """
-        self.start_button = button(start, lambda: run(resume=False))
-        self.resume_button = button("Resume", lambda: run(resume=True), resume_tooltip)
-        self.cancel_button = button("Cancel", self.runner.cancel)
-        self.cancel_button.setEnabled(False)
-        return hbox(self.start_button, self.resume_button, self.cancel_button)
+        self.start_button, self.resume_button, self.cancel_button, _ = self.buttons(
+            (start, lambda: run(resume=False)),
+            button("Resume", lambda: run(resume=True), resume_tooltip),
+            ("Cancel", self.runner.cancel), reset=True,
+        )
+        self.cancel_button.enabled = False
 
     def _on_busy(self, busy: bool) -> None:
-        self.start_button.setEnabled(not busy)
-        self.resume_button.setEnabled(not busy)
-        self.cancel_button.setEnabled(busy)
+        self.start_button.enabled = not busy
+        self.resume_button.enabled = not busy
+        self.cancel_button.enabled = busy

@@ -2,31 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from qtpy.QtWidgets import (
-    QComboBox,
-    QGroupBox,
-    QHBoxLayout,
-    QLabel,
-    QLineEdit,
-    QProgressBar,
-    QVBoxLayout,
-)
+from magicgui.widgets import FloatSpinBox, Label
 
+from napari_reflao._forms import Param, calibration_params, centring_params
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import (
-    button,
-    float_box,
-    form,
-    gui_slot,
-    hbox,
-    int_box,
-    path_row,
-    status_label,
-)
+from napari_reflao._widgets._common import gui_slot, status_label
+from napari_reflao._widgets._form import button, progress_bar, set_progress
 from napari_reflao._widgets._plots import HeatmapCanvas
 
 if TYPE_CHECKING:
@@ -34,22 +20,13 @@ if TYPE_CHECKING:
 
     from napari_reflao._widgets._tasks import Task
 
-__all__ = ["CalibrationWidget", "deviation_from_parity"]
+__all__ = ["CalibrationWidget"]
 
+MATRIX_FILE = Param("file", Path, "", label="Matrix file",
+                    widget={"mode": "w", "filter": "JSON (*.json)"},
+                    help="the correspondence matrix as JSON (save_matrix / load_matrix)")
 HALVES = {"exc": "excitation (left)", "det": "detection (right)"}
 _CENTRE = {"exc": ("ExcCentreX_px", "ExcCentreY_px"), "det": ("DetCentreX_px", "DetCentreY_px")}
-
-
-def deviation_from_parity(matrix: np.ndarray) -> float:
-    """How far a correspondence matrix is from an inverting reflector's ``diag((-1)^m)``.
-
-    ``|M - diag((-1)^m)| / |diag((-1)^m)|`` over modes Z2..ZJ (Frobenius norms); 0 is ideal.
-    """
-    from napari_reflao.optics import parity_vector
-
-    m = np.asarray(matrix, float)[1:, 1:]
-    ideal = np.diag(parity_vector(m.shape[0] + 1)[1:])
-    return float(np.linalg.norm(m - ideal) / np.linalg.norm(ideal))
 
 
 class CalibrationWidget(ReflaoWidget):
@@ -66,73 +43,35 @@ class CalibrationWidget(ReflaoWidget):
 
     def _build(self) -> None:
         # ---- centring
-        self.half = QComboBox()
-        for key, text in HALVES.items():
-            self.half.addItem(text, key)
-        self.half.currentIndexChanged.connect(self._show_centre)
-        self.centre_x = float_box(-10000.0, 10000.0, 0.0, suffix=" px", tracking=False)
-        self.centre_y = float_box(-10000.0, 10000.0, 0.0, suffix=" px", tracking=False)
-        for w in (self.centre_x, self.centre_y):
-            w.valueChanged.connect(self._set_centre)
-        centre_row = QHBoxLayout()
-        centre_row.addWidget(QLabel("x"))
-        centre_row.addWidget(self.centre_x)
-        centre_row.addWidget(QLabel("y"))
-        centre_row.addWidget(self.centre_y)
-        self.search = float_box(1.0, 500.0, 24.0, suffix=" px")
-        self.steps = int_box(3, 51, 9, step=2)
-        self.rounds = int_box(1, 10, 2)
-        self.amplitude = float_box(0.1, 50.0, 4.0, suffix=" rad")
+        self.centring_form = self.form(centring_params(), "centring")
+        self.centring_form.half.changed.connect(self._show_centre)
+        # the SLM device's calibration, not remembered: the device holds it
+        self.centre_x, self.centre_y = (FloatSpinBox(min=-10000.0, max=10000.0, step=1.0,
+                                                     label=f"Pupil centre {a} (px)",
+                                                     gui_only=True) for a in "xy")
+        for k, w in enumerate((self.centre_x, self.centre_y)):
+            w.native.setKeyboardTracking(False)
+            self.bind(w, "Setting the pupil centre", lambda v, k=k: self._set_centre(k, v),
+                      lambda k=k: self._centre()[k])
         self.centre_button = button("Centre", self.centre)
         self.centring_status = status_label()
-        cbox = QGroupBox("SLM centring")
-        cl = QVBoxLayout(cbox)
-        cl.addLayout(form(
-            ("Half", self.half),
-            ("Pupil centre", centre_row),
-            ("Search ±", self.search),
-            ("Steps per line", self.steps),
-            ("Rounds", self.rounds),
-            ("Pattern (Z11)", self.amplitude),
-            ("", self.centre_button),
-        ))
-        cl.addWidget(self.centring_status)
+        self.centring_form.extend([self.centre_x, self.centre_y])  # one column of fields
+        self.add(Label(value="<b>SLM centring</b>"), self.centring_form, self.centre_button,
+                 self.centring_status)
 
         # ---- correspondence
-        self.model = QLineEdit("network3")
-        self.model.setToolTip("a detection network (preset network3): model folder or name")
-        self.modulations = int_box(2, 100_000, 200)
-        self.scale = float_box(0.01, 3.0, 0.25, decimals=3)
-        self.seed = int_box(0, 2**31 - 1, 0)
-        self.measure_button = button("Measure", self.measure)
-        self.save_button = button("Save…", lambda: self.with_file(
-            "Saving the matrix", self.save, "Save matrix", "JSON (*.json)",
-            save_as="correspondence.json"))
-        self.load_button = button("Load…", lambda: self.with_file(
-            "Loading the matrix", self.load, "Load matrix", "JSON (*.json)"))
+        self.matrix_form = self.form([*calibration_params(), MATRIX_FILE], "correspondence")
+        self.add(Label(value="<b>Correspondence matrix</b>"), self.matrix_form)
+        self.measure_button, self.cancel_button = self.buttons(
+            ("Measure", self.measure), ("Cancel", self.runner.cancel))
+        self.save_button, self.load_button, _ = self.file_buttons(
+            self.matrix_form, "the matrix", self.save, self.load)
         self.heatmap = HeatmapCanvas(self)
         self.matrix_status = status_label()
-        mbox = QGroupBox("Correspondence matrix")
-        ml = QVBoxLayout(mbox)
-        ml.addLayout(form(
-            ("Network 3", path_row(self.model, "Network 3 model folder")),
-            ("Modulations", self.modulations),
-            ("Recipe scale", self.scale),
-            ("Seed", self.seed),
-        ))
-        ml.addLayout(hbox(self.measure_button, self.save_button, self.load_button))
-        ml.addWidget(self.heatmap, 1)
-        ml.addWidget(self.matrix_status)
-
-        self.progress = QProgressBar()
-        self.cancel_button = button("Cancel", self.runner.cancel)
-        bottom = hbox(self.cancel_button)
-        bottom.insertWidget(0, self.progress, 1)
-
-        lay = self.box
-        lay.addWidget(cbox)
-        lay.addWidget(mbox, 1)
-        lay.addLayout(bottom)
+        self.matrix_status.setMinimumHeight(2 * self.matrix_status.fontMetrics().lineSpacing() + 4)
+        self.progress = progress_bar("%p%")
+        self.add(self.heatmap, stretch=1)
+        self.add(self.matrix_status, self.progress)
 
         self.centring: Any = None
         self.matrix: np.ndarray | None = self.rig.correspondence
@@ -151,62 +90,58 @@ class CalibrationWidget(ReflaoWidget):
 
     def _on_busy(self, busy: bool) -> None:
         ok = self.rig.microscope is not None
-        for b in (self.centre_button, self.measure_button):
-            b.setEnabled(ok and not busy)
-        for w in (self.centre_x, self.centre_y):
-            w.setEnabled(ok and not busy)
-        self.cancel_button.setEnabled(busy)
+        for w in (self.centre_button, self.measure_button, self.centre_x, self.centre_y):
+            w.enabled = ok and not busy
+        self.cancel_button.enabled = busy
 
-    def _show_centre(self) -> None:
+    def _centre_props(self) -> tuple[str, str]:
+        return _CENTRE[self.centring_form.half.value]
+
+    def _show_centre(self, *_: Any) -> None:
         scope = self.rig.microscope
         if scope is None:
             self.centring_status.setText(f"no microscope: {self.rig.problem}")
             return
         if self.centring_status.text().startswith("no microscope"):  # a config was loaded
             self.centring_status.setText(f"SLM {scope.slm}: ready to centre")
-        g = scope.layout.geometry(self.half.currentData())
-        for w, v in ((self.centre_x, g.centre_x_px), (self.centre_y, g.centre_y_px)):
-            w.blockSignals(True)
-            w.setValue(float(v))
-            w.blockSignals(False)
+        for w, v, prop in zip((self.centre_x, self.centre_y), self._centre(),
+                              self._centre_props(), strict=True):
+            if self.core.hasPropertyLimits(scope.slm, prop):  # the device's limits
+                with w.changed.blocked():
+                    w.min = self.core.getPropertyLowerLimit(scope.slm, prop)
+                    w.max = self.core.getPropertyUpperLimit(scope.slm, prop)
+            self.show(w, v)
 
     @gui_slot
     def _on_property(self, device: str, prop: str, value: Any) -> None:
         scope = self.rig.microscope
-        if scope is not None and device == scope.slm and prop in _CENTRE[self.half.currentData()]:
+        if scope is not None and device == scope.slm and prop in self._centre_props():
             self._show_centre()
 
     @gui_slot
     def _on_model_ready(self, path: str) -> None:
         from napari_reflao.network import load_model
 
-        try:  # a newly trained detection network is the natural default
-            _, spec = load_model(path)
-        except Exception:
-            return
-        if spec.outputs == ("det",):
-            self.model.setText(path)
+        with contextlib.suppress(Exception):  # a new detection network is the natural default
+            if load_model(path)[1].outputs == ("det",):
+                self.matrix_form.set("model", path)
 
-    def _set_centre(self) -> None:
-        scope = self.rig.microscope
-        if scope is None:
-            return
-        px, py = _CENTRE[self.half.currentData()]
+    def _centre(self) -> tuple[float, float]:
+        """The chosen half's pupil centre (px) as the SLM device has it."""
+        g = self.rig.require_microscope().layout.geometry(self.centring_form.half.value)
+        return float(g.centre_x_px), float(g.centre_y_px)
 
-        def write() -> None:
-            self.core.setProperty(scope.slm, px, self.centre_x.value())
-            self.core.setProperty(scope.slm, py, self.centre_y.value())
-
-        self.on_devices("Setting the pupil centre", write, self._show_centre)
+    def _set_centre(self, axis: int, value: float) -> None:
+        self.core.setProperty(self.rig.require_microscope().slm, self._centre_props()[axis], value)
 
     # ------------------------------------------------------------------ centring
     def centre(self) -> None:
         """Centre the chosen half on the pupil (worker thread)."""
         from napari_reflao.correction import centre_slm_half
 
-        half = self.half.currentData()
-        kwargs: dict[str, Any] = {"search_px": self.search.value(), "steps": self.steps.value() | 1,
-                  "rounds": self.rounds.value(), "amplitude_rad": self.amplitude.value()}
+        kwargs = self.centring_form.values()
+        half = kwargs.pop("half")
+        kwargs["steps"] |= 1  # odd
         rig = self.rig
 
         def body(task: Task) -> Any:
@@ -214,16 +149,13 @@ class CalibrationWidget(ReflaoWidget):
                 return centre_slm_half(rig.require_microscope(), half,
                                        progress=_reporter(task), **kwargs)
 
-        self.progress.setRange(0, 0)  # busy until the first stack says how many come
-        self.progress.setValue(0)
+        self.progress.native.setRange(0, 0)  # busy until the first stack says how many come
         self.centring_status.setText(f"centring the {HALVES[half]} half …")
         self.runner.start(f"Centring the {half} SLM half", body, on_progress=self._progress,
                           on_done=self._centred)
 
-    def _progress(self, item: tuple[int, int]) -> None:
-        done, total = item
-        self.progress.setRange(0, total)
-        self.progress.setValue(done)
+    def _progress(self, item: tuple[int, int]) -> None:  # (done, total)
+        set_progress(self.progress, *item)
 
     def _centred(self, result: Any) -> None:
         self.centring = result
@@ -241,8 +173,9 @@ class CalibrationWidget(ReflaoWidget):
         """Measure the correspondence matrix with a detection network (worker thread)."""
         from napari_reflao.correction import measure_correspondence
 
-        name = self.model.text().strip() or "network3"
-        k, scale, seed = self.modulations.value(), self.scale.value(), self.seed.value()
+        form = self.matrix_form.values()
+        name = form["model"].strip() or "network3"
+        k, scale, seed = form["n_modulations"], form["scale"], form["seed"]
         rig = self.rig
 
         def body(task: Task) -> Any:
@@ -265,8 +198,7 @@ class CalibrationWidget(ReflaoWidget):
                 )
             return m
 
-        self.progress.setRange(0, k)
-        self.progress.setValue(0)
+        set_progress(self.progress, 0, k)
         self.matrix_status.setText(f"displaying {k} excitation modulations …")
         self.runner.start("Correspondence matrix", body, on_progress=self._progress,
                           on_done=lambda m: self.set_matrix(m, f"measured ({k} modulations)"))
@@ -279,6 +211,8 @@ class CalibrationWidget(ReflaoWidget):
         self._show_matrix(self.matrix, origin)
 
     def _show_matrix(self, matrix: np.ndarray, origin: str) -> None:
+        from napari_reflao.correction import deviation_from_parity
+
         j = matrix.shape[0]
         dev = deviation_from_parity(matrix)
         self.heatmap.show_matrix(matrix, title=f"d = M e, J = {j} ({origin})")

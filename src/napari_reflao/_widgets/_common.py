@@ -1,32 +1,14 @@
-"""Small pieces every widget uses: the default core, config lookup, layers updated in place.
-
-Also the controls every form repeats: number boxes, buttons, path rows, forms.
-"""
+"""Small pieces every widget uses: the default core, layers updated in place, labels."""
 
 from __future__ import annotations
 
 import functools
-import os
 import weakref
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 from qtpy.QtCore import Qt
-from qtpy.QtWidgets import (
-    QDoubleSpinBox,
-    QFileDialog,
-    QFormLayout,
-    QFrame,
-    QHBoxLayout,
-    QLabel,
-    QLayout,
-    QLineEdit,
-    QPushButton,
-    QSizePolicy,
-    QSpinBox,
-    QWidget,
-)
+from qtpy.QtWidgets import QFrame, QLabel, QSizePolicy, QWidget
 from superqt.utils import ensure_main_thread
 
 from napari_reflao._widgets._view import keeper_for
@@ -37,27 +19,16 @@ if TYPE_CHECKING:
     import napari
 
 __all__ = [
-    "DEFAULT_CONFIG",
-    "button",
     "connect_core",
     "default_core",
-    "find_config",
-    "float_box",
-    "form",
     "gui_slot",
-    "hbox",
-    "int_box",
-    "path_row",
     "phase_image",
     "place",
     "show_image",
     "status_label",
+    "table",
     "wrap_path",
 ]
-
-DEFAULT_CONFIG = "mm_config/reflao_sim.cfg"
-"""The simulated rig's config, relative to the working directory or the package (see
-:func:`find_config`)."""
 
 F = TypeVar("F", bound="Callable[..., Any]")
 
@@ -86,30 +57,6 @@ def default_core() -> Any:
     from pymmcore_plus.experimental.unicore import UniMMCore
 
     return UniMMCore.instance()
-
-
-def find_config(name: str = DEFAULT_CONFIG) -> Path | None:
-    """Where a config file lies (``None``: nowhere).
-
-    Looked up as given, under the working directory, in the package (wheels ship
-    ``mm_config/reflao_sim.cfg`` there), and in the source checkout of an editable install.
-    ``$NAPARI_REFLAO_CONFIG`` overrides the default name.
-    """
-    if name == DEFAULT_CONFIG:
-        name = os.environ.get("NAPARI_REFLAO_CONFIG", name)
-    p = Path(name).expanduser()
-    if p.is_absolute():
-        return p if p.is_file() else None
-    package = Path(__file__).resolve().parents[1]  # .../napari_reflao
-    candidates = [
-        Path.cwd() / p,
-        package / p,  # wheels ship mm_config/ inside the package
-        package.parents[1] / p,  # src layout: <checkout>/src/napari_reflao
-    ]
-    for c in candidates:
-        if c.is_file():
-            return c.resolve()
-    return None
 
 
 def gui_slot(func: F) -> F:
@@ -176,31 +123,18 @@ def show_image(
     return layer
 
 
-_PHASE_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _pupil_basis(n_modes: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Zernike modes Z1..ZJ (float32, piston zeroed) on the pupil grid, and its disk mask."""
-    key = (n_modes, size)
-    if key not in _PHASE_GRIDS:
-        from napari_reflao.optics import pupil_disk, zernike_basis
-
-        basis = zernike_basis(n_modes, size).astype(np.float32)
-        basis[0] = 0.0
-        _PHASE_GRIDS[key] = (basis, pupil_disk(size))
-    return _PHASE_GRIDS[key]
-
-
 def phase_image(coefficients: Any, size: int = 128) -> np.ndarray:
     """Wrapped pupil phase ``[0, 2 pi)`` of Zernike coefficients (radians, Noll Z1..ZJ).
 
     float32 ``size x size`` on the pixel-centred pupil grid; ``NaN`` outside the pupil, which
-    napari draws transparent.
+    napari draws transparent. Piston is no degree of freedom: left out.
     """
-    c = np.asarray(coefficients, dtype=np.float32).ravel()
-    basis, disk = _pupil_basis(max(c.size, 1), size)
-    phi = np.mod(np.tensordot(c, basis[: c.size], axes=(0, 0)), 2 * np.pi).astype(np.float32)
-    phi[~disk] = np.nan
+    from napari_reflao.optics import phase_map, pupil_disk
+
+    c = np.array(coefficients, dtype=float).ravel()
+    c[:1] = 0.0
+    phi = np.mod(phase_map(c if c.size else np.zeros(1), size), 2 * np.pi).astype(np.float32)
+    phi[~pupil_disk(size)] = np.nan
     return phi
 
 
@@ -211,11 +145,24 @@ def wrap_path(path: object) -> str:
     return html.escape(str(path)).replace("/", "/\u200b").replace("\\", "\\\u200b")
 
 
-def header(table: Any, horizontal: bool = True) -> Any:
-    """A table's horizontal (or vertical) header (Qt types it as optional)."""
-    h = table.horizontalHeader() if horizontal else table.verticalHeader()
-    assert h is not None
-    return h
+def table(columns: list[str], rows: list[str] | None = None, stretch: int | None = None) -> Any:
+    """A read-only table view of ``columns`` and ``rows`` (``None``: no row header).
+
+    Column ``stretch`` takes the spare width and the others fit their contents (``None``:
+    all share it).
+    """
+    from qtpy.QtWidgets import QHeaderView, QTableWidget
+
+    t = QTableWidget(len(rows or ()), len(columns))
+    t.setHorizontalHeaderLabels(columns)
+    t.setVerticalHeaderLabels(rows or [])
+    t.verticalHeader().setVisible(rows is not None)  # type: ignore[union-attr]
+    t.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+    top, mode = t.horizontalHeader(), QHeaderView.ResizeMode
+    top.setSectionResizeMode(mode.Stretch if stretch is None else mode.ResizeToContents)  # type: ignore[union-attr]
+    if stretch is not None:
+        top.setSectionResizeMode(stretch, mode.Stretch)  # type: ignore[union-attr]
+    return t
 
 
 def status_label(text: str = "") -> QLabel:
@@ -226,95 +173,3 @@ def status_label(text: str = "") -> QLabel:
     label.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.MinimumExpanding)
     label.setFrameShape(QFrame.Shape.NoFrame)
     return label
-
-
-def int_box(
-    lo: int, hi: int, value: int, *, step: int = 1, suffix: str = "", off: str = "",
-    tooltip: str = "", tracking: bool = True,
-) -> QSpinBox:
-    """An integer box on ``[lo, hi]`` showing ``value``.
-
-    ``off``: the text shown at ``lo`` (e.g. "off" for a patience of 0); ``tracking=False``:
-    ``valueChanged`` only once the typing is done (for a box that drives a device).
-    """
-    return _number_box(QSpinBox(), lo, hi, value, step, suffix, off, tooltip, tracking)
-
-
-def float_box(
-    lo: float, hi: float, value: float, *, decimals: int = 2, step: float = 1.0,
-    suffix: str = "", off: str = "", tooltip: str = "", tracking: bool = True,
-) -> QDoubleSpinBox:
-    """A number box on ``[lo, hi]`` with ``decimals`` showing ``value`` (see :func:`int_box`)."""
-    box = QDoubleSpinBox()
-    box.setDecimals(decimals)  # first: the range and the value are rounded to it
-    return _number_box(box, lo, hi, value, step, suffix, off, tooltip, tracking)
-
-
-_Box = TypeVar("_Box", QSpinBox, QDoubleSpinBox)
-
-
-def _number_box(
-    box: _Box, lo: Any, hi: Any, value: Any, step: Any, suffix: str, off: str, tooltip: str,
-    tracking: bool,
-) -> _Box:
-    box.setRange(lo, hi)
-    box.setSingleStep(step)
-    box.setValue(value)
-    if suffix:
-        box.setSuffix(suffix)
-    if off:
-        box.setSpecialValueText(off)
-    if tooltip:
-        box.setToolTip(tooltip)
-    box.setKeyboardTracking(tracking)
-    return box
-
-
-def button(text: str, slot: Callable[[], Any], tooltip: str = "") -> QPushButton:
-    """A push button that calls ``slot()`` when clicked."""
-    b = QPushButton(text)
-    if tooltip:
-        b.setToolTip(tooltip)
-    b.clicked.connect(lambda *_: slot())
-    return b
-
-
-def hbox(*widgets: QWidget) -> QHBoxLayout:
-    """The widgets side by side."""
-    layout = QHBoxLayout()
-    for w in widgets:
-        layout.addWidget(w)
-    return layout
-
-
-def form(*rows: tuple[str, QWidget | QLayout]) -> QFormLayout:
-    """A form of ``(label, field)`` rows (a field is a widget or a layout)."""
-    layout = QFormLayout()
-    for label, field in rows:
-        layout.addRow(label, field)
-    return layout
-
-
-def path_row(
-    edit: QLineEdit, title: str, *extra: QWidget, file_filter: str | None = None,
-    on_chosen: Callable[[str], None] | None = None,
-) -> QHBoxLayout:
-    """A path box with a "…" button that puts the choice of a folder dialog in the box.
-
-    With ``file_filter`` (e.g. ``"Config (*.cfg);;All (*)"``) the dialog picks a file; ``extra``
-    widgets follow the button; ``on_chosen(path)`` is called after a choice (not after typing).
-    """
-
-    def choose() -> None:
-        if file_filter is None:
-            path = QFileDialog.getExistingDirectory(edit, title, edit.text())
-        else:
-            path, _ = QFileDialog.getOpenFileName(edit, title, edit.text(), file_filter)
-        if path:
-            edit.setText(path)
-            if on_chosen is not None:
-                on_chosen(path)
-
-    row = hbox(button("…", choose, "choose a file" if file_filter else "choose a folder"), *extra)
-    row.insertWidget(0, edit, 1)
-    return row

@@ -2,197 +2,198 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from qtpy.QtWidgets import (
-    QCheckBox,
-    QComboBox,
-    QGridLayout,
-    QHeaderView,
-    QLineEdit,
-    QTableWidget,
-    QTableWidgetItem,
-)
+from magicgui.widgets import ComboBox
+from qtpy.QtWidgets import QSizePolicy, QTableWidgetItem
 
+from napari_reflao._forms import Param, correction_params
 from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import (
-    button,
-    float_box,
-    form,
+    connect_core,
     gui_slot,
-    header,
-    int_box,
-    path_row,
     place,
     show_image,
     status_label,
+    table,
     wrap_path,
 )
 from napari_reflao._widgets._focus_stack import show_stack
 from napari_reflao._widgets._plots import BarCanvas
-from napari_reflao._widgets._slm import show_phase_pair
+from napari_reflao._widgets._slm import COEFFICIENT_FILTER, show_phase_pair
+from napari_reflao._widgets._tasks import show_failure
+from napari_reflao.optics import rms_wavefront
+from napari_reflao.slm import load_coefficients, save_coefficients
 
 if TYPE_CHECKING:
     from napari_reflao._widgets._tasks import Task
     from napari_reflao.correction import Corrector
     from napari_reflao.truth import BenchTruth, FocusTruth
 
-__all__ = ["CorrectionWidget"]
+__all__ = ["SNAP", "CorrectionWidget", "focus_stack_of", "is_focus_stack"]
 
 
 def _modes(modes: Any) -> str:
     return " ".join(f"Z{j}" for j in modes) or "none"
 
-DEFAULT_MODEL = "network2"
-MODES = {"mirror": "mirror (network 1 / 2)", "guide_star": "guide star (network 3)"}
-METHODS = {
-    "auto": "best for this rig (mirror + two-photon detector: hybrid)",
-    "hybrid": "hybrid: network + two-photon search of the odd modes",
-    "network": "network alone (mirror: the even modes)",
-}
-METRIC_ROWS = ("excitation Strehl", "two-photon signal", "predicted RMS (rad)", "camera frames",
+
+SNAP = "snap"
+"""The stack source that snaps a fresh stack (the other sources are image layers)."""
+PREDICTION_FILE = Param(
+    "file", Path, "", label="File", widget={"mode": "w", "filter": COEFFICIENT_FILTER},
+    help="Save: the prediction (.json with its uncertainty, or .npy (2, J)). Load: a prediction, "
+         "or an SLM widget file (a correction: the SLM pattern, whose negation is loaded)")
+METRIC_ROWS = ("Strehl (exc.)", "two-photon signal", "predicted RMS (rad)", "camera frames",
                "two-photon frames", "rig time (s)")
 PREDICTION_LAYERS = ("prediction: excitation phase", "prediction: detection phase")
 FOCUS_LAYERS = ("excitation focus: before", "excitation focus: after")
 _FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 lambda / NA wide
 _FOCUS_ZOOM = 4  # shown 128 px wide
+_LAYER_GAP_PX = 8
+
+
+def is_focus_stack(layer: Any) -> bool:
+    """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
+    shape = getattr(getattr(layer, "data", None), "shape", ())
+    return (type(layer).__name__ == "Image" and not getattr(layer, "rgb", False)
+            and not getattr(layer, "multiscale", False) and len(shape) >= 3
+            and shape[-3] == 3 and shape[-1] == shape[-2])
+
+
+def focus_stack_of(layer: Any, point: Any = None) -> np.ndarray:
+    """The ``(3, M, M)`` uint8 stack of an image layer.
+
+    A layer of several stacks (a dataset's ``(N, 3, M, M)`` images) gives the one at ``point``
+    (world coordinates: the viewer's slider).
+    """
+    data = layer.data
+    lead = data.ndim - 3
+    if lead:
+        where = np.zeros(lead) if point is None else np.asarray(layer.world_to_data(point))
+        data = data[tuple(int(np.clip(round(float(v)), 0, n - 1))
+                          for v, n in zip(where[:lead], data.shape[:lead], strict=True))]
+    stack = np.asarray(data)
+    if stack.dtype != np.uint8:
+        raise ValueError(f"layer {layer.name!r}: a focus stack is 8-bit camera counts (uint8), "
+                         f"this one is {stack.dtype}")
+    return stack
 
 
 class CorrectionWidget(ReflaoWidget):
     """Estimate aberrations with a trained network and correct the excitation focus.
 
-    *Predict* snaps a stack and shows the predicted excitation and detection phase (layers
-    and a bar chart); *Apply* displays the negated excitation prediction on top of what the SLM
-    shows (and the detection one with *correct detection too*); *Revert* goes back one step;
-    *Closed loop* repeats until the predicted residual stops falling
-    (``napari_reflao.correction.Corrector``, on the rig's microscope: what the SLM shows is
-    the microscope's record, so a pattern set in the SLM widget is what the next correction
-    adds to). Each action holds the rig's lock for its whole length. On the simulated bench the
-    excitation focus before and after, its Strehl ratio and two-photon signal come from the
-    ground truth (``napari_reflao.truth.BenchTruth``).
-
-    *Correct* runs the method chosen under *Method* from what the SLM shows: by default the best
-    on the benchmark for the hardware present (docs/benchmarks.md): in mirror mode with a
-    two-photon detector the hybrid correction (``napari_reflao.correction.hybrid_correct``: the
-    network for the even modes, two-photon frames for the odd ones a mirror hides), else the
-    network alone, which in mirror mode leaves the odd modes as they are (and says so). The
-    table counts every frame the last action took, and the time a rig needs for them.
+    *Predict* estimates both paths' phase (layers, bars, error bars from a network that gives
+    its uncertainty) from a fresh stack or an image layer holding a ``(3, M, M)`` focus stack
+    (*Stack*); *Apply* displays the negated prediction on top of what the SLM shows; *Revert*
+    goes back one step; *Closed loop* repeats until the predicted residual stops falling
+    (``napari_reflao.correction.Corrector`` on the rig's microscope, whose record of the SLM
+    it adds to); *Correct* runs *Method* (``auto``: the best on the benchmark for the hardware,
+    ``napari_reflao.demo.choose_method``). Each action holds the rig's lock throughout. On the
+    simulated bench the true focus before and after (Strehl, two-photon signal) come from
+    ``napari_reflao.truth.BenchTruth``; the table counts every frame of the last action and
+    its time on a rig. *Save* / *Load* write and read the prediction.
     """
 
     def _build(self) -> None:
-        self.model = QLineEdit(self.rig.last_model or DEFAULT_MODEL)
-        self.model.setToolTip("a model folder, or a shipped model name (network2, network3)")
-        self.mode = QComboBox()
-        for key, text in MODES.items():
-            self.mode.addItem(text, key)
-        self.mapping = QComboBox()
-        self.mapping.addItem("point guide star (identity)", "point")
-        self.mapping.addItem("correspondence matrix (Calibration)", "matrix")
-        self.method = QComboBox()
-        for key, text in METHODS.items():
-            self.method.addItem(text, key)
-        self.method.setToolTip(
-            "what Correct runs; auto: the hybrid in mirror mode when the config has a two-photon "
-            "detector, else the network alone"
-        )
-        self.gain = float_box(0.05, 1.5, 1.0, step=0.1)
-        self.iterations = int_box(1, 100, 5)
-        self.detection = QCheckBox("correct detection too")
-        self.detection.setToolTip(
-            "Apply: also correct the detection half. The closed loop always corrects it in "
-            "mirror mode with a network that predicts it (network 1 / 2), so that each stack "
-            "stays like the ones the network was trained on."
-        )
-        fields = form(
-            ("Model", path_row(self.model, "Model folder")),
-            ("Mode", self.mode),
-            ("Guide-star mapping", self.mapping),
-            ("Method", self.method),
-            ("Gain", self.gain),
-            ("Loop iterations", self.iterations),
-            ("", self.detection),
-        )
-
-        self.predict_button = button("Predict", self.predict)
-        self.apply_button = button("Apply", self.apply)
-        self.revert_button = button("Revert", self.revert)
-        self.loop_button = button("Closed loop", self.closed_loop)
-        self.correct_button = button("Correct", self.correct)
-        self.cancel_button = button("Cancel", self.runner.cancel)
-        grid = QGridLayout()
-        for k, b in enumerate((self.predict_button, self.apply_button, self.revert_button)):
-            grid.addWidget(b, 0, k)
-        grid.addWidget(self.correct_button, 1, 0)
-        grid.addWidget(self.loop_button, 1, 1)
-        grid.addWidget(self.cancel_button, 1, 2)
+        self.params = self.form([*correction_params(), PREDICTION_FILE], "correction")
+        if self.rig.last_model:  # trained in this session: newer than the remembered one
+            self.params.model.value = self.rig.last_model
+        self.source = ComboBox(choices=self._sources, label="Stack", gui_only=True,
+                               tooltip="a fresh snap, or an image layer holding a (3, M, M) "
+                                       "focus stack (taken as acquired through a flat SLM)")
+        """The layer picker: where Predict takes its stack (not remembered: layers come and
+        go)."""
+        self.params.insert(0, self.source)
+        self.add(self.params)
+        self.predict_button, self.apply_button, self.revert_button = self.buttons(
+            ("Predict", self.predict), ("Apply", self.apply), ("Revert", self.revert))
+        self.correct_button, self.loop_button, self.cancel_button = self.buttons(
+            ("Correct", self.correct), ("Closed loop", self.closed_loop),
+            ("Cancel", self.runner.cancel))
+        self.save_button, self.load_button, _ = self.file_buttons(
+            self.params, "the prediction", self.save, self.load)
 
         self.bars = BarCanvas(self, "predicted aberration")
-        self.metrics = QTableWidget(len(METRIC_ROWS), 2)
-        self.metrics.setHorizontalHeaderLabels(["before", "after"])
-        self.metrics.setVerticalHeaderLabels(list(METRIC_ROWS))
-        header(self.metrics).setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
-        self.metrics.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
-        self.metrics.setFixedHeight(214)
+        self.bars.setMinimumWidth(0)
+        self.metrics = table(["before", "after"], list(METRIC_ROWS))
+        self.metrics.verticalHeader().setDefaultSectionSize(22)  # compact: the dock is narrow
+        self.metrics.setFixedHeight(22 * len(METRIC_ROWS) + 28)
+        self.metrics.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Fixed)
         self.status = status_label()
-
-        lay = self.box
-        lay.addLayout(fields)
-        lay.addLayout(grid)
-        lay.addWidget(self.bars, 1)
-        lay.addWidget(self.metrics)
-        lay.addWidget(self.status)
+        self.add(self.bars, stretch=1)
+        self.add(self.metrics, self.status)
 
         self.estimate: Any = None
         self.loop_result: Any = None
         self.correction_result: Any = None
         self.before: FocusTruth | None = None
         self.after: FocusTruth | None = None
-        self._corrector: Corrector | None = None
-        self._corrector_key: tuple[Any, ...] | None = None
+        self._cache: dict[bool, tuple[Any, Any]] = {}  # still? -> (Corrector, its key)
         self._truth: BenchTruth | None = None
-        self.mode.currentIndexChanged.connect(self._mode_changed)
+        # what a stack from a layer went through, as far as anyone knows: a flat SLM
+        self._still = SimpleNamespace(exc_rad=np.zeros(1), det_rad=np.zeros(1))
+        self.params.mode.changed.connect(self._mode_changed)
+        self.source.changed.connect(lambda *_: self._on_busy(self.runner.is_busy))
         self.connect_signal(self.rig.model_ready, self._on_model_ready)
         self.connect_signal(self.rig.microscope_changed, self._on_microscope)
+        if self.viewer is not None:  # the layer choices follow the layer list
+            events = self.viewer.layers.events
+            for signal in (events.inserted, events.removed, events.moved, events.changed):
+                connect_core(self, signal, self._layers_changed)
         self._mode_changed()
         self._on_busy(False)
 
     # ------------------------------------------------------------------ fields
-    def _mode_changed(self) -> None:
-        self.mapping.setEnabled(self.mode.currentData() == "guide_star")
+    def _sources(self, _widget: Any = None) -> list[tuple[str, Any]]:
+        layers = [] if self.viewer is None else [
+            (f"layer: {layer.name}", layer) for layer in self.viewer.layers
+            if is_focus_stack(layer)]
+        return [("fresh snap", SNAP), *layers]
+
+    def _layers_changed(self, event: Any = None) -> None:
+        self.source.reset_choices()
+
+    def _mode_changed(self, *_: Any) -> None:
+        self.params.mapping.enabled = self.params.mode.value == "guide_star"
 
     @gui_slot
     def _on_model_ready(self, path: str) -> None:
-        self.model.setText(path)
+        self.params.model.value = path
         self.status.setText(f"model: the newly trained {wrap_path(path)}")
 
     @gui_slot
     def _on_microscope(self) -> None:
-        self._corrector = self._corrector_key = None  # a new core state: forget the undo steps
+        self._cache.pop(False, None)  # a new core state: forget the undo steps
         self._on_busy(self.runner.is_busy)
 
     def _on_busy(self, busy: bool) -> None:
         ok = self.rig.microscope is not None
-        for b in (self.predict_button, self.loop_button, self.correct_button):
-            b.setEnabled(ok and not busy)
-        self.apply_button.setEnabled(ok and not busy and self.estimate is not None)
-        self.revert_button.setEnabled(ok and not busy and self._corrector is not None)
-        self.cancel_button.setEnabled(busy)
+        from_layer = not isinstance(self.source.value, str)
+        self.predict_button.enabled = (ok or from_layer) and not busy
+        for b in (self.loop_button, self.correct_button):
+            b.enabled = ok and not busy
+        self.apply_button.enabled = ok and not busy and self.estimate is not None
+        self.revert_button.enabled = ok and not busy and self._corrector is not None
+        self.cancel_button.enabled = busy
 
     # ------------------------------------------------------------------ corrector
-    def _corrector_for(self, form: dict[str, Any]) -> Corrector:
+    def _corrector_for(self, form: dict[str, Any], still: bool = False) -> Corrector:
         """The Corrector for the form's model and mode on the rig's microscope.
 
         Loaded on first use and kept (with its undo steps) while the model file, the mode and
-        the microscope stay the same; runs on the worker thread.
+        the microscope stay the same; runs on the worker thread. ``still``: the corrector of
+        stacks from layers (through a flat SLM), kept apart from the microscope's.
         """
         from napari_reflao.correction import Corrector
         from napari_reflao.network import resolve_model_path
 
         rig = self.rig
-        scope = rig.require_microscope()
-        path = Path(resolve_model_path(form["model"]))
+        scope: Any = self._still if still else rig.require_microscope()
+        path = Path(resolve_model_path(form["model"].strip() or "network2"))
         mode, mapping = form["mode"], form["mapping"]
         matrix = rig.correspondence if mode == "guide_star" and mapping == "matrix" else None
         if mode == "guide_star" and mapping == "matrix" and matrix is None:
@@ -203,12 +204,17 @@ class CorrectionWidget(ReflaoWidget):
         files = list(path.glob("*")) if path.is_dir() else [path] if path.exists() else []
         stamp = max((f.stat().st_mtime_ns for f in files), default=0)  # retrained: reload
         key = (id(scope), str(path.resolve()), stamp, mode, mapping, id(matrix))
-        if self._corrector is None or self._corrector_key != key:
-            self._corrector = Corrector.from_model(
-                scope, str(path), mode=mode, mapping=mapping, matrix=matrix
-            )
-            self._corrector_key = key
-        return self._corrector
+        cached, cached_key = self._cache.get(still, (None, None))
+        if cached is None or cached_key != key:
+            cached = Corrector.from_model(scope, str(path), mode=mode, mapping=mapping,
+                                          matrix=matrix)
+            self._cache[still] = (cached, key)
+        return cached
+
+    @property
+    def _corrector(self) -> Corrector | None:
+        """The microscope's corrector (it holds the undo steps), once loaded."""
+        return self._cache.get(False, (None, None))[0]
 
     def _focus(self, exc_rad: np.ndarray) -> FocusTruth | None:
         """The true excitation focus with ``exc_rad`` shown (``None`` on a real rig)."""
@@ -221,15 +227,6 @@ class CorrectionWidget(ReflaoWidget):
             self._truth = BenchTruth(bench, self.rig.n_modes)
         return self._truth(exc_rad, focus_px=_FOCUS_CROP_PX)
 
-    def _snapshot_form(self) -> dict[str, Any]:
-        """The form's values, read on the GUI thread for a worker to use."""
-        return {
-            "model": self.model.text().strip() or DEFAULT_MODEL,
-            "mode": self.mode.currentData(), "mapping": self.mapping.currentData(),
-            "gain": self.gain.value(), "iterations": self.iterations.value(),
-            "detection": self.detection.isChecked(), "method": self.method.currentData(),
-        }
-
     def _counted(self, scope: Any, start: Any) -> tuple[Any, float]:
         """Frames since ``start`` (the microscope's counts) and their time on a rig (s)."""
         used = scope.counts - start
@@ -237,8 +234,24 @@ class CorrectionWidget(ReflaoWidget):
 
     # ------------------------------------------------------------------ actions
     def predict(self) -> None:
-        """Snap a stack and predict the aberrations (worker thread)."""
-        form, rig = self._snapshot_form(), self.rig
+        """Predict the aberrations from a fresh stack or the chosen layer (worker thread)."""
+        form, rig, source = self.params.values(), self.rig, self.source.value
+        if source != SNAP:
+            try:
+                stack = focus_stack_of(source, self.viewer.dims.point if self.viewer else None)
+            except ValueError as e:
+                return show_failure("Prediction", e)
+
+            def from_layer(task: Task) -> Any:
+                from napari_reflao.acquisition import FrameCounts
+
+                estimate = self._corrector_for(form, still=True).estimate(stack)
+                return estimate, None, None, (FrameCounts(), 0.0)  # no frame taken
+
+            self.status.setText(f"predicting from {source.name} …")
+            self.runner.start("Prediction", from_layer,
+                              on_done=lambda r: self._predicted(r, source))
+            return
 
         def body(task: Task) -> Any:
             corr = self._corrector_for(form)
@@ -252,37 +265,84 @@ class CorrectionWidget(ReflaoWidget):
         self.status.setText("predicting …")
         self.runner.start("Prediction", body, on_done=self._predicted)
 
-    def _predicted(self, result: tuple[Any, np.ndarray, FocusTruth | None, Any]) -> None:
+    def _predicted(self, result: tuple[Any, np.ndarray | None, FocusTruth | None, Any],
+                   layer: Any = None) -> None:
         estimate, stack, before, frames = result
         self._set_frames(*frames)
-        self.estimate, self.before, self.after = estimate, before, None
-        show_stack(self.viewer, stack)
-        det = estimate.det_rad
-        show_phase_pair(self.viewer, PREDICTION_LAYERS, estimate.exc_rad, det, "prediction")
-        self.bars.show_coefficients(
-            {"excitation": estimate.exc_rad, "detection": det},
-            title="predicted aberration (SLM pattern included)",
-        )
-        rms = float(np.sqrt(np.sum(np.asarray(estimate.exc_rad)[1:] ** 2)))
-        self._set_metrics(0, before, rms)
+        if stack is not None:
+            show_stack(self.viewer, stack)
+        self.before, self.after = before, None
+        self.show_estimate(estimate, beside=layer)
+        exc_rms = float(rms_wavefront(estimate.exc_rad))
+        self._set_metrics(0, before, exc_rms)
         self._set_metrics(1, None, None)
         if before is not None:
             self._show_focus()
+        det = estimate.det_rad
         self.status.setText(
-            f"predicted: excitation RMS {rms:.3f} rad"
-            + ("" if det is None else f", detection RMS {np.sqrt(np.sum(det[1:] ** 2)):.3f} rad")
+            ("" if layer is None else f"from {layer.name} (taken as acquired through a flat "
+             "SLM): ")
+            + f"predicted excitation RMS {exc_rms:.3f} rad"
+            + ("" if det is None else f", detection RMS {float(rms_wavefront(det)):.3f} rad")
+            + (" (bars: ± one standard deviation)" if any(
+                v is not None for v in _sigmas(estimate)) else "")
             + ". <b>Apply</b> displays the correction."
         )
-        self._on_busy(False)
+
+    def show_estimate(self, estimate: Any, beside: Any = None, title: str = "") -> None:
+        """Show an estimate: phase layers (beside a layer, or in their place), bars (± σ)."""
+        self.estimate = estimate
+        origin = None
+        if beside is not None:  # right of the stack it came from, top-aligned
+            first, last = np.asarray(beside.extent.world, float)[:, -2:]  # pixel centres
+            origin = (first[0], last[1] + _LAYER_GAP_PX)
+        show_phase_pair(self.viewer, PREDICTION_LAYERS, estimate.exc_rad, estimate.det_rad,
+                        "prediction", origin=origin)
+        exc_sigma, det_sigma = _sigmas(estimate)
+        self.bars.show_coefficients(
+            {"excitation": estimate.exc_rad, "detection": estimate.det_rad},
+            title=title or "predicted aberration (SLM pattern included)",
+            errors={"excitation": exc_sigma, "detection": det_sigma},
+        )
+        self._on_busy(self.runner.is_busy)
+
+    def save(self, path: str | Path) -> Path:
+        """Save the prediction: ``.json`` (with its uncertainty, when it has one) or ``.npy``."""
+        est = self.estimate
+        if est is None:
+            raise ValueError("no prediction to save: predict or load one first")
+        from napari_reflao._util import to_plain
+
+        exc_sigma, det_sigma = _sigmas(est)
+        det = est.det_rad if est.det_rad is not None else np.zeros_like(est.exc_rad)
+        p = save_coefficients(path, est.exc_rad, det, content="prediction",
+                              exc_sigma_rad=to_plain(exc_sigma), det_sigma_rad=to_plain(det_sigma))
+        self.status.setText(f"prediction saved to {wrap_path(p)}")
+        return p
+
+    def load(self, path: str | Path) -> None:
+        """Load a prediction, or an SLM widget file (a correction: its negation is loaded)."""
+        from napari_reflao.correction import Estimate
+
+        p = Path(path)
+        exc, det = load_coefficients(p)
+        json_file = p.suffix.lower() == ".json"
+        content = json.loads(p.read_text()).get("content", "correction") if json_file else \
+            "prediction"
+        if content != "prediction":  # an SLM pattern: a correction is the negated aberration
+            exc, det = -exc, -det
+        est = Estimate(exc, det if np.any(det) else None)
+        self.before = self.after = None
+        self.show_estimate(est, title=f"loaded from {p.name}" + (
+            "" if content == "prediction" else " (the negated correction)"))
+        self.status.setText(f"loaded {content} {wrap_path(p)}: <b>Apply</b> displays "
+                            "its correction")
 
     def apply(self) -> None:
         """Display the negated prediction on top of what the SLM shows (worker thread)."""
         if self.estimate is None:
-            from napari.utils.notifications import show_error
-
-            show_error("Apply: predict first")
-            return
-        estimate, rig, form = self.estimate, self.rig, self._snapshot_form()
+            return show_failure("Apply", ValueError("predict (or load a prediction) first"))
+        estimate, rig, form = self.estimate, self.rig, self.params.values()
 
         def body(task: Task) -> Any:
             corr = self._corrector_for(form)
@@ -310,7 +370,7 @@ class CorrectionWidget(ReflaoWidget):
 
     def closed_loop(self) -> None:
         """Predict and correct until the predicted residual stops falling (worker thread)."""
-        rig, form = self.rig, self._snapshot_form()
+        rig, form = self.rig, self.params.values()
 
         def body(task: Task) -> Any:
             corr = self._corrector_for(form)
@@ -324,7 +384,7 @@ class CorrectionWidget(ReflaoWidget):
                 start = scope.counts
                 task.report(("start", self._focus(rig.exc_rad)))
                 result = corr.closed_loop(
-                    form["iterations"], gain=form["gain"],
+                    form["max_iterations"], gain=form["gain"],
                     detection=True if form["detection"] else None,  # None: the network's default
                     progress=progress,
                 )
@@ -360,27 +420,15 @@ class CorrectionWidget(ReflaoWidget):
 
     def correct(self) -> None:
         """Run the chosen method (*Method*) from what the SLM shows (worker thread)."""
-        rig, form = self.rig, self._snapshot_form()
+        rig, form = self.rig, self.params.values()
 
         def body(task: Task) -> Any:
-            from napari_reflao.correction import (
-                TwoPhotonSignal,
-                apply_visible,
-                hybrid_correct,
-            )
+            from napari_reflao.correction import TwoPhotonSignal, apply_visible, hybrid_correct
+            from napari_reflao.demo import choose_method
 
             corr = self._corrector_for(form)
             scope = rig.require_microscope()
-            method = form["method"]
-            if method == "auto":
-                method = ("hybrid" if scope.two_photon is not None and form["mode"] == "mirror"
-                          else "network")
-            if method == "hybrid" and scope.two_photon is None:
-                raise ValueError("the hybrid correction needs a two-photon detector in the config "
-                                 "(a camera labelled 'TwoPhoton', docs/hardware.md)")
-            if method == "hybrid" and form["mode"] != "mirror":
-                raise ValueError("the hybrid correction is for mirror mode: a guide star shows "
-                                 "every mode to the network (choose the network alone)")
+            method = choose_method(form["method"], scope, form["mode"] == "guide_star")
             with rig.lock:
                 start = scope.counts
                 task.report(("start", self._focus(rig.exc_rad)))
@@ -461,3 +509,8 @@ class CorrectionWidget(ReflaoWidget):
                 contrast_limits=(0.0, top), scale=(_FOCUS_ZOOM, _FOCUS_ZOOM),
                 translate=place("focus", 0, k * (_FOCUS_ZOOM * _FOCUS_CROP_PX + 8)),
             )
+
+
+def _sigmas(estimate: Any) -> tuple[Any, Any]:
+    """An estimate's per-mode standard deviations (exc, det), where its network gives them."""
+    return getattr(estimate, "exc_sigma_rad", None), getattr(estimate, "det_sigma_rad", None)

@@ -6,29 +6,20 @@ import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from qtpy.QtWidgets import (
-    QCheckBox,
-    QPushButton,
-)
+from magicgui.widgets import CheckBox, FloatSpinBox
 
+from napari_reflao._forms import Param
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import (
-    button,
-    float_box,
-    form,
-    gui_slot,
-    hbox,
-    int_box,
-    place,
-    show_image,
-    status_label,
-)
+from napari_reflao._widgets._common import gui_slot, place, show_image, status_label
 
 if TYPE_CHECKING:
     import napari
 
 __all__ = ["FocusStackWidget", "plane_names"]
 
+LIVE_INTERVAL = Param("interval_ms", int, 50, label="Live interval (ms)", min=0,
+                      widget={"max": 5000}, help="pause between live stacks")
+"""The live view's parameter (:meth:`FocusStackWidget.start_live`)."""
 _GAP_PX = 8
 
 
@@ -61,31 +52,26 @@ class FocusStackWidget(ReflaoWidget):
     """
 
     def _build(self) -> None:
-        self.snap_button = button("Snap", self.snap)
-        self.live_button = QPushButton("Live")
-        self.live_button.setCheckable(True)
-        self.live_button.toggled.connect(self._toggle_live)
-        self.exposure = float_box(0.001, 10000.0, 0.001, decimals=3, suffix=" ms", tracking=False)
-        self.exposure.valueChanged.connect(self._set_exposure)
-        self.auto_exposure = QCheckBox("auto (brightest pixel at 240 counts)")
-        self.auto_exposure.toggled.connect(self._set_auto)
-        self.interval = int_box(0, 5000, 50, suffix=" ms", tooltip="pause between live frames")
-        self._live = {"interval_s": 0.05}  # read by the live worker (no Qt calls off-thread)
-        self.interval.valueChanged.connect(
-            lambda v: self._live.__setitem__("interval_s", v / 1e3)
-        )
-
+        self.snap_button, self.live_button, _ = self.buttons(
+            ("Snap", self.snap), ("Live", lambda: None), reset=True)
+        self.live_button.native.setCheckable(True)  # pressed while streaming
+        self.live_button.native.toggled.connect(
+            lambda on: self.start_live() if on else self.stop_live())
+        # the cameras' and the bench's state, not remembered: the devices own it
+        self.exposure = FloatSpinBox(value=1.0, min=0.001, max=10000.0, step=0.1,
+                                     label="Exposure (ms)", gui_only=True)
+        self.exposure.native.setDecimals(3)
+        self.exposure.native.setKeyboardTracking(False)
+        self.bind(self.exposure, "Setting the exposure", self._set_exposure, self._exposure)
+        self.auto_exposure = CheckBox(text="auto (brightest pixel at 240 counts)", gui_only=True)
+        self.bind(self.auto_exposure, "Setting the exposure mode", self._set_auto, self._auto)
+        self.params = self.form([LIVE_INTERVAL], "focus_stack")
+        self.params.insert(0, self.exposure)  # one column of fields
+        self.params.insert(1, self.auto_exposure)
         self.status = status_label()
         self.last_stack: np.ndarray | None = None
-        lay = self.box
-        lay.addLayout(hbox(self.snap_button, self.live_button))
-        lay.addLayout(form(
-            ("Exposure", self.exposure),
-            ("", self.auto_exposure),
-            ("Live interval", self.interval),
-        ))
-        lay.addWidget(self.status)
-        lay.addStretch(1)
+        self.add(self.params, self.status)
+        self.gui.native.layout().addStretch(1)
 
         self.connect_signal(self.rig.microscope_changed, self._refresh)
         self.connect_signal(self.core.events.exposureChanged, self._on_exposure)
@@ -98,68 +84,62 @@ class FocusStackWidget(ReflaoWidget):
         scope = self.rig.microscope
         ok = scope is not None
         for w in (self.snap_button, self.live_button, self.exposure):
-            w.setEnabled(ok and not (self.runner.is_busy and w is not self.live_button))
+            w.enabled = ok and not (self.runner.is_busy and w is not self.live_button)
         bench = scope.bench if scope is not None else None
-        self.auto_exposure.setVisible(bench is not None)
+        self.auto_exposure.visible = bench is not None
         if scope is None:
             self.status.setText(f"no microscope: {self.rig.problem}")
             return
-        self.exposure.blockSignals(True)
-        try:
-            self.exposure.setValue(float(self.core.getExposure(scope.cameras[0])))
-        except Exception:  # a camera that cannot tell its exposure
-            pass
-        self.exposure.blockSignals(False)
+        self.show(self.exposure, self._exposure())
         if bench is not None:
-            self.auto_exposure.blockSignals(True)
-            self.auto_exposure.setChecked(self.core.getProperty(bench, "ExposureMode") == "Auto")
-            self.auto_exposure.blockSignals(False)
+            self.show(self.auto_exposure, self._auto())
         if not self.status.text() or self.status.text().startswith("no microscope"):
             self.status.setText(f"cameras: {', '.join(scope.cameras)}")
+
+    def _exposure(self) -> Any:
+        scope = self.rig.microscope
+        try:
+            return float(self.core.getExposure(scope.cameras[0])) if scope else None
+        except Exception:  # a camera that cannot tell its exposure: nothing to show
+            return None
+
+    def _auto(self) -> bool:
+        scope = self.rig.microscope
+        bench = scope.bench if scope is not None else None
+        return bench is not None and self.core.getProperty(bench, "ExposureMode") == "Auto"
 
     @gui_slot
     def _on_exposure(self, camera: str, value: float) -> None:
         scope = self.rig.microscope
         if scope is not None and camera == scope.cameras[0]:
-            self.exposure.blockSignals(True)
-            self.exposure.setValue(float(value))
-            self.exposure.blockSignals(False)
+            self.show(self.exposure, float(value))
 
     @gui_slot
     def _on_property(self, device: str, prop: str, value: Any) -> None:
         scope = self.rig.microscope
         if scope is not None and device == scope.bench and prop == "ExposureMode":
-            self.auto_exposure.blockSignals(True)
-            self.auto_exposure.setChecked(value == "Auto")
-            self.auto_exposure.blockSignals(False)
+            self.show(self.auto_exposure, value == "Auto")
 
     def _set_exposure(self, value: float) -> None:
-        scope = self.rig.microscope
-        if scope is None:
-            return
-
-        def write() -> None:
-            for cam in scope.cameras:
-                self.core.setExposure(cam, float(value))
-
-        self.on_devices("Setting the exposure", write, self._refresh)
+        scope = self.rig.require_microscope()
+        for cam in scope.cameras:
+            self.core.setExposure(cam, float(value))
 
     def _set_auto(self, on: bool) -> None:
-        scope = self.rig.microscope
-        bench = scope.bench if scope is not None else None
-        if bench is None:
-            return
-
-        mode = "Auto" if on else "Manual"
-        self.on_devices("Setting the exposure mode",
-                        lambda: self.core.setProperty(bench, "ExposureMode", mode), self._refresh)
+        bench = self.rig.require_microscope().bench
+        if bench is not None:
+            self.core.setProperty(bench, "ExposureMode", "Auto" if on else "Manual")
 
     def _on_busy(self, busy: bool) -> None:
-        self.snap_button.setEnabled(not busy and self.rig.microscope is not None)
-        if not busy and self.live_button.isChecked():
-            self.live_button.blockSignals(True)
-            self.live_button.setChecked(False)
-            self.live_button.blockSignals(False)
+        self.snap_button.enabled = not busy and self.rig.microscope is not None
+        self._press_live(False if not busy else self.live_button.value)
+
+    def _press_live(self, on: bool) -> None:
+        """Show the live button pressed (or not) without starting or stopping anything."""
+        native = self.live_button.native
+        native.blockSignals(True)
+        native.setChecked(on)
+        native.blockSignals(False)
 
     # ------------------------------------------------------------------ acquisition
     def snap(self) -> None:
@@ -167,16 +147,13 @@ class FocusStackWidget(ReflaoWidget):
         rig = self.rig
         self.runner.start("Snap", lambda task: rig.snap_stack(), on_done=self._show)
 
-    def _toggle_live(self, on: bool) -> None:
-        if on:
-            self.start_live()
-        else:
-            self.stop_live()
-
     def start_live(self) -> None:
         """Stream stacks into the layers until :meth:`stop_live` (or the widget closes)."""
-        rig = self.rig
-        settings = self._live
+        rig, params = self.rig, self.params
+        settings = {"interval_s": params.interval_ms.value / 1e3}  # the worker reads no Qt
+
+        def follow(ms: int) -> None:
+            settings["interval_s"] = ms / 1e3
 
         def live(task: Any) -> Any:
             n, t0 = 0, time.perf_counter()
@@ -186,20 +163,19 @@ class FocusStackWidget(ReflaoWidget):
                 yield stack, n / max(time.perf_counter() - t0, 1e-9)
                 time.sleep(settings["interval_s"])
 
-        if not self.live_button.isChecked():
-            self.live_button.blockSignals(True)
-            self.live_button.setChecked(True)
-            self.live_button.blockSignals(False)
-        self.runner.start("Live view", live, on_progress=self._show_live)
+        params.interval_ms.changed.connect(follow)
+        self._press_live(True)
+        def show(item: tuple[np.ndarray, float]) -> None:
+            self._show(item[0], f"live: {item[1]:.1f} stacks/s")
+
+        if not self.runner.start("Live view", live, on_progress=show,
+                                 on_finally=lambda: params.interval_ms.changed.disconnect(follow)):
+            params.interval_ms.changed.disconnect(follow)
 
     def stop_live(self) -> None:
         """Stop streaming (after the frame in flight)."""
         if self.runner.task_name == "Live view":
             self.runner.cancel()
-
-    def _show_live(self, item: tuple[np.ndarray, float]) -> None:
-        stack, rate = item
-        self._show(stack, f"live: {rate:.1f} stacks/s")
 
     def _show(self, stack: np.ndarray, prefix: str = "snapped") -> None:
         self.last_stack = stack

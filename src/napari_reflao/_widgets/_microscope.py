@@ -2,51 +2,31 @@
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from qtpy.QtWidgets import (
-    QCheckBox,
-    QComboBox,
-    QDoubleSpinBox,
-    QFormLayout,
-    QGroupBox,
-    QHeaderView,
-    QLineEdit,
-    QSpinBox,
-    QTableWidget,
-    QTableWidgetItem,
-    QWidget,
-)
+from magicgui.widgets import Container, Label
+from qtpy.QtWidgets import QTableWidgetItem
 
+from napari_reflao._forms import Param
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import (
-    DEFAULT_CONFIG,
-    button,
-    find_config,
-    float_box,
-    gui_slot,
-    header,
-    int_box,
-    path_row,
-    status_label,
-    wrap_path,
-)
+from napari_reflao._widgets._common import gui_slot, status_label, table, wrap_path
+from napari_reflao._widgets._form import align_labels, from_property, property_widget, to_property
 from napari_reflao._widgets._micromanager import show_in_config_boxes
 from napari_reflao._widgets._tasks import show_failure
+from napari_reflao.devices import DEFAULT_CONFIG, find_config
+
+if TYPE_CHECKING:
+    from magicgui.widgets.bases import Widget
 
 __all__ = ["MicroscopeWidget"]
 
-# bench property -> (label, kind); kind: "choice", "float", "int", "flag"
-_SAMPLE_PROPERTIES: dict[str, tuple[str, str]] = {
-    "Reflector": ("Reflector", "choice"),
-    "AberrationScale": ("Aberration scale", "float"),
-    "AberrationSeed": ("Aberration seed", "int"),
-    "LayerDistance_um": ("Layer distance (µm)", "float"),
-    "MirrorZ_um": ("Reflector z (µm)", "float"),
-    "SymmetryBreaking": ("Symmetry breaking", "choice"),
-    "Noise": ("Camera noise", "flag"),
+# the bench properties the sample form shows (the bench gives their types and limits)
+SAMPLE_PROPERTIES = {
+    "Reflector": "Reflector", "AberrationScale": "Aberration scale",
+    "AberrationSeed": "Aberration seed", "LayerDistance_um": "Layer distance (µm)",
+    "MirrorZ_um": "Reflector z (µm)", "SymmetryBreaking": "Symmetry breaking",
+    "Noise": "Camera noise",
 }
 
 
@@ -60,41 +40,30 @@ class MicroscopeWidget(ReflaoWidget):
     reflector position, symmetry breaking, noise) is edited here through its properties.
 
     Its own option ``config`` (a keyword after ``mmcore``) is the config shown in the box at
-    first (default: the simulated rig's, :func:`~napari_reflao._widgets._common.find_config`).
+    first (default: the simulated rig's, :func:`napari_reflao.devices.find_config`).
     """
 
     def _build(self, config: str | Path | None = None) -> None:
-        found = find_config(str(config)) if config is not None else find_config()
-        self.config_edit = QLineEdit(str(found or config or DEFAULT_CONFIG))
-        self.config_edit.setToolTip(
-            "Micro-Manager config file; the default is the all-simulated rig "
-            f"({DEFAULT_CONFIG}, looked up in the working directory and the package)"
-        )
-        self.load_button = button("Load", self.load)
-        cfg_box = QGroupBox("Configuration")
-        cfg_box.setLayout(path_row(self.config_edit, "Micro-Manager config", self.load_button,
-                                   file_filter="Config (*.cfg);;All (*)"))
-
+        found = str(find_config(str(config or DEFAULT_CONFIG)) or config or DEFAULT_CONFIG)
+        self.params = self.form([Param(
+            "config", Path, found, label="Config", widget={"mode": "r", "filter": "*.cfg"},
+            help=f"Micro-Manager config file; the default is the all-simulated rig "
+                 f"({DEFAULT_CONFIG}, looked up in the working directory and the package)")],
+            "microscope")
+        if config is not None:  # the caller's choice wins over the remembered one
+            self.params.set("config", found)
+        self.add(self.params)
+        self.load_button, _ = self.buttons(("Load", self.load), reset=True)
         self.status = status_label()
-        self.devices = QTableWidget(0, 4)
-        self.devices.setHorizontalHeaderLabels(["Label", "Type", "Device", "State"])
-        header(self.devices, horizontal=False).setVisible(False)
-        columns = header(self.devices)
-        columns.setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
-        columns.setSectionResizeMode(2, QHeaderView.ResizeMode.Stretch)
-        self.devices.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.devices = table(["Label", "Type", "Device", "State"], stretch=2)
         self.devices.setMinimumHeight(150)
-
-        self.sample_box = QGroupBox("Sample (simulated bench)")
-        self._sample_form = QFormLayout(self.sample_box)
-        self._sample_controls: dict[str, QWidget] = {}
-
-        lay = self.box
-        lay.addWidget(cfg_box)
-        lay.addWidget(self.status)
-        lay.addWidget(self.devices)
-        lay.addWidget(self.sample_box)
-        lay.addStretch(1)
+        self.sample_title = Label(value="<b>Sample (simulated bench)</b>")
+        self.sample = Container(labels=True)
+        """The bench's sample properties (:data:`SAMPLE_PROPERTIES`), rebuilt per config."""
+        self.sample.margins = (0, 0, 0, 0)
+        self._sample_controls: dict[str, Widget] = {}
+        self.add(self.status, self.devices, self.sample_title, self.sample)
+        self.gui.native.layout().addStretch(1)
 
         self.connect_signal(self.rig.microscope_changed, self._refresh)
         self.connect_signal(self.core.events.propertyChanged, self._on_property)
@@ -104,8 +73,8 @@ class MicroscopeWidget(ReflaoWidget):
     def load(self, path: str | Path | None = None) -> None:
         """Load ``path`` (default: the path in the box) on a worker thread."""
         if isinstance(path, (str, Path)):
-            self.config_edit.setText(str(path))
-        text = self.config_edit.text().strip()
+            self.params.set("config", path)
+        text = self.params.text("config")
         cfg = find_config(text) or Path(text).expanduser()
         self.status.setText(f"loading {wrap_path(cfg)} …")
         rig = self.rig
@@ -129,7 +98,7 @@ class MicroscopeWidget(ReflaoWidget):
         self._refresh()
 
     def _on_busy(self, busy: bool) -> None:
-        self.load_button.setEnabled(not busy)
+        self.load_button.enabled = not busy
 
     # ------------------------------------------------------------------ display
     @gui_slot
@@ -166,7 +135,7 @@ class MicroscopeWidget(ReflaoWidget):
             # the core's record: also a config loaded elsewhere (napari-micromanager, a script)
             loaded = core.systemConfigurationFile() or self.rig.config_path
             if loaded and not self.runner.is_busy:
-                self.config_edit.setText(str(loaded))
+                self.params.set("config", loaded)
             cfg = Path(loaded).name if loaded else "(config file unknown)"
             self.status.setText(
                 f"<b>{cfg}</b><br>SLM <b>{scope.slm}</b> {w} \u00d7 {h} px (left: excitation, "
@@ -178,69 +147,25 @@ class MicroscopeWidget(ReflaoWidget):
     def _build_sample_controls(self) -> None:
         scope = self.rig.microscope
         bench = scope.bench if scope is not None else None
-        form = self._sample_form
-        while form.rowCount():
-            form.removeRow(0)
+        self.sample.clear()
         self._sample_controls.clear()
-        self.sample_box.setVisible(bench is not None)
+        self.sample_title.visible = self.sample.visible = bench is not None
         if bench is None:
             return
         core = self.core
-        for prop, (text, kind) in _SAMPLE_PROPERTIES.items():
-            if not core.hasProperty(bench, prop):
-                continue
-            value = core.getProperty(bench, prop)
-            w: QWidget
-            if kind == "choice":
-                w = QComboBox()
-                w.addItems(list(core.getAllowedPropertyValues(bench, prop)))
-                w.setCurrentText(str(value))
-                w.currentTextChanged.connect(lambda v, p=prop: self._set_bench(p, v))
-            elif kind == "flag":
-                w = QCheckBox()
-                w.setChecked(str(value) == "On")
-                w.toggled.connect(lambda on, p=prop: self._set_bench(p, "On" if on else "Off"))
-            else:
-                lo = core.getPropertyLowerLimit(bench, prop)
-                hi = core.getPropertyUpperLimit(bench, prop)
-                spin: QDoubleSpinBox | QSpinBox
-                if kind == "float":
-                    step = 0.05 if prop == "AberrationScale" else 1.0
-                    spin = float_box(float(lo), float(hi), float(value), decimals=3, step=step,
-                                     tracking=False)
-                else:
-                    spin = int_box(int(lo), min(int(hi), 2**31 - 1), int(float(value)),
-                                   tracking=False)
-                spin.valueChanged.connect(lambda v, p=prop: self._set_bench(p, v))
-                w = spin
-            self._sample_controls[prop] = w
-            form.addRow(text, w)
-
-    def _set_bench(self, prop: str, value: Any) -> None:
-        scope = self.rig.microscope
-        bench = scope.bench if scope is not None else None
-        if bench is None:
-            return
-        self.on_devices(
-            f"Setting {bench}.{prop} = {value!r}",
-            lambda: self.core.setProperty(bench, prop, value),
-            lambda: self._on_property(bench, prop, self.core.getProperty(bench, prop)),
-        )
+        for prop, text in SAMPLE_PROPERTIES.items():
+            if core.hasProperty(bench, prop):
+                w = property_widget(core, bench, prop, text)
+                self.bind(w, f"Setting {bench}.{prop}",
+                          lambda v, p=prop: core.setProperty(bench, p, to_property(v)),
+                          lambda w=w, p=prop: from_property(w, core.getProperty(bench, p)))
+                self._sample_controls[prop] = w
+                self.sample.append(w)
+        align_labels(self.sample)
 
     @gui_slot
     def _on_property(self, device: str, prop: str, value: Any) -> None:
         scope = self.rig.microscope
-        if scope is None or device != scope.bench or prop not in self._sample_controls:
-            return
-        w = self._sample_controls[prop]
-        w.blockSignals(True)
-        with contextlib.suppress(ValueError):
-            if isinstance(w, QComboBox):
-                w.setCurrentText(str(value))
-            elif isinstance(w, QCheckBox):
-                w.setChecked(str(value) == "On")
-            elif isinstance(w, QDoubleSpinBox):
-                w.setValue(float(value))
-            elif isinstance(w, QSpinBox):
-                w.setValue(int(float(value)))
-        w.blockSignals(False)
+        if scope is not None and device == scope.bench and prop in self._sample_controls:
+            w = self._sample_controls[prop]
+            self.show(w, from_property(w, value))

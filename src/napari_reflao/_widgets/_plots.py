@@ -116,18 +116,27 @@ class BarCanvas(PlotCanvas):
         self._title = title
         self.show_coefficients({})
 
-    def show_coefficients(self, series: dict[str, np.ndarray | None], title: str = "") -> None:
-        """Bars for each named ``(J,)`` vector (radians); piston is left out."""
+    def show_coefficients(
+        self, series: dict[str, np.ndarray | None], title: str = "",
+        errors: dict[str, np.ndarray | None] | None = None,
+    ) -> None:
+        """Bars for each named ``(J,)`` vector (radians), ± ``errors[name]``; no piston."""
         ax = self.axes
         ax.clear()
         self._style(ax)
         present = [(k, np.asarray(v, float)) for k, v in series.items() if v is not None]
         width = 0.8 / max(len(present), 1)
         colours = [EXC_COLOUR, DET_COLOUR, "#8fd19e", "#c792ea"]
+        self.errors_shown: list[str] = []  # the series drawn with error bars
         for i, (name, v) in enumerate(present):
             j = np.arange(2, v.size + 1)
+            sigma = (errors or {}).get(name)
+            yerr = None if sigma is None else np.asarray(sigma, float)[1:v.size]
+            if yerr is not None:
+                self.errors_shown.append(name)
             ax.bar(j + (i - (len(present) - 1) / 2) * width, v[1:], width, label=name,
-                   color=colours[i % len(colours)])
+                   color=colours[i % len(colours)], yerr=yerr,
+                   error_kw={"ecolor": _FG, "elinewidth": 0.6, "capsize": 0})
         ax.axhline(0, color=_FG, lw=0.6)
         ax.set_xlabel("Zernike mode (Noll j)")
         ax.set_ylabel("rad")

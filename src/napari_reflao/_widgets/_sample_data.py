@@ -2,7 +2,9 @@
 
 The paper's planar-sample experiment (as ``reflao stack``): a mirror at focus under an
 aberrating layer 0.5 mm above it, one seeded draw of the modulation recipe at ``scale`` 0.25,
-the typical rig imperfections and camera noise; and the same rig without the layer.
+the typical rig imperfections and camera noise; and the same rig without the layer. Each is one
+image layer holding the ``(3, M, M)`` stack (the slider walks the planes: before, at and behind
+focus), as the Correction widget predicts from.
 """
 
 from __future__ import annotations
@@ -11,23 +13,24 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["aberrated_focus_stack", "focus_stack_layers", "unaberrated_focus_stack"]
+__all__ = ["PLANES", "aberrated_focus_stack", "focus_stack_layer", "unaberrated_focus_stack"]
 
 SEED = 0
 SCALE = 0.25
 LAYER_DISTANCE_UM = 500.0
-_PLANES = ("before focus", "at focus", "behind focus")
+PLANES = ("before focus", "at focus", "behind focus")
 
 
-def focus_stack_layers(stack: np.ndarray, title: str, meta: dict[str, Any]) -> list[Any]:
-    """Napari layer data: one image layer per plane, side by side."""
-    m = stack.shape[-1]
-    names = _PLANES if len(stack) == 3 else tuple(f"plane {k}" for k in range(len(stack)))
-    return [
-        (plane, {"name": f"{title}: {name}", "colormap": "gray", "contrast_limits": (0, 255),
-                 "translate": (0, k * (m + 8)), "metadata": meta}, "image")
-        for k, (name, plane) in enumerate(zip(names, stack, strict=True))
-    ]
+def focus_stack_layer(
+    stack: np.ndarray, name: str, meta: dict[str, Any], col: float = 0.0
+) -> list[Any]:
+    """Napari layer data: one image layer of the ``(3, M, M)`` stack, its corner at ``col``.
+
+    Shown with gamma 0.5 (the defocused planes are dim); the data are the raw counts.
+    """
+    meta = {**meta, "planes": list(PLANES[: len(stack)])}
+    return [(stack, {"name": name, "colormap": "gray", "contrast_limits": (0, 255),
+                     "gamma": 0.5, "translate": (0, 0, col), "metadata": meta}, "image")]
 
 
 def _render(aberrated: bool) -> tuple[np.ndarray, dict[str, Any]]:
@@ -50,12 +53,12 @@ def _render(aberrated: bool) -> tuple[np.ndarray, dict[str, Any]]:
 
 
 def aberrated_focus_stack() -> list[Any]:
-    """The three camera planes of a mirror under an aberrating layer (flat SLM)."""
+    """The focus stack of a mirror under an aberrating layer (flat SLM), one layer."""
     stack, meta = _render(True)
-    return focus_stack_layers(stack, "aberrated stack", meta)
+    return focus_stack_layer(stack, "aberrated stack", meta)
 
 
 def unaberrated_focus_stack() -> list[Any]:
-    """The three camera planes of a mirror at focus, no sample aberration (flat SLM)."""
+    """The focus stack of a mirror at focus, no sample aberration (flat SLM), one layer."""
     stack, meta = _render(False)
-    return focus_stack_layers(stack, "unaberrated stack", meta)
+    return focus_stack_layer(stack, "unaberrated stack", meta, col=stack.shape[-1] + 8)

@@ -1,130 +1,84 @@
-"""SLM: both halves' phase as image layers, a Zernike coefficient editor, zero, load / save."""
+"""SLM: both halves' phase as image layers, a Zernike coefficient editor, zero, save / load."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from qtpy.QtCore import Qt
-from qtpy.QtWidgets import (
-    QCheckBox,
-    QDoubleSpinBox,
-    QGridLayout,
-    QHeaderView,
-    QTableWidget,
-    QTableWidgetItem,
-)
+from magicgui.widgets import Container, FloatSpinBox, Label
 
+from napari_reflao._forms import Param
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import (
-    button,
-    float_box,
-    gui_slot,
-    header,
-    phase_image,
-    place,
-    show_image,
-    status_label,
-)
+from napari_reflao._widgets._common import gui_slot, phase_image, place, show_image, status_label
+from napari_reflao._widgets._form import row
 from napari_reflao.optics import noll_to_nm
-from napari_reflao.slm import coefficient_vector
+from napari_reflao.slm import coefficient_vector, load_coefficients, save_coefficients
 
 if TYPE_CHECKING:
     import napari
 
-__all__ = [
-    "PHASE_COLORMAP",
-    "SLMWidget",
-    "load_coefficients",
-    "mode_name",
-    "save_coefficients",
-    "show_phase_pair",
-]
+__all__ = ["PHASE_COLORMAP", "SLMWidget", "mode_name", "show_phase_pair"]
 
 PHASE_COLORMAP = "twilight"
 """Cyclic colormap for wrapped phase (0 and 2 pi look the same)."""
 PHASE_SIZE_PX = 128
 HALF_NAMES = ("exc_rad", "det_rad")
+COEFFICIENT_RANGE_RAD = 50.0
+"""The editor's limit of each coefficient (radians)."""
+COEFFICIENT_FILTER = "Coefficients (*.json *.npy)"
+SLM_PARAMS = [
+    Param("apply_on_edit", bool, False, label="apply on edit",
+          help="display every change at once (else: Apply)"),
+    Param("file", Path, "", label="File", widget={"mode": "w", "filter": COEFFICIENT_FILTER},
+          help='.json ({"exc_rad": [...], "det_rad": [...]}) or .npy ((2, J); (J,): excitation)'),
+]
+"""The SLM widget's form (the coefficients are the SLM's state, not remembered)."""
 _NAMES = {
     2: "tip", 3: "tilt", 4: "defocus", 5: "oblique astigmatism", 6: "vertical astigmatism",
     7: "vertical coma", 8: "horizontal coma", 9: "vertical trefoil", 10: "oblique trefoil",
     11: "primary spherical", 22: "secondary spherical",
 }
+_SHORT = {5: "obl. astig.", 6: "vert. astig.", 7: "vert. coma", 8: "horiz. coma",
+          9: "vert. trefoil", 10: "obl. trefoil", 11: "spherical", 22: "spherical 2"}
 
 
-def mode_name(j: int) -> str:
-    """``"Z4 defocus"``, or ``"Z12 (n=4, m=2)"`` for modes without a common name."""
+def mode_name(j: int, short: bool = False) -> str:
+    """``"Z4 defocus"``, or ``"Z12 (n=4, m=2)"`` for modes without a common name.
+
+    ``short``: ``"Z5 obl. astig."``, ``"Z12 (4, 2)"`` (the editor's column).
+    """
+    if short and j in _SHORT:
+        return f"Z{j} {_SHORT[j]}"
     if j in _NAMES:
         return f"Z{j} {_NAMES[j]}"
     n, m = noll_to_nm(j)
-    return f"Z{j} (n={n}, m={m})"
+    return f"Z{j} ({n}, {m})" if short else f"Z{j} (n={n}, m={m})"
 
 
-def show_phase_pair(
-    viewer: napari.viewer.Viewer | None,
-    names: tuple[str, str],
-    exc_rad: np.ndarray | None,
-    det_rad: np.ndarray | None,
-    group: str = "slm",
-) -> None:
-    """Wrapped phase of (exc, det) coefficients in two image layers side by side, in place."""
+def show_phase_pair(viewer: napari.viewer.Viewer | None, names: tuple[str, str],
+                    exc_rad: np.ndarray | None, det_rad: np.ndarray | None, group: str = "slm",
+                    origin: tuple[float, float] | None = None) -> None:
+    """Wrapped phase of (exc, det) coefficients in two image layers side by side, in place.
+
+    They sit in ``group``'s place, or with their corner at ``origin`` (world pixels; the
+    layers move there, and into view).
+    """
+    from napari_reflao._widgets._view import keeper_for
+
     gap = PHASE_SIZE_PX + 8
     for k, (name, c) in enumerate(zip(names, (exc_rad, det_rad), strict=True)):
         if c is None:
             continue
-        show_image(
+        corner = place(group, 0, k * gap) if origin is None else (origin[0], origin[1] + k * gap)
+        layer = show_image(
             viewer, name, phase_image(c, PHASE_SIZE_PX), colormap=PHASE_COLORMAP,
-            contrast_limits=(0.0, 2 * np.pi), translate=place(group, 0, k * gap),
+            contrast_limits=(0.0, 2 * np.pi), translate=corner,
             metadata={"coefficients_rad": np.asarray(c, float).tolist()},
         )
-
-
-def save_coefficients(path: str | Path, exc_rad: np.ndarray, det_rad: np.ndarray) -> Path:
-    """Write (exc, det) coefficients: ``.npy`` an array ``(2, J)``, ``.json`` named lists."""
-    p = Path(path)
-    pair = np.stack([np.asarray(exc_rad, float), np.asarray(det_rad, float)])
-    if p.suffix.lower() == ".npy":
-        np.save(p, pair)
-    elif p.suffix.lower() == ".json":
-        p.write_text(json.dumps({
-            "kind": "napari-reflao SLM coefficients",
-            "convention": "Zernike Noll j = 1..J, RMS-normalised, radians of phase",
-            "exc_rad": pair[0].tolist(), "det_rad": pair[1].tolist(),
-        }, indent=1) + "\n")
-    else:
-        raise ValueError(f"{p}: save coefficients as .npy or .json")
-    return p
-
-
-def load_coefficients(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read (exc, det) coefficients written by :func:`save_coefficients`.
-
-    Also a ``(J,)`` or ``(2, J)`` ``.npy`` array (a single vector is the excitation).
-    """
-    p = Path(path)
-    if p.suffix.lower() == ".json":
-        try:
-            d = json.loads(p.read_text())
-            exc = np.asarray(d.get("exc_rad") or [0.0], float)
-            det = np.asarray(d.get("det_rad") or [0.0], float)
-        except (OSError, ValueError, AttributeError, TypeError) as e:
-            raise ValueError(f"{p} is not a coefficients file: {e}") from None
-    elif p.suffix.lower() == ".npy":
-        a = np.load(p, allow_pickle=False)
-        if a.ndim == 1:
-            exc, det = a.astype(float), np.zeros(1)
-        elif a.ndim == 2 and a.shape[0] == 2:
-            exc, det = a[0].astype(float), a[1].astype(float)
-        else:
-            raise ValueError(f"{p}: expected a (J,) or (2, J) array, got {a.shape}")
-    else:
-        raise ValueError(f"{p}: load coefficients from .npy or .json")
-    for name, v in (("exc_rad", exc), ("det_rad", det)):
-        if v.ndim != 1 or not np.all(np.isfinite(v)):
-            raise ValueError(f"{p}: {name} must be a finite list of numbers")
-    return exc, det
+        if layer is not None and tuple(layer.translate[-2:]) != tuple(corner):
+            layer.translate = corner
+            keeper_for(viewer).reveal(layer)
 
 
 class SLMWidget(ReflaoWidget):
@@ -140,45 +94,36 @@ class SLMWidget(ReflaoWidget):
 
     def _build(self) -> None:
         n = self.rig.n_modes
-        self.table = QTableWidget(n - 1, 3)
-        self.table.setHorizontalHeaderLabels(["mode", "excitation (rad)", "detection (rad)"])
-        header(self.table, horizontal=False).setVisible(False)
-        header(self.table).setSectionResizeMode(0, QHeaderView.ResizeMode.Stretch)
-        self.table.setMinimumHeight(220)
-        self._spins: dict[tuple[int, int], QDoubleSpinBox] = {}
-        for r, j in enumerate(range(2, n + 1)):
-            item = QTableWidgetItem(mode_name(j))
-            item.setFlags(item.flags() & ~Qt.ItemFlag.ItemIsEditable)
-            self.table.setItem(r, 0, item)
+        self._spins: dict[tuple[int, int], FloatSpinBox] = {}
+        header = row(Label(value="excitation (rad)"), Label(value="detection (rad)"))
+        header.label = "mode"
+        rows = [header]
+        for j in range(2, n + 1):
+            pair = []
             for half in (0, 1):
-                spin = float_box(-50.0, 50.0, 0.0, decimals=3, step=0.1, tracking=False)
-                spin.valueChanged.connect(self._edited)
-                self.table.setCellWidget(r, half + 1, spin)
+                spin = FloatSpinBox(value=0.0, min=-COEFFICIENT_RANGE_RAD,
+                                    max=COEFFICIENT_RANGE_RAD, step=0.1)
+                spin.native.setDecimals(3)
+                spin.native.setKeyboardTracking(False)
+                spin.changed.connect(self._edited)
                 self._spins[(half, j)] = spin
-
-        self.apply_button = button("Apply", self.apply, "display the coefficients on the SLM")
-        self.zero_button = button("Zero", self.zero, "flat SLM on both halves")
-        self.read_button = button("Read back", self.read_back,
-                                  "fit the coefficients to the frame the SLM holds")
-        self.load_button = button("Load…", lambda: self.with_file(
-            "Loading coefficients", self.load, "Load SLM coefficients",
-            "Coefficients (*.json *.npy)"))
-        self.save_button = button("Save…", lambda: self.with_file(
-            "Saving coefficients", self.save, "Save SLM coefficients",
-            "JSON (*.json);;NumPy (*.npy)", save_as="slm.json"))
-        self.live_apply = QCheckBox("apply on edit")
-        grid = QGridLayout()
-        for k, b in enumerate((self.apply_button, self.zero_button, self.read_button)):
-            grid.addWidget(b, 0, k)
-        grid.addWidget(self.load_button, 1, 0)
-        grid.addWidget(self.save_button, 1, 1)
-        grid.addWidget(self.live_apply, 1, 2)
+                pair.append(spin)
+            rows.append(row(*pair))
+            rows[-1].label, rows[-1].tooltip = mode_name(j, short=True), mode_name(j)
+        self.editor = Container(widgets=rows, scrollable=True)
+        """The coefficient editor: Noll Z2..ZJ, excitation and detection (radians)."""
+        self.editor.margins = (0, 0, 4, 0)
+        self.editor.root_native_widget.setMinimumHeight(220)
+        self.add(self.editor, stretch=1)
+        self.apply_button, self.zero_button, self.read_button = self.buttons(
+            ("Apply", self.apply), ("Zero", self.zero), ("Read back", self.read_back))
+        self.read_button.tooltip = "fit the coefficients to the frame the SLM holds"
+        self.params = self.form(SLM_PARAMS, "slm")
+        self.add(self.params)
+        self.save_button, self.load_button, _ = self.file_buttons(
+            self.params, "coefficients", self.save, self.load)
         self.status = status_label()
-
-        lay = self.box
-        lay.addWidget(self.table, 1)
-        lay.addLayout(grid)
-        lay.addWidget(self.status)
+        self.add(self.status)
 
         self.connect_signal(self.rig.slm_changed, self._on_slm)
         self.connect_signal(self.rig.microscope_changed, self._refresh)
@@ -191,23 +136,23 @@ class SLMWidget(ReflaoWidget):
         n = self.rig.n_modes
         out = np.zeros((2, n))
         for (half, j), spin in self._spins.items():
-            out[half, j - 1] = spin.value()
+            out[half, j - 1] = spin.value
         return out[0], out[1]
 
     def set_coefficients(self, exc_rad: Any, det_rad: Any) -> None:
         """Fill the editor (does not display; see :meth:`apply`)."""
         n = self.rig.n_modes
         for half, c in ((0, exc_rad), (1, det_rad)):
-            v = coefficient_vector(c, n, HALF_NAMES[half])
+            v = np.clip(coefficient_vector(c, n, HALF_NAMES[half]), -COEFFICIENT_RANGE_RAD,
+                        COEFFICIENT_RANGE_RAD)
             for j in range(2, n + 1):
                 spin = self._spins[(half, j)]
-                spin.blockSignals(True)
-                spin.setValue(float(v[j - 1]))
-                spin.blockSignals(False)
+                with spin.changed.blocked():
+                    spin.value = float(v[j - 1])
         self._preview()
 
     def _edited(self) -> None:
-        if self.live_apply.isChecked():
+        if self.params.apply_on_edit.value:
             self.apply()
         else:
             self._preview()
@@ -284,7 +229,7 @@ class SLMWidget(ReflaoWidget):
     def _refresh(self) -> None:
         scope = self.rig.microscope
         for b in (self.apply_button, self.read_button):
-            b.setEnabled(scope is not None and not self.runner.is_busy)
+            b.enabled = scope is not None and not self.runner.is_busy
         if scope is None:
             self.status.setText(f"editing only (no microscope: {self.rig.problem})")
         else:
@@ -293,4 +238,4 @@ class SLMWidget(ReflaoWidget):
     def _on_busy(self, busy: bool) -> None:
         ok = self.rig.microscope is not None
         for b in (self.apply_button, self.read_button, self.zero_button):
-            b.setEnabled(not busy and (ok or b is self.zero_button))
+            b.enabled = not busy and (ok or b is self.zero_button)

@@ -17,7 +17,7 @@ every exception is caught and handed to ``on_error``.
 
 Cancelling: ``runner.cancel()`` (a Cancel button), napari's own task manager (closing the viewer
 cancels busy tasks through ``worker.quit``, which we route to the same stop flag), and the
-widget's destruction (:meth:`TaskRunner.shutdown`, which also waits for the worker to end).
+widget's destruction (which also waits for the worker to end).
 """
 
 from __future__ import annotations
@@ -72,11 +72,6 @@ class Task:
         self.stop = threading.Event()
         self.done = threading.Event()
         self._relay = relay
-
-    @property
-    def cancelled(self) -> bool:
-        """True once a cancel was requested."""
-        return self.stop.is_set()
 
     def check(self) -> None:
         """Raise :class:`TaskCancelled` if a cancel was requested."""
@@ -208,16 +203,6 @@ class TaskRunner(QObject):  # type: ignore[misc]
         """Ask the running task to stop at its next step (no-op when idle)."""
         if self._task is not None:
             self._task.stop.set()
-
-    def wait(self, timeout_s: float = 30.0) -> bool:
-        """Block until the running task's body has ended (True) or ``timeout_s`` passed."""
-        task = self._task
-        return True if task is None else task.done.wait(timeout_s)
-
-    def shutdown(self, timeout_s: float = 30.0) -> None:
-        """Cancel and wait for the worker (the widget is going away)."""
-        self.cancel()
-        self.wait(timeout_s)
 
     def _on_report(self, value: Any) -> None:
         handler = self._handlers.get("progress")

@@ -17,19 +17,24 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from psygnal import Signal
-from pymmcore_plus import DeviceType
 
 from napari_reflao.acquisition._counts import FrameCounts, RigTiming
+from napari_reflao.acquisition._devices import (
+    CameraSwitch,
+    camera_axes,
+    find_bench,
+    find_cameras,
+    find_two_photon,
+    slm_layout,
+)
 from napari_reflao.acquisition._mda import StackMDAEngine
 from napari_reflao.acquisition._notifications import (
     stop_notifications,
     stop_notifications_at_exit,
 )
-from napari_reflao.devices import GEOMETRY_PROPERTIES, TWO_PHOTON_ROLE, load_config
+from napari_reflao.devices import load_config
 from napari_reflao.slm import (
     FastPatternRenderer,
-    SLMGeometry,
-    SLMLayout,
     check_frame,
     coefficient_vector,
     coefficients_from_frame,
@@ -40,6 +45,8 @@ if TYPE_CHECKING:
     from concurrent.futures import Future
 
     import useq
+
+    from napari_reflao.slm import SLMLayout
 
 
 class CameraError(RuntimeError):
@@ -127,9 +134,9 @@ class Microscope:
             raise ValueError("the core has no SLM device; load a config with an SLM")
         self._counts = FrameCounts()
         self._counts_lock = threading.Lock()
-        self.bench = self._find_bench()
-        self.two_photon = self._find_two_photon(two_photon)
-        self.cameras, self.multi_channel = self._find_cameras(cameras)
+        self.bench = find_bench(core)
+        self.two_photon = find_two_photon(core, two_photon)
+        self.cameras, self.multi_channel = find_cameras(core, cameras)
         if self.two_photon is not None and self.two_photon in self.cameras:
             raise ValueError(
                 f"{self.two_photon!r} is the two-photon detector; it cannot also be a focus-stack "
@@ -144,7 +151,7 @@ class Microscope:
         if stack_size_px is not None and int(stack_size_px) < 1:
             raise ValueError(f"stack_size_px must be >= 1, got {stack_size_px}")
         self._stack_size = None if stack_size_px is None else int(stack_size_px)
-        self._axis = self._axes(axis_px)
+        self._axis = camera_axes(core, self.cameras, axis_px)
         if int(n_modes) < 2:
             raise ValueError(f"n_modes must be >= 2, got {n_modes}")
         self._n_modes = int(n_modes)
@@ -211,125 +218,14 @@ class Microscope:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _find_bench(self) -> str | None:
-        core = self.core
-        for label in core.getLoadedDevices():
-            if label != "Core" and core.getDeviceName(label) == "SimulatedBenchDevice":
-                return str(label)
-        return None
-
-    def _find_two_photon(self, two_photon: str | bool | None) -> str | None:
-        core = self.core
-        loaded = set(core.getLoadedDevicesOfType(DeviceType.Camera))
-        if two_photon is False:
-            return None
-        if isinstance(two_photon, str):
-            if two_photon not in loaded:
-                raise ValueError(
-                    f"two_photon={two_photon!r} is not a loaded camera device "
-                    f"(cameras: {sorted(loaded)})"
-                )
-            return two_photon
-        if two_photon not in (None, True):
-            raise ValueError(
-                f"two_photon must be a camera label, None or False, got {two_photon!r}"
-            )
-        marked = sorted(c for c in loaded if core.hasProperty(c, "ReflaoRole")
-                        and core.getProperty(c, "ReflaoRole") == TWO_PHOTON_ROLE)
-        if len(marked) > 1:
-            raise ValueError(f"several cameras say they are the two-photon detector ({marked}): "
-                             "pass two_photon=<label>")
-        if marked:
-            return marked[0]
-        if TWO_PHOTON_ROLE in loaded:  # the label convention of a real rig's config
-            return TWO_PHOTON_ROLE
-        if two_photon is True:
-            raise ValueError(
-                "no two-photon detector in this config: label it 'TwoPhoton' or pass "
-                f"two_photon=<label> (cameras: {sorted(loaded)})"
-            )
-        return None
-
-    def _find_cameras(self, cameras: str | Sequence[str] | None) -> tuple[tuple[str, ...], bool]:
-        core = self.core
-        loaded = set(core.getLoadedDevicesOfType(DeviceType.Camera))
-        if isinstance(cameras, str):
-            cameras = [cameras]
-        if cameras is None:
-            current = core.getCameraDevice()
-            if current and core.getNumberOfCameraChannels() > 1:
-                return (current,), True
-            sims = [c for c in loaded if core.hasProperty(c, "FocalPlaneOffset_rad")]
-            if sims:
-                sims.sort(key=lambda c: float(core.getProperty(c, "FocalPlaneOffset_rad")))
-                return tuple(sims), False
-            if current:
-                return (current,), False
-            raise ValueError("the core has no camera device; pass cameras=[...]")
-        labels = tuple(str(c) for c in cameras)
-        for c in labels:
-            if c not in loaded:
-                raise ValueError(f"{c!r} is not a loaded camera device (cameras: {sorted(loaded)})")
-        if len(labels) == 1:
-            with self._camera(labels[0]):
-                return labels, core.getNumberOfCameraChannels() > 1
-        return labels, False
-
-    def _axes(self, axis_px: Any) -> dict[str, tuple[float, float]]:
-        out = {}
-        for label in self.cameras:
-            if isinstance(axis_px, dict):
-                xy = axis_px.get(label)
-            else:
-                xy = axis_px
-            if xy is None:
-                x, y, w, h = (int(v) for v in self.core.getROI(label))
-                xy = (x + w / 2.0, y + h / 2.0)
-            out[label] = (float(xy[0]), float(xy[1]))
-        return out
-
-    class _CameraSwitch:
-        def __init__(self, core: Any, label: str) -> None:
-            self.core, self.label = core, label
-            self.previous = ""
-
-        def __enter__(self) -> None:
-            self.previous = self.core.getCameraDevice()
-            if self.previous != self.label:
-                self.core.setCameraDevice(self.label)
-
-        def __exit__(self, *exc: object) -> None:
-            if self.previous and self.core.getCameraDevice() != self.previous:
-                self.core.setCameraDevice(self.previous)
-
-    def _camera(self, label: str) -> Microscope._CameraSwitch:
-        return Microscope._CameraSwitch(self.core, label)
+    def _camera(self, label: str) -> CameraSwitch:
+        return CameraSwitch(self.core, label)
 
     # ------------------------------------------------------------------ SLM
     @property
     def layout(self) -> SLMLayout:
         """The SLM calibration the patterns are drawn with (read from the SLM's properties)."""
-        core = self.core
-        width, height = int(core.getSLMWidth(self.slm)), int(core.getSLMHeight(self.slm))
-        base = SLMLayout(width_px=width, height_px=height)
-        if not core.hasProperty(self.slm, "ExcCentreX_px"):
-            return base
-        geometry: dict[str, dict[str, Any]] = {"exc": {}, "det": {}}
-        for name, (half, fld) in GEOMETRY_PROPERTIES.items():
-            value = core.getProperty(self.slm, name)
-            if fld in ("flip_x",):
-                value = bool(int(float(value)))
-            elif fld == "grey_2pi":
-                value = int(float(value))
-            else:
-                value = float(value)
-            geometry[half][fld] = value
-        return SLMLayout(
-            width_px=width,
-            height_px=height,
-            exc=SLMGeometry(**geometry["exc"]),
-            det=SLMGeometry(**geometry["det"]),
-        )
+        return slm_layout(self.core, self.slm)
 
     def _get_renderer(self, n_modes: int) -> FastPatternRenderer:
         layout = self.layout

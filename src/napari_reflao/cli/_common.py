@@ -90,6 +90,23 @@ def float_above(low: float) -> Callable[[str], float]:
     return _bounded(finite_float, low, exclusive=True)
 
 
+def float_between(low: float, high: float) -> Callable[[str], float]:
+    """An option parser of finite numbers ``low < x < high``: ``type=float_between(0, 1)``.
+
+    Besides those of :func:`finite_float`, its errors read ``must be > 0, got 0`` and
+    ``must be < 1, got 1``.
+    """
+    above = _bounded(finite_float, low, exclusive=True)
+
+    def parse_between(text: str) -> float:
+        v = above(text)
+        if v >= high:
+            raise argparse.ArgumentTypeError(f"must be < {high:g}, got {text}")
+        return v
+
+    return parse_between
+
+
 def _bounded(parse: Callable[[str], _N], low: float, *, exclusive: bool) -> Callable[[str], _N]:
     relation = ">" if exclusive else ">="
 
@@ -172,24 +189,9 @@ def check_output_file(path: str | os.PathLike[str], option: str) -> Path:
 
     Its folder must exist and be a writable directory (figures are saved into an existing
     folder, not one created for them); ``path`` itself must not be a directory, and an existing
-    file must be writable.
-
-    Parameters
-    ----------
-    path
-        The file as given.
-    option
-        The option that gave it (``"--figure"``), for the message.
-
-    Returns
-    -------
-    pathlib.Path
-        ``path``.
-
-    Raises
-    ------
-    ValueError
-        One line naming the option, the path, the problem and what to do.
+    file must be writable. ``option`` (``"--figure"``) names the file in the one-line
+    ``ValueError`` (the option, the path, the problem and what to do), as
+    :func:`check_output_dir` does; returns ``path`` as a :class:`pathlib.Path`.
     """
     p = Path(path)
     if p.is_dir():
@@ -304,6 +306,28 @@ def torch_device(text: str | None, option: str = "--device") -> Any:
 
 
 # ----------------------------------------------------------------------------- the simulator
+def add_simulator_options(p: Any, when: str, camera_default: str = "192") -> None:
+    """Add ``--pupil-size --camera-size --ideal --noiseless``, what :func:`simulator_parts` reads.
+
+    Parameters
+    ----------
+    p
+        The subcommand's parser.
+    when
+        What the help says the options apply to (``"direct backend: "``).
+    camera_default
+        The default of ``--camera-size`` as the help says it (pixels).
+    """
+    p.add_argument("--pupil-size", type=int, default=None, metavar="N",
+                   help=f"{when}pupil grid in pixels (default 128)")
+    p.add_argument("--camera-size", type=int, default=None, metavar="M",
+                   help=f"{when}camera crop in pixels (default {camera_default})")
+    p.add_argument("--ideal", action="store_true",
+                   help=f"{when}no imperfections (default: a real rig's, typical)")
+    p.add_argument("--noiseless", action="store_true",
+                   help=f"{when}no camera noise (default: photon and read noise)")
+
+
 def simulator_parts(args: argparse.Namespace) -> dict[str, Any]:
     """The forward model's parts from ``--pupil-size --camera-size --ideal --noiseless``.
 

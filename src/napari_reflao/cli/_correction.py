@@ -166,6 +166,12 @@ def _add_correct(subparsers: Any) -> None:
     p.add_argument("--all-modes", action="store_true",
                    help="--method network in mirror mode: apply every mode, also the odd ones "
                         "a reflected stack cannot see (default: leave them as they are)")
+    p.add_argument("--uncertainty-threshold", type=_threshold, default=1.0, metavar="X",
+                   help="with a network that has a variance head (reflao train-uncertainty): "
+                        "leave alone a mode whose sigma exceeds X times its estimate (default "
+                        "1; 0 or none: apply every mode)")
+    p.add_argument("--no-uncertainty-gate", action="store_true",
+                   help="apply every mode whatever its uncertainty (--uncertainty-threshold 0)")
     p.add_argument("--max-frames", type=int_at_least(10), default=45, metavar="F",
                    help="--method hybrid: camera and two-photon frames in all (default 45)")
     p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
@@ -199,6 +205,25 @@ def _add_correct(subparsers: Any) -> None:
                         "(default: keep the correction and warn)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_correct)
+
+
+def _threshold(text: str) -> float | None:
+    """``--uncertainty-threshold``: a number >= 0, ``0`` / ``none`` / ``off`` for no gate."""
+    if text.strip().lower() in ("none", "off"):
+        return None
+    value = float_at_least(0)(text)
+    return None if value == 0 else value
+
+
+def _uncertainty_record(corr: Any) -> dict[str, Any]:
+    """The sigmas of the estimate the correction applied, and the modes the gate left alone."""
+    est = corr.last_applied
+    sig = {k: None if v is None else [float(x) for x in v]
+           for k, v in (("exc_sigma_rad", getattr(est, "exc_sigma_rad", None)),
+                        ("det_sigma_rad", getattr(est, "det_sigma_rad", None)))}
+    gated = corr.gated_modes(est) if est is not None else {"exc": (), "det": ()}
+    return {**sig, "uncertainty_threshold": corr.uncertainty_threshold,
+            "uncertain_modes": list(gated["exc"]), "uncertain_modes_det": list(gated["det"])}
 
 
 def _open_microscope(config: str | None) -> Any:
@@ -358,6 +383,8 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or ("network3" if args.guide_star else "network2"),
                 mode=mode, mapping=args.mapping, matrix=matrix, modes=modes,
+                uncertainty_threshold=None if args.no_uncertainty_gate
+                else args.uncertainty_threshold,
             )
             if modes is not None:
                 out["left_alone"] = [j for j in range(2, corr.n_modes + 1) if j not in modes]
@@ -375,6 +402,12 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                 out.update(stacks_used=max(1, est.n_stacks))
                 first = _residual_rad(est.exc_rad)
             correction = corr.exc_rad
+            out.update(_uncertainty_record(corr))
+            # the modes the gate took out of those it would have applied, then all left alone
+            unseen = set(out.get("left_alone", []))
+            out["uncertain_modes"] = [j for j in out["uncertain_modes"] if j not in unseen]
+            if out["uncertain_modes"]:
+                out["left_alone"] = sorted(unseen | set(out["uncertain_modes"]))
             out.update(_check_correction(corr, z, first), reverted=False)
             if out["predicted_residual_after_rad"] > first:
                 undo = ("it is taken off again (--revert-if-worse): the SLM shows what it "
@@ -428,10 +461,16 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             print(f"  Strehl {out['strehl_before']:.3f} -> {out['strehl_after']:.3f}, "
                   f"two-photon signal {out['two_photon_before']:.3f} -> "
                   f"{out['two_photon_after']:.3f} (simulated rig)")
-        if out.get("left_alone"):
+        unsure = set(out.get("uncertain_modes") or [])
+        blind = [j for j in out.get("left_alone") or [] if j not in unsure]
+        if blind:
             print("  left alone (a reflected stack cannot see them; --method hybrid measures "
                   "them on a two-photon detector, --all-modes applies the network's guess): "
-                  + " ".join(f"Z{j}" for j in out["left_alone"]))
+                  + " ".join(f"Z{j}" for j in blind))
+        if unsure:
+            print(f"  left alone (uncertain: sigma > {out['uncertainty_threshold']:g} x "
+                  "|estimate|; --no-uncertainty-gate applies them): "
+                  + " ".join(f"Z{j}" for j in sorted(unsure)))
         if "search_modes" in out:
             print("  from the network: " + " ".join(f"Z{j}" for j in out["network_modes"])
                   + "; searched on the two-photon signal: "
@@ -463,8 +502,9 @@ def _add_calibrate(subparsers: Any) -> None:
     p.add_argument("--half", choices=("exc", "det"), default="exc", help="centre: which half")
     p.add_argument("--model", default="network3", metavar="M",
                    help="matrix: detection network (default network3)")
-    p.add_argument("-k", "--modulations", type=int, default=200, metavar="K",
-                   help="matrix: number of random modulations (default 200; the paper: 10000)")
+    p.add_argument("-k", "--modulations", type=int_at_least(28), default=200, metavar="K",
+                   help="matrix: number of random modulations, at least the 28 modes a path "
+                        "(default 200; the paper: 10000)")
     p.add_argument("--out", default="out/calibration", metavar="DIR", type=output_dir("--out"),
                    help="matrix: folder for matrix.json and matrix.png (default out/calibration)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -13,9 +13,11 @@ from napari_reflao.cli._common import (
     EXIT_OK,
     EXIT_USAGE,
     Progress,
+    add_simulator_options,
     command_record,
     float_at_least,
     given_options,
+    int_at_least,
     output_dir,
     print_json,
     progress_wanted,
@@ -61,15 +63,17 @@ def _add_simulate(subparsers: Any) -> None:
     p.add_argument("--kind", default=None, choices=DATASET_KINDS,
                    help="independent (Network 1), coupled (Network 2) or detection (Network 3); "
                         "required unless --repair")
-    p.add_argument("-n", "--n-samples", dest="n_samples", type=int, default=None, metavar="N",
+    p.add_argument("-n", "--n-samples", dest="n_samples", type=int_at_least(1), default=None,
+                   metavar="N",
                    help="samples in the dataset; required unless --repair")
     p.add_argument("--out", required=True, metavar="PATH", type=output_dir("--out"),
                    help="directory of the zarr store")
     p.add_argument("--scale", type=float_at_least(0), default=0.25, metavar="S",
                    help="recipe scale (1 = the paper's 1.5 pi / n, needs --pupil-size 384-512; "
                         "default 0.25)")
-    p.add_argument("--seed", type=int, default=0, metavar="K", help="dataset seed (default 0)")
-    p.add_argument("--modes", type=int, default=28, metavar="J",
+    p.add_argument("--seed", type=int_at_least(0), default=0, metavar="K",
+                   help="dataset seed (default 0)")
+    p.add_argument("--modes", type=int_at_least(2), default=28, metavar="J",
                    help="Zernike modes per path, Z1..ZJ (default 28)")
     p.add_argument("--coupling", type=float_at_least(0), default=0.3, metavar="C",
                    help="--kind coupled: relative exc/det variation (default 0.3 = +/-30 %%)")
@@ -80,17 +84,11 @@ def _add_simulate(subparsers: Any) -> None:
                         "(e.g. mm_config/reflao_sim.cfg)")
     p.add_argument("--batch-size", type=int, default=64, metavar="B",
                    help="direct backend: samples per forward-model call (default 64)")
-    p.add_argument("--chunk-size", type=int, default=None, metavar="C",
+    p.add_argument("--chunk-size", type=int_at_least(1), default=None, metavar="C",
                    help="samples per store chunk, one atomic append "
                         "(default 128; on resume the store's)")
-    p.add_argument("--pupil-size", type=int, default=None, metavar="N",
-                   help="direct backend: pupil grid in pixels (default 128)")
-    p.add_argument("--camera-size", type=int, default=None, metavar="M",
-                   help="direct backend: camera crop in pixels (default 192)")
-    p.add_argument("--ideal", action="store_true",
-                   help="direct backend: no imperfections (default: a real rig's, typical)")
-    p.add_argument("--noiseless", action="store_true",
-                   help="direct backend: no camera noise (default: photon and read noise)")
+    add_simulator_options(p, "direct backend: ")
+    add_draw_options(p)
     again = p.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true",
                        help="continue the store at --out from its completed samples")
@@ -154,7 +152,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             report = generate_dataset(
                 args.out, kind=args.kind, n_samples=args.n_samples, scale=args.scale,
                 seed=args.seed, n_modes=args.modes, coupling=args.coupling,
-                batch_size=args.batch_size, chunk_size=args.chunk_size, backend=args.backend,
+                draw=draw_from_args(args), batch_size=args.batch_size,
+                chunk_size=args.chunk_size, backend=args.backend,
                 resume=args.resume or args.repair, overwrite=args.overwrite,
                 repair=args.repair, progress=progress, **options,
             )
@@ -185,7 +184,7 @@ def _repair_only(args: argparse.Namespace) -> int:
     from napari_reflao.datasets import repair_store
 
     not_here = given_options(args, "--pupil-size", "--camera-size", "--ideal", "--noiseless",
-                             "--chunk-size")
+                             "--chunk-size", "--strength", "--spectra", "--near-zero")
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: a repair reads the optics and the layout from "
                          "the store; give --kind and -n to repair and then continue a store")
@@ -261,3 +260,40 @@ def _cmd_check(args: argparse.Namespace) -> int:
             if len(report.problems) > _MAX_LISTED:
                 print(f"  ... and {len(report.problems) - _MAX_LISTED} more (--json lists all)")
     return EXIT_OK if report.ok else EXIT_USAGE
+
+
+# ----------------------------------------------------------------------------- range draws
+def add_draw_options(p: Any, what: str = "") -> None:
+    """Add ``--strength``, ``--spectra`` and ``--near-zero`` (a :class:`Draw`) to a parser.
+
+    Parameters
+    ----------
+    p
+        An ``argparse`` parser.
+    what
+        Prefix of the help texts (e.g. ``"on the fly: "``).
+    """
+    p.add_argument("--strength", default=None, metavar="S",
+                   help=f"{what}RMS wavefront of each sample: recipe (the paper's recipe at "
+                        "--scale, one fixed norm; default), fixed:R or log-uniform:LOW:HIGH "
+                        "(radians, e.g. log-uniform:0.05:3)")
+    p.add_argument("--spectra", default=None, metavar="LIST",
+                   help=f"{what}with a --strength range: spectra drawn with equal probability, "
+                        "comma-separated from recipe, smooth, tissue (default recipe)")
+    p.add_argument("--near-zero", type=float_at_least(0), default=None, metavar="F",
+                   help=f"{what}with a --strength range: share F of the samples with an RMS "
+                        "below 0.1 rad (a closed loop's residuals; default 0)")
+
+
+def draw_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`~napari_reflao.datasets.Draw` of ``--strength --spectra --near-zero``.
+
+    ``None`` when none of them was given (the recipe, or what a store or model records).
+    """
+    from napari_reflao.datasets import Draw
+
+    if args.strength is None and args.spectra is None and args.near_zero is None:
+        return None
+    if args.strength is None:
+        raise ValueError("--spectra and --near-zero need --strength (e.g. log-uniform:0.05:3)")
+    return Draw.parse(args.strength, args.spectra, args.near_zero or 0.0)

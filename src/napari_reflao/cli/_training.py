@@ -9,10 +9,12 @@ from typing import TYPE_CHECKING, Any
 from napari_reflao.cli._common import (
     EXIT_OK,
     Progress,
+    add_simulator_options,
     check_output_dir,
     command_record,
     float_above,
     float_at_least,
+    float_between,
     given_options,
     int_at_least,
     is_rank0,
@@ -24,6 +26,7 @@ from napari_reflao.cli._common import (
     simulator_parts,
     torch_device,
 )
+from napari_reflao.cli._data import add_draw_options, draw_from_args
 
 # the torch-free part of napari_reflao.network: the presets, without the networks
 from napari_reflao.network.spec import PRESET_KINDS, PRESETS
@@ -33,15 +36,18 @@ if TYPE_CHECKING:
 
 
 def register(subparsers: Any) -> None:
-    """Add ``reflao train`` and ``reflao evaluate`` to the ``reflao`` parser, in this order.
+    """Add ``reflao train``, ``evaluate`` and ``train-uncertainty``, in this order.
 
     Parameters
     ----------
     subparsers
         What ``add_subparsers()`` of the ``reflao`` parser returned.
     """
+    from napari_reflao.cli._uncertainty import add_train_uncertainty
+
     _add_train(subparsers)
     _add_evaluate(subparsers)
+    add_train_uncertainty(subparsers)
 
 
 def _add_train(subparsers: Any) -> None:
@@ -105,7 +111,7 @@ def _add_train(subparsers: Any) -> None:
                    help="arithmetic of the training passes: bfloat16 is mixed precision, 2-3x "
                         "faster on CPUs with AVX-512 BF16/AMX and on Ampere+ GPUs; the weights "
                         "and saved models stay float32 (default float32)")
-    p.add_argument("--ema", type=float_above(0), default=None, metavar="D",
+    p.add_argument("--ema", type=float_between(0, 1), default=None, metavar="D",
                    help="keep a moving average of the weights, decay D per step (e.g. 0.999: "
                         "about the last 1000 steps); validation and the saved models use it")
     _add_simulator_options(p)
@@ -124,14 +130,8 @@ def _add_simulator_options(p: Any) -> None:
     p.add_argument("--scale", type=float_at_least(0), default=None,
                    metavar="S", help="on the fly: recipe scale (default 0.25; 1 = the paper's "
                                      "literal recipe, needs a finer --pupil-size)")
-    p.add_argument("--pupil-size", type=int, default=None, metavar="N",
-                   help="on the fly: pupil grid in pixels (default 128)")
-    p.add_argument("--camera-size", type=int, default=None, metavar="M",
-                   help="on the fly: camera crop in pixels (default 192: the network input)")
-    p.add_argument("--ideal", action="store_true",
-                   help="on the fly: no imperfections (default: a real rig's, typical)")
-    p.add_argument("--noiseless", action="store_true",
-                   help="on the fly: no camera noise (default: photon and read noise)")
+    add_simulator_options(p, "on the fly: ", "192: the network input")
+    add_draw_options(p, "on the fly: ")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -162,11 +162,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
         data: Any = SimulatorSource(
             kind, 28 if args.modes is None else args.modes,
             scale=0.25 if args.scale is None else args.scale, seed=args.seed,
-            val_size=args.val_size, **simulator_parts(args),
+            val_size=args.val_size, draw=draw_from_args(args), **simulator_parts(args),
         )
+        if not data.draw.is_recipe and not args.resume:
+            # every sample the run will draw, before the first step (a range draw's strongest
+            # samples may need a finer pupil grid: refused here, naming it, not hours in)
+            import os
+
+            steps = args.steps_per_epoch or 1000
+            world = int(os.environ.get("WORLD_SIZE", "1"))
+            data.check_sampling(args.val_size + args.epochs * steps * args.batch_size * world)
     else:
         given = given_options(args, "--modes", "--scale", "--pupil-size", "--camera-size",
-                              "--ideal", "--noiseless")
+                              "--ideal", "--noiseless", "--strength", "--spectra", "--near-zero")
         if given:
             raise ValueError(
                 f"{', '.join(given)}: only with --on-the-fly (the store fixes the optics)"
@@ -267,6 +275,7 @@ def _add_evaluate(subparsers: Any) -> None:
     p.add_argument("--device", default=None, metavar="DEV", help="cpu, cuda... (default cpu)")
     p.add_argument("--figure", default=None, metavar="F.png", type=output_file("--figure"),
                    help="write the error histograms to this image (its folder must exist)")
+    add_draw_options(p, "--simulate: ")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)
 
@@ -280,6 +289,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     torch_device(args.device)  # a device this torch has, before any work
     path = resolve_model_path(args.model)
+    draw = draw_from_args(args)
+    if draw is not None and args.simulate is None:
+        raise ValueError("--strength, --spectra and --near-zero: only with --simulate (a store "
+                         "records how its samples were drawn)")
     model, spec = load_model(path, device=args.device)
     info: dict[str, Any] = {"model": str(path), "preset": spec.preset,
                             "architecture": spec.architecture}
@@ -297,6 +310,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         batches: Any = iter_batches(store, args.batch_size, indices=range(n), shuffle=False)
         data_kind = store.kind
         info["data"] = str(args.data)
+        spectra = _store_spectra(store, n)
     else:
         from napari_reflao.training import SimulatorSource
 
@@ -304,6 +318,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             raise ValueError(f"{path} records no optics to simulate with; pass --data STORE")
         sim = SimulatorSource.from_optical_params(
             spec.optical_params, spec.kind, spec.n_modes, seed=args.seed, val_size=args.simulate,
+            **({} if draw is None else {"draw": draw}),
         )
         sim.setup(torch.device(args.device or "cpu"), 0, 1)
         n = args.simulate
@@ -312,11 +327,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         batches = (sim.render(s, min(args.batch_size, n - s))
                    for s in range(0, n, args.batch_size))
         data_kind = spec.kind
-        info["data"] = {"simulated": args.simulate, "seed": args.seed}
+        info["data"] = {"simulated": args.simulate, "seed": args.seed,
+                        "draw": sim.draw.to_plain()}
+        spectra = sim.spectra(0, n)
     with Progress(progress_wanted(args), desc="evaluate", unit="sample") as progress:
         report = evaluate_model(model, spec, _counted(batches, n, progress),
                                 batch_size=args.batch_size, seed=args.seed,
-                                data_kind=data_kind, info=info)
+                                data_kind=data_kind, info=info, spectra=spectra)
     if args.figure is not None:
         histogram_figure(report, args.figure)
     d = report.to_dict()
@@ -339,9 +356,49 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                   f"{_fmt(d[f'mae_even_{name}'])}  {_fmt(d[f'mae_odd_{name}'])}")
         print("  random: each prediction against another sample's target; zero: predicting "
               "no aberration")
+        _print_strata(report)
         if args.figure is not None:
             print(f"  figure: {args.figure}")
     return EXIT_OK
+
+
+def _store_spectra(store: Any, n: int) -> Any:
+    """Spectrum of samples ``0 .. n-1`` of a store, re-drawn from its seed and draw (or None)."""
+    import numpy as np
+
+    from napari_reflao.datasets import Draw, draw_spectra
+
+    a = store.attrs
+    draw = Draw.from_plain(a.get("draw"))
+    if draw.is_recipe:
+        return np.full((n, 2), "recipe")
+    if a.get("seed") is None:
+        return None
+    return draw_spectra(a["kind"], int(a["seed"]), 0, n, store.n_modes,
+                        float(a.get("scale", 1.0)), float(a.get("coupling", 0.3)), draw)
+
+
+def _print_strata(report: Any) -> None:
+    """The stratified MAE table (strength bins, then spectra) of each path."""
+    for p in report.paths():
+        strata = p.strata or {}
+        rows = [(_bin_label(st), st) for st in strata.get("rms", [])]
+        rows += list(strata.get("spectrum", {}).items())
+        if len(rows) < 2:
+            continue
+        print(f"  strata of {p.path}, by target RMS (rad) and spectrum; random pairing within "
+              "each")
+        print(f"    {'stratum':10}  {'n':>5}  {'MAE':>7}  {'median':>7}  {'random':>7}  "
+              f"{'zero':>7}")
+        for tag, st in rows:
+            print(f"    {tag:10}  {st['n']:5d}  {_fmt(st['mae'])}  {_fmt(st['median_mae'])}  "
+                  f"{_fmt(st['random_pairing_mae'])}  {_fmt(st['zero_prediction_mae'])}")
+
+
+def _bin_label(stratum: dict[str, Any]) -> str:
+    """``"0.25-0.5"``: a strength bin's edges in radians (``inf`` for the open last bin)."""
+    hi = stratum["high_rad"]
+    return f"{stratum['low_rad']:g}-{'inf' if hi is None else f'{hi:g}'}"
 
 
 def _fmt(v: float | None) -> str:

@@ -20,7 +20,8 @@
   is mirror mode without a two-photon detector (the modes a stack cannot see left alone).
 - **Calibration** (``_calibration``): :func:`centre_slm_half` centres an SLM half on the pupil;
   :func:`measure_correspondence` measures the excitation<->detection matrix the guide-star mode
-  can use (:func:`save_matrix`, :func:`load_matrix`).
+  can use (:func:`save_matrix`, :func:`load_matrix`; ``_parity``: :func:`deviation_from_parity`,
+  its distance from an ideal mirror's ``diag((-1)^m)``).
 
 Each takes the microscope itself (:class:`napari_reflao.acquisition.Microscope`, or anything
 with its ``display`` / ``snap_stack``), so a script and the widgets call the same functions.
@@ -59,6 +60,7 @@ from napari_reflao.correction._network import (
     check_stack,
     excitation_from_detection,
 )
+from napari_reflao.correction._parity import deviation_from_parity
 from napari_reflao.correction._search import (
     CurvatureCalibration,
     calibrate_curvature,
@@ -100,6 +102,7 @@ __all__ = [
     "check_stack",
     "correspondence_matrix",
     "curvature_sensorless",
+    "deviation_from_parity",
     "excitation_from_detection",
     "frame_metric",
     "hybrid_correct",

@@ -24,6 +24,12 @@ Two modes:
     even modes arrive doubled and odd modes cancel; the excitation estimate is the even part of
     ``d`` halved, and odd modes are not observable (``benchmarks/guide_star_mapping.py``).
 
+**Uncertainty.** A network with a variance head (``reflao train-uncertainty``) gives each
+coefficient a calibrated standard deviation (:attr:`Estimate.exc_sigma_rad`,
+:attr:`Estimate.det_sigma_rad`). The corrector leaves alone a mode whose sigma exceeds
+``uncertainty_threshold`` times its estimate (default 1: the step is not known to be right
+even in sign), as it leaves alone the modes outside ``modes``; ``None`` turns the gate off.
+
 What the SLM shows is the microscope's record (:attr:`Microscope.exc_rad
 <napari_reflao.acquisition.Microscope.exc_rad>`): a :class:`Corrector` reads it before every
 update and keeps only its undo steps, so a display made elsewhere (a widget, a script) is the
@@ -171,12 +177,23 @@ class Estimate:
     det_rad
         Detection-path total aberration, or ``None`` when the network has no such output.
     per_stack
-        The prediction of each stack, ``{"exc": (K, J) | None, "det": (K, J) | None}``.
+        The prediction of each stack, ``{"exc": (K, J) | None, "det": (K, J) | None}`` (and
+        ``"exc_sigma"`` / ``"det_sigma"`` when the network has a variance head).
+    exc_sigma_rad, det_sigma_rad
+        Calibrated standard deviation of each coefficient of ``exc_rad`` / ``det_rad``
+        (``(J,)`` radians, piston 0), or ``None`` when the network has no variance head. Over
+        ``K`` averaged stacks it is the mean of the per-stack sigmas: the standard deviation
+        of a mean of ``K`` errors is at most that, whatever their correlation (the stacks of
+        one sample share its aberration, so their errors are far from independent and
+        ``sigma / sqrt(K)`` would be overconfident). In guide-star mode the detection sigma is
+        carried through the mapping (identity; halved even modes; ``|M^-1|`` for the matrix).
     """
 
     exc_rad: np.ndarray
     det_rad: np.ndarray | None
     per_stack: dict[str, np.ndarray | None] = field(default_factory=dict)
+    exc_sigma_rad: np.ndarray | None = None
+    det_sigma_rad: np.ndarray | None = None
 
     @property
     def n_stacks(self) -> int:
@@ -212,6 +229,41 @@ class LoopResult:
     elapsed_s: float
 
 
+def _combined_sigma(sigma: Any) -> np.ndarray | None:
+    """Per-mode sigma of the mean of ``K`` stacks' predictions: the mean of their sigmas.
+
+    ``sd(mean_k X_k) <= mean_k sd(X_k)`` for any correlation (Minkowski), with equality when
+    the errors are fully correlated, as for stacks of one sample.
+    """
+    if sigma is None:
+        return None
+    s = np.asarray(sigma, dtype=float)
+    return s.mean(axis=0) if s.ndim == 2 else s.copy()
+
+
+def _mapped_sigma(
+    det_sigma: np.ndarray, mapping: str, matrix: np.ndarray | None
+) -> np.ndarray:
+    """Sigma of :func:`excitation_from_detection`'s result, for independent mode errors.
+
+    The mappings are linear, ``e = A d``: ``var(e_i) = sum_k A_ik^2 var(d_k)``. ``"mirror"``
+    sets the odd modes to 0 by assumption (sigma 0: nothing of them is applied from ``d``).
+    """
+    s = np.asarray(det_sigma, dtype=float)
+    if mapping == "point":
+        return s.copy()
+    if mapping == "mirror":
+        from napari_reflao.optics.zernike import parity_vector
+
+        return np.where(parity_vector(s.size) > 0, s / 2.0, 0.0)
+    assert matrix is not None
+    m = np.asarray(matrix, dtype=float)
+    out = np.zeros_like(s)
+    inv = np.linalg.pinv(m[1:, 1:])
+    out[1:] = np.sqrt((inv**2) @ (s[1:] ** 2))
+    return out
+
+
 def _rms(c: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.asarray(c)[1:] ** 2)))
 
@@ -243,6 +295,13 @@ class Corrector:
         of them adds error: pass :func:`~napari_reflao.correction.visible_modes` to leave
         them as the SLM shows them (what ``reflao correct`` does without a two-photon
         detector). The detection half, when corrected, gets every mode.
+    uncertainty_threshold
+        The uncertainty gate: a mode whose sigma exceeds ``uncertainty_threshold * |estimate|``
+        is left as the SLM shows it (on each half by its own sigma; :meth:`gated_modes`).
+        Default 1: an estimate smaller than its own sigma is not known even in sign (a guard
+        for estimates that are not about the truth, e.g. the modes a mirror hides;
+        docs/correction.md measures what it changes). ``None`` (or a network without a
+        variance head) applies every mode.
     """
 
     def __init__(
@@ -256,7 +315,15 @@ class Corrector:
         n_modes: int = 28,
         outputs: Sequence[str] = ("exc", "det"),
         modes: Sequence[int] | None = None,
+        uncertainty_threshold: float | None = 1.0,
     ) -> None:
+        if uncertainty_threshold is not None and not (
+            math.isfinite(uncertainty_threshold) and uncertainty_threshold >= 0
+        ):
+            raise ValueError(
+                f"uncertainty_threshold must be a number >= 0 or None (off), got "
+                f"{uncertainty_threshold!r}"
+            )
         if mode not in ("mirror", "guide_star"):
             raise ValueError(f"mode must be 'mirror' or 'guide_star', got {mode!r}")
         if mode == "mirror" and "exc" not in outputs:
@@ -275,7 +342,11 @@ class Corrector:
         self.matrix = matrix
         self.n_modes = n_modes
         self.modes = None if modes is None else tuple(int(j) for j in modes)
+        self.uncertainty_threshold = (
+            None if uncertainty_threshold is None else float(uncertainty_threshold)
+        )
         self._undo: list[tuple[np.ndarray, np.ndarray]] = []  # (exc, det) shown before each step
+        self.last_applied: Estimate | None = None  # what the last apply() displayed
 
     @property
     def exc_rad(self) -> np.ndarray:
@@ -341,9 +412,12 @@ class Corrector:
         exc = pred.get("exc")
         det = pred.get("det")
         det_mean = None if det is None else np.asarray(det, dtype=float).mean(axis=0)
+        det_sigma = None if det is None else _combined_sigma(pred.get("det_sigma"))
+        exc_sigma = None
         if self.mode == "mirror":
             assert exc is not None
             exc_mean = np.asarray(exc, dtype=float).mean(axis=0)
+            exc_sigma = _combined_sigma(pred.get("exc_sigma"))
         else:
             assert det_mean is not None
             # the detection prediction includes what the detection half displays; the sample's
@@ -352,9 +426,18 @@ class Corrector:
             exc_mean = excitation_from_detection(
                 det_mean - coefficient_vector(self.det_rad, n), self.mapping, self.matrix
             ) + coefficient_vector(self.exc_rad, n)
+            if det_sigma is not None:  # what the SLM shows is known exactly
+                exc_sigma = _mapped_sigma(det_sigma, self.mapping, self.matrix)
         exc_mean = np.asarray(exc_mean, dtype=float).copy()
         exc_mean[0] = 0.0
-        return Estimate(exc_mean, det_mean, {"exc": exc, "det": det})
+        per_stack = {"exc": exc, "det": det}
+        for key in ("exc_sigma", "det_sigma"):
+            if pred.get(key) is not None:
+                per_stack[key] = pred[key]
+        for sig in (exc_sigma, det_sigma):
+            if sig is not None:
+                sig[0] = 0.0
+        return Estimate(exc_mean, det_mean, per_stack, exc_sigma, det_sigma)
 
     # ------------------------------------------------------------------ correct
     def apply(
@@ -363,25 +446,61 @@ class Corrector:
         """Display the correction for ``estimate`` on top of what is displayed; return it.
 
         The excitation half gets ``current - gain * estimate.exc_rad`` (the estimate already
-        contains the current correction) in the modes :attr:`modes` names (all by default);
-        with ``detection=True`` the detection half is corrected likewise. The previous state is
-        kept for :meth:`revert`.
+        contains the current correction) in the modes :attr:`modes` names (all by default),
+        except those the uncertainty gate leaves alone (:meth:`gated_modes`); with
+        ``detection=True`` the detection half is corrected likewise (gated by its own sigma).
+        The previous state is kept for :meth:`revert`.
         """
         if not (math.isfinite(gain) and 0 < gain <= 1.5):
             raise ValueError(f"gain must be in (0, 1.5], got {gain}")
         exc, det = self.exc_rad, self.det_rad
         n = max(exc.size, det.size)
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
-        new_exc = exc - gain * self._applied(coefficient_vector(estimate.exc_rad, n,
-                                                                "estimate.exc_rad"))
+        gated = self.gated_modes(estimate)
+        step_exc = self._applied(coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad"))
+        step_exc[[j - 1 for j in gated["exc"] if j <= n]] = 0.0
+        new_exc = exc - gain * step_exc
         new_det = det.copy()
         if detection:
             if estimate.det_rad is None:
                 raise ValueError("this network has no detection output to correct with")
-            new_det = det - gain * coefficient_vector(estimate.det_rad, n, "estimate.det_rad")
+            step_det = coefficient_vector(estimate.det_rad, n, "estimate.det_rad")
+            step_det[[j - 1 for j in gated["det"] if j <= n]] = 0.0
+            new_det = det - gain * step_det
         self.microscope.display(new_exc, new_det)  # raises before the record changes if refused
         self._undo.append((exc, det))
+        self.last_applied = estimate
         return new_exc
+
+    def gated_modes(self, estimate: Estimate) -> dict[str, tuple[int, ...]]:
+        """Noll indices (Z2..ZJ) the uncertainty gate leaves alone, per half.
+
+        A mode ``j`` is left alone when ``sigma_j > uncertainty_threshold * |estimate_j|``;
+        none when the gate is off (``uncertainty_threshold=None``) or the estimate carries no
+        sigma. ``{"exc": (...), "det": (...)}``.
+        """
+        out: dict[str, tuple[int, ...]] = {"exc": (), "det": ()}
+        if self.uncertainty_threshold is None:
+            return out
+        for name, value, sigma in (("exc", estimate.exc_rad, estimate.exc_sigma_rad),
+                                   ("det", estimate.det_rad, estimate.det_sigma_rad)):
+            if value is None or sigma is None:
+                continue
+            v, s = np.asarray(value, dtype=float), np.asarray(sigma, dtype=float)
+            k = min(v.size, s.size)
+            bad = s[1:k] > self.uncertainty_threshold * np.abs(v[1:k])
+            out[name] = tuple(int(j) + 2 for j in np.flatnonzero(bad))
+        return out
+
+    def left_alone(self, estimate: Estimate) -> tuple[int, ...]:
+        """Excitation modes (Z2..ZJ) :meth:`apply` leaves as the SLM shows them.
+
+        Those outside :attr:`modes` (what a stack cannot see) and those the uncertainty gate
+        leaves alone (:meth:`gated_modes`), in Noll order.
+        """
+        n = np.asarray(estimate.exc_rad).size
+        outside = set() if self.modes is None else set(range(2, n + 1)) - set(self.modes)
+        return tuple(sorted(outside | set(self.gated_modes(estimate)["exc"])))
 
     def revert(self) -> None:
         """Display the state before the last :meth:`apply` (no-op when there is none)."""

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from napari_reflao.correction._sensorless import SensorlessResult
+from napari_reflao.correction._sensorless import SensorlessResult, _mode_list, _start
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
@@ -78,25 +78,12 @@ class CurvatureCalibration:
                 "bias_rad": self.bias_rad, "measurements": self.measurements}
 
 
-def _mode_list(n_modes: int, modes: Sequence[int] | None) -> list[int]:
-    if not (isinstance(n_modes, int) and n_modes >= 2):
-        raise ValueError(f"n_modes must be an integer >= 2, got {n_modes!r}")
-    out = list(range(4, n_modes + 1)) if modes is None else [int(j) for j in modes]
-    if not out:
-        raise ValueError("modes is empty: name at least one Noll index to correct")
-    bad = [j for j in out if not 2 <= j <= n_modes]
-    if bad:
-        raise ValueError(f"modes must be Noll indices in 2..{n_modes}, got {bad}")
+def _distinct_modes(n_modes: int, modes: Sequence[int] | None) -> list[int]:
+    """:func:`_mode_list`, each mode once (one unknown per mode in the fits below)."""
+    out = _mode_list(n_modes, modes)
     if len(set(out)) != len(out):
         raise ValueError(f"modes must not repeat, got {out}")
     return out
-
-
-def _start(n_modes: int, start_rad: np.ndarray | None) -> np.ndarray:
-    c = np.zeros(n_modes) if start_rad is None else np.array(start_rad, dtype=float)
-    if c.shape != (n_modes,) or not np.all(np.isfinite(c)):
-        raise ValueError(f"start_rad must be a finite ({n_modes},) vector")
-    return c
 
 
 def _check_positive(name: str, v: float) -> float:
@@ -154,7 +141,7 @@ def calibrate_curvature(
     -------
     CurvatureCalibration
     """
-    mode_list = _mode_list(n_modes, modes)
+    mode_list = _distinct_modes(n_modes, modes)
     b = _check_positive("bias_rad", bias_rad)
     c = _start(n_modes, start_rad)
     m = _Counter(measure)
@@ -243,7 +230,7 @@ def curvature_sensorless(
     SensorlessResult
         ``measurements`` counts every frame, the accept checks included.
     """
-    mode_list = _mode_list(n_modes, modes)
+    mode_list = _distinct_modes(n_modes, modes)
     k = _curvatures(curvature, n_modes, mode_list)
     b = _check_positive("bias_rad", bias_rad)
     cap = 2 * b if max_step_rad is None else _check_positive("max_step_rad", max_step_rad)
@@ -334,7 +321,7 @@ def model_sensorless(
     SensorlessResult
         ``history`` holds the centre after each cycle.
     """
-    mode_list = _mode_list(n_modes, modes)
+    mode_list = _distinct_modes(n_modes, modes)
     k = _curvatures(curvature, n_modes, mode_list)
     b = _check_positive("bias_rad", bias_rad)
     cap = 2 * b if max_step_rad is None else _check_positive("max_step_rad", max_step_rad)

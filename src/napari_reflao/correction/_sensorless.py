@@ -60,6 +60,27 @@ class SensorlessResult:
     elapsed_s: float = 0.0
 
 
+def _mode_list(n_modes: int, modes: Sequence[int] | None) -> list[int]:
+    """The Noll indices to correct (default ``Z_4 .. Z_J``), checked against ``J = n_modes``."""
+    if not (isinstance(n_modes, int) and n_modes >= 2):
+        raise ValueError(f"n_modes must be an integer >= 2, got {n_modes!r}")
+    out = list(range(4, n_modes + 1)) if modes is None else [int(j) for j in modes]
+    if not out:
+        raise ValueError("modes is empty: name at least one Noll index to correct")
+    bad = [j for j in out if not 2 <= j <= n_modes]
+    if bad:
+        raise ValueError(f"modes must be Noll indices in 2..{n_modes}, got {bad}")
+    return out
+
+
+def _start(n_modes: int, start_rad: np.ndarray | None) -> np.ndarray:
+    """The starting coefficients ``(J,)`` (radians; default zeros), a checked copy."""
+    c = np.zeros(n_modes) if start_rad is None else np.array(start_rad, dtype=float)
+    if c.shape != (n_modes,) or not np.all(np.isfinite(c)):
+        raise ValueError(f"start_rad must be a finite ({n_modes},) vector")
+    return c
+
+
 def _log_metric(v: float, floor: float) -> float:
     return math.log(max(v, floor))
 
@@ -99,21 +120,12 @@ def modal_sensorless(
     -------
     SensorlessResult
     """
-    if not (isinstance(n_modes, int) and n_modes >= 2):
-        raise ValueError(f"n_modes must be an integer >= 2, got {n_modes!r}")
-    mode_list = list(range(4, n_modes + 1)) if modes is None else [int(j) for j in modes]
-    if not mode_list:
-        raise ValueError("modes is empty: name at least one Noll index to correct")
-    bad = [j for j in mode_list if not 2 <= j <= n_modes]
-    if bad:
-        raise ValueError(f"modes must be Noll indices in 2..{n_modes}, got {bad}")
+    mode_list = _mode_list(n_modes, modes)
     if not (math.isfinite(bias_rad) and bias_rad > 0):
         raise ValueError(f"bias_rad must be a finite number > 0, got {bias_rad}")
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
-    c = np.zeros(n_modes) if start_rad is None else np.array(start_rad, dtype=float)
-    if c.shape != (n_modes,) or not np.all(np.isfinite(c)):
-        raise ValueError(f"start_rad must be a finite ({n_modes},) vector")
+    c = _start(n_modes, start_rad)
     t0 = time.perf_counter()
     count = 0
 

@@ -8,6 +8,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from napari_reflao.datasets._batches import iter_batches, split_indices
+from napari_reflao.datasets._errors import (
+    CorruptStoreError,
+    NotADatasetStoreError,
+    StoreExistsError,
+)
+from napari_reflao.datasets._format import DEFAULT_CHUNK_SIZE
 from napari_reflao.datasets._generate import (
     BACKENDS,
     Acquisition,
@@ -19,31 +26,26 @@ from napari_reflao.datasets._generate import (
 )
 from napari_reflao.datasets._recipes import (
     DATASET_KINDS,
+    STRENGTHS,
+    Draw,
     draw_modulation,
     draw_modulations,
+    draw_spectra,
     recipe_coefficients,
     recipe_rms,
 )
-from napari_reflao.datasets._store import (
-    DEFAULT_CHUNK_SIZE,
-    CorruptStoreError,
-    DatasetStore,
-    NotADatasetStoreError,
-    StoreExistsError,
-    create_store,
-    iter_batches,
-    open_store,
-    split_indices,
-)
+from napari_reflao.datasets._store import DatasetStore, create_store, open_store
 from napari_reflao.datasets._verify import StoreProblem, StoreReport, verify_store
 
 __all__ = [
     "BACKENDS",
     "DATASET_KINDS",
     "DEFAULT_CHUNK_SIZE",
+    "STRENGTHS",
     "Acquisition",
     "CorruptStoreError",
     "DatasetStore",
+    "Draw",
     "FocusStackDataset",
     "GenerationReport",
     "NotADatasetStoreError",
@@ -53,6 +55,7 @@ __all__ = [
     "create_store",
     "draw_modulation",
     "draw_modulations",
+    "draw_spectra",
     "generate_dataset",
     "iter_batches",
     "iter_generate",

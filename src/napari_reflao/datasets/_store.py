@@ -29,469 +29,48 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import stat
-from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeGuard
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from napari_reflao import __version__
 from napari_reflao._util import to_plain
+from napari_reflao.datasets._chunks import (
+    _chunk_file_problem,
+    _chunk_key_template,
+    _settle_zarr,
+)
+from napari_reflao.datasets._errors import (
+    CorruptStoreError,
+    StoreExistsError,
+    _array_meta_error,
+    _chunk_error,
+    _one_line,
+)
+from napari_reflao.datasets._format import (
+    ARRAYS,
+    DEFAULT_CHUNK_SIZE,
+    FORMAT_VERSION,
+    RECIPE,
+    STORE_FORMAT,
+    _create_arrays,
+    _looks_like_our_store,
+    _now,
+    _open_array,
+    _root_attrs,
+    _zarr,
+)
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator, Mapping, Sequence
+    from collections.abc import Mapping, Sequence
 
 __all__ = [
-    "DEFAULT_CHUNK_SIZE",
-    "STORE_FORMAT",
-    "CorruptStoreError",
     "DatasetStore",
-    "NotADatasetStoreError",
-    "StoreExistsError",
     "check_target",
     "create_store",
-    "iter_batches",
     "open_store",
-    "split_indices",
 ]
-
-STORE_FORMAT = "napari-reflao/focus-stack-dataset"
-"""Value of the ``format`` attribute that marks a store as ours."""
-
-FORMAT_VERSION = 1
-"""Layout version written into ``format_version``; readers refuse newer versions."""
-
-DEFAULT_CHUNK_SIZE = 128
-"""Samples per chunk (one atomic append; 14 MB of 3 x 192 x 192 images before compression)."""
-
-RECIPE = "harmonic 1.5*pi/n over Z2..ZJ, shuffled, random signs (napari_reflao.datasets)"
-"""Description of the modulation recipe written into the ``recipe`` attribute."""
-
-
-class StoreExistsError(FileExistsError, ValueError):
-    """A dataset store (or other data) already exists where a new one was asked for."""
-
-
-class NotADatasetStoreError(FileNotFoundError, ValueError):
-    """The path does not exist or does not hold a napari-reflao dataset store."""
-
-
-class CorruptStoreError(ValueError):
-    """A dataset store is damaged: data it counts is lost, or its metadata was edited.
-
-    Raised by every read path (:func:`open_store`, :meth:`DatasetStore.read`,
-    :func:`iter_batches`, ``FocusStackDataset``, resuming) instead of reading fill values or
-    failing deep inside zarr. The message is one line: the store, the damaged file (a chunk such
-    as ``images/c/1/0/0/0`` with the samples it holds, or a metadata file) and what to do.
-
-    Attributes
-    ----------
-    path
-        The store.
-    key
-        The damaged file, relative to the store (``"images/c/1/0/0/0"``,
-        ``"coefficients/zarr.json"``, ``"zarr.json"``), or ``None``.
-    samples
-        Half-open range ``(start, stop)`` of the samples the damaged chunk holds, or ``None``
-        for metadata.
-    """
-
-    def __init__(
-        self,
-        message: str,
-        *,
-        path: str | Path,
-        key: str | None = None,
-        samples: tuple[int, int] | None = None,
-    ) -> None:
-        super().__init__(message)
-        self.path = Path(path)
-        self.key = key
-        self.samples = samples
-
-
-def repair_command(path: str | Path) -> str:
-    """The command that repairs a damaged store (re-renders lost chunks, rewrites metadata)."""
-    return f"reflao simulate --resume --repair --out {path}"
-
-
-def _samples_text(samples: tuple[int, int]) -> str:
-    lo, hi = samples
-    return f"sample {lo}" if hi - lo == 1 else f"samples {lo}-{hi - 1}"
-
-
-def _chunk_error(
-    path: Path, key: str, samples: tuple[int, int], problem: str, more: Sequence[str] = ()
-) -> CorruptStoreError:
-    """The error for a counted chunk that is lost (``more``: further damaged chunks' keys)."""
-    also = ""
-    if more:
-        shown = ", ".join(more[:3]) + (f" and {len(more) - 3} more" if len(more) > 3 else "")
-        also = f" (also damaged: {shown})"
-    return CorruptStoreError(
-        f"dataset store {path} is damaged: chunk {key} ({_samples_text(samples)}) {problem}"
-        f"{also}; run `{repair_command(path)}` to re-render the lost samples from (seed, index)",
-        path=path, key=key, samples=samples,
-    )
-
-
-def _array_meta_error(path: Path, name: str, problem: str) -> CorruptStoreError:
-    """The error for an array's ``zarr.json`` that contradicts the store's attributes."""
-    key = f"{name}/zarr.json"
-    return CorruptStoreError(
-        f"dataset store {path} is damaged: {key} {problem}; run `{repair_command(path)}` to "
-        "rewrite it from the store's attributes",
-        path=path, key=key,
-    )
-
-
-def _root_error(path: Path, problem: str) -> CorruptStoreError:
-    """The error for damaged root attributes (the dataset's description: nothing rebuilds it)."""
-    return CorruptStoreError(
-        f"dataset store {path} is damaged: {problem}; restore {path / 'zarr.json'} from a "
-        "backup, or delete the store and generate it again",
-        path=path, key="zarr.json",
-    )
-
-
-def _one_line(exc: BaseException, limit: int = 120) -> str:
-    """``Type: message`` of an exception on one line, at most ``limit`` characters."""
-    # the first sentence only: zarr's checksum error goes on with raw bytes reprs
-    text = " ".join(f"{type(exc).__name__}: {str(exc).split('. ')[0]}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _settle_zarr(timeout_s: float = 10.0) -> None:
-    """Let zarr's event loop finish the reads that a failed read left in flight.
-
-    zarr gathers a read's chunk tasks on its own event-loop thread; when one fails, the others
-    are still pending, and a process that exits right after the error (a CLI) destroys them:
-    a flood of ``Task was destroyed but it is pending!`` on stderr. Waiting for them (a few
-    milliseconds) keeps a failed read's shutdown clean. Best effort: never hides the real error.
-    """
-    import asyncio
-
-    try:
-        from zarr.core.sync import sync
-    except ImportError:  # pragma: no cover - zarr layout changed; nothing to settle then
-        return
-
-    async def others_done() -> None:
-        me = asyncio.current_task()
-        pending = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
-        if pending:
-            await asyncio.wait(pending, timeout=timeout_s)
-
-    try:
-        sync(others_done())
-    except Exception:  # the caller raises the error that matters
-        pass
-
-
-
-def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
-    """Dotted name of the first place where two plain-JSON values differ (``None`` if equal)."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in sorted(set(a) | set(b)):
-            name = f"{prefix}.{key}" if prefix else key
-            if key not in a or key not in b:
-                return name
-            diff = first_difference(a[key], b[key], name)
-            if diff is not None:
-                return diff
-        return None
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        for k, (x, y) in enumerate(zip(a, b, strict=True)):
-            diff = first_difference(x, y, f"{prefix}[{k}]")
-            if diff is not None:
-                return diff
-        return None
-    return None if a == b else (prefix or "<value>")
-
-
-def lookup(tree: Any, dotted: str) -> Any:
-    """Value at a dotted name produced by :func:`first_difference` (``None`` if absent)."""
-    node = tree
-    for part in dotted.replace("[", ".[").split("."):
-        if not part:
-            continue
-        try:
-            node = node[int(part[1:-1])] if part.startswith("[") else node[part]
-        except (KeyError, IndexError, TypeError):
-            return None
-    return node
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-# ----------------------------------------------------------------------------- the store
-def _zarr() -> Any:
-    import zarr
-
-    return zarr
-
-
-def _image_codecs() -> list[Any]:
-    from zarr.codecs import BloscCodec
-
-    # lz4 + bit shuffle: 3.3x on noisy 8-bit stacks and the fastest of the codecs we measured
-    # (docs/datasets.md); bit shuffle separates the mostly-zero high bits of dim pixels.
-    return [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle", typesize=1)]
-
-
-def _coefficient_codecs() -> list[Any]:
-    from zarr.codecs import ZstdCodec
-
-    return [ZstdCodec(level=3)]
-
-
-def _create_arrays(
-    group: Any, n: int, shape: tuple[int, ...], chunk_size: int, n_modes: int
-) -> None:
-    """The two arrays of a store (also how a damaged array ``zarr.json`` is rebuilt)."""
-    group.create_array(
-        "images",
-        shape=(n, *shape),
-        chunks=(1, *shape),
-        shards=(chunk_size, *shape),
-        dtype="uint8",
-        fill_value=0,
-        compressors=_image_codecs(),
-        dimension_names=("sample", "plane", "y", "x"),
-    )
-    group.create_array(
-        "coefficients",
-        shape=(n, 2, n_modes),
-        chunks=(chunk_size, 2, n_modes),
-        dtype="float32",
-        fill_value=0.0,
-        compressors=_coefficient_codecs(),
-        dimension_names=("sample", "path", "mode"),
-    )
-
-
-def _looks_like_our_store(path: Path) -> bool:
-    meta = path / "zarr.json"
-    try:
-        doc = json.loads(meta.read_text())
-    except (OSError, ValueError):
-        return False
-    attrs = doc.get("attributes") if isinstance(doc, dict) else None
-    return isinstance(attrs, dict) and attrs.get("format") == STORE_FORMAT
-
-
-# ----------------------------------------------------------------------------- validation
-ARRAYS = ("images", "coefficients")
-"""The store's arrays, in the order a chunk is written."""
-
-
-def _is_int(v: Any) -> TypeGuard[int]:
-    return isinstance(v, int) and not isinstance(v, bool)  # JSON has no other integers
-
-
-def _json_error(exc: ValueError) -> str:
-    if isinstance(exc, json.JSONDecodeError):
-        return f"is not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})"
-    return f"is not valid JSON ({_one_line(exc, 80)})"
-
-
-def _read_json(file: Path) -> Any:
-    """Parsed JSON of ``file``; ``FileNotFoundError`` or ``ValueError`` (with a message)."""
-    text = file.read_bytes()
-    try:
-        return json.loads(text)
-    except ValueError as exc:  # JSONDecodeError, and UnicodeDecodeError for binary junk
-        raise ValueError(_json_error(exc)) from exc
-
-
-def _root_attrs(path: Path) -> dict[str, Any]:
-    """The validated attributes of the store at ``path``.
-
-    A directory that holds our arrays but whose ``zarr.json`` is lost or unreadable is a
-    damaged store (:class:`CorruptStoreError`); anything else that is not ours is
-    :class:`NotADatasetStoreError`, as before.
-    """
-    if not path.exists():
-        hint = _leftover_hint(path)
-        raise NotADatasetStoreError(f"dataset store {path} does not exist{hint}")
-    ours_inside = any((path / name / "zarr.json").is_file() for name in ARRAYS)
-    not_ours = NotADatasetStoreError(
-        f"{path} is not a napari-reflao dataset store (no zarr v3 group with "
-        f"format={STORE_FORMAT!r})"
-    )
-    try:
-        doc = _read_json(path / "zarr.json")
-    except (FileNotFoundError, NotADirectoryError):
-        if ours_inside:
-            problem = "its zarr.json (the dataset's description) is missing"
-            raise _root_error(path, problem) from None
-        raise not_ours from None
-    except ValueError as exc:
-        if ours_inside:
-            raise _root_error(path, f"its zarr.json {exc}") from None
-        raise not_ours from None
-    attrs = doc.get("attributes") if isinstance(doc, dict) else None
-    if not isinstance(attrs, dict) or attrs.get("format") != STORE_FORMAT:
-        raise not_ours
-    version = attrs.get("format_version")
-    if not _is_int(version) or version > FORMAT_VERSION:
-        raise NotADatasetStoreError(
-            f"{path} has store format version {version!r}; this napari-reflao "
-            f"({__version__}) reads versions up to {FORMAT_VERSION}"
-        )
-    _check_attrs(path, attrs)
-    return attrs
-
-
-def _check_attrs(path: Path, attrs: dict[str, Any]) -> None:
-    """Raise :class:`CorruptStoreError` naming the first attribute of the wrong type or range."""
-    from napari_reflao.datasets._recipes import DATASET_KINDS
-
-    def bad(name: str, expected: str) -> CorruptStoreError:
-        if name not in attrs:
-            return _root_error(path, f"its attribute {name} is missing ({expected})")
-        shown = repr(attrs[name])
-        shown = shown if len(shown) <= 60 else shown[:57] + "..."
-        return _root_error(path, f"its attribute {name} is {shown}, {expected}")
-
-    ints = (("n_modes", 2), ("chunk_size", 1), ("n_target", 1), ("n_completed", 0), ("seed", 0))
-    for name, low in ints:
-        v = attrs.get(name)
-        if not _is_int(v) or v < low:
-            raise bad(name, f"expected an integer >= {low}")
-    if attrs["n_completed"] > attrs["n_target"]:
-        raise bad("n_completed", f"beyond n_target ({attrs['n_target']}, the samples it holds)")
-    if attrs.get("kind") not in DATASET_KINDS:
-        raise bad("kind", f"expected one of {', '.join(DATASET_KINDS)}")
-    shape = attrs.get("image_shape")
-    if not (isinstance(shape, list) and len(shape) == 3 and all(_is_int(s) and s >= 1
-                                                                 for s in shape)):
-        raise bad("image_shape", "expected [P, M, M]: three positive integers")
-    for name in ("scale", "coupling"):
-        v = attrs.get(name)
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
-            raise bad(name, "expected a finite number")
-    if not isinstance(attrs.get("history", []), list):
-        raise bad("history", "expected a list of events")
-
-
-def _array_problems(path: Path, name: str, array: Any, attrs: Mapping[str, Any]) -> str | None:
-    """What is wrong with an opened array's metadata, given the attributes (``None``: nothing).
-
-    The leading size may exceed ``n_target``: a process killed while growing a store resizes
-    the arrays before it raises ``n_target`` (the extra samples are never counted).
-    """
-    n, c, j = attrs["n_target"], attrs["chunk_size"], attrs["n_modes"]
-    per_sample = tuple(attrs["image_shape"]) if name == "images" else (2, j)
-    dtype = "uint8" if name == "images" else "float32"
-    shape = tuple(int(s) for s in array.shape)
-    if len(shape) != 1 + len(per_sample) or shape[1:] != per_sample or shape[0] < n:
-        return (
-            f"declares shape {list(shape)}, but the attributes (n_target {n}, "
-            f"{'image_shape' if name == 'images' else 'n_modes'} "
-            f"{list(per_sample) if name == 'images' else j}) need [{n}, "
-            f"{', '.join(map(str, per_sample))}]"
-        )
-    if str(array.dtype) != dtype:
-        return f"declares data_type {str(array.dtype)!r}, but the store's {name} are {dtype}"
-    if name == "images":
-        grid = array.shards
-        inner = tuple(int(s) for s in array.chunks)
-        if grid is None or inner != (1, *per_sample):
-            return (
-                f"declares chunks {list(inner)}, but the store's images are sharded with one "
-                f"inner chunk [1, {', '.join(map(str, per_sample))}] per sample"
-            )
-        from zarr.codecs import ShardingCodec
-
-        codec = array.metadata.codecs[0]
-        if not isinstance(codec, ShardingCodec) or codec.index_location.value != "end":
-            return "declares another sharding layout (the store's index is at the end of a shard)"
-    else:
-        grid = array.chunks
-    grid = tuple(int(s) for s in grid)
-    if grid != (c, *per_sample):
-        return (
-            f"declares chunks of {grid[0]} samples {list(grid)}, but the attribute chunk_size "
-            f"is {c}"
-        )
-    return None
-
-
-def _open_array(
-    path: Path, group: Any, name: str, attrs: Mapping[str, Any]
-) -> tuple[Any, str | None]:
-    """``(array, None)``, or ``(None, problem)`` for an array ``zarr.json`` that is damaged."""
-    try:
-        doc = _read_json(path / name / "zarr.json")
-    except (FileNotFoundError, NotADirectoryError):
-        return None, "is missing"
-    except ValueError as exc:
-        return None, str(exc)
-    if not isinstance(doc, dict) or doc.get("node_type") != "array":
-        return None, "does not describe a zarr array"
-    try:
-        array = group[name]
-    except Exception as exc:  # whatever zarr makes of an edited document: say what it said
-        return None, f"cannot be read by zarr ({_one_line(exc, 100)})"
-    return array, _array_problems(path, name, array, attrs)
-
-
-# ----------------------------------------------------------------------------- chunk files
-def _chunk_key_template(name: str, array: Any) -> str:
-    """``str.format`` template of an array's chunk keys in the store: ``images/c/{}/0/0/0``.
-
-    Made once per array from zarr's own key encoding (checking a 100 000-sample store then
-    costs one ``stat`` per chunk, not a call into zarr as well).
-    """
-    mark = 987654321
-    coords = (mark, 0, 0, 0) if name == "images" else (mark, 0, 0)
-    key = array.metadata.encode_chunk_key(coords)
-    return f"{name}/{key.replace('{', '{{').replace('}', '}}').replace(str(mark), '{}', 1)}"
-
-
-def _chunk_key(name: str, array: Any, k: int) -> str:
-    """Key of chunk ``k`` of an array, relative to the store: ``images/c/1/0/0/0``."""
-    return _chunk_key_template(name, array).format(k)
-
-
-def _min_chunk_bytes(name: str, chunk_size: int) -> int:
-    """Smallest possible size of a chunk file: an image shard's index, one coefficient byte."""
-    # a shard ends with its index: (offset, length) as two uint64 per inner chunk, then a crc32c
-    return 16 * chunk_size + 4 if name == "images" else 1
-
-
-def _chunk_file_problem(file: str | Path, name: str, chunk_size: int) -> str | None:
-    """Cheap check of one chunk file (one ``stat``): ``None`` when present and big enough."""
-    try:
-        st = os.stat(file)
-    except (FileNotFoundError, NotADirectoryError):
-        return "is missing"
-    if not stat.S_ISREG(st.st_mode):
-        return "is not a file"
-    least = _min_chunk_bytes(name, chunk_size)
-    if st.st_size < least:
-        return f"is truncated ({st.st_size} bytes; a complete one has at least {least})"
-    return None
-
-
-def _leftover_hint(path: Path) -> str:
-    """Hint at the copies an interrupted overwrite can leave beside ``path`` (see _generate)."""
-    try:
-        found = sorted(path.parent.glob(f".{path.name}.old-*")) + sorted(
-            path.parent.glob(f".{path.name}.new-*")
-        )
-    except OSError:
-        return ""
-    if not found:
-        return ""
-    return (
-        f" (an interrupted --overwrite left {', '.join(str(f) for f in found[:2])}: rename the "
-        "one you want back to this path)"
-    )
 
 
 class DatasetStore:
@@ -559,6 +138,16 @@ class DatasetStore:
     def kind(self) -> str:
         """Dataset kind (see :data:`napari_reflao.datasets.DATASET_KINDS`)."""
         return str(self._attrs["kind"])
+
+    @property
+    def draw(self) -> Any:
+        """How the samples' strength and spectrum were drawn (a ``Draw``).
+
+        The recipe for a store without a ``draw`` attribute (every store made before draws).
+        """
+        from napari_reflao.datasets._recipes import Draw
+
+        return Draw.from_plain(self._attrs.get("draw"))
 
     @property
     def is_complete(self) -> bool:
@@ -882,6 +471,7 @@ def create_store(
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     metadata: Mapping[str, Any] | None = None,
     overwrite: bool = False,
+    draw: Any = None,
 ) -> DatasetStore:
     """Create an empty dataset store, allocated for ``n_samples`` samples.
 
@@ -909,6 +499,10 @@ def create_store(
     overwrite
         Replace an existing store at ``path``. Only a napari-reflao dataset store (or an empty
         directory) is ever deleted.
+    draw
+        How strength and spectrum were drawn (:class:`~napari_reflao.datasets.Draw`); a range
+        draw is recorded as the attribute ``draw`` (its plain form), the recipe (``None``, the
+        default) records nothing, as stores always did.
 
     Returns
     -------
@@ -957,6 +551,8 @@ def create_store(
     if clash:
         raise ValueError(f"metadata may not set the store's own attributes {sorted(clash)}")
     attrs.update(extra)
+    if draw is not None and not draw.is_recipe:
+        attrs["draw"] = draw.to_plain()
     attrs["history"] = [{"event": "created", "time": attrs["created"], "version": __version__}]
     group = zarr.open_group(path, mode="w", zarr_format=3)
     _create_arrays(group, n, shape, c, int(n_modes))
@@ -1011,143 +607,3 @@ def _open(path: Path, *, writable: bool) -> DatasetStore:
             raise _array_meta_error(path, name, problem)
         arrays.append(array)
     return DatasetStore(group, path, writable, arrays)
-
-
-# ----------------------------------------------------------------------------- reading for training
-def split_indices(n: int, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Deterministic random train/validation split of samples ``0 .. n - 1``.
-
-    Parameters
-    ----------
-    n
-        Number of samples (``len(store)``).
-    val_fraction
-        Fraction of samples for validation, in ``[0, 1)``; ``round(n * val_fraction)`` samples.
-    seed
-        Seed of the split (integer >= 0): the same ``(n, val_fraction, seed)`` always gives the
-        same split.
-
-    Returns
-    -------
-    train, val : ndarray of int64
-        Disjoint, sorted sample indices covering ``0 .. n - 1``.
-    """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-        raise ValueError(f"n must be an integer >= 0, got {n!r}")
-    f = float(val_fraction)
-    if not 0.0 <= f < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction!r}")
-    n_val = round(int(n) * f)
-    perm = np.random.default_rng(np.random.SeedSequence(int(seed))).permutation(int(n))
-    return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
-
-
-def _as_store(store: DatasetStore | str | Path) -> DatasetStore:
-    return store if isinstance(store, DatasetStore) else open_store(store)
-
-
-def _check_indices(indices: Any, n: int) -> np.ndarray:
-    idx = np.arange(n, dtype=np.int64) if indices is None else np.asarray(indices)
-    if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
-        raise ValueError("indices must be a 1-D sequence of integer sample indices")
-    idx = idx.astype(np.int64)
-    if idx.size and (idx.min() < 0 or idx.max() >= n):
-        raise ValueError(f"indices must lie in [0, {n}) (the completed samples)")
-    return idx
-
-
-def iter_batches(
-    store: DatasetStore | str | Path,
-    batch_size: int,
-    *,
-    indices: Sequence[int] | np.ndarray | None = None,
-    shuffle: bool = True,
-    seed: int = 0,
-    drop_last: bool = False,
-    buffer_chunks: int = 4,
-    return_indices: bool = False,
-) -> Iterator[tuple[np.ndarray, ...]]:
-    """Batches of samples for training, read a whole chunk at a time.
-
-    Parameters
-    ----------
-    store
-        An open store or its path.
-    batch_size
-        Samples per batch, ``>= 1``.
-    indices
-        Samples to draw from (e.g. one side of :func:`split_indices`); default all completed.
-    shuffle
-        Shuffle the order of chunks, then samples within a buffer of ``buffer_chunks`` chunks
-        (a shuffle buffer: random enough for SGD, and each chunk is read in one go; a chunk of
-        which ``indices`` selects at most a quarter is read sample by sample instead). Without
-        shuffling, samples come in increasing index order.
-    seed
-        Seed of the shuffle; pass e.g. ``seed + epoch`` for a new order every epoch.
-    drop_last
-        Drop a final batch smaller than ``batch_size``.
-    buffer_chunks
-        Chunks held in memory at once (about 14 MB each at 3 x 192 x 192).
-    return_indices
-        Also yield the sample indices of each batch.
-
-    Yields
-    ------
-    images : ndarray, (B, P, M, M) uint8
-        Camera counts (not normalised).
-    coefficients : ndarray, (B, 2, J) float32
-        Excitation and detection coefficients, radians.
-    indices : ndarray, (B,) int64
-        Only with ``return_indices``.
-
-    Raises
-    ------
-    CorruptStoreError
-        A chunk it reads is missing or does not decode (checked as each chunk is read; a path
-        is opened with :func:`open_store`, which checks every chunk file first).
-    """
-    st = _as_store(store)
-    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)):
-        raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-    if buffer_chunks < 1:
-        raise ValueError(f"buffer_chunks must be >= 1, got {buffer_chunks!r}")
-    idx = np.sort(_check_indices(indices, len(st)))
-    rng = np.random.default_rng(np.random.SeedSequence(int(seed)))
-    c = st.chunk_size
-    chunk_of = idx // c
-    chunks, first = np.unique(chunk_of, return_index=True)
-    bounds = [*first.tolist(), idx.size]
-    members = {int(k): idx[bounds[i] : bounds[i + 1]] for i, k in enumerate(chunks)}
-    order = rng.permutation(chunks) if shuffle else chunks
-    empty_i = np.empty((0, *st.image_shape), dtype=np.uint8)
-    empty_c = np.empty((0, 2, st.n_modes), dtype=np.float32)
-    left: tuple[np.ndarray, ...] = (empty_i, empty_c, np.empty(0, dtype=np.int64))
-    for g in range(0, len(order), buffer_chunks):
-        parts_i, parts_c, parts_x = [left[0]], [left[1]], [left[2]]
-        for k in order[g : g + buffer_chunks]:
-            rows = members[int(k)]
-            lo = int(k) * c
-            hi = min(lo + c, len(st))
-            if 4 * len(rows) <= hi - lo:  # a sparse subset: read just its samples
-                parts_i.append(np.stack([st.read_image(int(r)) for r in rows]))
-                parts_c.append(st.read_coefficients(lo, hi)[rows - lo])
-            else:  # one read of the whole shard beats many small ones
-                images, coefficients = st.read(lo, hi)
-                parts_i.append(images[rows - lo])
-                parts_c.append(coefficients[rows - lo])
-            parts_x.append(rows)
-        pool_i, pool_c, pool_x = (np.concatenate(p) for p in (parts_i, parts_c, parts_x))
-        if shuffle:
-            perm = rng.permutation(len(pool_x))
-            pool_i, pool_c, pool_x = pool_i[perm], pool_c[perm], pool_x[perm]
-        n_full = len(pool_x) // batch_size
-        for b in range(n_full):
-            s = slice(b * batch_size, (b + 1) * batch_size)
-            out = (pool_i[s], pool_c[s], pool_x[s])
-            yield out if return_indices else out[:2]
-        r = slice(n_full * batch_size, None)
-        left = (pool_i[r], pool_c[r], pool_x[r])
-    if len(left[2]) and not drop_last:
-        yield left if return_indices else left[:2]

@@ -12,7 +12,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from napari_reflao.datasets._store import DatasetStore, _check_indices, open_store
+from napari_reflao.datasets._batches import _check_indices
+from napari_reflao.datasets._store import DatasetStore, open_store
 
 if TYPE_CHECKING:
     from collections.abc import Sequence

@@ -18,23 +18,27 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_reflao._util import to_plain
-from napari_reflao.datasets._store import (
-    ARRAYS,
-    DatasetStore,
-    _array_meta_error,
-    _chunk_error,
+from napari_reflao.datasets._chunks import (
     _chunk_file_problem,
     _chunk_key,
-    _create_arrays,
     _min_chunk_bytes,
-    _one_line,
-    _open_array,
-    _root_attrs,
-    _samples_text,
     _settle_zarr,
-    _zarr,
+)
+from napari_reflao.datasets._errors import (
+    _array_meta_error,
+    _chunk_error,
+    _one_line,
+    _samples_text,
     repair_command,
 )
+from napari_reflao.datasets._format import (
+    ARRAYS,
+    _create_arrays,
+    _open_array,
+    _root_attrs,
+    _zarr,
+)
+from napari_reflao.datasets._store import DatasetStore
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Mapping

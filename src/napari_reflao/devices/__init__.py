@@ -6,26 +6,29 @@
 - :class:`SimulatedTwoPhotonDetector` -- the two-photon image of the bench's beads under the
   excitation the SLM shows, as a camera (``TwoPhoton`` in ``reflao_sim.cfg``).
 - :class:`MeadowlarkSLM` -- the real SLM through the Blink SDK (``mm_config/reflao_rig.cfg``).
-- :func:`load_config` -- load a config, reporting bad lines as ``file:line: problem``.
+- :func:`load_config` -- load a config, reporting bad lines as ``file:line: problem``;
+  :func:`find_config` -- where a config lies (default :data:`DEFAULT_CONFIG`, the simulated rig).
 - :func:`announce_current_devices` -- tell the core's listeners which Python devices are
   its camera, SLM, ... (UniMMCore announces them as ``""``; :func:`load_config` calls it).
 
 Import from here, not from the underscore modules.
 """
 
-from napari_reflao.devices._bench import (
+from napari_reflao.devices._bench import SimulatedBench
+from napari_reflao.devices._bench_sample import (
     ABERRATION_PARITIES,
     REFLECTORS,
     SYMMETRY_BREAKING,
-    SimulatedBench,
     bench_sample,
     symmetry_breaking,
 )
 from napari_reflao.devices._config import (
+    DEFAULT_CONFIG,
     DEVICE_ROLES,
     ConfigError,
     ConfigProblem,
     announce_current_devices,
+    find_config,
     load_config,
     validate_config,
 )
@@ -41,6 +44,7 @@ from napari_reflao.devices._slm_base import GEOMETRY_PROPERTIES, ReflaoSLM
 
 __all__ = [
     "ABERRATION_PARITIES",
+    "DEFAULT_CONFIG",
     "DEVICE_ROLES",
     "GEOMETRY_PROPERTIES",
     "REFLECTORS",
@@ -59,6 +63,7 @@ __all__ = [
     "bench_of",
     "bench_sample",
     "find_blink_sdk",
+    "find_config",
     "load_config",
     "symmetry_breaking",
     "validate_config",

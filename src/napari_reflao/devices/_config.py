@@ -22,11 +22,15 @@ at column 21: 'µ' in Windows-1252) ...`` that says how to convert the file, and
 file is still checked (decoded as Windows-1252, Latin-1 for its five undefined bytes). The file
 is refused rather than transcoded: UniMMCore loads a config from its path only, and loading a
 transcoded copy would record the copy's path as the system configuration of every acquisition.
+
+:func:`find_config` says where a config named relative to the working directory or the package
+lies (:data:`DEFAULT_CONFIG`, the simulated rig's, by default).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +42,7 @@ if TYPE_CHECKING:
     from collections.abc import Sequence
 
 __all__ = [
+    "DEFAULT_CONFIG",
     "DEVICE_ROLES",
     "MAX_CONFIG_BYTES",
     "MAX_PROBLEMS_SHOWN",
@@ -45,10 +50,14 @@ __all__ = [
     "ConfigError",
     "ConfigProblem",
     "announce_current_devices",
+    "find_config",
     "load_config",
     "validate_config",
 ]
 
+DEFAULT_CONFIG = "mm_config/reflao_sim.cfg"
+"""The simulated rig's config, relative to the working directory or the package
+(:func:`find_config`; ``$NAPARI_REFLAO_CONFIG`` stands in for it)."""
 MAX_CONFIG_BYTES = 16 << 20
 """Largest config file read (16 MiB); Micro-Manager configs are a few kB."""
 MAX_PROBLEMS_SHOWN = 10
@@ -105,6 +114,26 @@ class ConfigError(ValueError):
         if more > 0:
             shown.append(f"... and {more} more problem{'s' if more > 1 else ''} in the file")
         super().__init__("\n".join(shown))
+
+
+def find_config(name: str | Path = DEFAULT_CONFIG) -> Path | None:
+    """Where a config file lies: its resolved path, or ``None`` when it is nowhere.
+
+    An absolute ``name`` is taken as it is. A relative one is looked up under the working
+    directory, in the installed package (wheels ship ``mm_config/reflao_sim.cfg`` there) and
+    in the source checkout of an editable install, in that order. ``$NAPARI_REFLAO_CONFIG``,
+    when set, replaces :data:`DEFAULT_CONFIG`.
+    """
+    if str(name) == DEFAULT_CONFIG:
+        name = os.environ.get("NAPARI_REFLAO_CONFIG", DEFAULT_CONFIG)
+    p = Path(name).expanduser()
+    if p.is_absolute():
+        return p if p.is_file() else None
+    package = Path(__file__).resolve().parents[1]  # .../napari_reflao
+    for c in (Path.cwd() / p, package / p, package.parents[1] / p):  # cwd, wheel, src layout
+        if c.is_file():
+            return c.resolve()
+    return None
 
 
 def _cut(text: str, limit: int) -> str:

@@ -28,10 +28,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymmcore_plus.experimental.unicore import HubDevice, SimpleCameraDevice
 
-from napari_reflao.devices._bench import (
+from napari_reflao.devices._bench import SimulatedBench
+from napari_reflao.devices._bench_sample import (
     REFLECTORS,
     SYMMETRY_BREAKING,
-    SimulatedBench,
     bench_sample,
     symmetry_breaking,
 )
@@ -99,6 +99,21 @@ class _BenchUser:
     """Mixin: find the shared bench (``Bench`` property, parent hub, or the only one)."""
 
     _bench_label: str = ""
+
+    def _register_bench_property(self) -> None:
+        """The ``Bench`` property: label of the bench device ("" = parent hub or the only one)."""
+        dev: Any = self
+        dev.register_property(
+            "Bench",
+            default_value="",
+            getter=attr_getter("_bench_label"),
+            setter=method_setter("_set_bench_label", str),
+            property_type=str,
+        )
+
+    def _set_bench_label(self, label: str) -> None:
+        self._bench_label = label
+        _emit(self, "Bench", label)
 
     def _bench(self) -> SimulatedBench:
         dev: Any = self
@@ -228,22 +243,16 @@ class SimulatedBenchDevice(HubDevice):
         self._prop("Brightness_counts_per_ms", float, "_brightness", limits=(1e-6, 1e6))
         self._prop("BeadCount", int, "_bead_count", limits=(1, 10000))
         self._prop("BeadSeed", int, "_bead_seed", limits=(0, 2**31 - 1))
-        self.register_property(
-            "PupilSize_px",
-            default_value=self.bench.params.pupil_size_px,
-            getter=_pupil_size,
-            setter=method_setter("_set_pupil_size"),
-            limits=(16, 512),
-            property_type=int,
-        )
-        self.register_property(
-            "StackSize_px",
-            default_value=self.bench.params.camera_size_px,
-            getter=_stack_size,
-            setter=method_setter("_set_stack_size"),
-            limits=(16, 480),
-            property_type=int,
-        )
+        for name, size, limits in (("PupilSize_px", "pupil_size_px", (16, 512)),
+                                   ("StackSize_px", "camera_size_px", (16, 480))):
+            self.register_property(
+                name,
+                default_value=getattr(self.bench.params, size),
+                getter=_size_getter(size),
+                setter=_size_setter(name, size),
+                limits=limits,
+                property_type=int,
+            )
         self._apply(check=False)
 
     def _prop(
@@ -285,12 +294,6 @@ class SimulatedBenchDevice(HubDevice):
             limits=limits,
             property_type=typ,
         )
-
-    def _set_pupil_size(self, value: Any) -> None:
-        self._set_optics("PupilSize_px", pupil_size_px=int(float(value)))
-
-    def _set_stack_size(self, value: Any) -> None:
-        self._set_optics("StackSize_px", camera_size_px=int(float(value)))
 
     def _set_optics(self, name: str, **changes: Any) -> None:
         old = self.bench.params
@@ -370,12 +373,22 @@ class SimulatedBenchDevice(HubDevice):
             self._key = None
 
 
-def _pupil_size(dev: Any) -> int:
-    return int(dev.bench.params.pupil_size_px)
+def _size_getter(size: str) -> Any:
+    """A property getter reading the bench's ``OpticalParams.<size>`` (pixels)."""
+
+    def get(dev: Any) -> int:
+        return int(getattr(dev.bench.params, size))
+
+    return get
 
 
-def _stack_size(dev: Any) -> int:
-    return int(dev.bench.params.camera_size_px)
+def _size_setter(name: str, size: str) -> Any:
+    """A property setter changing the bench's ``OpticalParams.<size>`` (pixels)."""
+
+    def set_(dev: Any, value: Any) -> None:
+        dev._set_optics(name, **{size: int(float(value))})
+
+    return set_
 
 
 def _same_sample(a: Any, b: Any) -> bool:
@@ -403,17 +416,7 @@ class SimulatedSLM(_BenchUser, ReflaoSLM):
 
     def __init__(self) -> None:
         super().__init__()
-        self.register_property(
-            "Bench",
-            default_value="",
-            getter=attr_getter("_bench_label"),
-            setter=method_setter("_set_bench_label", str),
-            property_type=str,
-        )
-
-    def _set_bench_label(self, label: str) -> None:
-        self._bench_label = label
-        _emit(self, "Bench", label)
+        self._register_bench_property()
 
     def _write_frame(self, frame: np.ndarray, now_s: float) -> float | None:
         bench = self._find_bench()
@@ -434,7 +437,65 @@ class SimulatedSLM(_BenchUser, ReflaoSLM):
 _FAULTS = ("None", "Timeout", "Error")
 
 
-class SimulatedCamera(_BenchUser, SimpleCameraDevice):
+class _BenchCamera(_BenchUser, SimpleCameraDevice):
+    """A camera of the simulated bench: an exposure, ``Bench`` and ``SimulatedFault``.
+
+    ``SimulatedFault`` (``None``, ``Timeout`` or ``Error``) makes the next snaps fail, to test
+    fault handling; :meth:`_check_fault` raises it at the start of a snap.
+    """
+
+    _EXPOSURE_NAME = "exposure"  # what the exposure is called in an error
+
+    def __init__(self, exposure_ms: float) -> None:
+        super().__init__()
+        self._exposure_ms = exposure_ms
+        self._fault = "None"
+
+    def _register_bench_and_fault(self) -> None:
+        """The ``Bench`` and ``SimulatedFault`` properties (after a camera's own)."""
+        self._register_bench_property()
+        self.register_property(
+            "SimulatedFault",
+            default_value="None",
+            getter=attr_getter("_fault"),
+            setter=method_setter("_set_fault", str),
+            allowed_values=list(_FAULTS),
+            property_type=str,
+        )
+
+    def get_exposure(self) -> float:
+        """Exposure (a scanned detector's frame time), milliseconds."""
+        return self._exposure_ms
+
+    def set_exposure(self, exposure: float) -> None:
+        """Set the exposure (milliseconds, > 0)."""
+        v = float(exposure)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(
+                f"{self._EXPOSURE_NAME} must be a finite number > 0 ms, got {exposure!r}"
+            )
+        self._exposure_ms = v
+        try:
+            self.core.events.exposureChanged.emit(self.get_label(), v)
+        except AttributeError:
+            return
+        _emit(self, "Exposure", v)
+
+    def _set_fault(self, value: str) -> None:
+        self._fault = value
+        _emit(self, "SimulatedFault", value)
+
+    def _check_fault(self) -> str:
+        """The camera's label, or the simulated fault raised, if one is set."""
+        label = self.get_label()
+        if self._fault == "Timeout":
+            raise TimeoutError(f"camera {label!r} timed out waiting for a frame (simulated fault)")
+        if self._fault == "Error":
+            raise RuntimeError(f"camera {label!r} reported an error (simulated fault)")
+        return str(label)
+
+
+class SimulatedCamera(_BenchCamera):
     """Simulated 640 x 480 8-bit camera showing one plane of the bench's focus stack.
 
     The rendered plane (``StackSize_px``, 192 x 192) sits at the sensor centre, around the
@@ -457,11 +518,9 @@ class SimulatedCamera(_BenchUser, SimpleCameraDevice):
     SENSOR_SHAPE = (480, 640)
 
     def __init__(self) -> None:
-        super().__init__()
-        self._exposure_ms = 10.0
+        super().__init__(exposure_ms=10.0)
         self._gain = 1.0
         self._offset_rad = 0.0
-        self._fault = "None"
         self.set_property_limits("Gain", (0.01, 100.0))
         self.set_property_limits("Exposure", (0.001, 10000.0))
         self.register_property(
@@ -472,39 +531,9 @@ class SimulatedCamera(_BenchUser, SimpleCameraDevice):
             limits=(-50.0, 50.0),
             property_type=float,
         )
-        self.register_property(
-            "Bench",
-            default_value="",
-            getter=attr_getter("_bench_label"),
-            setter=method_setter("_set_bench_label", str),
-            property_type=str,
-        )
-        self.register_property(
-            "SimulatedFault",
-            default_value="None",
-            getter=attr_getter("_fault"),
-            setter=method_setter("_set_fault", str),
-            allowed_values=list(_FAULTS),
-            property_type=str,
-        )
+        self._register_bench_and_fault()
 
     # ------------------------------------------------------------------ properties
-    def get_exposure(self) -> float:
-        """Exposure, milliseconds."""
-        return self._exposure_ms
-
-    def set_exposure(self, exposure: float) -> None:
-        """Set the exposure (milliseconds, > 0)."""
-        v = float(exposure)
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"exposure must be a finite number > 0 ms, got {exposure!r}")
-        self._exposure_ms = v
-        try:
-            self.core.events.exposureChanged.emit(self.get_label(), v)
-        except AttributeError:
-            return
-        _emit(self, "Exposure", v)
-
     def get_gain(self) -> float:
         """Gain (dimensionless)."""
         return self._gain
@@ -527,14 +556,6 @@ class SimulatedCamera(_BenchUser, SimpleCameraDevice):
             bench.plane_index(v)  # a new plane rebuilds the model now, not at the next snap
         _emit(self, "FocalPlaneOffset_rad", v)
 
-    def _set_bench_label(self, label: str) -> None:
-        self._bench_label = label
-        _emit(self, "Bench", label)
-
-    def _set_fault(self, value: str) -> None:
-        self._fault = value
-        _emit(self, "SimulatedFault", value)
-
     @property
     def focal_plane_offset_rad(self) -> float:
         """The camera plane's Z4 defocus, radians."""
@@ -551,11 +572,7 @@ class SimulatedCamera(_BenchUser, SimpleCameraDevice):
 
     def snap(self, buffer: np.ndarray) -> Mapping[str, str]:
         """Render this camera's plane of what the SLM displays now into ``buffer``."""
-        label = self.get_label()
-        if self._fault == "Timeout":
-            raise TimeoutError(f"camera {label!r} timed out waiting for a frame (simulated fault)")
-        if self._fault == "Error":
-            raise RuntimeError(f"camera {label!r} reported an error (simulated fault)")
+        self._check_fault()
         bench = self._bench()
         now = time.perf_counter()
         scale = bench.camera_scale(self._exposure_ms)

@@ -24,10 +24,9 @@ import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pymmcore_plus.experimental.unicore import SimpleCameraDevice
 
-from napari_reflao.devices._sim_devices import _FAULTS, _BenchUser, _emit
-from napari_reflao.devices._slm_base import attr_getter, method_setter
+from napari_reflao.devices._sim_devices import _BenchCamera, _emit
+from napari_reflao.devices._slm_base import attr_getter
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -40,7 +39,7 @@ TWO_PHOTON_ROLE = "TwoPhoton"
 """Value of a camera's ``ReflaoRole`` property that marks it as the two-photon detector."""
 
 
-class SimulatedTwoPhotonDetector(_BenchUser, SimpleCameraDevice):
+class SimulatedTwoPhotonDetector(_BenchCamera):
     """Simulated photon-counting two-photon frame of the bench's beads (uint16).
 
     The frame is one period of the simulated focal field, ``2N x 2N`` pixels at
@@ -71,29 +70,23 @@ class SimulatedTwoPhotonDetector(_BenchUser, SimpleCameraDevice):
     Shot noise follows the bench's ``Noise`` property (Off: the expected counts, rounded).
     """
 
+    _EXPOSURE_NAME = "the frame time"
+
     def __init__(self) -> None:
-        super().__init__()
-        self._frame_ms = 100.0
+        super().__init__(exposure_ms=100.0)
         self._brightness = 10.0
         self._dark = 0.0
-        self._fault = "None"
         self.set_property_limits("Exposure", (0.1, 100000.0))
-        self.register_property(
-            "Brightness_photons_per_ms",
-            default_value=self._brightness,
-            getter=attr_getter("_brightness"),
-            setter=method_setter("_set_brightness"),
-            limits=(0.0, 1e6),
-            property_type=float,
-        )
-        self.register_property(
-            "DarkCounts_per_px",
-            default_value=self._dark,
-            getter=attr_getter("_dark"),
-            setter=method_setter("_set_dark"),
-            limits=(0.0, 1000.0),
-            property_type=float,
-        )
+        for name, attr, limits in (("Brightness_photons_per_ms", "_brightness", (0.0, 1e6)),
+                                   ("DarkCounts_per_px", "_dark", (0.0, 1000.0))):
+            self.register_property(
+                name,
+                default_value=getattr(self, attr),
+                getter=attr_getter(attr),
+                setter=_non_negative_setter(name, attr),
+                limits=limits,
+                property_type=float,
+            )
         self.register_property(
             "ReflaoRole",
             default_value=TWO_PHOTON_ROLE,
@@ -101,60 +94,7 @@ class SimulatedTwoPhotonDetector(_BenchUser, SimpleCameraDevice):
             property_type=str,
             is_read_only=True,
         )
-        self.register_property(
-            "Bench",
-            default_value="",
-            getter=attr_getter("_bench_label"),
-            setter=method_setter("_set_bench_label", str),
-            property_type=str,
-        )
-        self.register_property(
-            "SimulatedFault",
-            default_value="None",
-            getter=attr_getter("_fault"),
-            setter=method_setter("_set_fault", str),
-            allowed_values=list(_FAULTS),
-            property_type=str,
-        )
-
-    # ------------------------------------------------------------------ properties
-    def get_exposure(self) -> float:
-        """Frame time, milliseconds."""
-        return self._frame_ms
-
-    def set_exposure(self, exposure: float) -> None:
-        """Set the frame time (milliseconds, > 0)."""
-        v = float(exposure)
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"the frame time must be a finite number > 0 ms, got {exposure!r}")
-        self._frame_ms = v
-        try:
-            self.core.events.exposureChanged.emit(self.get_label(), v)
-        except AttributeError:
-            return
-        _emit(self, "Exposure", v)
-
-    def _set_brightness(self, value: Any) -> None:
-        v = float(value)
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"Brightness_photons_per_ms must be finite and >= 0, got {value!r}")
-        self._brightness = v
-        _emit(self, "Brightness_photons_per_ms", v)
-
-    def _set_dark(self, value: Any) -> None:
-        v = float(value)
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"DarkCounts_per_px must be finite and >= 0, got {value!r}")
-        self._dark = v
-        _emit(self, "DarkCounts_per_px", v)
-
-    def _set_bench_label(self, label: str) -> None:
-        self._bench_label = label
-        _emit(self, "Bench", label)
-
-    def _set_fault(self, value: str) -> None:
-        self._fault = value
-        _emit(self, "SimulatedFault", value)
+        self._register_bench_and_fault()
 
     # ------------------------------------------------------------------ camera API
     def sensor_shape(self) -> tuple[int, int]:
@@ -170,15 +110,11 @@ class SimulatedTwoPhotonDetector(_BenchUser, SimpleCameraDevice):
 
     def snap(self, buffer: np.ndarray) -> Mapping[str, str]:
         """Render a two-photon frame of what the excitation half shows now into ``buffer``."""
-        label = self.get_label()
-        if self._fault == "Timeout":
-            raise TimeoutError(f"camera {label!r} timed out waiting for a frame (simulated fault)")
-        if self._fault == "Error":
-            raise RuntimeError(f"camera {label!r} reported an error (simulated fault)")
+        label = self._check_fault()
         bench = self._bench()
         now = time.perf_counter()
         frame = bench.two_photon_frame(
-            self._brightness * self._frame_ms, dark_counts_per_px=self._dark, now_s=now
+            self._brightness * self._exposure_ms, dark_counts_per_px=self._dark, now_s=now
         )
         if frame.shape != buffer.shape:
             raise RuntimeError(
@@ -189,10 +125,23 @@ class SimulatedTwoPhotonDetector(_BenchUser, SimpleCameraDevice):
         buffer[...] = frame
         return {
             "reflao_frame_version": str(bench.frame_version),
-            "reflao_frame_time_ms": str(self._frame_ms),
+            "reflao_frame_time_ms": str(self._exposure_ms),
             "reflao_settled": str(bench.is_settled(now)),
         }
 
 
 def _role(dev: Any) -> str:
     return TWO_PHOTON_ROLE
+
+
+def _non_negative_setter(name: str, attr: str) -> Any:
+    """A property setter storing a finite number >= 0 in ``device.<attr>`` (and saying so)."""
+
+    def set_(dev: Any, value: Any) -> None:
+        v = float(value)
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        setattr(dev, attr, v)
+        _emit(dev, name, v)
+
+    return set_

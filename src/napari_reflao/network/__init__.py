@@ -35,6 +35,12 @@ _LAZY = {
     "build_from_spec": "_architectures",
     "build_model": "_architectures",
     "count_parameters": "_architectures",
+    "UncertaintyHead": "_architectures",
+    "attach_uncertainty": "_architectures",
+    "penultimate_features": "_architectures",
+    "uncertainty_head": "_architectures",
+    "load_uncertainty": "_files",
+    "save_uncertainty": "_files",
     "SHIPPED_MODELS": "_files",
     "ModelFileError": "_files",
     "load_model": "_files",
@@ -56,16 +62,22 @@ __all__ = [
     "PaperCNN",
     "Preset",
     "ResNet",
+    "UncertaintyHead",
+    "attach_uncertainty",
     "build_from_spec",
     "build_model",
     "count_parameters",
     "load_model",
+    "load_uncertainty",
     "normalise_input",
+    "penultimate_features",
     "predict",
     "resolve_model_path",
     "save_model",
+    "save_uncertainty",
     "spec_for_preset",
     "split_outputs",
+    "uncertainty_head",
 ]
 
 if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
@@ -73,16 +85,22 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         ARCHITECTURES,
         PaperCNN,
         ResNet,
+        UncertaintyHead,
+        attach_uncertainty,
         build_from_spec,
         build_model,
         count_parameters,
+        penultimate_features,
+        uncertainty_head,
     )
     from napari_reflao.network._files import (
         SHIPPED_MODELS,
         ModelFileError,
         load_model,
+        load_uncertainty,
         resolve_model_path,
         save_model,
+        save_uncertainty,
     )
     from napari_reflao.network._inference import normalise_input, predict, split_outputs
 

@@ -23,6 +23,7 @@ Both take normalised stacks ``(B, P, M, M)`` (floats in ``[0, 1]``) and output
 
 from __future__ import annotations
 
+import weakref
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -39,9 +40,13 @@ __all__ = [
     "ARCHITECTURES",
     "PaperCNN",
     "ResNet",
+    "UncertaintyHead",
+    "attach_uncertainty",
     "build_from_spec",
     "build_model",
     "count_parameters",
+    "penultimate_features",
+    "uncertainty_head",
 ]
 
 
@@ -279,3 +284,98 @@ def _unwrap(model: nn.Module) -> nn.Module:
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def penultimate_features(model: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The features entering the output layer, and the output: ``(B, F)``, ``(B, n_outputs)``.
+
+    Both architectures end in ``head = Sequential(..., Linear)``; the features are what the
+    last linear layer sees (the paper CNN's 3072 sigmoid activations, the ResNet's pooled map).
+    The output is computed from them with the same operations as ``model(x)``.
+    """
+    model = _unwrap(model)
+    head = getattr(model, "head", None)
+    if not (isinstance(head, nn.Sequential) and isinstance(head[-1], nn.Linear)):
+        raise ValueError(f"{type(model).__name__} has no head ending in a linear output layer")
+    h = model.features(x)
+    for layer in list(head)[:-1]:
+        h = layer(h)
+    h = torch.flatten(h, 1)
+    return h, head[-1](h)
+
+
+class UncertaintyHead(nn.Module):
+    """Per-output log-variance of a frozen network's prediction (a post-hoc variance head).
+
+    Input: the network's penultimate features (:func:`penultimate_features`), standardised by
+    stored statistics, and its outputs (their sign and size: a strong aberration is predicted
+    less well). Output: ``log sigma^2`` per output (radians^2), clamped to a sane range; the
+    standard deviation is ``sigma_scale * exp(log_var / 2)`` (:meth:`sigma`), ``sigma_scale`` a
+    temperature per output fitted on a held-out calibration split.
+
+    Parameters
+    ----------
+    n_features
+        ``F``, width of the penultimate features.
+    n_outputs
+        Outputs of the network (``len(outputs) * J``).
+    hidden
+        Width of the two hidden layers.
+    dropout
+        Dropout after the first hidden layer (training only).
+    """
+
+    LOG_VAR_RANGE = (-16.0, 8.0)  # sigma from 3e-4 to 55 rad
+
+    def __init__(
+        self, n_features: int, n_outputs: int, *, hidden: int = 256, dropout: float = 0.1
+    ) -> None:
+        super().__init__()
+        for name, v in (("n_features", n_features), ("n_outputs", n_outputs), ("hidden", hidden)):
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        self.n_features, self.n_outputs, self.hidden = n_features, n_outputs, hidden
+        self.register_buffer("feature_mean", torch.zeros(n_features))
+        self.register_buffer("feature_std", torch.ones(n_features))
+        self.register_buffer("sigma_scale", torch.ones(n_outputs))
+        self.net = nn.Sequential(
+            nn.Linear(n_features + 2 * n_outputs, hidden),
+            nn.SiLU(),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, n_outputs),
+        )
+
+    def forward(self, features: torch.Tensor, outputs: torch.Tensor) -> torch.Tensor:
+        """``log sigma^2`` ``(B, n_outputs)`` from features ``(B, F)`` and outputs ``(B, n)``."""
+        f = (features.float() - self.feature_mean) / self.feature_std
+        y = outputs.float()
+        z = self.net(torch.cat([f, y, y.abs()], dim=1))
+        lo, hi = self.LOG_VAR_RANGE
+        return torch.clamp(z, lo, hi)
+
+    def sigma(self, log_var: torch.Tensor) -> torch.Tensor:
+        """Calibrated standard deviation (radians) from :meth:`forward`'s log-variance."""
+        return self.sigma_scale * torch.exp(0.5 * log_var)
+
+
+# heads attached to networks, outside the network's own state_dict (a mean network saved or
+# fine-tuned again keeps exactly its own tensors)
+_HEADS: weakref.WeakKeyDictionary[nn.Module, UncertaintyHead] = weakref.WeakKeyDictionary()
+
+
+def attach_uncertainty(model: nn.Module, head: UncertaintyHead | None) -> None:
+    """Attach (``None``: detach) a variance head to ``model``; :func:`predict` then uses it."""
+    model = _unwrap(model)
+    if head is None:
+        _HEADS.pop(model, None)
+        return
+    if not isinstance(head, UncertaintyHead):
+        raise TypeError(f"head must be an UncertaintyHead, got {type(head).__name__}")
+    _HEADS[model] = head
+
+
+def uncertainty_head(model: nn.Module) -> UncertaintyHead | None:
+    """The variance head attached to ``model``, or ``None``."""
+    return _HEADS.get(_unwrap(model))

@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import tempfile
+import warnings
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,7 +23,12 @@ import torch
 from torch import nn
 
 from napari_reflao._util import sha256_file
-from napari_reflao.network._architectures import _unwrap, build_from_spec
+from napari_reflao.network._architectures import (
+    UncertaintyHead,
+    _unwrap,
+    attach_uncertainty,
+    build_from_spec,
+)
 from napari_reflao.network.spec import LIMITS, ModelSpec
 
 if TYPE_CHECKING:
@@ -31,11 +37,16 @@ if TYPE_CHECKING:
 __all__ = [
     "METADATA_FILE",
     "SHIPPED_MODELS",
+    "UNCERTAINTY_FORMAT",
+    "UNCERTAINTY_METADATA_FILE",
+    "UNCERTAINTY_WEIGHTS_FILE",
     "WEIGHTS_FILE",
     "ModelFileError",
     "load_model",
+    "load_uncertainty",
     "resolve_model_path",
     "save_model",
+    "save_uncertainty",
 ]
 
 WEIGHTS_FILE = "model.safetensors"
@@ -43,12 +54,16 @@ METADATA_FILE = "model.json"
 _HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding the spec JSON
 _MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history included)
 
-SHIPPED_MODELS: tuple[str, ...] = ("network2", "network3")
+SHIPPED_MODELS: tuple[str, ...] = ("network2", "network3", "network2-range", "network3-range")
 """Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
 
 
 class ModelFileError(ValueError):
     """A model file is missing, truncated, tampered with, or does not match what was asked for."""
+
+
+class _StaleHeadError(ModelFileError):
+    """A variance head beside a model was trained on other weights (the model was replaced)."""
 
 
 def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
@@ -290,6 +305,13 @@ def load_model(
             raise ModelFileError(f"tensor {k!r} in {weights} contains NaN or inf")
     module.load_state_dict(tensors, strict=True)
     module.eval()
+    if path.is_dir() and (path / UNCERTAINTY_METADATA_FILE).is_file():
+        try:
+            head, _ = load_uncertainty(path, spec, model_weights_sha256=meta["weights_sha256"])
+        except _StaleHeadError as exc:  # the model was retrained: it loads, without sigmas
+            warnings.warn(str(exc), UserWarning, stacklevel=2)
+        else:
+            attach_uncertainty(module, head)
     if device is not None:
         module.to(device)
     return module, spec
@@ -301,8 +323,10 @@ def resolve_model_path(name_or_path: str | os.PathLike[str]) -> Path:
     Parameters
     ----------
     name_or_path
-        An existing file or directory, or ``"network2"`` / ``"network3"`` (resolved to
-        ``napari_reflao/models/<name>/`` inside the installed package).
+        An existing file or directory, or a name of :data:`SHIPPED_MODELS` (``"network2"``,
+        ``"network3"``, trained on the paper's recipe; ``"network2-range"``,
+        ``"network3-range"``, fine-tuned over a range of strengths and spectra), resolved to
+        ``napari_reflao/models/<name>/`` inside the installed package.
 
     Raises
     ------
@@ -320,3 +344,155 @@ def resolve_model_path(name_or_path: str | os.PathLike[str]) -> Path:
             f"`reflao train --preset {name}` and pass its model directory instead"
         )
     return shipped
+
+
+# ---------------------------------------------------------------- variance heads (uncertainty)
+UNCERTAINTY_WEIGHTS_FILE = "uncertainty.safetensors"
+UNCERTAINTY_METADATA_FILE = "uncertainty.json"
+UNCERTAINTY_FORMAT = "napari-reflao-uncertainty"
+_UNCERTAINTY_VERSION = 1
+_UNCERTAINTY_HEADER_KEY = "napari_reflao.uncertainty"
+
+
+def save_uncertainty(
+    head: UncertaintyHead, meta: Mapping[str, Any], path: str | os.PathLike[str]
+) -> Path:
+    """Write a variance head beside a model: ``uncertainty.safetensors`` + ``uncertainty.json``.
+
+    Parameters
+    ----------
+    head
+        The trained head (its calibration scale included).
+    meta
+        Plain JSON: at least ``model_weights_sha256`` (the SHA-256 of the ``model.safetensors``
+        whose residuals it was trained on: a head belongs to one mean network), ``outputs`` and
+        ``n_modes``; calibration and training records are kept as they are.
+    path
+        Directory (a model directory, or any folder); created if missing. The weights are
+        written first and the JSON last, each atomically: a crash leaves no ``uncertainty.json``
+        pointing at other weights (the loader checks the hash).
+
+    Returns
+    -------
+    pathlib.Path
+        The directory.
+    """
+    from safetensors.torch import save_file
+
+    if not isinstance(meta.get("model_weights_sha256"), str):
+        raise ValueError("meta must name the model_weights_sha256 of the network the head is for")
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    record = {
+        "format": UNCERTAINTY_FORMAT, "format_version": _UNCERTAINTY_VERSION,
+        **dict(meta),
+        "n_features": head.n_features, "n_outputs": head.n_outputs, "hidden": head.hidden,
+        "sigma_scale": [float(v) for v in head.sigma_scale],
+    }
+    record.pop("weights_sha256", None)
+    tensors = _state_tensors(head)
+    weights = path / UNCERTAINTY_WEIGHTS_FILE
+    tmp = weights.with_name(f".{weights.name}.tmp")
+    save_file(tensors, str(tmp), metadata={_UNCERTAINTY_HEADER_KEY: json.dumps(record)})
+    os.replace(tmp, weights)
+    record["weights_sha256"] = sha256_file(weights)
+    meta_path = path / UNCERTAINTY_METADATA_FILE
+    tmp = meta_path.with_name(f".{meta_path.name}.tmp")
+    tmp.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    os.replace(tmp, meta_path)
+    return path
+
+
+def load_uncertainty(
+    path: str | os.PathLike[str],
+    spec: ModelSpec | None = None,
+    *,
+    model_weights_sha256: str | None = None,
+) -> tuple[UncertaintyHead, dict[str, Any]]:
+    """Read a variance head written by :func:`save_uncertainty` (never unpickles).
+
+    Parameters
+    ----------
+    path
+        The directory holding ``uncertainty.json`` and ``uncertainty.safetensors``.
+    spec
+        The mean network's metadata: the head must predict its outputs and modes.
+    model_weights_sha256
+        SHA-256 of the mean network's weights: a head trained on another network's residuals
+        is refused.
+
+    Returns
+    -------
+    (head, meta)
+        The head in evaluation mode (CPU) and its metadata (calibration and coverage records).
+    """
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    meta_path, weights = path / UNCERTAINTY_METADATA_FILE, path / UNCERTAINTY_WEIGHTS_FILE
+    if not meta_path.is_file() or not weights.is_file():
+        raise ModelFileError(
+            f"{path} holds no variance head (needs {UNCERTAINTY_METADATA_FILE} and "
+            f"{UNCERTAINTY_WEIGHTS_FILE})"
+        )
+    meta = _read_metadata(meta_path)
+    if meta.get("format") != UNCERTAINTY_FORMAT:
+        raise ModelFileError(f"{meta_path} is not a napari-reflao variance head")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > _UNCERTAINTY_VERSION:
+        raise ModelFileError(
+            f"{meta_path} has format version {version!r}, newer than this napari-reflao reads "
+            f"({_UNCERTAINTY_VERSION}); update napari-reflao"
+        )
+    if sha256_file(weights) != meta.get("weights_sha256"):
+        raise ModelFileError(
+            f"{weights} does not match the SHA-256 recorded in {UNCERTAINTY_METADATA_FILE}: "
+            "truncated, modified or another head's; refusing to load it"
+        )
+    if model_weights_sha256 is not None and meta.get("model_weights_sha256") != (
+        model_weights_sha256
+    ):
+        raise _StaleHeadError(
+            f"the variance head in {path} was trained on another network's residuals (its "
+            "model_weights_sha256 is not this model's): the model loads without sigmas; train "
+            "one for it with `reflao train-uncertainty --attach`, or delete uncertainty.json "
+            "and uncertainty.safetensors"
+        )
+    try:
+        n_features, n_outputs, hidden = (int(meta[k]) for k in ("n_features", "n_outputs",
+                                                                  "hidden"))
+    except (KeyError, TypeError, ValueError):
+        raise ModelFileError(f"{meta_path} lacks n_features / n_outputs / hidden") from None
+    if max(n_features, hidden) > LIMITS["dense"] or n_outputs > 2 * LIMITS["n_modes"]:
+        raise ModelFileError(f"{meta_path} describes a head beyond the size limits")
+    if spec is not None and (n_outputs != spec.n_outputs or list(meta.get("outputs", [])) != list(
+        spec.outputs
+    )):
+        raise ModelFileError(
+            f"the variance head in {path} has {n_outputs} outputs {meta.get('outputs')} but the "
+            f"model predicts {spec.n_outputs} ({list(spec.outputs)}, J={spec.n_modes})"
+        )
+    try:
+        head = UncertaintyHead(n_features, n_outputs, hidden=hidden)
+    except ValueError as exc:
+        raise ModelFileError(f"invalid variance head metadata in {meta_path}: {exc}") from None
+    expected = head.state_dict()
+    unreadable = (SafetensorError, OSError, ValueError, RuntimeError)
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            if set(f.keys()) != set(expected):
+                raise ModelFileError(f"{weights} does not hold the tensors of a variance head")
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except unreadable as exc:
+        raise ModelFileError(f"{weights} is not a readable safetensors file: {exc}") from None
+    for k, t in tensors.items():
+        if tuple(t.shape) != tuple(expected[k].shape) or t.dtype != expected[k].dtype:
+            raise ModelFileError(
+                f"tensor {k!r} in {weights} has shape {tuple(t.shape)} {t.dtype}, expected "
+                f"{tuple(expected[k].shape)} {expected[k].dtype}"
+            )
+        if not bool(torch.isfinite(t).all()):
+            raise ModelFileError(f"tensor {k!r} in {weights} contains NaN or inf")
+    head.load_state_dict(tensors, strict=True)
+    head.eval()
+    return head, meta

@@ -4,6 +4,10 @@ Input: ``(B, P, M, M)`` uint8 stacks (``P = 3`` planes, ``M = 192`` pixels on th
 by 255. Output: ``len(outputs) * J`` values, the concatenation ``(exc Z1..ZJ, det Z1..ZJ)`` (or
 ``det Z1..ZJ``) in radians. The piston columns are part of the output, as in the paper, but
 carry no information; :func:`predict` sets them to 0.
+
+A network with a variance head attached (:func:`~napari_reflao.network.attach_uncertainty`;
+:func:`~napari_reflao.network.load_model` attaches the one saved beside a model) also gives a
+per-mode standard deviation of each prediction (``"exc_sigma"``, ``"det_sigma"``, radians).
 """
 
 from __future__ import annotations
@@ -13,7 +17,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from napari_reflao.network._architectures import _unwrap
+from napari_reflao.network._architectures import (
+    _unwrap,
+    penultimate_features,
+    uncertainty_head,
+)
 
 if TYPE_CHECKING:
     from torch import nn
@@ -70,6 +78,7 @@ def predict(
     *,
     batch_size: int = 64,
     device: Any = None,
+    uncertainty: bool = True,
 ) -> dict[str, np.ndarray | None]:
     """Excitation and detection aberrations predicted from focus stacks (radians).
 
@@ -83,13 +92,18 @@ def predict(
         Stacks per forward pass.
     device
         Where to run (default: the module's device).
+    uncertainty
+        Also run the model's variance head, when it has one (default).
 
     Returns
     -------
     dict
         ``{"exc": (B, J) or None, "det": (B, J) or None}`` float32 Zernike coefficients
         ``Z1..ZJ`` in radians, piston column 0; ``None`` for a path the model does not output.
-        A single stack gives ``(1, J)`` arrays.
+        A single stack gives ``(1, J)`` arrays. Also ``"exc_sigma"`` / ``"det_sigma"``: the
+        calibrated standard deviation of each coefficient (radians, piston 0), ``None`` for a
+        path the model does not output or a model without a variance head. The predictions
+        are the same with or without a head.
     """
     model = _unwrap(model)
     if device is None:
@@ -103,10 +117,24 @@ def predict(
     if not (isinstance(batch_size, int) and batch_size >= 1):
         raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     model.eval()
-    chunks = []
+    head = uncertainty_head(model) if uncertainty else None
+    if head is not None:
+        head.to(device).eval()
+    chunks, sigmas = [], []
     with torch.inference_mode():
         for s in range(0, t.shape[0], batch_size):
             x = normalise_input(t[s : s + batch_size], spec, device)
-            chunks.append(model(x).float().cpu().numpy())
+            if head is None:
+                chunks.append(model(x).float().cpu().numpy())
+                continue
+            features, y = penultimate_features(model, x)
+            chunks.append(y.float().cpu().numpy())
+            sigmas.append(head.sigma(head(features, y)).float().cpu().numpy())
     y = np.concatenate(chunks) if chunks else np.zeros((0, spec.n_outputs), np.float32)
-    return split_outputs(y, spec)
+    out = split_outputs(y, spec)
+    out["exc_sigma"] = out["det_sigma"] = None
+    if head is not None:
+        sig = np.concatenate(sigmas) if sigmas else np.zeros((0, spec.n_outputs), np.float32)
+        parts = split_outputs(sig, spec)  # piston: 0, as its prediction
+        out["exc_sigma"], out["det_sigma"] = parts["exc"], parts["det"]
+    return out

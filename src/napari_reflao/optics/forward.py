@@ -20,25 +20,30 @@ Light path, in order:
    ``|F{P_ret exp(i delta_k Z_4)}|^2``, photon and read noise, 8-bit.
 
 Intensities are normalised so the unaberrated in-focus peak on the optical axis is 1.
+The model's parts: its grids and DFTs (``_grids``), the Fresnel propagators (``_propagation``),
+the pinhole and cameras (``_cameras``) and its memory estimate (``_memory``).
 """
 
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from napari_reflao.optics._backend import make_backend
-from napari_reflao.optics.parameters import CameraModel, Imperfections, OpticalParams, Sample
-from napari_reflao.optics.pupil import (
-    focal_coordinates,
-    mirror_defocus_phase,
-    pupil_coordinates,
-    pupil_polar,
+from napari_reflao.optics._cameras import _Cameras
+from napari_reflao.optics._grids import Array, PhaseStepError, _apply, _dft, max_phase_step
+from napari_reflao.optics._memory import (
+    InsufficientMemoryError,
+    _estimate_memory_bytes,
+    available_memory_bytes,
+    check_memory_fits,
 )
+from napari_reflao.optics._propagation import _Propagation
+from napari_reflao.optics.parameters import CameraModel, Imperfections, OpticalParams, Sample
+from napari_reflao.optics.pupil import mirror_defocus_phase, pupil_coordinates, pupil_polar
 from napari_reflao.optics.zernike import phase_map, zernike
 
 __all__ = [
@@ -48,109 +53,6 @@ __all__ = [
     "available_memory_bytes",
     "max_phase_step",
 ]
-
-Array = Any
-
-
-class InsufficientMemoryError(MemoryError, ValueError):
-    """A forward model whose grids would not fit in the memory this machine has free.
-
-    A :class:`MemoryError` (it is one, only raised before allocating) and a :class:`ValueError`
-    (bad input for this machine: ``except ValueError`` of a caller that reports bad input
-    catches it too). Raised by :class:`ForwardModel` before anything is allocated.
-    """
-
-
-def available_memory_bytes() -> int | None:
-    """Memory this process could still allocate, bytes; ``None`` where it cannot be told.
-
-    Linux: ``MemAvailable`` of ``/proc/meminfo`` (free memory plus the reclaimable caches),
-    bounded by a cgroup v2 limit (``/sys/fs/cgroup/memory.max`` minus ``memory.current``, a
-    container's); elsewhere the free physical pages (``os.sysconf``).
-    """
-    import os
-
-    avail: int | None = None
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    avail = int(line.split()[1]) * 1024
-                    break
-    except (OSError, ValueError):
-        avail = None
-    if avail is None:
-        try:
-            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-        except (AttributeError, OSError, ValueError):
-            return None
-    try:
-        with open("/sys/fs/cgroup/memory.max", encoding="ascii") as f:
-            limit = f.read().strip()
-        with open("/sys/fs/cgroup/memory.current", encoding="ascii") as f:
-            used = int(f.read().strip())
-        if limit != "max":
-            avail = min(avail, max(0, int(limit) - used))
-    except (OSError, ValueError):
-        pass
-    return avail
-
-
-def _estimate_memory_bytes(
-    params: OpticalParams,
-    imperfections: Imperfections,
-    n_modes: int,
-    batch: int = 1,
-    copy_bytes: int = 0,
-) -> int:
-    """Peak memory (bytes) of a forward model: its constants, then ``batch`` stacks at once.
-
-    Fitted to tracemalloc peaks (N = 256, 512; within ~10 %): building the model holds each
-    SLM basis (``J`` float64 maps, the excitation one on the beam grid ``(beam_fill N)^2`` when
-    off-conjugate) plus one transient copy and a few pupil maps; rendering holds about
-    ``8 + 17 B`` complex128 pupil-sized arrays (fields, FFT buffers, layer propagation) and the
-    camera outputs. ``copy_bytes`` per pixel and mode: backend copies of the bases (torch,
-    single precision).
-    """
-    n2 = float(params.pupil_size_px) ** 2
-    j = int(n_modes)
-    exc_area = n2
-    if imperfections.exc_slm_offset_mm != 0.0:
-        exc_area = (min(2.0, imperfections.beam_fill) * params.pupil_size_px) ** 2
-    bases = 8 * (j * (n2 + exc_area) + j * n2 + 4 * n2) + copy_bytes * j * (n2 + exc_area)
-    p, m = params.n_planes, params.camera_size_px
-    cameras = 3 * 16 * params.pupil_size_px * p * m + batch * 3 * p * m * m * 8
-    working = 16 * n2 * (8 + 17 * batch)
-    return int(bases + cameras + working)
-
-
-def _format_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
-        if n < 1024 or unit == "PiB":
-            return f"{n:.1f} {unit}" if unit != "B" else f"{n:.0f} B"
-        n /= 1024
-    raise AssertionError  # pragma: no cover
-
-
-class PhaseStepError(ValueError):
-    """The pupil phase changes by more than pi between neighbouring pupil pixels."""
-
-
-def max_phase_step(phase_rad: np.ndarray, mask: np.ndarray) -> float:
-    """Largest phase difference (radians) between neighbouring pixels that are both in ``mask``."""
-    dx = np.abs(np.diff(phase_rad, axis=-1))[..., mask[:, 1:] & mask[:, :-1]]
-    dy = np.abs(np.diff(phase_rad, axis=-2))[..., mask[1:, :] & mask[:-1, :]]
-    return float(max(dx.max(initial=0.0), dy.max(initial=0.0)))
-
-
-def _dft(out_coords: np.ndarray, in_coords: np.ndarray, sign: int, step: float) -> np.ndarray:
-    """1-D DFT matrix ``step * exp(sign 2 pi i out_k in_i)`` of shape (len(out), len(in))."""
-    return step * np.exp(sign * 2j * np.pi * np.outer(out_coords, in_coords))
-
-
-def _apply(a: Array, left: Array, right_t: Array) -> Array:
-    """Separable transform ``left @ a @ right_t`` over the last two axes."""
-    return left @ (a @ right_t)
 
 
 @dataclass
@@ -168,7 +70,7 @@ class _Plan:
     step_det: np.ndarray  # (J,) same for the detection half
 
 
-class ForwardModel:
+class ForwardModel(_Propagation, _Cameras):
     """The reflected-light microscope as a batched function of SLM coefficients.
 
     Parameters
@@ -220,17 +122,7 @@ class ForwardModel:
         self.check_sampling = check_sampling
         self.xp = make_backend(backend, precision, device)
         self._check_memory()
-        p = self.params
-        n = p.pupil_size_px
-        self._n = n
-        self._drho = 2.0 / n
-        self._r = focal_coordinates(n, self._drho)  # pupil coordinates, pupil radii
-        self._r2 = focal_coordinates(2 * n, self._drho)  # extended pupil grid, +/-2
-        self._u2 = focal_coordinates(2 * n, 0.25)  # full-period focal grid
-        self._ucam = focal_coordinates(p.camera_size_px, p.camera_pitch)
-        self._mask = pupil_polar(n)[0] <= 1.0
-        # excitation-SLM grid when it is off-conjugate: the extended grid cropped to the beam
-        self._rs = self._r2[np.abs(self._r2) <= self.imperfections.beam_fill + 1e-9]
+        self._set_grids()
         self._plan = self._make_plan()
         xp = self.xp
         self._disk = xp.real(self._plan.disk)
@@ -238,7 +130,6 @@ class ForwardModel:
         self._basis_det = xp.real(self._plan.basis_det)
         self._cam_t = xp.complex(self._plan.cam_t)
         self._cam_lt = xp.complex(np.ascontiguousarray(self._plan.cam_l.transpose(0, 2, 1)))
-        self._cache: OrderedDict[Any, Any] = OrderedDict()
         #: FFT threads per camera transform; ``None``: 2 for a batch, 1 for a single stack
         self.fft_workers: int | None = None
 
@@ -292,36 +183,7 @@ class ForwardModel:
 
     def _check_memory(self) -> None:
         """Refuse, before allocating, a model that cannot fit in the free memory."""
-        need = self.memory_bytes(1)
-        avail = available_memory_bytes()
-        if avail is None or need <= avail:
-            return
-        n = self.params.pupil_size_px
-        fit = 0
-        lo, hi = 8, n // 2  # half-sizes: pupil_size_px is even
-        while lo <= hi:
-            mid = (lo + hi) // 2
-            try:
-                trial = self.params.with_(pupil_size_px=2 * mid)
-            except ValueError:  # a camera field the smaller grid cannot hold
-                lo = mid + 1
-                continue
-            size = _estimate_memory_bytes(
-                trial, self.imperfections, self.n_modes, 1, self._copy_bytes()
-            )
-            if size <= avail:
-                fit, lo = 2 * mid, mid + 1
-            else:
-                hi = mid - 1
-        advice = (
-            f"use pupil_size_px (--pupil-size) <= {fit}"
-            if fit
-            else "free some memory or use a smaller camera_size_px (--camera-size)"
-        )
-        raise InsufficientMemoryError(
-            f"pupil grid {n} px needs ~{_format_bytes(need)} ({self.n_modes} modes), this "
-            f"machine has {_format_bytes(avail)} free: {advice}"
-        )
+        check_memory_fits(self.params, self.imperfections, self.n_modes, self._copy_bytes())
 
     # ------------------------------------------------------------------ constants
     def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:
@@ -337,26 +199,15 @@ class ForwardModel:
         return out
 
     def _make_plan(self) -> _Plan:
-        p, imp, n = self.params, self.imperfections, self._n
+        imp, n = self.imperfections, self._n
         disk = self._mask.astype(float)
         if imp.exc_slm_offset_mm != 0.0:
             basis_exc = self._slm_basis(imp.exc_registration, self._rs)
         else:
             basis_exc = self._slm_basis(imp.exc_registration, self._r) * disk.ravel()
         basis_det = self._slm_basis(imp.det_registration, self._r) * disk.ravel()
-        # Z4 = sqrt(3) (2 x^2 + 2 y^2 - 1) is separable: fold each camera plane's defocus into
-        # its DFT matrices (exp(i d sqrt3 (2 r^2 - 1/2)) per axis).
-        d = _dft(self._ucam, self._r, -1, self._drho)
-        lefts, rights = [], []
-        for delta in p.defocus_planes_rad:
-            f = np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
-            dk = d * f[None, :]
-            lefts.append(dk)
-            rights.append(dk.T)
         e0 = float(disk.sum() * self._drho**2)
-        # each side carries 1/sqrt(e0): camera fields come out normalised to the unaberrated focus
-        cam_t = np.concatenate(rights, axis=1) / math.sqrt(e0)
-        cam_l = np.stack(lefts) / math.sqrt(e0)
+        cam_t, cam_l = self._camera_dfts(e0)
         steps = np.array([max_phase_step(b.reshape(n, n), self._mask) for b in basis_det])
         if basis_exc.shape[1] == n * n:
             steps_exc = np.array([max_phase_step(b.reshape(n, n), self._mask) for b in basis_exc])
@@ -365,85 +216,6 @@ class ForwardModel:
             m2 = np.hypot(*np.meshgrid(self._rs, self._rs)) <= imp.beam_fill
             steps_exc = np.array([max_phase_step(b.reshape(s, s), m2) for b in basis_exc])
         return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0, steps_exc, steps)
-
-    def _const(self, key: Any, make: Any) -> Any:
-        """Memoised constant; least recently used entries beyond 32 are dropped."""
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        value = self._cache[key] = make()
-        while len(self._cache) > 32:
-            self._cache.popitem(last=False)
-        return value
-
-    def _chirp_coefficient(self, distance_um: float) -> float:
-        """Quadratic phase (rad per (lambda/NA)^2) of propagating a focus by ``distance_um``."""
-        p = self.params
-        return math.pi * p.n_immersion * p.wavelength_um / (p.na**2 * distance_um)
-
-    def _check_chirp(self, alpha: float, what: str) -> None:
-        # local spatial frequency of the chirp at the edge of the focal period, in pupil radii
-        spread = alpha * (self.params.focal_period / 2) / math.pi
-        if spread > 0.9:
-            raise ValueError(
-                f"{what} is too short for pupil_size_px={self._n}: the Fresnel chirp spreads the "
-                f"pupil by {spread:.2f} pupil radii (limit 0.9); increase the distance or "
-                "reduce pupil_size_px"
-            )
-
-    def _layer_ops(self, distance_um: float) -> tuple[Array, Array, Array]:
-        """Matrices of the paraxial focus <-> layer propagation (see module notes)."""
-
-        def make() -> tuple[Array, Array, Array]:
-            alpha = self._chirp_coefficient(distance_um)
-            self._check_chirp(alpha, f"layer_distance_um={distance_um}")
-            c = np.exp(1j * alpha * self._u2**2)
-            g = _dft(self._u2, self._r, -1, self._drho)  # pupil N -> focal 2N
-            h = _dft(self._r2, self._u2, +1, 0.25)  # focal -> ext pupil (inverse)
-            k = _dft(self._u2, self._r2, -1, self._drho)  # ext pupil -> focal
-            coll_ext = _dft(self._r2, self._u2, -1, 0.25)  # focal -> ext pupil (collection)
-            coll_ext_inv = _dft(self._u2, self._r2, +1, self._drho)
-            coll_n = _dft(self._r, self._u2, -1, 0.25)
-            to_layer = h @ (np.conj(c)[:, None] * g)  # (2N, N)
-            bounce = coll_ext @ ((c**2)[:, None] * k)  # (2N, 2N): layer -> mirror -> layer
-            from_layer = coll_n @ (np.conj(c)[:, None] * coll_ext_inv)  # (N, 2N)
-            xp = self.xp
-            return xp.complex(to_layer), xp.complex(bounce), xp.complex(from_layer)
-
-        return self._const(("layer", distance_um), make)
-
-    def _layer_phase_ext(self, coeffs: np.ndarray) -> Array:
-        """Layer phase on the extended pupil grid; beyond the pupil edge held at its rim value."""
-
-        def make() -> Array:
-            rho, theta = pupil_polar(2 * self._n, 2.0)
-            rho = np.minimum(rho, 1.0)
-            phi = np.zeros_like(rho)
-            for j, cj in enumerate(coeffs, start=1):
-                if cj != 0.0 and j > 1:
-                    phi += cj * zernike(j, rho, theta)
-            return self.xp.real(phi)
-
-        return self._const(("layer_phase", coeffs.tobytes()), make)
-
-    def _exc_propagator(self) -> tuple[Array, Array, Array]:
-        """Fresnel propagation of the off-conjugate excitation SLM field (ext grid -> pupil)."""
-
-        def make() -> tuple[Array, Array, Array]:
-            imp = self.imperfections
-            lam_mm = self.params.wavelength_um * 1e-3
-            alpha = math.pi * lam_mm * imp.exc_slm_offset_mm / imp.slm_pupil_radius_mm**2
-            self._check_chirp(abs(alpha), f"exc_slm_offset_mm={imp.exc_slm_offset_mm}")
-            q = np.exp(-1j * alpha * self._u2**2)
-            k = _dft(self._u2, self._rs, -1, self._drho)
-            h = _dft(self._r, self._u2, +1, 0.25)  # back onto the N pupil grid
-            prop = h @ (q[:, None] * k)  # (N, S)
-            rho = np.hypot(*np.meshgrid(self._rs, self._rs))
-            beam = (rho <= imp.beam_fill).astype(float)
-            xp = self.xp
-            return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(beam)
-
-        return self._const("exc_prop", make)
 
     # ------------------------------------------------------------------ inputs
     def _coeffs(self, c: Any, name: str) -> tuple[Array, bool]:
@@ -563,16 +335,6 @@ class ForwardModel:
         """Complex reflectance ``exp(i phi)`` of an SLM half on its grid (see :meth:`slm_phase`)."""
         return self.xp.exp_i(self.slm_phase(coefficients, half))
 
-    @property
-    def exc_slm_coords(self) -> np.ndarray:
-        """1-D coordinates (objective pupil radii) of the grid the excitation SLM field lives on."""
-        return (self._rs if self.imperfections.exc_slm_offset_mm != 0.0 else self._r).copy()
-
-    @property
-    def pupil_coords(self) -> np.ndarray:
-        """1-D coordinates (pupil radii) of the ``N x N`` objective pupil grid."""
-        return self._r.copy()
-
     def _field_input(self, field: Any, size: int, name: str) -> Array:
         xp = self.xp
         if xp.name == "torch" and isinstance(field, xp.torch.Tensor):
@@ -617,13 +379,6 @@ class ForwardModel:
             pupil = slm_field * self._disk
         pe, _ = self._pupil_phases(sample)
         return pupil * xp.exp_i(pe)
-
-    def _to_layer(self, pupil: Array, sample: Sample) -> Array:
-        """Excitation field at the layer (extended pupil coordinates) after crossing it."""
-        assert sample.layer_distance_um is not None and sample.layer_rad is not None
-        to_layer, _, _ = self._layer_ops(sample.layer_distance_um)
-        p2 = _apply(pupil, to_layer, to_layer.T)
-        return p2 * self.xp.exp_i(self._layer_phase_ext(sample.layer_rad))
 
     def excitation_field(
         self, exc_rad: Any, sample: Sample | None = None, coords: np.ndarray | None = None
@@ -763,109 +518,6 @@ class ForwardModel:
                 ret = wave[None] * amp[:, None, None]
         return ret * self._disk * xp.exp_i(pd) * det_field
 
-    def _pinhole(self, pupil: Array) -> Array:
-        d = self.params.pinhole_diameter
-        if d is None:
-            return pupil
-        xp = self.xp
-
-        def make() -> tuple[Array, Array, Array, Array]:
-            g = _dft(self._u2, self._r, -1, self._drho)
-            h = _dft(self._r, self._u2, +1, 0.25)
-            uu = np.hypot(*np.meshgrid(self._u2, self._u2))
-            circ = (uu <= d / 2.0).astype(float)
-            return xp.complex(g), xp.complex(g.T.copy()), xp.complex(h), xp.real(circ)
-
-        g, gt, h, circ = self._const("pinhole", make)
-        focal = _apply(pupil, g, gt) * circ
-        return _apply(focal, h, h.T) * self._disk  # relay optics after the pinhole: same NA
-
-    def camera_fields(self, pupil: Array) -> Array:
-        """Complex camera fields ``(B, P, M, M)`` from a return pupil field.
-
-        Normalised to the unaberrated in-focus field.
-        """
-        pupil = self._pinhole(pupil)
-        return self.xp.stack(list(self._camera_planes(pupil)), axis=1)
-
-    def _fft_factors(self) -> tuple[int, list[np.ndarray], np.ndarray] | None:
-        """Pre/post factors of the pruned-FFT camera transform, or None when it does not apply.
-
-        With ``u_k r_i = (k - b)(i - a) / N_fft`` (``N_fft = N / (2 pitch)``, ``a = (N-1)/2``,
-        ``b = (M-1)/2``) the pixel-centred DFT is an ordinary FFT between a pre-multiplication
-        (which also carries each plane's defocus and the normalisation) and a unit-modulus
-        post-multiplication; only the first ``M`` outputs of each 1-D FFT are kept.
-        """
-
-        def make() -> tuple[int, list[np.ndarray], np.ndarray] | None:
-            p, n = self.params, self._n
-            nf = n / (2.0 * p.camera_pitch)
-            m = p.camera_size_px
-            if self.xp.name != "numpy" or abs(nf - round(nf)) > 1e-9 or round(nf) < max(n, m):
-                return None
-            nf_i = round(nf)
-            a, b = (n - 1) / 2.0, (m - 1) / 2.0
-            i = np.arange(n)
-            base = np.exp(2j * np.pi * b * i / nf_i) * self._drho / math.sqrt(self._plan.e0)
-            pres = []
-            for delta in p.defocus_planes_rad:
-                f = base * np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
-                pres.append(f.astype(self.xp.cdtype))  # separable: the same factor per axis
-            k = np.arange(m)
-            post1 = np.exp(2j * np.pi * k * a / nf_i) * np.exp(-2j * np.pi * a * b / nf_i)
-            return nf_i, pres, np.outer(post1, post1).astype(self.xp.cdtype)
-
-        return self._const("fft_factors", make)
-
-    def _camera_planes(self, pupil: Array, phase_exact: bool = True) -> Any:
-        """Yield the normalised camera field of each plane, ``(B, M, M)``.
-
-        ``phase_exact=False`` lets the FFT path skip the unit-modulus output phase (intensity).
-        """
-        xp = self.xp
-        fft = self._fft_factors()
-        if fft is not None:
-            import scipy.fft
-
-            nf, pres, post = fft
-            m, n = self.params.camera_size_px, self._n
-            b = pupil.shape[0]
-            workers = self.fft_workers or (2 if b > 1 else 1)  # one stack: threads cost more
-            # zero-padded work buffers, reused: only their leading blocks are ever written
-            buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
-            buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
-            for pre in pres:
-                # x factor on the way in, y factor fused with the copy into the second buffer
-                np.multiply(pupil, pre, out=buf_x[..., :n])
-                x = scipy.fft.fft(buf_x, axis=-1, workers=workers)
-                np.multiply(x[..., :m], pre[:, None], out=buf_y[:, :n, :])
-                y = scipy.fft.fft(buf_y, axis=-2, workers=workers)[..., :m, :]
-                yield y * post if phase_exact else y
-            return
-        m = self.params.camera_size_px
-        b, n = pupil.shape[0], self._n
-        # Two large GEMMs per plane instead of B small ones: with P^T, X = P^T [D_k^T ...] holds
-        # (D_k P)^T side by side; transposing each block back gives (D_k P), then (D_k P) D_k^T.
-        x = (xp.swap_last(pupil).reshape(b * n, n) @ self._cam_t).reshape(b, n, -1)
-        for k in range(self.params.n_planes):
-            xk = xp.swap_last(x[..., k * m : (k + 1) * m]).reshape(b * m, n)
-            yield (xk @ self._cam_lt[k]).reshape(b, m, m)
-
-    def _camera_intensity(self, pupil: Array) -> Array:
-        """Normalised camera intensities ``(B, P, M, M)`` from a return pupil field."""
-        pupil = self._pinhole(pupil)
-        planes = self._camera_planes(pupil, phase_exact=False)
-        xp = self.xp
-        if xp.name != "numpy":
-            return xp.stack([xp.abs2(e) for e in planes], axis=1)
-        m = self.params.camera_size_px
-        out = np.empty((pupil.shape[0], self.params.n_planes, m, m), dtype=xp.rdtype)
-        for k, e in enumerate(planes):  # |E|^2 straight into the output, no temporaries
-            o = out[:, k]
-            np.abs(e, out=o)  # twice as fast as re^2 + im^2 on the strided views
-            np.square(o, out=o)
-        return out
-
     def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
         """Incoherent detection PSF at each camera plane (normalised), ``(B, P, M, M)``.
 
@@ -932,23 +584,6 @@ class ForwardModel:
         psf = self._detection_psf(det_field, sample)  # (B, P, M, M)
         return xp.fftconv_same(emission[:, None], psf)
 
-    # ------------------------------------------------------------------ cameras
-    def render(self, intensity: Array, camera: CameraModel | None = None, rng: Any = None) -> Array:
-        """8-bit camera images from normalised intensities (``(..., P, M, M)``).
-
-        Auto-exposure scales each stack (all planes together) so its brightest pixel reaches
-        ``camera.auto_level_counts``; a fixed exposure multiplies by ``camera.exposure``.
-        """
-        camera = camera if camera is not None else CameraModel()
-        xp = self.xp
-        if camera.exposure is None:
-            peak = xp.amax(intensity, axis=(-3, -2, -1))
-            scale = camera.auto_level_counts / (peak + 1e-30)
-            scale = scale[..., None, None, None]
-        else:
-            scale = camera.exposure
-        return xp.quantise(intensity, scale, camera, xp.rng(rng))
-
     def stacks(
         self,
         exc_rad: Any,
@@ -959,25 +594,6 @@ class ForwardModel:
     ) -> Array:
         """8-bit focus stacks ``(B, P, M, M)`` (``(P, M, M)`` for 1-D inputs) from coefficients."""
         return self.render(self.intensity_stack(exc_rad, det_rad, sample), camera, rng)
-
-    def to_numpy(self, a: Array) -> np.ndarray:
-        """Backend array -> numpy array."""
-        return self.xp.to_numpy(a)
-
-    @property
-    def pupil_mask(self) -> np.ndarray:
-        """Boolean unit-disk aperture on the ``N x N`` pupil grid."""
-        return self._mask.copy()
-
-    @property
-    def full_focal_coords(self) -> np.ndarray:
-        """1-D coordinates (``lambda/NA``) of the full-period focal grid."""
-        return self._u2.copy()
-
-    @property
-    def camera_coords(self) -> np.ndarray:
-        """1-D coordinates (``lambda/NA``) of the camera grid at the sample-conjugate plane."""
-        return self._ucam.copy()
 
     def describe(self) -> dict[str, Any]:
         """Plain-data summary of the model (for metadata and reports)."""

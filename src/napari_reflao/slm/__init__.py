@@ -12,12 +12,15 @@ excitation path and a right half for the detection path (:data:`HALVES`).
 - :func:`coefficient_vector`, :func:`check_frame`, :func:`check_grey_level` -- the one check of
   a coefficient vector, of a frame (uint8, or integers 0..255) and of a uniform grey level,
   shared by every path to the SLM.
+- :func:`save_coefficients`, :func:`load_coefficients` -- both halves' coefficients as a
+  ``.json`` or ``.npy`` file (what the SLM and Correction widgets save and load).
 
 Import from here, not from the underscore modules.
 """
 
 from napari_reflao.slm._checks import check_frame, check_grey_level, coefficient_vector
 from napari_reflao.slm._fast import FastPatternRenderer
+from napari_reflao.slm._files import load_coefficients, save_coefficients
 from napari_reflao.slm._layout import HALVES, SLMGeometry, SLMLayout
 from napari_reflao.slm._readback import coefficients_from_frame, half_field_at, phase_from_frame
 from napari_reflao.slm._render import PatternRenderer, frame_from_coefficients, pattern_phase
@@ -34,6 +37,8 @@ __all__ = [
     "coefficients_from_frame",
     "frame_from_coefficients",
     "half_field_at",
+    "load_coefficients",
     "pattern_phase",
     "phase_from_frame",
+    "save_coefficients",
 ]

@@ -53,14 +53,12 @@ def half_field_at(
 
     Parameters
     ----------
-    frame
-        The uint8 frame ``(height, width)`` (checked by :func:`check_frame`).
-    half
-        ``"exc"`` or ``"det"``.
+    frame, half
+        As :func:`phase_from_frame`.
     x, y
         Points in pupil radii of the half's pattern (any matching shapes).
     layout
-        SLM size, geometry and LUT (default :class:`SLMLayout`).
+        As :func:`phase_from_frame`.
 
     Notes
     -----
@@ -101,11 +99,11 @@ def coefficients_from_frame(
     Parameters
     ----------
     frame
-        The uint8 frame ``(height, width)`` (checked by :func:`check_frame`).
+        As :func:`phase_from_frame`.
     n_modes
         ``J``: Noll modes ``Z_1 .. Z_J`` fitted per half (>= 2).
     layout
-        SLM size, geometry and LUT (default :class:`SLMLayout`).
+        As :func:`phase_from_frame`.
 
     Notes
     -----

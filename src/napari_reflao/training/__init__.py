@@ -43,7 +43,9 @@ own shard of every epoch (or of the stream), and rank 0 writes the files.
 Import from here, not from the underscore modules: ``_config`` (:class:`TrainConfig`),
 ``_events``, ``_sources`` (the protocol and the finite sources), ``_simulator_source``,
 ``_checkpoint``, ``_start`` (resume and fine-tuning starts), ``_distributed``, ``_objective``
-(targets, loss, validation), ``_precision``, ``_weight_average``, ``_prefetch`` and ``_loop``.
+(targets, loss, validation), ``_precision``, ``_weight_average``, ``_prefetch``, ``_loop`` and
+``_uncertainty`` (a calibrated variance head for a trained network,
+:func:`train_uncertainty`).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ from napari_reflao.training._loop import train
 from napari_reflao.training._objective import output_targets
 from napari_reflao.training._simulator_source import SimulatorSource
 from napari_reflao.training._sources import ArraySource, DataSource, StoreSource
+from napari_reflao.training._uncertainty import UncertaintyConfig, train_uncertainty
 
 __all__ = [
     "CHECKPOINT_FILE",
@@ -75,7 +78,9 @@ __all__ = [
     "TrainConfig",
     "TrainingDone",
     "TrainingEvent",
+    "UncertaintyConfig",
     "load_checkpoint",
     "output_targets",
     "train",
+    "train_uncertainty",
 ]

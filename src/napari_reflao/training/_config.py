@@ -99,12 +99,16 @@ class TrainConfig:
         an average starts one from its weights).
     """
 
-    preset: str = "network1"
-    architecture: str = "paper"
+    preset: str = field(default="network1", metadata={
+        "help": "network1: independent, network2: coupled (mirror), network3: detection only "
+                "(guide stars)"})
+    architecture: str = field(default="paper", metadata={"help": "the paper's CNN or a ResNet"})
     arch_options: dict[str, Any] = field(default_factory=dict)
-    epochs: int = 10
-    batch_size: int = 64
-    lr: float = 1e-4
+    epochs: int = field(default=10, metadata={"min": 1, "help": "maximum number of epochs"})
+    batch_size: int = field(default=64, metadata={
+        "min": 1, "help": "samples per optimisation step (per process)"})
+    lr: float = field(default=1e-4, metadata={
+        "gt": 0.0, "help": "Adam learning rate (the paper: 1e-4)"})
     lr_decay: float = 1.0
     lr_decay_start: int = 0
     min_lr: float = 0.0
@@ -112,17 +116,23 @@ class TrainConfig:
     eps: float = 1e-8
     weight_decay: float = 0.0
     loss: str = "mae"
-    patience: int | None = 5
+    patience: int | None = field(default=5, metadata={
+        "min": 1, "help": "early stopping after this many epochs without improvement (None: off)"})
     min_delta_rad: float = 0.0
-    seed: int = 0
+    seed: int = field(default=0, metadata={"min": 0, "help": "seed of the weights and data order"})
     steps_per_epoch: int | None = None
     checkpoint_every_steps: int | None = None
     val_batch_size: int | None = None
     prefetch: int = 2
     device: str | None = None
     init_from: str | None = None
-    precision: str = "float32"
-    ema_decay: float | None = None
+    precision: str = field(default="float32", metadata={
+        "choices": PRECISIONS,
+        "help": "bfloat16: mixed precision, 2-3x faster on CPUs with AVX-512 BF16 / AMX and on "
+                "Ampere+ GPUs (slower elsewhere); the saved model is float32 either way"})
+    ema_decay: float | None = field(default=None, metadata={
+        "gt": 0.0, "lt": 1.0, "help": "moving average of the weights, decay per step (e.g. "
+        "0.999); validation and the saved model use it (None: off)"})
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from napari_reflao._util import check_int, from_plain, to_plain
-from napari_reflao.datasets import DATASET_KINDS, draw_modulations
+from napari_reflao.datasets import DATASET_KINDS, Draw, draw_modulations, draw_spectra
 
 if TYPE_CHECKING:
     from collections.abc import Iterator, Mapping
@@ -38,6 +38,9 @@ class SimulatorSource:
         at focus, a noisy auto-exposed camera).
     coupling
         Relative exc/det variation of ``"coupled"`` data (0.3: the paper's +/-30 %).
+    draw
+        How each sample's strength (RMS, radians) and spectrum are drawn
+        (:class:`~napari_reflao.datasets.Draw`); ``None``: the recipe at ``scale``.
     seed
         Stream seed: sample ``i`` depends only on ``(seed, i)``.
     val_size
@@ -63,6 +66,7 @@ class SimulatorSource:
         sample: Sample | None = None,
         camera: CameraModel | None = None,
         coupling: float = 0.3,
+        draw: Draw | None = None,
         seed: int = 0,
         val_size: int = 1024,
         render_batch: int = 64,
@@ -75,6 +79,7 @@ class SimulatorSource:
         self.n_modes = check_int(n_modes, "n_modes", 2)
         self.scale = float(scale)
         self.coupling = float(coupling)
+        self.draw = draw if draw is not None else Draw()
         self.seed = check_int(seed, "seed", 0)
         self.val_size = check_int(val_size, "val_size", 1)
         self.render_batch = check_int(render_batch, "render_batch", 1)
@@ -85,7 +90,8 @@ class SimulatorSource:
         self.input_shape = (
             self.params.n_planes, self.params.camera_size_px, self.params.camera_size_px
         )
-        draw_modulations(kind, self.seed, 0, 0, self.n_modes, self.scale, self.coupling)  # checks
+        draw_modulations(kind, self.seed, 0, 0, self.n_modes, self.scale, self.coupling,
+                         self.draw)  # checks
         self._model: Any = None
         self._val: list[Batch] | None = None
         self.device = torch.device("cpu")
@@ -101,13 +107,14 @@ class SimulatorSource:
         ----------
         optical_params
             ``{"optics": {"params": ..., "imperfections": ...}, "camera": ..., "sample": ...,
-            "scale": ..., "coupling": ...}`` as in :attr:`ModelSpec.optical_params` (from a
-            store's attributes or a :class:`SimulatorSource`); missing parts take defaults.
+            "scale": ..., "coupling": ..., "draw": ...}`` as in :attr:`ModelSpec.optical_params`
+            (from a store's attributes or a :class:`SimulatorSource`); missing parts take
+            defaults (no ``"draw"``: the recipe).
         kind, n_modes
             Dataset kind and modes per path.
         **kwargs
             Other constructor arguments (``seed``, ``val_size``...); they override the recorded
-            ``scale`` and ``coupling``.
+            ``scale``, ``coupling`` and ``draw``.
         """
         from napari_reflao.optics import (
             CameraModel,
@@ -139,6 +146,8 @@ class SimulatorSource:
         for k in ("scale", "coupling"):
             if d.get(k) is not None:
                 built[k] = float(d[k])
+        if d.get("draw") is not None:
+            built["draw"] = Draw.from_plain(d["draw"])
         built.update(kwargs)
         return cls(kind, n_modes, **built)
 
@@ -154,9 +163,11 @@ class SimulatorSource:
         """Optics, camera, sample and recipe of the stream, as plain data.
 
         The keys are those a dataset store records: ``optics`` (``params``, ``imperfections``),
-        ``camera``, ``sample``, ``scale``, ``coupling``.
+        ``camera``, ``sample``, ``scale``, ``coupling``, and ``draw``
+        (:meth:`Draw.to_plain <napari_reflao.datasets.Draw.to_plain>`) for a range draw only,
+        so that a recipe stream describes itself as it always did (and its runs resume).
         """
-        return {
+        out: dict[str, Any] = {
             "optics": {
                 "params": to_plain(self.params),
                 "imperfections": to_plain(self.imperfections),
@@ -166,6 +177,40 @@ class SimulatorSource:
             "scale": self.scale,
             "coupling": self.coupling,
         }
+        if not self.draw.is_recipe:
+            out["draw"] = self.draw.to_plain()
+        return out
+
+    def check_sampling(self, count: int) -> None:
+        """Refuse a stream whose first ``count`` samples the pupil grid cannot all sample.
+
+        A range draw mixes strengths; the strongest need a finer grid than the others, and the
+        forward model would only refuse one when it renders it, hours into a run. This checks
+        samples ``0 .. count - 1`` (the validation set and the training samples of a planned
+        run) before training starts, and names the grid that samples them all.
+
+        Raises
+        ------
+        napari_reflao.optics.PhaseStepError
+            Some sample's SLM phase changes by pi or more between neighbouring pupil pixels.
+        """
+        from napari_reflao.datasets._sampling import check_pupil_sampling
+
+        check_int(count, "count", 0)
+        for lo in range(0, count, 65536):  # a bounded amount of memory at a time
+            n = min(65536, count - lo)
+            coeffs = draw_modulations(self.kind, self.seed, lo, n, self.n_modes, self.scale,
+                                      self.coupling, self.draw)
+            check_pupil_sampling(coeffs, self.params, self.imperfections,
+                                 what="samples of the stream", start=lo)
+
+    def spectra(self, start: int, count: int) -> Any:
+        """Spectrum names of samples ``start .. start + count - 1``, ``(count, 2)`` (exc, det).
+
+        See :func:`~napari_reflao.datasets.draw_spectra`; what stratified evaluation groups by.
+        """
+        return draw_spectra(self.kind, self.seed, start, count, self.n_modes, self.scale,
+                            self.coupling, self.draw)
 
     def setup(self, device: torch.device, rank: int, world_size: int) -> None:
         """Build the torch forward model on ``device``."""
@@ -190,7 +235,7 @@ class SimulatorSource:
         for s in range(start, start + count, self.render_batch):
             n = min(self.render_batch, start + count - s)
             c = draw_modulations(
-                self.kind, self.seed, s, n, self.n_modes, self.scale, self.coupling
+                self.kind, self.seed, s, n, self.n_modes, self.scale, self.coupling, self.draw
             )
             stacks = self._model.stacks(
                 c[:, 0], c[:, 1], self.sample, self.camera, rng=[self.seed, s]

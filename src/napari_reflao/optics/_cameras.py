@@ -1,0 +1,167 @@
+"""The detection side of a forward model: pinhole, camera planes, 8-bit camera images.
+
+Each camera plane ``k`` is ``|F{P_ret exp(i delta_k Z_4)}|^2`` on the camera grid; ``Z_4`` is
+separable, so each plane's defocus is folded into its DFT matrices. Where the camera grid allows
+(numpy, a pitch that makes the DFT an ordinary FFT) a pruned FFT replaces the matrices.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from napari_reflao.optics._grids import Array, _apply, _dft, _Grids
+from napari_reflao.optics.parameters import CameraModel
+
+if TYPE_CHECKING:
+    from napari_reflao.optics.forward import _Plan
+
+
+class _Cameras(_Grids):
+    """The pinhole and cameras of a model: a part of :class:`~napari_reflao.optics.ForwardModel`."""
+
+    _plan: _Plan
+    _disk: Array
+    _cam_t: Array
+    _cam_lt: Array
+    fft_workers: int | None
+
+    def _camera_dfts(self, e0: float) -> tuple[np.ndarray, np.ndarray]:
+        """Right factors ``(N, P*M)`` (planes side by side) and left ``(P, M, N)`` of the cameras.
+
+        Each side carries ``1/sqrt(e0)``: camera fields come out normalised to the unaberrated
+        focus.
+        """
+        # Z4 = sqrt(3) (2 x^2 + 2 y^2 - 1) is separable: fold each camera plane's defocus into
+        # its DFT matrices (exp(i d sqrt3 (2 r^2 - 1/2)) per axis).
+        d = _dft(self._ucam, self._r, -1, self._drho)
+        lefts, rights = [], []
+        for delta in self.params.defocus_planes_rad:
+            f = np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
+            dk = d * f[None, :]
+            lefts.append(dk)
+            rights.append(dk.T)
+        cam_t = np.concatenate(rights, axis=1) / math.sqrt(e0)
+        cam_l = np.stack(lefts) / math.sqrt(e0)
+        return cam_t, cam_l
+
+    def _pinhole(self, pupil: Array) -> Array:
+        d = self.params.pinhole_diameter
+        if d is None:
+            return pupil
+        xp = self.xp
+
+        def make() -> tuple[Array, Array, Array, Array]:
+            g = _dft(self._u2, self._r, -1, self._drho)
+            h = _dft(self._r, self._u2, +1, 0.25)
+            uu = np.hypot(*np.meshgrid(self._u2, self._u2))
+            circ = (uu <= d / 2.0).astype(float)
+            return xp.complex(g), xp.complex(g.T.copy()), xp.complex(h), xp.real(circ)
+
+        g, gt, h, circ = self._const("pinhole", make)
+        focal = _apply(pupil, g, gt) * circ
+        return _apply(focal, h, h.T) * self._disk  # relay optics after the pinhole: same NA
+
+    def camera_fields(self, pupil: Array) -> Array:
+        """Complex camera fields ``(B, P, M, M)`` from a return pupil field.
+
+        Normalised to the unaberrated in-focus field.
+        """
+        pupil = self._pinhole(pupil)
+        return self.xp.stack(list(self._camera_planes(pupil)), axis=1)
+
+    def _fft_factors(self) -> tuple[int, list[np.ndarray], np.ndarray] | None:
+        """Pre/post factors of the pruned-FFT camera transform, or None when it does not apply.
+
+        With ``u_k r_i = (k - b)(i - a) / N_fft`` (``N_fft = N / (2 pitch)``, ``a = (N-1)/2``,
+        ``b = (M-1)/2``) the pixel-centred DFT is an ordinary FFT between a pre-multiplication
+        (which also carries each plane's defocus and the normalisation) and a unit-modulus
+        post-multiplication; only the first ``M`` outputs of each 1-D FFT are kept.
+        """
+
+        def make() -> tuple[int, list[np.ndarray], np.ndarray] | None:
+            p, n = self.params, self._n
+            nf = n / (2.0 * p.camera_pitch)
+            m = p.camera_size_px
+            if self.xp.name != "numpy" or abs(nf - round(nf)) > 1e-9 or round(nf) < max(n, m):
+                return None
+            nf_i = round(nf)
+            a, b = (n - 1) / 2.0, (m - 1) / 2.0
+            i = np.arange(n)
+            base = np.exp(2j * np.pi * b * i / nf_i) * self._drho / math.sqrt(self._plan.e0)
+            pres = []
+            for delta in p.defocus_planes_rad:
+                f = base * np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
+                pres.append(f.astype(self.xp.cdtype))  # separable: the same factor per axis
+            k = np.arange(m)
+            post1 = np.exp(2j * np.pi * k * a / nf_i) * np.exp(-2j * np.pi * a * b / nf_i)
+            return nf_i, pres, np.outer(post1, post1).astype(self.xp.cdtype)
+
+        return self._const("fft_factors", make)
+
+    def _camera_planes(self, pupil: Array, phase_exact: bool = True) -> Any:
+        """Yield the normalised camera field of each plane, ``(B, M, M)``.
+
+        ``phase_exact=False`` lets the FFT path skip the unit-modulus output phase (intensity).
+        """
+        xp = self.xp
+        fft = self._fft_factors()
+        if fft is not None:
+            import scipy.fft
+
+            nf, pres, post = fft
+            m, n = self.params.camera_size_px, self._n
+            b = pupil.shape[0]
+            workers = self.fft_workers or (2 if b > 1 else 1)  # one stack: threads cost more
+            # zero-padded work buffers, reused: only their leading blocks are ever written
+            buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
+            buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
+            for pre in pres:
+                # x factor on the way in, y factor fused with the copy into the second buffer
+                np.multiply(pupil, pre, out=buf_x[..., :n])
+                x = scipy.fft.fft(buf_x, axis=-1, workers=workers)
+                np.multiply(x[..., :m], pre[:, None], out=buf_y[:, :n, :])
+                y = scipy.fft.fft(buf_y, axis=-2, workers=workers)[..., :m, :]
+                yield y * post if phase_exact else y
+            return
+        m = self.params.camera_size_px
+        b, n = pupil.shape[0], self._n
+        # Two large GEMMs per plane instead of B small ones: with P^T, X = P^T [D_k^T ...] holds
+        # (D_k P)^T side by side; transposing each block back gives (D_k P), then (D_k P) D_k^T.
+        x = (xp.swap_last(pupil).reshape(b * n, n) @ self._cam_t).reshape(b, n, -1)
+        for k in range(self.params.n_planes):
+            xk = xp.swap_last(x[..., k * m : (k + 1) * m]).reshape(b * m, n)
+            yield (xk @ self._cam_lt[k]).reshape(b, m, m)
+
+    def _camera_intensity(self, pupil: Array) -> Array:
+        """Normalised camera intensities ``(B, P, M, M)`` from a return pupil field."""
+        pupil = self._pinhole(pupil)
+        planes = self._camera_planes(pupil, phase_exact=False)
+        xp = self.xp
+        if xp.name != "numpy":
+            return xp.stack([xp.abs2(e) for e in planes], axis=1)
+        m = self.params.camera_size_px
+        out = np.empty((pupil.shape[0], self.params.n_planes, m, m), dtype=xp.rdtype)
+        for k, e in enumerate(planes):  # |E|^2 straight into the output, no temporaries
+            o = out[:, k]
+            np.abs(e, out=o)  # twice as fast as re^2 + im^2 on the strided views
+            np.square(o, out=o)
+        return out
+
+    def render(self, intensity: Array, camera: CameraModel | None = None, rng: Any = None) -> Array:
+        """8-bit camera images from normalised intensities (``(..., P, M, M)``).
+
+        Auto-exposure scales each stack (all planes together) so its brightest pixel reaches
+        ``camera.auto_level_counts``; a fixed exposure multiplies by ``camera.exposure``.
+        """
+        camera = camera if camera is not None else CameraModel()
+        xp = self.xp
+        if camera.exposure is None:
+            peak = xp.amax(intensity, axis=(-3, -2, -1))
+            scale = camera.auto_level_counts / (peak + 1e-30)
+            scale = scale[..., None, None, None]
+        else:
+            scale = camera.exposure
+        return xp.quantise(intensity, scale, camera, xp.rng(rng))
