@@ -61,7 +61,7 @@ def test_simulate_never_overwrites_without_overwrite_and_resumes(tmp_path, capsy
 def test_simulate_rejects_bad_input_in_one_line(tmp_path, capsys):
     out = str(tmp_path / "d.zarr")
     assert main(["simulate", "--kind", "independent", "-n", "0", "--out", out, *TINY]) == 2
-    assert "n_samples must be an integer >= 1" in capsys.readouterr().err
+    assert "-n/--n-samples: must be >= 1, got 0" in capsys.readouterr().err  # argparse names it
     assert main(["simulate", "--kind", "independent", "-n", "4", "--out", out, *TINY,
                  "--config", "x.cfg"]) == 2
     assert "--config is only used with --backend devices" in capsys.readouterr().err

@@ -53,7 +53,7 @@ def test_the_main_job_with_the_shipped_network_corrects_the_excitation_focus(tmp
 
 def test_the_guide_star_experiment_with_the_shipped_network_corrects_too():
     res = run_demo(seed=0, guide_star=True, out=None)
-    assert res.model == "network3" and res.mode == "guide_star"
+    assert res.model == "network3-range" and res.mode == "guide_star"
     assert res.strehl_before < 0.2 and res.strehl_after > 0.4, res.to_dict()
     assert res.rms_after_rad < 0.6 * res.rms_before_rad
 

@@ -1,4 +1,4 @@
-"""Small helpers that several floors share: file digests, integer checks, plain JSON data.
+"""Small helpers that several floors share: file digests, number checks, plain JSON data.
 
 Imports nothing of ours (it sits on the lowest floor, beside ``optics``).
 """
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_int", "from_plain", "sha256_file", "to_plain"]
+__all__ = ["check_float", "check_int", "from_plain", "sha256_file", "to_plain"]
 
 _NONFINITE = ("inf", "-inf", "nan")
 
@@ -27,15 +27,36 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def check_int(value: object, name: str, minimum: int) -> int:
+def check_int(value: object, name: str, minimum: int, *, below: str | None = None) -> int:
     """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum``, else ``ValueError``.
 
-    The message names the parameter: ``"n_samples must be an integer >= 1, got 0"``.
+    The message names the parameter: ``"n_samples must be an integer >= 1, got 0"``. ``below``,
+    a template with ``{value}``, is the message of an integer under ``minimum`` instead (one that
+    says why: ``"n_modes must be >= 4 (piston, tip, tilt and defocus), got {value}"``).
     """
     integer = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if integer and below is not None and value < minimum:  # type: ignore[operator]
+        raise ValueError(below.format(value=value))
     if not integer or value < minimum:  # type: ignore[operator]
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)  # type: ignore[call-overload]
+
+
+def check_float(
+    value: Any, name: str, *, gt: float | None = None, ge: float | None = None, unit: str = ""
+) -> float:
+    """``float(value)`` if it is finite and ``> gt`` (or ``>= ge``), else ``ValueError``.
+
+    The message names the parameter (and the bound's ``unit``) and shows the value as given:
+    ``"gain must be a finite number > 0, got -1"``. A value ``float()`` cannot convert raises
+    what ``float()`` raises.
+    """
+    v = float(value)
+    if not (math.isfinite(v) and (gt is None or v > gt) and (ge is None or v >= ge)):
+        bound = f" > {gt:g}" if gt is not None else f" >= {ge:g}" if ge is not None else ""
+        bound += f" {unit}" if unit else ""
+        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
+    return v
 
 
 def to_plain(obj: Any, *, nonfinite: str = "string") -> Any:

@@ -5,7 +5,8 @@
    an aberrating layer 0.5 mm above it (the paper's recipe at ``scale`` 0.25); with
    ``guide_star=True`` guide stars and beads in agarose under the layer.
 3. Acquire reflected focus stacks through the devices (at 1-3 axial positions), predict with
-   the shipped network (``network2`` for the mirror, ``network3`` for guide stars), display the
+   the shipped network (``network2`` for the mirror, ``network3-range`` for guide stars:
+   :data:`~napari_reflao.network.DEFAULT_MODELS`), display the
    excitation correction on the SLM; in mirror mode with the config's two-photon detector (the
    default), the hybrid correction searches the odd modes a mirror hides on two-photon frames.
 4. Validate by two-photon physics on the same simulated sample
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from napari_reflao.network.spec import DEFAULT_MODELS
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -169,7 +172,8 @@ def run_demo(
         Guide stars and beads in agarose (Network 3, detection prediction mapped to the
         excitation path as for a point scatterer) instead of a mirror (Network 2).
     model
-        Model file or shipped name; default ``network3`` for guide stars, else ``network2``.
+        Model file or shipped name; default :data:`~napari_reflao.network.DEFAULT_MODELS` of the
+        mode (``network3-range`` for guide stars, ``network2`` for the mirror).
     config
         Micro-Manager config; default the simulated rig.
     z_offsets_um
@@ -207,8 +211,8 @@ def run_demo(
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     t0 = time.perf_counter()
-    name = model or ("network3" if guide_star else "network2")
     mode = "guide_star" if guide_star else "mirror"
+    name = model or DEFAULT_MODELS[mode]
     steps = 5 if figures and out is not None else 4
     done = 0
 

@@ -158,7 +158,12 @@ class CorrectionWidget(ReflaoWidget):
         self.source.reset_choices()
 
     def _mode_changed(self, *_: Any) -> None:
-        self.params.mapping.enabled = self.params.mode.value == "guide_star"
+        from napari_reflao.network.spec import DEFAULT_MODELS
+
+        mode = self.params.mode.value
+        self.params.mapping.enabled = mode == "guide_star"
+        if self.params.model.value.strip() in ("", *DEFAULT_MODELS.values()):
+            self.params.model.value = DEFAULT_MODELS[mode]  # a default follows the mode
 
     @gui_slot
     def _on_model_ready(self, path: str) -> None:

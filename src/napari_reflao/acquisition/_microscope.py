@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from psygnal import Signal
 
+from napari_reflao._util import check_float
 from napari_reflao.acquisition._counts import FrameCounts, RigTiming
 from napari_reflao.acquisition._devices import (
     CameraSwitch,
@@ -143,8 +144,8 @@ class Microscope:
                 "camera (pass cameras=[...] or two_photon=...)"
             )
         for name, v in (("two_photon_frame_ms", two_photon_frame_ms), ("z_move_ms", z_move_ms)):
-            if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0 ms, got {v!r}")
+            if v is not None:
+                check_float(v, name, ge=0, unit="ms")
         self._two_photon_frame_ms = None if two_photon_frame_ms is None else float(
             two_photon_frame_ms)
         self._z_move_ms = float(z_move_ms)

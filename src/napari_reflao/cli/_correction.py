@@ -19,22 +19,10 @@ from napari_reflao.cli._common import (
     print_json,
     progress_wanted,
 )
+from napari_reflao.network.spec import DEFAULT_MODELS
 
 if TYPE_CHECKING:
     import argparse
-
-
-def register(subparsers: Any) -> None:
-    """Add ``reflao demo``, ``correct`` and ``calibrate`` to the ``reflao`` parser, in this order.
-
-    Parameters
-    ----------
-    subparsers
-        What ``add_subparsers()`` of the ``reflao`` parser returned.
-    """
-    _add_demo(subparsers)
-    _add_correct(subparsers)
-    _add_calibrate(subparsers)
 
 
 def _add_config_option(p: Any) -> None:
@@ -67,7 +55,8 @@ def _add_demo(subparsers: Any) -> None:
     p.add_argument("--guide-star", action="store_true",
                    help="guide stars and beads in agarose (network3) instead of a mirror")
     p.add_argument("--model", default=None, metavar="M",
-                   help="model file or shipped name (default network2, or network3)")
+                   help="model file or shipped name (default network2, or network3-range with "
+                        "--guide-star)")
     _add_config_option(p)
     p.add_argument("--z-offsets-um", type=finite_float, nargs="*", default=[-2.0, 0.0, 2.0],
                    metavar="Z", help="--method network: reflector positions whose predictions "
@@ -178,7 +167,8 @@ def _add_correct(subparsers: Any) -> None:
                    help="--method hybrid: the search of the blind modes (default curvature: "
                         "N+2 frames a round with a calibrated curvature)")
     p.add_argument("--model", default=None, metavar="M",
-                   help="model file or shipped name (default network2, or network3)")
+                   help="model file or shipped name (default network2, or network3-range with "
+                        "--guide-star)")
     p.add_argument("--guide-star", action="store_true",
                    help="guide-star mode: detection prediction mapped to the excitation path")
     p.add_argument("--mapping", choices=("point", "matrix", "mirror"), default="point",
@@ -361,7 +351,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             from napari_reflao.correction import Corrector, hybrid_correct
 
             corr = Corrector.from_model(
-                mic, args.model or ("network3" if args.guide_star else "network2"),
+                mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
             )
             hyb = hybrid_correct(corr, signal, z_offsets_um=args.z_offsets_um or None,
@@ -381,7 +371,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             # of them adds error (docs/correction.md): leave them, and say so
             modes = None if args.all_modes or mode != "mirror" else visible_modes(mode)
             corr = Corrector.from_model(
-                mic, args.model or ("network3" if args.guide_star else "network2"),
+                mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode=mode, mapping=args.mapping, matrix=matrix, modes=modes,
                 uncertainty_threshold=None if args.no_uncertainty_gate
                 else args.uncertainty_threshold,
@@ -586,3 +576,5 @@ def _calibration_text(args: argparse.Namespace, out: dict[str, Any]) -> str:
     ])
 
 
+COMMANDS = (_add_demo, _add_correct, _add_calibrate)
+"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""

@@ -31,18 +31,6 @@ if TYPE_CHECKING:
     import argparse
 
 
-def register(subparsers: Any) -> None:
-    """Add ``reflao simulate`` and ``reflao check`` to the ``reflao`` parser, in this order.
-
-    Parameters
-    ----------
-    subparsers
-        What ``add_subparsers()`` of the ``reflao`` parser returned.
-    """
-    _add_simulate(subparsers)
-    _add_check(subparsers)
-
-
 def _add_simulate(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "simulate",
@@ -297,3 +285,7 @@ def draw_from_args(args: argparse.Namespace) -> Any:
     if args.strength is None:
         raise ValueError("--spectra and --near-zero need --strength (e.g. log-uniform:0.05:3)")
     return Draw.parse(args.strength, args.spectra, args.near_zero or 0.0)
+
+
+COMMANDS = (_add_simulate, _add_check)
+"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""

@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="<command>")
     for group in _GROUPS:
-        group.register(subparsers)
+        for add_command in group.COMMANDS:
+            add_command(subparsers)
     for sub in subparsers.choices.values():
         # also after the command (`reflao train ... --debug`); SUPPRESS keeps the global value
         sub.add_argument(

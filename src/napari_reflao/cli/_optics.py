@@ -18,18 +18,6 @@ if TYPE_CHECKING:
     import argparse
 
 
-def register(subparsers: Any) -> None:
-    """Add ``reflao sensing`` and ``reflao stack`` to the ``reflao`` parser, in this order.
-
-    Parameters
-    ----------
-    subparsers
-        What ``add_subparsers()`` of the ``reflao`` parser returned.
-    """
-    _add_sensing(subparsers)
-    _add_stack(subparsers)
-
-
 def _add_sensing(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "sensing",
@@ -222,3 +210,5 @@ def _cmd_stack(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+COMMANDS = (_add_sensing, _add_stack)
+"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""

@@ -27,27 +27,13 @@ from napari_reflao.cli._common import (
     torch_device,
 )
 from napari_reflao.cli._data import add_draw_options, draw_from_args
+from napari_reflao.cli._uncertainty import add_train_uncertainty
 
 # the torch-free part of napari_reflao.network: the presets, without the networks
 from napari_reflao.network.spec import PRESET_KINDS, PRESETS
 
 if TYPE_CHECKING:
     import argparse
-
-
-def register(subparsers: Any) -> None:
-    """Add ``reflao train``, ``evaluate`` and ``train-uncertainty``, in this order.
-
-    Parameters
-    ----------
-    subparsers
-        What ``add_subparsers()`` of the ``reflao`` parser returned.
-    """
-    from napari_reflao.cli._uncertainty import add_train_uncertainty
-
-    _add_train(subparsers)
-    _add_evaluate(subparsers)
-    add_train_uncertainty(subparsers)
 
 
 def _add_train(subparsers: Any) -> None:
@@ -416,3 +402,5 @@ def _counted(batches: Any, total: int, progress: Any) -> Any:
         progress(min(done, total), total)
 
 
+COMMANDS = (_add_train, _add_evaluate, add_train_uncertainty)
+"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""

@@ -39,11 +39,12 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import replace
-from typing import Any
+from typing import Any, Generic, TypeVar, overload
 
 import numpy as np
 
 from napari_reflao._blas import one_blas_thread
+from napari_reflao._util import check_float
 from napari_reflao.devices._slm_sampler import _HalfSampler
 from napari_reflao.optics import (
     BeadField,
@@ -59,8 +60,43 @@ from napari_reflao.slm import SLMLayout, check_frame
 
 __all__ = ["SimulatedBench"]
 
+_T = TypeVar("_T")
+
 _SETTLE_BUCKETS = 32  # the settle fraction w is quantised to 1/32 for caching
 _DARK_POOL = 4  # pre-drawn dark frames per sensor shape (see SimulatedBench.sensor_image)
+
+
+class _Setting(Generic[_T]):
+    """A bench setting: read as is; set under the lock, then drop what was rendered with it.
+
+    ``model``: the forward model depends on it too (optics, imperfections); ``dark``: only the
+    pre-drawn dark frames do (the camera model). The value lives in ``_<name>``.
+    """
+
+    def __init__(self, doc: str, *, model: bool = False, dark: bool = False) -> None:
+        self.__doc__ = doc
+        self._model = model
+        self._dark = dark
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self._attr = f"_{name}"
+
+    @overload
+    def __get__(self, bench: None, owner: type) -> _Setting[_T]: ...
+    @overload
+    def __get__(self, bench: SimulatedBench, owner: type) -> _T: ...
+    def __get__(self, bench: SimulatedBench | None, owner: type) -> _T | _Setting[_T]:
+        if bench is None:
+            return self
+        return getattr(bench, self._attr)  # type: ignore[no-any-return]
+
+    def __set__(self, bench: SimulatedBench, value: _T) -> None:
+        with bench._lock:
+            setattr(bench, self._attr, value)
+            if self._dark:
+                bench._dark.clear()
+            else:
+                bench._invalidate(model=self._model)
 
 
 class SimulatedBench:
@@ -142,49 +178,14 @@ class SimulatedBench:
         self._tp_cache: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()
 
     # ------------------------------------------------------------------ configuration
-    @property
-    def params(self) -> OpticalParams:
-        """Optics and camera sampling."""
-        return self._params
-
-    @params.setter
-    def params(self, value: OpticalParams) -> None:
-        with self._lock:
-            self._params = value
-            self._invalidate(model=True)
-
-    @property
-    def imperfections(self) -> Imperfections:
-        """The bench's true imperfections (registrations of the halves, off-conjugate offset)."""
-        return self._imperfections
-
-    @imperfections.setter
-    def imperfections(self, value: Imperfections) -> None:
-        with self._lock:
-            self._imperfections = value
-            self._invalidate(model=True)
-
-    @property
-    def camera(self) -> CameraModel:
-        """Camera noise / exposure / digitisation model."""
-        return self._camera
-
-    @camera.setter
-    def camera(self, value: CameraModel) -> None:
-        with self._lock:
-            self._camera = value
-            self._dark.clear()
-
-    @property
-    def sample(self) -> Sample:
-        """The sample below the objective."""
-        return self._sample
-
-    @sample.setter
-    def sample(self, value: Sample) -> None:
-        with self._lock:
-            self._sample = value
-            self._invalidate(model=False)
+    params: _Setting[OpticalParams] = _Setting("Optics and camera sampling.", model=True)
+    imperfections: _Setting[Imperfections] = _Setting(
+        "The bench's true imperfections (registrations of the halves, off-conjugate offset).",
+        model=True,
+    )
+    camera: _Setting[CameraModel] = _Setting("Camera noise / exposure / digitisation model.",
+                                            dark=True)
+    sample: _Setting[Sample] = _Setting("The sample below the objective.")
 
     @property
     def beads(self) -> BeadField | None:
@@ -228,9 +229,7 @@ class SimulatedBench:
 
     @settle_ms.setter
     def settle_ms(self, value: float) -> None:
-        v = float(value)
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"settle_ms must be a finite number >= 0, got {value!r}")
+        v = check_float(value, "settle_ms", ge=0)
         with self._lock:
             self._settle_ms = v
 
@@ -474,9 +473,7 @@ class SimulatedBench:
             cam = self._camera
             if scale is None:
                 scale = self.auto_scale(intensity) if cam.exposure is None else cam.exposure
-            g = float(gain)
-            if not (math.isfinite(g) and g > 0):
-                raise ValueError(f"gain must be a finite number > 0, got {gain!r}")
+            g = check_float(gain, "gain", gt=0)
             model_cam = replace(
                 cam, exposure=float(scale) * g, photons_per_count=cam.photons_per_count / g
             )

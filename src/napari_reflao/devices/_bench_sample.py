@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from napari_reflao._util import check_float
 from napari_reflao.optics import Imperfections, Registration, Sample, parity_vector
 from napari_reflao.optics.spectra import SPECTRA, sample_aberration
 
@@ -133,9 +134,7 @@ def bench_sample(
     key = str(reflector).strip().lower()
     if key not in REFLECTORS:
         raise ValueError(f"reflector must be one of {list(REFLECTORS)}, got {reflector!r}")
-    scale = float(aberration_scale)
-    if not (math.isfinite(scale) and scale >= 0):
-        raise ValueError(f"aberration_scale must be a finite number >= 0, got {aberration_scale!r}")
+    scale = check_float(aberration_scale, "aberration_scale", ge=0)
     par = str(aberration_parity).strip().lower()
     if par not in ABERRATION_PARITIES:
         raise ValueError(

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymmcore_plus.experimental.unicore import HubDevice, SimpleCameraDevice
 
+from napari_reflao._util import check_float
 from napari_reflao.devices._bench import SimulatedBench
 from napari_reflao.devices._bench_sample import (
     REFLECTORS,
@@ -469,11 +470,7 @@ class _BenchCamera(_BenchUser, SimpleCameraDevice):
 
     def set_exposure(self, exposure: float) -> None:
         """Set the exposure (milliseconds, > 0)."""
-        v = float(exposure)
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(
-                f"{self._EXPOSURE_NAME} must be a finite number > 0 ms, got {exposure!r}"
-            )
+        v = check_float(exposure, self._EXPOSURE_NAME, gt=0, unit="ms")
         self._exposure_ms = v
         try:
             self.core.events.exposureChanged.emit(self.get_label(), v)
@@ -540,9 +537,7 @@ class SimulatedCamera(_BenchCamera):
 
     def set_gain(self, value: float) -> None:
         """Set the gain (dimensionless, > 0)."""
-        v = float(value)
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"Gain must be a finite number > 0, got {value!r}")
+        v = check_float(value, "Gain", gt=0)
         self._gain = v
         _emit(self, "Gain", v)
 

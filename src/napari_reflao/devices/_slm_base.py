@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymmcore_plus.experimental.unicore import SLMDevice
 
+from napari_reflao._util import check_float
 from napari_reflao.slm import SLMGeometry, SLMLayout, check_frame, check_grey_level
 
 if TYPE_CHECKING:
@@ -155,9 +156,7 @@ class ReflaoSLM(SLMDevice):
         core.events.propertyChanged.emit(self.get_label(), name, str(value))
 
     def _set_settle_ms(self, value: Any) -> None:
-        v = float(value)
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"SettleTime_ms must be a finite number >= 0, got {value!r}")
+        v = check_float(value, "SettleTime_ms", ge=0)
         self._settle_ms = v
         self._settle_changed(v)
         self._emit("SettleTime_ms", v)
@@ -239,9 +238,7 @@ class ReflaoSLM(SLMDevice):
 
     def set_exposure(self, interval_ms: float) -> None:
         """Store the SLM exposure (ms; illumination is not switched by this device)."""
-        v = float(interval_ms)
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"SLM exposure must be a finite number >= 0 ms, got {interval_ms!r}")
+        v = check_float(interval_ms, "SLM exposure", ge=0, unit="ms")
         self._exposure_ms = v
         try:
             self.core.events.SLMExposureChanged.emit(self.get_label(), v)

@@ -19,6 +19,7 @@ from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
 from napari_reflao.network.spec import (
+    DEFAULT_MODELS,
     FORMAT_VERSION,
     INPUT_NORMALISATIONS,
     PRESETS,
@@ -53,6 +54,7 @@ _LAZY = {
 
 __all__ = [
     "ARCHITECTURES",
+    "DEFAULT_MODELS",
     "FORMAT_VERSION",
     "INPUT_NORMALISATIONS",
     "PRESETS",

@@ -58,6 +58,7 @@ SHIPPED_MODELS: tuple[str, ...] = ("network2", "network3", "network2-range", "ne
 """Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
 
 
+
 class ModelFileError(ValueError):
     """A model file is missing, truncated, tampered with, or does not match what was asked for."""
 

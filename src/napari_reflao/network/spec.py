@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ARCHITECTURE_NAMES",
+    "DEFAULT_MODELS",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "INPUT_NORMALISATIONS",
@@ -36,6 +37,12 @@ __all__ = [
     "Preset",
     "spec_for_preset",
 ]
+
+DEFAULT_MODELS: dict[str, str] = {"mirror": "network2", "guide_star": "network3-range"}
+"""The shipped model each correction mode uses when none is named: where the benchmark says
+it corrects best (docs/benchmarks.md "Robustness"; network3-range is better than network3 in
+all 18 guide-star cells and makes no sample worse; the mirror's hybrid was measured with
+network2, and network2-range carries no uncertainty head yet)."""
 
 FORMAT_NAME = "napari-reflao-model"
 FORMAT_VERSION = 1

@@ -32,6 +32,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from napari_reflao._util import check_int
+
 if TYPE_CHECKING:
     from napari_reflao.optics.parameters import OpticalParams
 
@@ -59,14 +61,8 @@ class BeadField:
     margin_um: float = 8.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.count, bool) or not isinstance(self.count, (int, np.integer)) or (
-            self.count < 1
-        ):
-            raise ValueError(f"BeadField.count must be an integer >= 1, got {self.count!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or (
-            self.seed < 0
-        ):
-            raise ValueError(f"BeadField.seed must be an integer >= 0, got {self.seed!r}")
+        check_int(self.count, "BeadField.count", 1)
+        check_int(self.seed, "BeadField.seed", 0)
         if not (math.isfinite(self.margin_um) and self.margin_um >= 0):
             raise ValueError(f"BeadField.margin_um must be finite and >= 0, got {self.margin_um}")
 

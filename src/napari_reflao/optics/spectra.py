@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from napari_reflao._util import check_int
 from napari_reflao.optics.zernike import noll_to_nm, parity_vector
 
 __all__ = ["SPECTRA", "TISSUE_WEIGHTS", "sample_aberration", "spectrum_std"]
@@ -54,11 +55,8 @@ _SMOOTH_EXPONENT = -11.0 / 6.0
 
 
 def _check_n_modes(n_modes: object) -> int:
-    if isinstance(n_modes, (bool, np.bool_)) or not isinstance(n_modes, (int, np.integer)):
-        raise ValueError(f"n_modes must be an integer >= 4, got {n_modes!r}")
-    if n_modes < 4:
-        raise ValueError(f"n_modes must be >= 4 (piston, tip, tilt and defocus), got {n_modes}")
-    return int(n_modes)
+    why = "n_modes must be >= 4 (piston, tip, tilt and defocus), got {value}"
+    return check_int(n_modes, "n_modes", 4, below=why)
 
 
 def spectrum_std(spectrum: str, n_modes: int = 28) -> np.ndarray:

@@ -17,6 +17,7 @@ from math import factorial
 
 import numpy as np
 
+from napari_reflao._util import check_int
 from napari_reflao.optics.pupil import pupil_coordinates
 
 __all__ = [
@@ -33,11 +34,8 @@ __all__ = [
 
 
 def _check_j(j: int) -> int:
-    if isinstance(j, (bool, np.bool_)) or not isinstance(j, (int, np.integer)):
-        raise ValueError(f"Noll index j must be an integer >= 1, got {j!r}")
-    if j < 1:
-        raise ValueError(f"Noll index j must be >= 1 (Noll indices start at 1), got j={j}")
-    return int(j)
+    why = "Noll index j must be >= 1 (Noll indices start at 1), got j={value}"
+    return check_int(j, "Noll index j", 1, below=why)
 
 
 @lru_cache(maxsize=4096)
