@@ -29,7 +29,7 @@ def add_train_uncertainty(subparsers: Any) -> None:
             "Train a small variance head on the penultimate features of a frozen network with "
             "a Gaussian negative log-likelihood of its errors on fresh simulated samples (the "
             "optics recorded in the model, strengths log-uniform over --rms-range), fit one "
-            "temperature on a calibration split so that 68 %% of its errors fall within +/- "
+            "temperature on a calibration split so that 68 % of its errors fall within +/- "
             "sigma, and report the coverage on a held-out split overall and per strength bin. "
             "Writes OUT/uncertainty.safetensors + uncertainty.json, OUT/uncertainty-report.json "
             "and, with --attach, the head into the model directory (load_model then attaches "
