@@ -51,6 +51,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from napari_reflao._util import check_float, check_int
 from napari_reflao.optics.spectra import SPECTRA, sample_aberration
 
 if TYPE_CHECKING:
@@ -76,19 +77,15 @@ _BASE_RAD = 1.5 * math.pi  # first (largest) element of the harmonic sequence, r
 def _check_n_modes(n_modes: object) -> int:
     if isinstance(n_modes, (bool, np.bool_)) or not isinstance(n_modes, (int, np.integer)):
         raise ValueError(f"n_modes must be an integer >= 2 (piston plus one mode), got {n_modes!r}")
-    if n_modes < 2:
-        raise ValueError(f"n_modes must be >= 2 (piston plus at least one mode), got {n_modes}")
-    return int(n_modes)
+    why = "n_modes must be >= 2 (piston plus at least one mode), got {value}"
+    return check_int(n_modes, "n_modes", 2, below=why)
 
 
 def _check_scale(scale: object) -> float:
     try:
-        s = float(scale)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
+        return check_float(scale, "scale", ge=0)
+    except (TypeError, ValueError):  # also what float() raises: the same message
         raise ValueError(f"scale must be a finite number >= 0, got {scale!r}") from None
-    if not (math.isfinite(s) and s >= 0.0):
-        raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
-    return s
 
 
 def _check_coupling(coupling: object) -> float:
@@ -104,11 +101,7 @@ def _check_coupling(coupling: object) -> float:
 
 
 def _check_count(value: object, name: str) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value}")
-    return int(value)
+    return check_int(value, name, 0, below=f"{name} must be >= 0, got {{value}}")
 
 
 def _check_kind(kind: object) -> str:
@@ -391,6 +384,19 @@ def _check_draw(draw: object, n_modes: int) -> Draw:
     return draw
 
 
+def _check_args(
+    kind: object, seed: object, counts: Mapping[str, object], n_modes: object, scale: object,
+    coupling: object, draw: object,
+) -> tuple[str, int, list[int], int, float, float, Draw]:
+    """The checked arguments of a draw, in this order; ``counts``: further integers ``>= 0``."""
+    kind = _check_kind(kind)
+    seed = _check_count(seed, "seed")
+    checked = [_check_count(value, name) for name, value in counts.items()]
+    n = _check_n_modes(n_modes)
+    s, c = _check_scale(scale), _check_coupling(coupling)
+    return kind, seed, checked, n, s, c, _check_draw(draw, n)
+
+
 def _sample_rng(seed: int, index: int) -> np.random.Generator:
     """Generator of sample ``index``: the ``index``-th spawned child of ``SeedSequence(seed)``."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
@@ -439,13 +445,9 @@ def _draw_one(
     draw: Draw | None,
 ) -> tuple[np.ndarray, tuple[str, ...]]:
     """Sample ``index`` and the spectrum of each drawn path (exc first)."""
-    kind = _check_kind(kind)
-    seed = _check_count(seed, "seed")
-    index = _check_count(index, "index")
-    n_modes = _check_n_modes(n_modes)
-    s = _check_scale(scale)
-    c = _check_coupling(coupling)
-    d = _check_draw(draw, n_modes)
+    kind, seed, (index,), n_modes, s, c, d = _check_args(
+        kind, seed, {"index": index}, n_modes, scale, coupling, draw
+    )
     rng = _sample_rng(seed, index)
     out = np.zeros((2, n_modes))
     if kind == "independent":
@@ -502,14 +504,9 @@ def _draw_many(
     kind: str, seed: int, start: int, count: int, n_modes: int, scale: float, coupling: float,
     draw: Draw | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    kind = _check_kind(kind)
-    seed = _check_count(seed, "seed")
-    start = _check_count(start, "start")
-    count = _check_count(count, "count")
-    n_modes = _check_n_modes(n_modes)
-    s = _check_scale(scale)
-    c = _check_coupling(coupling)
-    d = _check_draw(draw, n_modes)
+    kind, seed, (start, count), n_modes, s, c, d = _check_args(
+        kind, seed, {"start": start, "count": count}, n_modes, scale, coupling, draw
+    )
     out = np.empty((count, 2, n_modes))
     names = np.empty((count, 2), dtype=object)
     for k in range(count):

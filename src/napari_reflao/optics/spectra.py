@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from napari_reflao._util import check_int
+from napari_reflao._util import check_float, check_int
 from napari_reflao.optics.zernike import noll_to_nm, parity_vector
 
 __all__ = ["SPECTRA", "TISSUE_WEIGHTS", "sample_aberration", "spectrum_std"]
@@ -146,9 +146,6 @@ def sample_aberration(
 
 def _check_rms(rms_rad: Any) -> float:
     try:
-        v = float(rms_rad)
-    except (TypeError, ValueError):
+        return check_float(rms_rad, "rms_rad", ge=0)
+    except (TypeError, ValueError):  # also what float() raises: the same message
         raise ValueError(f"rms_rad must be a finite number >= 0, got {rms_rad!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"rms_rad must be a finite number >= 0, got {rms_rad!r}")
-    return v
