@@ -99,8 +99,9 @@ def test_the_demo_reports_its_steps(untrained, tmp_path, capsys, monkeypatch):
     assert "demo: " in err and "/5 [" in err  # a bar on a terminal, on stderr
 
 
-def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_path,
-                                                                monkeypatch):
+@pytest.fixture
+def saved_figures(monkeypatch):
+    """Every matplotlib figure saved during the test, in order."""
     from matplotlib.figure import Figure
 
     figures: list[Figure] = []
@@ -111,8 +112,13 @@ def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_pa
         return savefig(self, *args, **kwargs)
 
     monkeypatch.setattr(Figure, "savefig", keep)
+    return figures
+
+
+def test_the_demo_figure_has_a_colour_bar_and_a_peak_per_image(untrained, tmp_path,
+                                                                saved_figures):
     run_demo(method="network", seed=1, model=str(untrained), out=tmp_path, z_offsets_um=())
-    (fig,) = figures
+    (fig,) = saved_figures
     images = [ax for ax in fig.axes if ax.get_images() and ax.get_label() != "<colorbar>"]
     bars = [ax for ax in fig.axes if ax.get_label() == "<colorbar>"]
     assert len(images) == 4 and len(bars) == 4
@@ -172,19 +178,9 @@ def test_reflao_demo_meets_the_target_on_its_default_seed_and_says_so(tmp_path, 
 
 
 def test_the_demo_figure_counts_every_frame_the_instrument_took(untrained, tmp_path,
-                                                               monkeypatch):
-    from matplotlib.figure import Figure
-
-    figures: list[Figure] = []
-    savefig = Figure.savefig
-
-    def keep(self, *args, **kwargs):
-        figures.append(self)
-        return savefig(self, *args, **kwargs)
-
-    monkeypatch.setattr(Figure, "savefig", keep)
+                                                               saved_figures):
     res = run_demo(seed=1, model=str(untrained), out=tmp_path, z_offsets_um=(), method="network")
-    (fig,) = figures
+    (fig,) = saved_figures
     head = fig.get_suptitle()
     assert "network correction" in head
     assert f"{res.frames_used} camera + {res.two_photon_frames} two-photon frames" in head

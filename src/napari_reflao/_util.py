@@ -59,6 +59,13 @@ def check_float(
     return v
 
 
+def refuse_unknown_keys(d: Any, names: Any, what: str) -> None:
+    """Raise ``ValueError("unknown <what> keys: a, b")`` for keys of ``d`` not in ``names``."""
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"unknown {what} keys: {', '.join(unknown)}")
+
+
 def to_plain(obj: Any, *, nonfinite: str = "string") -> Any:
     """Plain JSON data (dicts, lists, numbers, strings) from dataclasses and numpy values.
 

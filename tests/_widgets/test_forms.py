@@ -54,9 +54,6 @@ SHARED = [
     ("calibration", "model", "calibrate", "--model", None),
     ("calibration", "n_modulations", "calibrate", "--modulations", None),
 ]
-# where the CLI checks less than the API; empty: every shared limit agrees (an entry fails the
-# test once the CLI agrees, so that this list cannot go stale)
-CLI_DISAGREES: dict[tuple[str, str], str] = {}
 PARAMS = {
     "training": _forms.training_params, "dataset": _forms.dataset_params,
     "correction": _forms.correction_params, "centring": _forms.centring_params,
@@ -125,13 +122,8 @@ def test_cli_api_and_gui_agree(core, qtbot, form, name, command, flag, cli_none)
     assert p.accepts(gui.max) and (p.accepts(gui.min) or gui.min == p.off)
     good, bad = _probes(p)
     assert all(p.accepts(v) for v in good) and not any(p.accepts(v) for v in bad)
-    reason = CLI_DISAGREES.get((command, flag))
     cli_ok = all(_cli_accepts(option, v) for v in good) and not any(
         _cli_accepts(option, v) for v in bad if v != cli_none)
-    if reason is not None:
-        if cli_ok:
-            pytest.fail(f"{flag} agrees now: remove it from CLI_DISAGREES ({reason})")
-        pytest.xfail(reason)
     assert cli_ok, f"{flag}: the CLI's limits differ from the API's ({good} / {bad})"
 
 

@@ -51,7 +51,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from napari_reflao._util import check_float, check_int
+from napari_reflao._util import check_float, check_int, refuse_unknown_keys
 from napari_reflao.optics.spectra import SPECTRA, sample_aberration
 
 if TYPE_CHECKING:
@@ -344,10 +344,9 @@ class Draw:
         """Inverse of :meth:`to_plain`; ``None`` (from before draws existed) is the recipe."""
         if d is None:
             return cls()
-        names = {"strength", "low_rad", "high_rad", "near_zero", "near_zero_rad", "spectra"}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown Draw keys: {', '.join(unknown)}")
+        refuse_unknown_keys(
+            d, {"strength", "low_rad", "high_rad", "near_zero", "near_zero_rad", "spectra"}, "Draw"
+        )
         dd = dict(d)
         if "spectra" in dd:
             dd["spectra"] = tuple(dd["spectra"])

@@ -11,7 +11,7 @@ import os
 from dataclasses import asdict, dataclass, field, fields
 from typing import TYPE_CHECKING, Any
 
-from napari_reflao._util import check_int
+from napari_reflao._util import check_int, refuse_unknown_keys
 from napari_reflao.network import PRESETS
 
 if TYPE_CHECKING:
@@ -192,10 +192,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict` (unknown keys are refused)."""
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys: {', '.join(unknown)}")
+        refuse_unknown_keys(d, {f.name for f in fields(cls)}, "TrainConfig")
         d = dict(d)
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
