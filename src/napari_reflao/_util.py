@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_float", "check_int", "from_plain", "sha256_file", "to_plain"]
+__all__ = ["check_fields", "check_float", "check_int", "from_plain", "sha256_file", "to_plain"]
 
 _NONFINITE = ("inf", "-inf", "nan")
 
@@ -57,6 +57,21 @@ def check_float(
         bound += f" {unit}" if unit else ""
         raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
     return v
+
+
+def check_fields(obj: Any, *names: str, gt: float | None = None, ge: float | None = None) -> None:
+    """Refuse fields of a dataclass that are not finite numbers ``> gt`` (or ``>= ge``).
+
+    A field must be an ``int`` or ``float`` (not a bool); the message names the class and the
+    field: ``"OpticalParams.na must be a finite number > 0, got 0"``.
+    """
+    bound = f" > {gt:g}" if gt is not None else f" >= {ge:g}" if ge is not None else ""
+    for name in names:
+        v = getattr(obj, name)
+        number = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not (number and (gt is None or v > gt) and (ge is None or v >= ge)):
+            what = f"{type(obj).__name__}.{name}"
+            raise ValueError(f"{what} must be a finite number{bound}, got {v!r}")
 
 
 def refuse_unknown_keys(d: Any, names: Any, what: str) -> None:

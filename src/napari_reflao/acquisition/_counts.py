@@ -20,18 +20,12 @@ it: milliseconds, next to hundreds of ms of two-photon frames.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from napari_reflao._util import check_fields
+
 __all__ = ["FrameCounts", "RigTiming"]
-
-
-def _non_negative(obj: Any, *names: str) -> None:
-    for name in names:
-        v = getattr(obj, name)
-        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number >= 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -58,7 +52,9 @@ class RigTiming:
     z_move_ms: float = 20.0
 
     def __post_init__(self) -> None:
-        _non_negative(self, "settle_ms", "camera_exposure_ms", "two_photon_frame_ms", "z_move_ms")
+        check_fields(
+            self, "settle_ms", "camera_exposure_ms", "two_photon_frame_ms", "z_move_ms", ge=0
+        )
 
     def to_dict(self) -> dict[str, float]:
         """Plain dict (milliseconds)."""

@@ -328,6 +328,28 @@ def add_simulator_options(p: Any, when: str, camera_default: str = "192") -> Non
                    help=f"{when}no camera noise (default: photon and read noise)")
 
 
+def add_layer_options(p: Any, scale_help: str, reflector: str) -> None:
+    """Add ``--seed --scale --layer-distance-um``: a seeded random layer above a reflector.
+
+    The layer is the paper's recipe times ``--scale`` (default 0.25), ``--layer-distance-um``
+    (default 500 micrometres) above the reflector; ``--seed`` (default 0) draws it.
+
+    Parameters
+    ----------
+    p
+        The subcommand's parser.
+    scale_help
+        The help of ``--scale`` before ``(default 0.25)``.
+    reflector
+        What the help calls the reflector (``"mirror"``).
+    """
+    p.add_argument("--seed", type=int, default=0, metavar="K", help="sample seed (default 0)")
+    p.add_argument("--scale", type=float_at_least(0), default=0.25, metavar="S",
+                   help=f"{scale_help} (default 0.25)")
+    p.add_argument("--layer-distance-um", type=float_above(0), default=500.0, metavar="L",
+                   help=f"layer distance above the {reflector}, micrometres (default 500)")
+
+
 def simulator_parts(args: argparse.Namespace) -> dict[str, Any]:
     """The forward model's parts from ``--pupil-size --camera-size --ideal --noiseless``.
 

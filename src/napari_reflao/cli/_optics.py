@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 from napari_reflao.cli._common import (
     EXIT_OK,
+    add_layer_options,
     command_record,
     finite_float,
     float_above,
@@ -117,11 +118,7 @@ def _add_stack(subparsers: Any) -> None:
             "the excitation Strehl ratio and two-photon signal and writes a figure."
         ),
     )
-    p.add_argument("--seed", type=int, default=0, metavar="K", help="sample seed (default 0)")
-    p.add_argument("--scale", type=float_at_least(0), default=0.25, metavar="S",
-                   help="strength of the paper's recipe for the layer (default 0.25)")
-    p.add_argument("--layer-distance-um", type=float_above(0), default=500.0, metavar="L",
-                   help="layer distance above the mirror, micrometres (default 500)")
+    add_layer_options(p, "strength of the paper's recipe for the layer", "mirror")
     p.add_argument("--pupil-size", type=int, default=128, metavar="N",
                    help="pupil grid in pixels (default 128; 384-512 for --scale 1)")
     p.add_argument("--ideal", action="store_true",

@@ -93,13 +93,25 @@ def _check_positive(name: str, v: float) -> float:
     return v
 
 
+def _bias_and_cap(bias_rad: float, max_step_rad: float | None) -> tuple[float, float]:
+    """The checked probe bias and largest step per mode (default twice the bias), radians."""
+    b = _check_positive("bias_rad", bias_rad)
+    return b, (2 * b if max_step_rad is None else _check_positive("max_step_rad", max_step_rad))
+
+
 class _Counter:
-    """Counts calls of ``measure``; refuses non-finite or non-positive metrics for the log."""
+    """Counts calls of ``measure``, keeps a search's centres and times it, for its result.
+
+    Refuses non-finite metrics; :meth:`log` floors non-positive ones.
+    """
 
     def __init__(self, measure: Callable[[np.ndarray], float]) -> None:
         self.measure = measure
         self.count = 0
         self.floor = 0.0
+        self.t0 = time.perf_counter()
+        self.history: list[np.ndarray] = []
+        self.metrics: list[float] = []
 
     def __call__(self, c: np.ndarray) -> float:
         self.count += 1
@@ -107,6 +119,24 @@ class _Counter:
         if not math.isfinite(v):
             raise ValueError(f"the metric returned {v}; it must be a finite number")
         return v
+
+    def first(self, c: np.ndarray) -> float:
+        """Measure and keep the starting point ``c``; the log's floor: a millionth of its metric."""
+        v = self(c)
+        self.floor = max(abs(v), 1e-12) * 1e-6
+        self.keep(c, v)
+        return v
+
+    def keep(self, c: np.ndarray, metric: float) -> None:
+        """Record the centre ``c`` (and its metric) after a round or cycle."""
+        self.history.append(c.copy())
+        self.metrics.append(metric)
+
+    def result(self, c: np.ndarray, metric: float) -> SensorlessResult:
+        """The search's result: correction ``c``, its metric, every frame counted."""
+        return SensorlessResult(correction_rad=c, metric=metric, measurements=self.count,
+                                history=np.array(self.history), metric_history=self.metrics,
+                                elapsed_s=time.perf_counter() - self.t0)
 
     def log(self, v: float) -> float:
         return math.log(max(v, self.floor))
@@ -232,16 +262,12 @@ def curvature_sensorless(
     """
     mode_list = _distinct_modes(n_modes, modes)
     k = _curvatures(curvature, n_modes, mode_list)
-    b = _check_positive("bias_rad", bias_rad)
-    cap = 2 * b if max_step_rad is None else _check_positive("max_step_rad", max_step_rad)
+    b, cap = _bias_and_cap(bias_rad, max_step_rad)
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
     c = _start(n_modes, start_rad)
-    t0 = time.perf_counter()
     m = _Counter(measure)
-    centre = m(c)
-    m.floor = max(abs(centre), 1e-12) * 1e-6
-    history, metrics = [c.copy()], [centre]
+    centre = m.first(c)
     scale = 1.0
     last_step = np.zeros(n_modes)
     for r in range(rounds):
@@ -277,11 +303,8 @@ def curvature_sensorless(
             step[j - 1] = float(np.clip(x, -cap, cap))
         c, centre = _accept(m, c, centre, step, max_measurements)
         last_step = step
-        history.append(c.copy())
-        metrics.append(centre)
-    return SensorlessResult(correction_rad=c, metric=centre, measurements=m.count,
-                            history=np.array(history), metric_history=metrics,
-                            elapsed_s=time.perf_counter() - t0)
+        m.keep(c, centre)
+    return m.result(c, centre)
 
 
 def model_sensorless(
@@ -323,22 +346,18 @@ def model_sensorless(
     """
     mode_list = _distinct_modes(n_modes, modes)
     k = _curvatures(curvature, n_modes, mode_list)
-    b = _check_positive("bias_rad", bias_rad)
-    cap = 2 * b if max_step_rad is None else _check_positive("max_step_rad", max_step_rad)
+    b, cap = _bias_and_cap(bias_rad, max_step_rad)
     trust = 3 * b if trust_rad is None else _check_positive("trust_rad", trust_rad)
     n = len(mode_list)
     if max_measurements < 3:
         raise ValueError(f"max_measurements must be >= 3, got {max_measurements}")
     c = _start(n_modes, start_rad)
-    t0 = time.perf_counter()
     m = _Counter(measure)
-    centre = m(c)
-    m.floor = max(abs(centre), 1e-12) * 1e-6
+    centre = m.first(c)
     idx = np.array(mode_list) - 1
     kk = k[idx]
     points: list[np.ndarray] = [c[idx].copy()]
     values: list[float] = [m.log(centre)]
-    history, metrics = [c.copy()], [centre]
     cycle = 0
     while m.count < max_measurements:
         delta = b if cycle % 2 == 0 else -b
@@ -367,9 +386,6 @@ def model_sensorless(
         values.append(m.log(trial))
         if trial > centre:
             c, centre = trial_c, trial
-        history.append(c.copy())
-        metrics.append(centre)
+        m.keep(c, centre)
         cycle += 1
-    return SensorlessResult(correction_rad=c, metric=centre, measurements=m.count,
-                            history=np.array(history), metric_history=metrics,
-                            elapsed_s=time.perf_counter() - t0)
+    return m.result(c, centre)

@@ -39,7 +39,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import replace
-from typing import Any, Generic, TypeVar, overload
+from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 
 import numpy as np
 
@@ -58,12 +58,33 @@ from napari_reflao.optics import (
 )
 from napari_reflao.slm import SLMLayout, check_frame
 
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
 __all__ = ["SimulatedBench"]
 
 _T = TypeVar("_T")
 
 _SETTLE_BUCKETS = 32  # the settle fraction w is quantised to 1/32 for caching
 _DARK_POOL = 4  # pre-drawn dark frames per sensor shape (see SimulatedBench.sensor_image)
+_RENDERS_KEPT = 4  # renders per cache (frame, configuration, settle bucket), oldest dropped
+
+
+def _cached(
+    cache: OrderedDict[tuple[int, int, int], np.ndarray],
+    key: tuple[int, int, int],
+    render: Callable[[], np.ndarray],
+) -> np.ndarray:
+    """The render of ``key`` from ``cache``, or ``render()`` made read-only and kept."""
+    hit = cache.get(key)
+    if hit is not None:
+        return hit
+    out = render()
+    out.setflags(write=False)
+    cache[key] = out
+    while len(cache) > _RENDERS_KEPT:
+        cache.popitem(last=False)
+    return out
 
 
 class _Setting(Generic[_T]):
@@ -394,19 +415,16 @@ class SimulatedBench:
         )
 
     def _intensity_for(self, version: int, bucket: int, w: float) -> np.ndarray:
-        key = (version, self._config_version, bucket)
-        hit = self._cache.get(key)
-        if hit is not None:
-            return hit
-        m = self.model
-        exc, det = self._fields(w)
-        with one_blas_thread():  # one stack: small products (see napari_reflao._blas)
-            stack: np.ndarray = m.to_numpy(m.intensity_stack_from_fields(exc, det, self._sample))[0]
-        stack.setflags(write=False)
-        self._cache[key] = stack
-        while len(self._cache) > 4:
-            self._cache.popitem(last=False)
-        return stack
+        def render() -> np.ndarray:
+            m = self.model
+            exc, det = self._fields(w)
+            with one_blas_thread():  # one stack: small products (see napari_reflao._blas)
+                stack: np.ndarray = m.to_numpy(
+                    m.intensity_stack_from_fields(exc, det, self._sample)
+                )[0]
+            return stack
+
+        return _cached(self._cache, (version, self._config_version, bucket), render)
 
     def intensity(self, now_s: float | None = None) -> np.ndarray:
         """Normalised camera intensities ``(P, M, M)`` of the displayed frame at ``now_s``.
@@ -561,23 +579,20 @@ class SimulatedBench:
         """
         with self._lock:
             bucket = self._bucket(self.settle_fraction(now_s))
+
+            def render() -> np.ndarray:
+                m = self.model
+                exc, _ = self._get_samplers()
+                w = self._bucket_weight(bucket)
+                field = exc.field(self._current) if w >= 1.0 else exc.blended_field(
+                    self._previous, self._current, w)
+                with one_blas_thread():  # one frame: small products (see napari_reflao._blas)
+                    e = m.to_numpy(m.excitation_field_from_field(field, self._sample))[0]
+                intensity: np.ndarray = (e.real**2 + e.imag**2).astype(np.float32)
+                return intensity
+
             key = (self._frame_version, self._config_version, bucket)
-            hit = self._tp_cache.get(key)
-            if hit is not None:
-                return hit
-            m = self.model
-            exc, _ = self._get_samplers()
-            w = self._bucket_weight(bucket)
-            field = exc.field(self._current) if w >= 1.0 else exc.blended_field(
-                self._previous, self._current, w)
-            with one_blas_thread():  # one frame: small products (see napari_reflao._blas)
-                e = m.to_numpy(m.excitation_field_from_field(field, self._sample))[0]
-            out = (e.real**2 + e.imag**2).astype(np.float32)
-            out.setflags(write=False)
-            self._tp_cache[key] = out
-            while len(self._tp_cache) > 4:
-                self._tp_cache.popitem(last=False)
-            return out
+            return _cached(self._tp_cache, key, render)
 
     def two_photon_expected(self, now_s: float | None = None) -> np.ndarray:
         """Expected two-photon frame per unit brightness, ``(2N, 2N)`` float64.

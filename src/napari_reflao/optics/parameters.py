@@ -17,18 +17,12 @@ from typing import Literal
 
 import numpy as np
 
+from napari_reflao._util import check_fields
 from napari_reflao.optics.pupil import Registration
 
 __all__ = ["CameraModel", "Imperfections", "OpticalParams", "Registration", "Sample"]
 
 Reflector = Literal["mirror", "point", "bead"]
-
-
-def _finite_positive(obj: object, *names: str) -> None:
-    for name in names:
-        v = getattr(obj, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -69,7 +63,7 @@ class OpticalParams:
     pinhole_diameter: float | None = None
 
     def __post_init__(self) -> None:
-        _finite_positive(self, "wavelength_um", "na", "n_immersion", "camera_pitch")
+        check_fields(self, "wavelength_um", "na", "n_immersion", "camera_pitch", gt=0)
         if self.na >= self.n_immersion:
             raise ValueError(
                 f"na ({self.na}) must be smaller than n_immersion ({self.n_immersion})"
@@ -91,7 +85,7 @@ class OpticalParams:
             raise ValueError(f"defocus_planes_rad must be finite numbers, got {planes}")
         object.__setattr__(self, "defocus_planes_rad", planes)
         if self.pinhole_diameter is not None:
-            _finite_positive(self, "pinhole_diameter")
+            check_fields(self, "pinhole_diameter", gt=0)
 
     @property
     def focal_period(self) -> float:
@@ -150,7 +144,7 @@ class Imperfections:
     def __post_init__(self) -> None:
         if not math.isfinite(self.exc_slm_offset_mm):
             raise ValueError("Imperfections.exc_slm_offset_mm must be finite")
-        _finite_positive(self, "slm_pupil_radius_mm", "beam_fill")
+        check_fields(self, "slm_pupil_radius_mm", "beam_fill", gt=0)
         if self.beam_fill < 1.0:
             raise ValueError(
                 f"Imperfections.beam_fill must be >= 1 pupil radius, got {self.beam_fill}"
@@ -220,8 +214,8 @@ class CameraModel:
 
     def __post_init__(self) -> None:
         if self.exposure is not None:
-            _finite_positive(self, "exposure")
-        _finite_positive(self, "auto_level_counts", "photons_per_count")
+            check_fields(self, "exposure", gt=0)
+        check_fields(self, "auto_level_counts", "photons_per_count", gt=0)
         if not (0 < self.auto_level_counts <= 255):
             raise ValueError(f"auto_level_counts must be in (0, 255], got {self.auto_level_counts}")
         for name in ("read_noise_counts", "background_counts"):
@@ -300,7 +294,7 @@ class Sample:
             raise ValueError(f"Sample.layer_distance_um must be > 0 (or None), got {d}")
         if self.emission_order not in (1, 2):
             raise ValueError(f"Sample.emission_order must be 1 or 2, got {self.emission_order}")
-        _finite_positive(self, "bead_diameter_um")
+        check_fields(self, "bead_diameter_um", gt=0)
         gx, gy = self.guide_star_um
         if not (math.isfinite(gx) and math.isfinite(gy)):
             raise ValueError("Sample.guide_star_um must be finite")
