@@ -282,3 +282,24 @@ def test_the_hybrid_with_the_shipped_network_corrects_what_a_mirror_hides(capsys
     assert out["two_photon_frames"] == out["measurements"] + 2  # the search and two guards
     assert out["search_modes"] == [7, 8, 9, 10, 16, 17, 18, 19, 20, 21]
     assert out["rig_time_s"] > 0.1 * out["two_photon_frames"]
+
+
+def test_a_closed_loop_watching_the_signal_counts_its_frames_and_never_keeps_a_drop(capsys):
+    argv = ["correct", "--guide-star", "--sample-seed", "2", "--closed-loop", "2",
+            "--watch-signal", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    h = out["signal_history"]
+    assert len(h) == out["iterations"] + 1 and h == sorted(h)
+    assert out["two_photon_frames"] == out["signal_measurements"] >= 2
+    assert out["stopped_by"] in ("iterations", "residual", "signal")
+    assert out["two_photon_after"] >= out["two_photon_before"]
+
+
+def test_watch_signal_is_for_a_closed_loop_on_a_rig_with_a_two_photon_detector(tmp_path,
+                                                                                capsys):
+    assert main(["correct", "--watch-signal"]) == 2
+    assert "--watch-signal watches a closed loop" in capsys.readouterr().err
+    cfg = _config_without_two_photon(tmp_path)
+    assert main(["correct", "--closed-loop", "2", "--watch-signal", "--config", str(cfg)]) == 2
+    assert "--watch-signal needs a two-photon detector in the config" in capsys.readouterr().err

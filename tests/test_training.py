@@ -251,6 +251,28 @@ def test_fine_tuning_refuses_a_model_of_another_shape(defocus_data, tmp_path):
         _run(_config(init_from=str(tmp_path / "missing")), defocus_data, tmp_path / "c")
 
 
+def test_fine_tuning_may_start_from_a_model_of_another_data_kind(defocus_data, tmp_path):
+    # network1 (independent paths) from network2 weights (coupled paths): the same network,
+    # the same exc + det outputs; the lineage records what the weights were trained on
+    d = defocus_data
+
+    def data(kind):
+        return ArraySource(d.images, d.coefficients, kind, val_fraction=0.2, seed=0)
+
+    coupled = _run(_config(preset="network2", epochs=1, steps_per_epoch=2), data("coupled"),
+                   tmp_path / "n2")
+    tuned = _run(_config(preset="network1", epochs=1, steps_per_epoch=2,
+                         init_from=str(coupled.model_path)), data("independent"), tmp_path / "n1")
+    spec = load_model(tuned.model_path)[1]
+    assert spec.kind == "independent"
+    assert spec.training["init"]["preset"] == "network2"
+    # a model with other outputs still does not fit
+    detection = _run(_config(epochs=1, steps_per_epoch=1), d, tmp_path / "n3")
+    with pytest.raises(ValueError, match=r"cannot start from .*outputs"):
+        _run(_config(preset="network1", init_from=str(detection.model_path)),
+             data("independent"), tmp_path / "bad")
+
+
 def test_preset_and_data_kind_must_agree(defocus_data, tmp_path):
     with pytest.raises(ValueError, match="preset network1 trains on 'independent' data"):
         _run(_config(preset="network1"), defocus_data, tmp_path / "run")

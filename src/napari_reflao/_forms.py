@@ -293,6 +293,10 @@ def correction_params() -> list[Param]:
                   help="fraction of the prediction applied, in (0, 1.5]"),
         arg_param(Corrector.closed_loop, "max_iterations", label="Iterations", min=1,
                   widget={"max": 100}, help="closed loop: at most this many corrections"),
+        Param("watch_signal", bool, False, label="watch the two-photon signal",  # --watch-signal
+              help="closed loop: one two-photon frame before the loop and after every update; "
+                   "an update that lowers the signal is taken back and ends the loop (needs a "
+                   "two-photon detector)"),
         arg_param(Corrector.apply, "detection", label="correct detection too",
                   help="Apply: also correct the detection half. The closed loop always corrects "
                        "it in mirror mode with a network that predicts it (network 1/2), so that "

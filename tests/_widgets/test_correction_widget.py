@@ -62,6 +62,25 @@ def test_closed_loop_runs_and_reports_the_residuals(aberrated, tiny_models, qtbo
     np.testing.assert_allclose(w.rig.exc_rad[1:], w.loop_result.correction_rad[1:])
 
 
+def test_a_closed_loop_can_watch_the_two_photon_signal(aberrated, tiny_models, qtbot, wait_idle,
+                                                       errors):
+    aberrated.setProperty("Bench", "Reflector", "Beads on mirror")  # what fluoresces
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.max_iterations.value = 2
+    w.params.watch_signal.value = True
+    w.loop_button.clicked.emit(True)
+    wait_idle(w)
+    assert not errors
+    loop = w.loop_result
+    h = loop.signal_history
+    assert len(h) == loop.iterations + 1 and h == sorted(h)
+    assert loop.signal_measurements >= 2 and "two-photon signal" in w.status.text()
+    # the frames table counts the signal's frames
+    assert w.metrics.item(4, 1).text() == str(loop.signal_measurements)
+
+
 def test_guide_star_mode_uses_the_detection_network(aberrated, tiny_models, qtbot, wait_idle,
                                                     errors):
     w = CorrectionWidget(mmcore=aberrated)

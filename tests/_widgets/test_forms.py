@@ -50,6 +50,7 @@ SHARED = [
     ("dataset", "backend", "simulate", "--backend", "direct"),
     ("correction", "mapping", "correct", "--mapping", None),
     ("correction", "method", "demo", "--method", None),
+    ("correction", "watch_signal", "correct", "--watch-signal", None),
     ("centring", "half", "calibrate", "--half", None),
     ("calibration", "model", "calibrate", "--model", None),
     ("calibration", "n_modulations", "calibrate", "--modulations", None),

@@ -74,6 +74,46 @@ def test_closed_loop_converges_and_stops_when_the_residual_stops_falling():
     assert res.iterations < 10 and res.stacks_used == len(res.residual_rms_rad)
 
 
+def _true_signal(scope):
+    """A two-photon-like figure of merit of what the scope shows: exp(-residual variance)."""
+    return lambda: float(np.exp(-np.sum((scope.sample_exc + scope.exc)[1:] ** 2)))
+
+
+class MisreadingScope(FakeScope):
+    """A network that reads a stack unlike its training data wrongly: it sees the aberration with
+    the wrong sign however the SLM is set, so its predicted residual never grows."""
+
+    def predictor(self, stacks):
+        return {"exc": np.tile(-self.sample_exc, (len(stacks), 1)), "det": None}
+
+
+def test_a_loop_watching_the_signal_takes_back_an_update_that_lowers_it():
+    scope = MisreadingScope(aberration())
+    blind = Corrector(scope, scope.predictor, n_modes=J).closed_loop(max_iterations=4)
+    # the residual rule alone keeps the update that doubles the aberration
+    assert blind.iterations == 1 and np.allclose(scope.exc, aberration())
+    assert blind.stopped_by == "residual" and blind.signal_measurements == 0
+
+    scope = MisreadingScope(aberration())
+    start = _true_signal(scope)()
+    res = Corrector(scope, scope.predictor, n_modes=J).closed_loop(
+        max_iterations=4, signal=_true_signal(scope))
+    assert np.allclose(scope.exc, 0) and res.iterations == 0 and res.stopped_by == "signal"
+    assert res.signal_history == [start] and res.signal_measurements == 2
+    assert _true_signal(scope)() == start  # what the loop ends on is what it started from
+
+
+def test_a_loop_watching_the_signal_still_converges_and_never_keeps_a_drop():
+    scope = FakeScope(aberration(), error=0.3, noise=0.01)
+    res = Corrector(scope, scope.predictor, n_modes=J).closed_loop(
+        max_iterations=10, signal=_true_signal(scope))
+    assert np.abs(scope.exc + aberration()).max() < 0.03
+    h = res.signal_history
+    assert len(h) == res.iterations + 1 and h == sorted(h)
+    assert res.signal_measurements == len(h) + (res.stopped_by == "signal")
+    assert h[-1] == pytest.approx(_true_signal(scope)())
+
+
 class CoupledPriorScope(FakeScope):
     """A mirror network trained on coupled data: it reads both paths as their mean."""
 

@@ -387,11 +387,16 @@ class CorrectionWidget(ReflaoWidget):
             scope = rig.require_microscope()
             with rig.lock:
                 start = scope.counts
+                signal = None
+                if form["watch_signal"]:
+                    from napari_reflao.correction import TwoPhotonSignal
+
+                    signal = TwoPhotonSignal(scope).snap  # refuses a rig without a detector
                 task.report(("start", self._focus(rig.exc_rad)))
                 result = corr.closed_loop(
                     form["max_iterations"], gain=form["gain"],
                     detection=True if form["detection"] else None,  # None: the network's default
-                    progress=progress,
+                    progress=progress, signal=signal,
                 )
                 frames = self._counted(scope, start)
             return result, self._focus(result.correction_rad), frames
@@ -418,9 +423,15 @@ class CorrectionWidget(ReflaoWidget):
         res = ", ".join(f"{r:.3f}" for r in loop.residual_rms_rad)
         self.bars.show_coefficients({"excitation correction": loop.correction_rad},
                                     title="excitation correction displayed")
+        watched = ""
+        if loop.signal_measurements:
+            sig = " → ".join(f"{v:.1f}" for v in loop.signal_history)
+            watched = (f"; two-photon signal {sig} counts/px"
+                       + (" (the last update lowered it: taken back)"
+                          if loop.stopped_by == "signal" else ""))
         self.status.setText(
             f"closed loop: {loop.iterations} updates from {loop.stacks_used} stacks in "
-            f"{loop.elapsed_s:.1f} s; predicted residual RMS per iteration: {res} rad"
+            f"{loop.elapsed_s:.1f} s; predicted residual RMS per iteration: {res} rad{watched}"
         )
 
     def correct(self) -> None:

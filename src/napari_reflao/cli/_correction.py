@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING, Any
 from napari_reflao.cli._common import (
     EXIT_OK,
     Progress,
+    add_layer_options,
     finite_float,
-    float_above,
     float_at_least,
     int_at_least,
     output_dir,
@@ -47,11 +47,7 @@ def _add_demo(subparsers: Any) -> None:
             "frames for the odd ones a mirror hides; every frame is counted."
         ),
     )
-    p.add_argument("--seed", type=int, default=0, metavar="K", help="sample seed (default 0)")
-    p.add_argument("--scale", type=float_at_least(0), default=0.25, metavar="S",
-                   help="layer strength: the paper's recipe times S (default 0.25)")
-    p.add_argument("--layer-distance-um", type=float_above(0), default=500.0, metavar="L",
-                   help="layer distance above the reflector, micrometres (default 500)")
+    add_layer_options(p, "layer strength: the paper's recipe times S", "reflector")
     p.add_argument("--guide-star", action="store_true",
                    help="guide stars and beads in agarose (network3) instead of a mirror")
     p.add_argument("--model", default=None, metavar="M",
@@ -179,6 +175,10 @@ def _add_correct(subparsers: Any) -> None:
                    help="average the predictions of stacks at these reflector offsets")
     p.add_argument("--closed-loop", type=int_at_least(0), default=0, metavar="N",
                    help="up to N closed-loop iterations (default 0: one correction)")
+    p.add_argument("--watch-signal", action="store_true",
+                   help="--closed-loop: measure the two-photon signal (one frame) before the "
+                        "loop and after every update, take back an update that lowers it and "
+                        "stop there (needs a two-photon detector)")
     p.add_argument("--rounds", type=int, default=None, metavar="R",
                    help="--method sensorless: rounds of 2N+1 measurements (default 2); "
                         "--method hybrid: rounds of its search (default 3)")
@@ -310,6 +310,9 @@ def _cmd_correct(args: argparse.Namespace) -> int:
     import time
 
     t0 = time.perf_counter()
+    if args.watch_signal and (args.method != "network" or args.closed_loop == 0):
+        raise ValueError("--watch-signal watches a closed loop: use it with --method network "
+                         "--closed-loop N")
     if args.revert_if_worse and args.method != "network":
         raise ValueError("--revert-if-worse applies to --method network: its check is the "
                          "predicted residual of the reflected stacks")
@@ -328,10 +331,12 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         if sample is not None:
             out["sample"] = sample
         counted = mic.counts  # every frame from here on is the correction's
-        if args.method in ("sensorless", "hybrid"):
+        watch = args.watch_signal
+        if args.method in ("sensorless", "hybrid") or watch:
             if mic.two_photon is None:
+                what = "--watch-signal" if watch else f"--method {args.method}"
                 raise ValueError(
-                    f"--method {args.method} needs a two-photon detector in the config (a "
+                    f"{what} needs a two-photon detector in the config (a "
                     "laser-scanning two-photon image delivered as a camera labelled "
                     "'TwoPhoton', see docs/hardware.md); without one use --method network"
                 )
@@ -383,9 +388,14 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             if args.closed_loop > 0:
                 with Progress(progress_wanted(args), desc="closed loop",
                               unit="iteration") as progress:
-                    loop = corr.closed_loop(args.closed_loop, z_offsets_um=z, progress=progress)
+                    loop = corr.closed_loop(args.closed_loop, z_offsets_um=z, progress=progress,
+                                            signal=signal.snap if watch else None)
                 out.update(stacks_used=loop.stacks_used, iterations=loop.iterations,
-                           predicted_residual_rms_rad=loop.residual_rms_rad)
+                           predicted_residual_rms_rad=loop.residual_rms_rad,
+                           stopped_by=loop.stopped_by)
+                if watch:
+                    out.update(signal_history=loop.signal_history,
+                               signal_measurements=loop.signal_measurements)
                 first = loop.residual_rms_rad[0]
             else:
                 est = corr.correct(z)

@@ -220,6 +220,15 @@ class LoopResult:
         Focus stacks acquired.
     elapsed_s
         Wall time.
+    signal_history
+        With ``signal``: the measured signal of the state the loop started from and after each
+        update it kept (the signal's units, e.g. two-photon counts per pixel); else empty.
+    signal_measurements
+        Calls of ``signal`` (each one two-photon frame or more, on a rig).
+    stopped_by
+        Why the loop ended: ``"iterations"`` (``max_iterations`` updates), ``"residual"`` (the
+        predicted residual stopped falling) or ``"signal"`` (an update lowered the measured
+        signal and was taken back).
     """
 
     correction_rad: np.ndarray
@@ -227,6 +236,9 @@ class LoopResult:
     iterations: int
     stacks_used: int
     elapsed_s: float
+    signal_history: list[float] = field(default_factory=list)
+    signal_measurements: int = 0
+    stopped_by: str = "iterations"
 
 
 def _combined_sigma(sigma: Any) -> np.ndarray | None:
@@ -541,6 +553,7 @@ class Corrector:
         min_improvement: float = 0.05,
         detection: bool | None = None,
         progress: Callable[[int, int], None] | None = None,
+        signal: Callable[[], float] | None = None,
     ) -> LoopResult:
         """Iterate acquire -> predict -> correct until the predicted residual stops falling.
 
@@ -548,6 +561,16 @@ class Corrector:
         set) of ``estimate - displayed``:
         the aberration the network still sees. The loop stops when it falls by less than
         ``min_improvement`` (relative), keeping the better of the last two states.
+
+        ``signal``: a measurement of what the SLM shows now, higher is better -- on a
+        two-photon rig :meth:`TwoPhotonSignal.snap
+        <napari_reflao.correction.TwoPhotonSignal.snap>` (one frame's mean above dark). The
+        predicted residual does not always follow the focus (a network reads a stack unlike
+        its training data wrongly), the signal does: with it the loop measures the state it
+        starts from and every update it displays, takes back an update that lowered the
+        signal and stops there (``stopped_by="signal"``). Each measurement is one two-photon
+        frame; no kept update lowers the measured signal. With a signal the predicted residual
+        only stops the loop (it no longer takes back an update the signal has accepted).
 
         ``detection``: also correct the detection half at every iteration. ``None`` (default):
         yes in mirror mode with a network that predicts the detection path (network 1/2), no
@@ -567,8 +590,17 @@ class Corrector:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
         t0 = time.perf_counter()
         residuals: list[float] = []
+        measured = 0
+
+        def measure() -> float:
+            nonlocal measured
+            measured += 1
+            return float(signal())  # type: ignore[misc]
+
+        signals = [] if signal is None else [measure()]
         stacks = 0
         iterations = 0
+        stopped_by = "iterations"
         for _ in range(max_iterations):
             est = self.estimate(self.acquire(z_offsets_um))
             stacks += est.n_stacks or 1
@@ -576,14 +608,26 @@ class Corrector:
                 detection = self.mode == "mirror" and est.det_rad is not None
             residual = _rms(self._applied(est.exc_rad))
             if residuals and residual > residuals[-1] * (1 - min_improvement):
-                if residual > residuals[-1]:
-                    self.revert()  # the last update made it worse
+                if residual > residuals[-1] and signal is None:
+                    # the last update made it worse (with a signal, the signal has already
+                    # judged that update: it raised it)
+                    self.revert()
                     iterations -= 1
                 residuals.append(residual)
+                stopped_by = "residual"
                 break
             residuals.append(residual)
             self.apply(est, detection=detection, gain=gain)
             iterations += 1
+            if signal is not None:
+                value = measure()
+                if value < signals[-1]:
+                    self.revert()  # the signal says this update made the focus worse
+                    iterations -= 1
+                    stopped_by = "signal"
+                    break
+                signals.append(value)
             if progress is not None:
                 progress(iterations, max_iterations)
-        return LoopResult(self.exc_rad, residuals, iterations, stacks, time.perf_counter() - t0)
+        return LoopResult(self.exc_rad, residuals, iterations, stacks, time.perf_counter() - t0,
+                          signals, measured, stopped_by)

@@ -138,18 +138,24 @@ def _lineage(name_or_path: str, init_spec: ModelSpec) -> dict[str, Any]:
 def _initial_weights(
     name_or_path: str, spec: ModelSpec
 ) -> tuple[dict[str, torch.Tensor], ModelSpec]:
-    """The state dict and spec of the model ``name_or_path``, checked against ``spec``."""
+    """The state dict and spec of the model ``name_or_path``, checked against ``spec``.
+
+    The weights must fit: same architecture, options, outputs, modes and input shape. The
+    dataset kind may differ (e.g. network1, independent paths, fine-tuned from network2,
+    coupled paths: the same network with the same exc + det outputs); the lineage in
+    ``model.json`` records which kind the initial weights were trained on.
+    """
     from napari_reflao.network import load_model
 
     module, init_spec = load_model(name_or_path)  # raises ModelFileError on a bad file
     mismatch = [
         f"{name} {getattr(init_spec, name)!r} (this run: {getattr(spec, name)!r})"
-        for name in ("architecture", "kind", "outputs", "n_modes", "input_shape", "arch_options")
+        for name in ("architecture", "outputs", "n_modes", "input_shape", "arch_options")
         if getattr(init_spec, name) != getattr(spec, name)
     ]
     if mismatch:
         raise ValueError(
             f"cannot start from {name_or_path}: it has " + ", ".join(mismatch)
-            + "; choose a model trained with the same preset, architecture and modes"
+            + "; choose a model with the same architecture, outputs and modes"
         )
     return module.state_dict(), init_spec
