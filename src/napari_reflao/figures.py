@@ -6,6 +6,12 @@
   (``reflao evaluate``).
 - :func:`matrix_figure` -- a correspondence matrix (``reflao calibrate matrix``).
 - :func:`demo_figure` -- the demo's before / after panel (``reflao demo``).
+- :func:`reflected_focus_figure` -- focus stacks on a mirror: even modes double, odd modes
+  cancel, strong odd modes in a layer near the mirror do not (the paper's Fig. 1c-e;
+  ``scripts/paper_figures.sh``).
+- :func:`predictions_figure` -- target against predicted phase masks of held-out samples at
+  the 10th, 50th and 90th percentile of the MAE, per network (the paper's Fig. 5, top and
+  centre; ``scripts/paper_figures.sh``).
 
 :func:`histogram_figure` uses matplotlib's object API with the Agg canvas (no pyplot, no global
 backend change: safe inside napari) and returns the figure; the others write a file through
@@ -15,11 +21,13 @@ pyplot on the Agg backend, unless a backend was chosen before.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping, Sequence
     from pathlib import Path
 
     from matplotlib.figure import Figure
@@ -27,7 +35,17 @@ if TYPE_CHECKING:
     from napari_reflao.evaluation import EvaluationReport
     from napari_reflao.optics import ForwardModel, Sample
 
-__all__ = ["demo_figure", "focus_stack_figure", "histogram_figure", "matrix_figure"]
+__all__ = [
+    "ReflectedFocusCase",
+    "demo_figure",
+    "focus_stack_figure",
+    "histogram_figure",
+    "matrix_figure",
+    "percentile_samples",
+    "predictions_figure",
+    "reflected_focus_cases",
+    "reflected_focus_figure",
+]
 
 
 def _pyplot() -> Any:
@@ -119,7 +137,8 @@ def histogram_figure(
     bins
         Histogram bins (shared by both histograms of a panel).
     title
-        Figure title.
+        Figure title (default: the model's preset or kind, the number of samples and, for
+        simulated samples, their seed).
 
     Returns
     -------
@@ -145,7 +164,12 @@ def histogram_figure(
         ax.set_ylabel("samples")
         ax.set_title(f"{names[p.path]}: median {np.median(p.mae):.3f} rad")
         ax.legend(frameon=False, fontsize="small")
-    fig.suptitle(title or f"{report.n_samples} held-out samples, Z2..Z{report.n_modes}")
+    info = report.info or {}
+    name = info.get("preset") or report.model_kind
+    data = info.get("data")
+    seed = f", seed {data['seed']}" if isinstance(data, dict) and "seed" in data else ""
+    fig.suptitle(title or (f"{name + ': ' if name else ''}{report.n_samples} held-out samples"
+                           f"{seed}\nMAE over Z2..Z{report.n_modes}"))
     if path is not None:
         fig.savefig(os.fspath(path), dpi=120)
     return fig
@@ -266,3 +290,320 @@ def demo_figure(
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+# ----------------------------------------------------------- the paper's figures (issue 17)
+
+
+@dataclass(frozen=True)
+class ReflectedFocusCase:
+    """One column of :func:`reflected_focus_figure`: a focus stack on a mirror.
+
+    Attributes
+    ----------
+    name
+        Short key (``"unaberrated"``, ``"even_both_passes"``...).
+    title
+        What produced the stack: mode, amplitude (radians) and where it sits.
+    stack
+        Noise-free camera intensities ``(P, M, M)``, normalised so that the unaberrated
+        in-focus peak is 1 (:meth:`~napari_reflao.optics.ForwardModel.intensity_stack`).
+    difference
+        ``max |I - I_0| / max I_0`` over the stack, ``I_0`` the unaberrated stack
+        (dimensionless; 0: indistinguishable from no aberration).
+    """
+
+    name: str
+    title: str
+    stack: np.ndarray
+    difference: float
+
+
+def reflected_focus_cases(
+    model: ForwardModel | None = None,
+    *,
+    even_mode: int = 11,
+    even_rad: float = 0.5,
+    odd_mode: int = 7,
+    odd_rad: float = 0.8,
+    layer_weak_rad: float = 0.3,
+    layer_strong_rad: float = 4.0,
+    layer_distance_um: float = 500.0,
+) -> list[ReflectedFocusCase]:
+    """Focus stacks on a mirror that show what reflection does to even and odd modes.
+
+    In order: no aberration; an even mode in both passes (the sample's phase on the way down
+    and up); the same even mode at twice the amplitude on the detection SLM alone (the stack
+    it equals: doubled); an odd mode in both passes (equals no aberration: cancelled); the same
+    odd mode on the detection SLM alone (what cancelled); a weak and a strong odd mode in a thin
+    layer ``layer_distance_um`` above the mirror (the weak one cancels, the strong one does
+    not). The paper's Fig. 1c-e.
+
+    Parameters
+    ----------
+    model
+        The forward model; default the ideal instrument (:meth:`Imperfections.none`) with the
+        default :class:`~napari_reflao.optics.OpticalParams` and enough modes for the cases.
+    even_mode, odd_mode
+        Noll indices of an even-``m`` and an odd-``m`` mode.
+    even_rad, odd_rad
+        Their amplitudes in the pupil-plane cases (radians, per pass).
+    layer_weak_rad, layer_strong_rad
+        Amplitudes of ``odd_mode`` in the layer (radians, per pass).
+    layer_distance_um
+        Distance of the layer from the mirror (micrometres; the paper's 0.5 mm).
+
+    Returns
+    -------
+    list of ReflectedFocusCase
+        The unaberrated case first.
+    """
+    from napari_reflao.optics import ForwardModel, Imperfections, OpticalParams, Sample, parity
+
+    if parity(even_mode) != 1 or parity(odd_mode) != -1:
+        raise ValueError(f"Z{even_mode} must have even m and Z{odd_mode} odd m")
+    if model is None:
+        model = ForwardModel(OpticalParams(), Imperfections.none(),
+                             n_modes=max(even_mode, odd_mode))
+    n = model.n_modes
+    if max(even_mode, odd_mode) > n:
+        raise ValueError(f"the model has {n} modes, the cases need Z{max(even_mode, odd_mode)}")
+
+    def mode(j: int, a: float) -> np.ndarray:
+        c = np.zeros(n)
+        c[j - 1] = a
+        return c
+
+    e, o = mode(even_mode, even_rad), mode(odd_mode, odd_rad)
+    mm = f"{layer_distance_um / 1000:g} mm"
+    cases = [
+        ("unaberrated", "no aberration", None, None, Sample()),
+        ("even_both_passes", f"Z{even_mode} {even_rad:g} rad,\nboth passes (sample)",
+         None, None, Sample(exc_rad=e, det_rad=e)),
+        ("even_doubled_once", f"Z{even_mode} {2 * even_rad:g} rad,\ndetection SLM only",
+         None, 2 * e, Sample()),
+        ("odd_both_passes", f"Z{odd_mode} {odd_rad:g} rad,\nboth passes (sample)",
+         None, None, Sample(exc_rad=o, det_rad=o)),
+        ("odd_once", f"Z{odd_mode} {odd_rad:g} rad,\ndetection SLM only", None, o, Sample()),
+        ("layer_weak", f"Z{odd_mode} {layer_weak_rad:g} rad in a layer\n{mm} above the mirror",
+         None, None, Sample(layer_rad=mode(odd_mode, layer_weak_rad),
+                            layer_distance_um=layer_distance_um)),
+        ("layer_strong",
+         f"Z{odd_mode} {layer_strong_rad:g} rad in a layer\n{mm} above the mirror",
+         None, None, Sample(layer_rad=mode(odd_mode, layer_strong_rad),
+                            layer_distance_um=layer_distance_um)),
+    ]
+    out: list[ReflectedFocusCase] = []
+    clean: np.ndarray | None = None
+    for name, title, exc, det, sample in cases:
+        stack = np.asarray(model.intensity_stack(exc, det, sample), dtype=np.float64)
+        if clean is None:
+            clean = stack
+        diff = float(np.abs(stack - clean).max() / clean.max())
+        out.append(ReflectedFocusCase(name, title, stack, diff))
+    return out
+
+
+def reflected_focus_figure(
+    path: str | os.PathLike[str],
+    model: ForwardModel | None = None,
+    *,
+    half_width_lambda_na: float = 3.0,
+    **cases: Any,
+) -> list[ReflectedFocusCase]:
+    """Write a PNG of focus stacks on a mirror: even modes double, odd modes cancel.
+
+    One column per case of :func:`reflected_focus_cases`, one row per camera plane (defocus
+    ``-delta, 0, +delta`` of the return path); each row shares one colour scale (intensity
+    relative to the unaberrated in-focus peak), so equal stacks look equal. Each column's
+    title gives the mode, its amplitude (radians), and ``max |I - I_0| / max I_0`` against the
+    unaberrated stack; the doubled even case also gives its difference to the detection-SLM
+    stack it equals.
+
+    Parameters
+    ----------
+    path
+        Output PNG path.
+    model
+        The forward model (default: see :func:`reflected_focus_cases`).
+    half_width_lambda_na
+        Half-width of the shown camera field, in units of ``lambda / NA``.
+    **cases
+        Passed to :func:`reflected_focus_cases` (modes, amplitudes, layer distance).
+
+    Returns
+    -------
+    list of ReflectedFocusCase
+        The stacks drawn (full camera field) and their differences.
+    """
+    from napari_reflao.optics import ForwardModel, Imperfections, OpticalParams
+
+    if model is None:
+        model = ForwardModel(OpticalParams(), Imperfections.none(), n_modes=28)
+    found = reflected_focus_cases(model, **cases)
+    by_name = {c.name: c for c in found}
+    doubled = float(np.abs(by_name["even_both_passes"].stack
+                           - by_name["even_doubled_once"].stack).max())
+    plt = _pyplot()
+    u = np.asarray(model.camera_coords)
+    keep = np.abs(u) <= half_width_lambda_na
+    lam = model.params.lambda_over_na_um
+    ext = (u[keep][0] * lam, u[keep][-1] * lam, u[keep][-1] * lam, u[keep][0] * lam)
+    planes = model.params.defocus_planes_rad
+    n_planes, cols = found[0].stack.shape[0], len(found)
+    fig, axes = plt.subplots(n_planes, cols, figsize=(2.25 * cols + 1.2, 2.3 * n_planes + 1.3),
+                             squeeze=False, layout="constrained")
+    for row in range(n_planes):
+        crops = [c.stack[row][np.ix_(keep, keep)] for c in found]
+        vmax = max(float(c.max()) for c in crops)
+        im = None
+        for col, (case, crop) in enumerate(zip(found, crops, strict=True)):
+            ax = axes[row, col]
+            im = ax.imshow(crop, cmap="magma", vmin=0, vmax=vmax, extent=ext,
+                           interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if row == 0:
+                note = f"diff {case.difference:.2g}"
+                if case.name == "even_both_passes":
+                    note += f"\n(= next column to {doubled:.0e})"
+                ax.set_title(f"{case.title}\n{note}", fontsize=8.5)
+            if col == 0:
+                ax.set_ylabel(f"return defocus\n{planes[row]:+g} rad Z4", fontsize=9)
+        fig.colorbar(im, ax=axes[row, :].tolist(), fraction=0.02, pad=0.01,
+                     label="I (1: unaberrated\non-axis peak)")
+    tick = float(np.floor(ext[1]))
+    axes[-1, 0].set_xticks([-tick, 0.0, tick])
+    axes[-1, 0].set_xlabel("x (um)")
+    fig.suptitle(
+        "Focus stacks reflected by a mirror (ideal instrument). diff = max |I - I0| / max I0 "
+        "against the unaberrated stack;\neven modes double on reflection, odd modes cancel, a "
+        "strong odd mode in a layer near the mirror cancels incompletely", fontsize=10,
+    )
+    fig.savefig(os.fspath(path), dpi=100)
+    plt.close(fig)
+    return found
+
+
+def percentile_samples(mae: np.ndarray, percentiles: Sequence[float]) -> list[int]:
+    """Indices of the samples whose error ranks at the given percentiles.
+
+    Parameters
+    ----------
+    mae
+        Per-sample errors ``(n,)`` (e.g. radians).
+    percentiles
+        Percentiles in ``[0, 100]``.
+
+    Returns
+    -------
+    list of int
+        For each percentile ``q``, the sample at rank ``round(q / 100 * (n - 1))`` of the
+        errors sorted in increasing order (a real sample, not an interpolated error).
+    """
+    e = np.asarray(mae, dtype=np.float64)
+    if e.ndim != 1 or e.size == 0:
+        raise ValueError(f"mae must be a non-empty 1-D array, got shape {e.shape}")
+    order = np.argsort(e, kind="stable")
+    out = []
+    for q in percentiles:
+        if not 0 <= q <= 100:
+            raise ValueError(f"percentiles must lie in [0, 100], got {q}")
+        out.append(int(order[round(q / 100 * (e.size - 1))]))
+    return out
+
+
+def predictions_figure(
+    path: str | os.PathLike[str],
+    predictions: Mapping[str, tuple[Mapping[str, np.ndarray | None], np.ndarray]],
+    *,
+    percentiles: Sequence[float] = (10, 50, 90),
+    pupil_size_px: int = 96,
+) -> dict[str, dict[str, list[dict[str, float]]]]:
+    """Write a PNG of target against predicted phase masks at percentiles of the error.
+
+    One row per network and output path (excitation, detection); for each percentile a pair
+    of pupil phase maps, target and prediction, of the held-out sample whose per-sample MAE
+    (over ``Z2..ZJ``, as :func:`~napari_reflao.evaluation.evaluate_predictions`) ranks at that
+    percentile for that path (:func:`percentile_samples`). The phase is not wrapped; each row
+    shares one symmetric colour scale. The paper's Fig. 5, top and centre rows.
+
+    Parameters
+    ----------
+    path
+        Output PNG path.
+    predictions
+        ``{network name: (predicted, targets)}``: ``predicted`` is ``{"exc": (n, J) or None,
+        "det": (n, J) or None}`` and ``targets`` ``(n, 2, J)`` (rows exc, det), radians.
+    percentiles
+        Percentiles of the per-sample MAE to show (default the 10th, median and 90th).
+    pupil_size_px
+        Pupil grid of the drawn maps (pixels).
+
+    Returns
+    -------
+    dict
+        ``{network: {path: [{"percentile", "sample", "mae_rad"}, ...]}}``: what was drawn.
+    """
+    from napari_reflao.evaluation import evaluate_predictions
+    from napari_reflao.optics import phase_map, pupil_disk
+
+    names = {"exc": "excitation", "det": "detection"}
+    rows: list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]] = []
+    drawn: dict[str, dict[str, list[dict[str, float]]]] = {}
+    for net, (predicted, targets) in predictions.items():
+        t = np.asarray(targets, dtype=np.float64)
+        report = evaluate_predictions(predicted, t)
+        drawn[net] = {}
+        for row, p in enumerate(("exc", "det")):
+            ev = getattr(report, p)
+            if ev is None:
+                continue
+            idx = percentile_samples(ev.mae, percentiles)
+            drawn[net][p] = [{"percentile": float(q), "sample": int(i),
+                              "mae_rad": float(ev.mae[i])}
+                             for q, i in zip(percentiles, idx, strict=True)]
+            pred = np.asarray(predicted[p], dtype=np.float64)
+            rows.append((net, p, t[idx, row], pred[idx], ev.mae[idx]))
+    if not rows:
+        raise ValueError("no predictions to draw")
+    plt = _pyplot()
+    disk = pupil_disk(pupil_size_px)
+    cols = 2 * len(percentiles)
+    fig, axes = plt.subplots(len(rows), cols, figsize=(1.75 * cols + 1.6, 1.95 * len(rows) + 0.9),
+                             squeeze=False, layout="constrained")
+    for r, (net, p, tgt, pred, mae) in enumerate(rows):
+        maps_t = phase_map(tgt, pupil_size_px)
+        maps_p = phase_map(pred, pupil_size_px)
+        # the 99th percentile of |phase|: a few rim pixels would otherwise pale the whole row
+        lim = max(float(np.percentile(np.abs(np.concatenate([maps_t[:, disk],
+                                                              maps_p[:, disk]])), 99)), 1e-6)
+        im = None
+        for k, q in enumerate(percentiles):
+            for c, maps in enumerate((maps_t, maps_p)):
+                ax = axes[r, 2 * k + c]
+                im = ax.imshow(np.where(disk, maps[k], np.nan), cmap="RdBu_r", vmin=-lim,
+                               vmax=lim)
+                ax.set_xticks([])
+                ax.set_yticks([])
+                for side in ax.spines.values():
+                    side.set_visible(False)
+                if c == 0:
+                    ax.set_title(f"p{q:g}, sample {drawn[net][p][k]['sample']}\ntarget",
+                                 fontsize=8.5)
+                else:
+                    ax.set_title(f"predicted\nMAE {mae[k]:.3f} rad", fontsize=8.5)
+            if k == 0:
+                axes[r, 0].set_ylabel(f"{net}\n{names[p]}", fontsize=9)
+        fig.colorbar(im, ax=axes[r, :].tolist(), fraction=0.02, pad=0.01, extend="both",
+                     label="phase (rad)")
+    n_samples = {net: len(np.asarray(t)) for net, (_, t) in predictions.items()}
+    sizes = ", ".join(f"{k} {v}" for k, v in n_samples.items())
+    fig.suptitle(
+        f"Held-out samples at percentiles {' / '.join(f'{q:g}' for q in percentiles)} of each "
+        f"path's MAE over Z2..Z{rows[0][2].shape[-1]} (of {sizes} samples)\nphase not "
+        "wrapped; colour scale per row, clipped at its 99th percentile of |phase|", fontsize=10,
+    )
+    fig.savefig(os.fspath(path), dpi=100)
+    plt.close(fig)
+    return drawn
