@@ -38,7 +38,7 @@ Methods, each from a flat SLM:
     modes, ``napari_reflao.correction.visible_modes``): what mirror mode does without a
     two-photon detector (issue 16).
 ``closed_loop``
-    At most 3 iterations of that 3-stack estimate (the Corrector's loop; mirror mode corrects
+    At most 3 iterations (``--loop-iterations``) of that 3-stack estimate (the Corrector's loop; mirror mode corrects
     both halves), stopping when the predicted residual stops falling. In guide-star mode the loop
     corrects the excitation only, so every stack shows the same (detection) aberration again.
 ``closed_loop_both``
@@ -46,6 +46,12 @@ Methods, each from a flat SLM:
     stack on, the network sees the *residual* aberration -- the small-residual stacks a
     range-trained network has seen (issue 15, item 4). In mirror mode the same as
     ``closed_loop``.
+``closed_loop_watched``
+    ``closed_loop_both`` watching the two-photon signal (``Corrector.closed_loop(signal=...)``:
+    one two-photon frame before the loop and after every update; an update that lowers the
+    measured signal is taken back and ends the loop): what issue 15 item 4 asks -- no kept
+    update lowers the signal, the loop ends at or above its first update. Any case (guide stars
+    are in fluorescent agarose, the mirror carries beads).
 ``hybrid``
     ``napari_reflao.correction.hybrid_correct`` with its defaults (issue 16): one stack at
     focus, its even modes applied (both halves), the blind odd modes Z7-Z10 and Z16-Z21
@@ -96,11 +102,13 @@ CASES = {  # name: (Reflector, AberrationParity, LayerDistance_um, network role)
 }
 SPECTRA = ("recipe", "smooth", "tissue")
 STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
-METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "hybrid",
+METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "closed_loop_watched",
+           "hybrid",
            "sensorless_same_budget", "curvature_same_budget", "sensorless_converged")
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
 HYBRID_BUDGET = 45  # frames in all (issue 16)
+LOOP_ITERATIONS = [3]  # updates a closed loop may make (--loop-iterations)
 
 
 def _key(case: str, spectrum: str, rms: float, seed: int) -> str:
@@ -200,17 +208,31 @@ def run_method(rig: Rig, corrector: Any, method: str,
 
         est = corrector.estimate(corrector.acquire(list(Z_OFFSETS_UM)))
         extra["left_alone"] = list(apply_visible(corrector, est)[1])
-    elif method in ("closed_loop", "closed_loop_both"):
-        # the true two-photon signal after every update the loop displays (issue 15, item 4:
-        # no update may lower it); judged on the bench's truth, not counted as frames
+    elif method.startswith("closed_loop"):
+        # the true two-photon signal after every update the loop keeps (issue 15, item 4: no
+        # update may lower it); judged on the bench's truth, not counted as frames
         trace: list[float] = []
+        signal = None
+        if method == "closed_loop_watched":
+            from napari_reflao.correction._twophoton import TwoPhotonSignal
+
+            tps, shown = TwoPhotonSignal(rig.mic), []
+
+            def signal() -> float:  # every state the loop displays and measures, on the truth
+                shown.append(rig.focus(rig.mic.exc_rad)[1])
+                return tps.snap()
+
         res = corrector.closed_loop(
-            3, z_offsets_um=list(Z_OFFSETS_UM),
-            detection=True if method == "closed_loop_both" else None,
+            LOOP_ITERATIONS[0], z_offsets_um=list(Z_OFFSETS_UM),
+            detection=None if method == "closed_loop" else True,
             progress=lambda _done, _most: trace.append(rig.focus(rig.mic.exc_rad)[1]),
+            signal=signal,
         )
         extra["two_photon_per_update"] = trace
         extra["updates_kept"] = res.iterations
+        extra["stopped_by"] = res.stopped_by
+        if signal is not None:
+            extra["two_photon_per_state_shown"] = shown[1:]  # [0] is the flat start
     elif method == "hybrid":
         from napari_reflao.correction._hybrid import hybrid_correct
         from napari_reflao.correction._twophoton import TwoPhotonSignal
@@ -414,7 +436,7 @@ def figure(result: dict[str, Any], path: Path) -> None:
                              sharey=True)
     styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
     colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
-               "hybrid": "C2",
+               "closed_loop_watched": "C7", "hybrid": "C2",
                "one_shot_even": "C9", "sensorless_same_budget": "C3",
                "curvature_same_budget": "C5", "sensorless_converged": "C4"}
     for ax, case in zip(axes[0], cases, strict=True):
@@ -461,7 +483,7 @@ def compare_figure(baseline: dict[str, Any], result: dict[str, Any], path: Path)
     panels = sorted({tuple(k.split("/")[:2]) for k in new})
     methods = [m for m in result.get("methods", METHODS) if m not in TWO_PHOTON_METHODS]
     colours = {"one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
-               "one_shot_even": "C9"}
+               "closed_loop_watched": "C7", "one_shot_even": "C9"}
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False,
                              sharey=True)
     name_new = result["settings"].get("guide_model"), result["settings"].get("mirror_model")
@@ -475,7 +497,9 @@ def compare_figure(baseline: dict[str, Any], result: dict[str, Any], path: Path)
         for m in methods:
             ys_old = [old[k][m]["two_photon_after"]["median"] if k in old and m in old[k]
                       else np.nan for _, k in keys]
-            ax.plot(x, ys_old, "--", color=colours.get(m, "k"), lw=1, label=f"{m}, baseline")
+            if not all(np.isnan(ys_old)):  # a method the baseline run did not have: no line
+                ax.plot(x, ys_old, "--", color=colours.get(m, "k"), lw=1,
+                        label=f"{m}, baseline")
             if all(m in new[k] for _, k in keys):
                 a = [new[k][m]["two_photon_after"] for _, k in keys]
                 med = np.array([v["median"] for v in a])
@@ -490,7 +514,11 @@ def compare_figure(baseline: dict[str, Any], result: dict[str, Any], path: Path)
     role = 0 if panels and CASES[panels[0][0]][3] == "guide" else 1
     axes[0][0].set_ylabel(f"two-photon signal after (median, quartiles)\nsolid: {name_new[role]}, "
                           f"dashed: {name_old[role]}")
-    axes[0][-1].legend(fontsize=6, loc="upper right")
+    legend: dict[str, Any] = {}  # every panel's lines: a method may be missing from the last
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(lab, h)
+    axes[0][-1].legend(legend.values(), legend.keys(), fontsize=6, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -527,9 +555,12 @@ def main() -> None:
     p.add_argument("--spectra", nargs="+", default=list(SPECTRA), choices=list(SPECTRA))
     p.add_argument("--rms", type=float, nargs="+", default=list(STRENGTHS_RAD),
                    help="sample strengths, RMS wavefront in radians")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS),
+                   help="methods to run (default: all; with --summary-only: those the JSON has)")
     p.add_argument("--mirror-model", default="network2")
     p.add_argument("--guide-model", default="network3")
+    p.add_argument("--loop-iterations", type=int, default=3,
+                   help="most updates of the closed loops (default 3)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "robustness.json"))
     p.add_argument("--figure", default=str(ROOT / "docs" / "images" / "robustness.png"))
@@ -543,10 +574,17 @@ def main() -> None:
     result = _load(path)
     settings = {"mirror_model": args.mirror_model, "guide_model": args.guide_model,
                 "z_offsets_um": list(Z_OFFSETS_UM), "config": Path(args.config).name}
+    if args.loop_iterations != 3:  # the runs before this option made 3
+        if args.loop_iterations < 1:
+            p.error("--loop-iterations must be at least 1")
+        settings["loop_iterations"] = args.loop_iterations
+    LOOP_ITERATIONS[0] = args.loop_iterations
     if result.get("settings", settings) != settings:
         raise SystemExit(f"{path} holds a run with other settings ({result['settings']}): "
                          "pass another --json, or delete it")
     result["settings"] = settings
+    if args.methods is None:
+        args.methods = [] if args.summary_only else list(METHODS)
     result["methods"] = sorted(set(result.get("methods", [])) | set(args.methods),
                                key=lambda m: METHODS.index(m))
     if not args.summary_only:

@@ -292,7 +292,7 @@ def test_a_closed_loop_watching_the_signal_counts_its_frames_and_never_keeps_a_d
     h = out["signal_history"]
     assert len(h) == out["iterations"] + 1 and h == sorted(h)
     assert out["two_photon_frames"] == out["signal_measurements"] >= 2
-    assert out["stopped_by"] in ("iterations", "residual", "signal")
+    assert out["stopped_by"] in ("iterations", "signal")  # with a signal, the signal decides
     assert out["two_photon_after"] >= out["two_photon_before"]
 
 

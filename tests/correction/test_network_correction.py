@@ -111,6 +111,7 @@ def test_a_loop_watching_the_signal_still_converges_and_never_keeps_a_drop():
     h = res.signal_history
     assert len(h) == res.iterations + 1 and h == sorted(h)
     assert res.signal_measurements == len(h) + (res.stopped_by == "signal")
+    assert res.stopped_by in ("iterations", "signal")  # the residual does not stop it
     assert h[-1] == pytest.approx(_true_signal(scope)())
 
 

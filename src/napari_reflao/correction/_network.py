@@ -227,8 +227,8 @@ class LoopResult:
         Calls of ``signal`` (each one two-photon frame or more, on a rig).
     stopped_by
         Why the loop ended: ``"iterations"`` (``max_iterations`` updates), ``"residual"`` (the
-        predicted residual stopped falling) or ``"signal"`` (an update lowered the measured
-        signal and was taken back).
+        predicted residual stopped falling; without ``signal`` only) or ``"signal"`` (an update
+        lowered the measured signal and was taken back).
     """
 
     correction_rad: np.ndarray
@@ -570,7 +570,8 @@ class Corrector:
         starts from and every update it displays, takes back an update that lowered the
         signal and stops there (``stopped_by="signal"``). Each measurement is one two-photon
         frame; no kept update lowers the measured signal. With a signal the predicted residual
-        only stops the loop (it no longer takes back an update the signal has accepted).
+        no longer stops the loop: the signal alone judges each update, and the loop goes on
+        while it rises (up to ``max_iterations``).
 
         ``detection``: also correct the detection half at every iteration. ``None`` (default):
         yes in mirror mode with a network that predicts the detection path (network 1/2), no
@@ -607,11 +608,10 @@ class Corrector:
             if detection is None:
                 detection = self.mode == "mirror" and est.det_rad is not None
             residual = _rms(self._applied(est.exc_rad))
-            if residuals and residual > residuals[-1] * (1 - min_improvement):
-                if residual > residuals[-1] and signal is None:
-                    # the last update made it worse (with a signal, the signal has already
-                    # judged that update: it raised it)
-                    self.revert()
+            if (signal is None and residuals
+                    and residual > residuals[-1] * (1 - min_improvement)):
+                if residual > residuals[-1]:
+                    self.revert()  # the last update made it worse
                     iterations -= 1
                 residuals.append(residual)
                 stopped_by = "residual"
