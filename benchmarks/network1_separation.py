@@ -187,14 +187,22 @@ def figure(result: dict[str, Any], path: str | Path) -> None:
                                 (0.27, "zero_exc_mae", "doing nothing")):
             ax.bar(x + off, [r[key] for r in rows], 0.26, label=label)
         ax.set_xticks(x, [k.replace("/", "\n") for k in conds])
+        ax.set_ylim(0, 1.35 * max(r["zero_exc_mae"] for r in rows))  # room for the legend
         ax.set_ylabel("excitation MAE (rad per coefficient)")
         ax.set_title(f"{parity} m modes: excitation error")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=6.5, loc="upper left", ncols=3)
     ax = axes[2]
     for off, parity in ((-0.27, "all"), (0.0, "even"), (0.27, "odd")):
         ax.bar(x + off, [result["conditions"][k][parity]["diff_explained"] for k in conds], 0.26,
                label=parity)
     ax.axhline(0, color="k", lw=0.8)
+    ax.axhline(1, color="k", lw=0.5, ls=":")
+    lowest = min(result["conditions"][k][p]["diff_explained"] for k in conds
+                 for p in ("all", "even", "odd"))
+    ax.set_ylim(min(-0.05, lowest - 0.02), 1.05)  # on the scale of perfect separation
+    for i, k in enumerate(conds):
+        ax.annotate(f"{result['conditions'][k]['all']['diff_explained']:+.3f}", (x[i], 0.08),
+                    ha="center", fontsize=7)
     ax.set_xticks(x, [k.replace("/", "\n") for k in conds])
     ax.set_ylabel("fraction of P exc - det explained")
     ax.set_title("separation (0: none, 1: perfect)")

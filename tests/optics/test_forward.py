@@ -84,6 +84,22 @@ def test_correspondence_matrix_is_diag_minus_one_to_the_m(ideal):
             assert not np.allclose(seen_from_exc, wrong_sign, atol=1e-4), j
 
 
+def test_a_mirror_cannot_tell_which_path_carries_an_aberration(ideal):
+    # exc = a, det = b and exc = P b, det = P a (P = diag((-1)^m)) give the same stack: the
+    # cameras see P exc + det alone. A training prior that draws both paths alike with random
+    # signs (the paper's independent recipe) is unchanged by that swap too, so no estimator can
+    # beat splitting the sum (docs/paper.md, "What the simulator says about separation")
+    rng = np.random.default_rng(4)
+    p = np.array([parity(j) for j in range(1, J + 1)], float)
+    a, b = rng.normal(0, 0.3, J), rng.normal(0, 0.3, J)
+    a[0] = b[0] = 0.0
+    one, swapped = ideal.intensity_stack(a, b), ideal.intensity_stack(p * b, p * a)
+    assert np.allclose(one, swapped, atol=1e-12)
+    typical = ForwardModel(SMALL, Imperfections.typical(), n_modes=J)  # a real rig breaks it
+    assert not np.allclose(typical.intensity_stack(a, b), typical.intensity_stack(p * b, p * a),
+                           atol=1e-6)
+
+
 @pytest.mark.parametrize("j", [5, 6, 11])
 def test_in_focus_image_cannot_tell_sign_of_an_even_mode_but_outer_planes_can(ideal, j):
     plus = ideal.intensity_stack(None, mode(j, 0.8))

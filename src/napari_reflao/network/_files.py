@@ -54,7 +54,8 @@ METADATA_FILE = "model.json"
 _HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding the spec JSON
 _MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history included)
 
-SHIPPED_MODELS: tuple[str, ...] = ("network2", "network3", "network2-range", "network3-range")
+SHIPPED_MODELS: tuple[str, ...] = ("network1", "network2", "network3", "network2-range",
+                                   "network3-range")
 """Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
 
 
