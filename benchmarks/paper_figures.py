@@ -32,6 +32,12 @@ Steps (paper.md row):
     with ``benchmarks/bench_robustness.py``'s own figure functions; ``--rerun-benchmarks``
     re-runs the benchmarks first, with the commands docs/benchmarks.md and docs/networks.md
     quote (hours).
+``coverage`` (12)
+    network1 and network2 each evaluated on held-out coupled and independent stores
+    (``reflao simulate`` + ``reflao evaluate --data``, a temporary folder): a number, no figure.
+``planes`` (15)
+    ``reflao correct --guide-star --sample-seed K --z-offsets-um ...`` with 1, 3 (2 um apart)
+    and 5 planes (2.5 um apart) on 10 held-out samples: a number, no figure.
 ``separation`` (8)
     ``python benchmarks/network1_separation.py --figure <out>/separation.png``, with
     ``--redraw`` (from ``benchmarks/results/network1-separation.json``) where that JSON exists
@@ -384,6 +390,71 @@ def _separation(ctx: Context) -> None:
     _python(script, args)
 
 
+COVERAGE_SEEDS = {"coupled": 5100, "independent": 5101}  # held out: training used 0-200
+_COVERAGE_KEYS = ("mae", "mae_even", "mae_odd", "random_pairing_mae", "zero_prediction_mae")
+
+
+def _coverage(ctx: Context) -> None:
+    """Row 12: network1 and network2, each on held-out coupled and independent pairs.
+
+    ``reflao simulate`` renders one store of each kind (``--histogram-n`` samples, seeds
+    :data:`COVERAGE_SEEDS`) into a temporary folder; ``reflao evaluate --data`` reads each with
+    each model. The JSON keeps the MAE per path and parity (radians, Z2..Z28).
+    """
+    import tempfile
+
+    _check_models(("network1", "network2"), "the coverage step compares the two")
+    out: dict[str, Any] = {"samples": ctx.histogram_n, "seeds": COVERAGE_SEEDS, "units": "rad",
+                           "evaluations": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind, seed in COVERAGE_SEEDS.items():
+            store = str(Path(tmp) / f"{kind}.zarr")
+            _reflao(["simulate", "--kind", kind, "-n", str(ctx.histogram_n), "--seed", str(seed),
+                     "--out", store, "--json"])
+            for model in ("network1", "network2"):
+                d = json.loads(_reflao(["evaluate", "--model", model, "--data", store, "--json"]))
+                out["evaluations"][f"{model} on {kind}"] = {
+                    f"{k}_{path}": d[f"{k}_{path}"] for path in ("exc", "det")
+                    for k in _COVERAGE_KEYS}
+    _write_json(ctx.results / "coverage.json", out)
+    for name, e in out["evaluations"].items():
+        print(f"  {name}: exc {e['mae_exc']:.3f} (even {e['mae_even_exc']:.3f}, odd "
+              f"{e['mae_odd_exc']:.3f}), det {e['mae_det']:.3f}; doing nothing "
+              f"{e['zero_prediction_mae_exc']:.3f}", flush=True)
+
+
+PLANE_SETS_UM = {"1 plane": (0.0,), "3 planes, 2 um apart": (-2.0, 0.0, 2.0),
+                 "5 planes, 2.5 um apart": (-5.0, -2.5, 0.0, 2.5, 5.0)}
+PLANE_SEEDS = tuple(range(7100, 7110))  # held out: the correction benchmarks start at 7000
+
+
+def _planes(ctx: Context) -> None:
+    """Row 15: one stack against 3 and 5 averaged planes, guide stars under the demo's layer.
+
+    ``reflao correct --guide-star --sample-seed K --z-offsets-um Z...`` (network3-range, a layer
+    0.5 mm above the guide stars, the recipe at scale 0.25), seeds :data:`PLANE_SEEDS`; the
+    bench's true two-photon signal and Strehl after each correction, medians over the seeds.
+    """
+    out: dict[str, Any] = {"seeds": list(PLANE_SEEDS), "mode": "guide_star", "sets": {}}
+    for label, planes in PLANE_SETS_UM.items():
+        rows = []
+        for seed in PLANE_SEEDS:
+            d = json.loads(_reflao(["correct", "--guide-star", "--sample-seed", str(seed),
+                                    "--z-offsets-um", *map(str, planes), "--json"]))
+            rows.append({k: d[k] for k in ("two_photon_before", "two_photon_after",
+                                           "strehl_before", "strehl_after", "camera_frames")})
+        t = np.array([r["two_photon_after"] for r in rows])
+        out["sets"][label] = {"z_offsets_um": list(planes), "rows": rows,
+                              "two_photon_after_median": float(np.median(t)),
+                              "strehl_after_median": float(np.median(
+                                  [r["strehl_after"] for r in rows])),
+                              "two_photon_before_median": float(np.median(
+                                  [r["two_photon_before"] for r in rows]))}
+        print(f"  {label}: two-photon signal after {np.median(t):.3f} (median of "
+              f"{len(rows)})", flush=True)
+    _write_json(ctx.results / "planes.json", out)
+
+
 STEPS: dict[str, Step] = {s.name: s for s in (
     Step("reflected-focus", "1", lambda c: [c.out / "reflected-focus.png",
                                             c.results / "reflected-focus.json"],
@@ -397,6 +468,8 @@ STEPS: dict[str, Step] = {s.name: s for s in (
     Step("hybrid", "13", lambda c: [c.out / "hybrid.png"], _hybrid),
     Step("robustness", "14", lambda c: [c.out / "robustness-range.png"], _robustness),
     Step("separation", "8", lambda c: [c.out / "separation.png"], _separation),
+    Step("coverage", "12", lambda c: [c.results / "coverage.json"], _coverage),
+    Step("planes", "15", lambda c: [c.results / "planes.json"], _planes),
 )}
 
 

@@ -274,7 +274,8 @@ def correction_params() -> list[Param]:
 
     return [
         arg_param(Corrector.from_model, "model", annotation=str,
-                  help="a model folder, or a shipped model name (network2, network3)"),
+                  help="a model folder, or a shipped model name (network1, network2, network3, "
+                       "network2-range, network3-range)"),
         arg_param(Corrector.__init__, "mode",
                   choices=(("mirror (network 1/2)", "mirror"),
                            ("guide star (network 3)", "guide_star"))),

@@ -30,7 +30,9 @@ from napari_reflao.cli._data import add_draw_options, draw_from_args
 from napari_reflao.cli._uncertainty import add_train_uncertainty
 
 # the torch-free part of napari_reflao.network: the presets, without the networks
-from napari_reflao.network.spec import PRESET_KINDS, PRESETS
+from napari_reflao.network.spec import PRESET_KINDS, PRESETS, SHIPPED_MODELS
+
+SHIPPED = ", ".join(SHIPPED_MODELS)
 
 if TYPE_CHECKING:
     import argparse
@@ -241,12 +243,12 @@ def _add_evaluate(subparsers: Any) -> None:
             "detection predictions on held-out data, against the error of a random pairing of "
             "predictions and targets (the paper's histograms), per mode and per inversion "
             "parity. --model is a model directory (OUT/model of `reflao train`) or a shipped "
-            "model (network2, network3); --data a zarr store, or --simulate N renders N fresh "
+            "model (" + SHIPPED + "); --data a zarr store, or --simulate N renders N fresh "
             "samples with the optics recorded in the model."
         ),
     )
     p.add_argument("--model", required=True, metavar="M",
-                   help="model directory or file, or a shipped model name (network2, network3)")
+                   help=f"model directory or file, or a shipped model name ({SHIPPED})")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", metavar="D", help="zarr dataset store of held-out samples")
     src.add_argument("--simulate", type=int_at_least(1), metavar="N",

@@ -15,6 +15,7 @@ from napari_reflao.cli._common import (
     print_json,
     progress_wanted,
 )
+from napari_reflao.network.spec import SHIPPED_MODELS
 
 if TYPE_CHECKING:
     import argparse
@@ -38,7 +39,7 @@ def add_train_uncertainty(subparsers: Any) -> None:
         ),
     )
     p.add_argument("--model", required=True, metavar="M",
-                   help="model directory or shipped name (network2, network3)")
+                   help="model directory or shipped name (" + ", ".join(SHIPPED_MODELS) + ")")
     p.add_argument("--out", required=True, metavar="DIR", type=output_dir("--out"),
                    help="work directory (cache, head, report)")
     p.add_argument("--samples", type=int_at_least(64), default=8192, metavar="N",

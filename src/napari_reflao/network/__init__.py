@@ -23,6 +23,7 @@ from napari_reflao.network.spec import (
     FORMAT_VERSION,
     INPUT_NORMALISATIONS,
     PRESETS,
+    SHIPPED_MODELS,
     ModelSpec,
     Preset,
     spec_for_preset,
@@ -42,7 +43,6 @@ _LAZY = {
     "uncertainty_head": "_architectures",
     "load_uncertainty": "_files",
     "save_uncertainty": "_files",
-    "SHIPPED_MODELS": "_files",
     "ModelFileError": "_files",
     "load_model": "_files",
     "resolve_model_path": "_files",
@@ -96,7 +96,6 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         uncertainty_head,
     )
     from napari_reflao.network._files import (
-        SHIPPED_MODELS,
         ModelFileError,
         load_model,
         load_uncertainty,

@@ -29,7 +29,7 @@ from napari_reflao.network._architectures import (
     attach_uncertainty,
     build_from_spec,
 )
-from napari_reflao.network.spec import LIMITS, ModelSpec
+from napari_reflao.network.spec import LIMITS, SHIPPED_MODELS, ModelSpec
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
@@ -54,9 +54,6 @@ METADATA_FILE = "model.json"
 _HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding the spec JSON
 _MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history included)
 
-SHIPPED_MODELS: tuple[str, ...] = ("network1", "network2", "network3", "network2-range",
-                                   "network3-range")
-"""Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
 
 
 

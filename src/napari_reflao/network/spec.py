@@ -33,10 +33,15 @@ __all__ = [
     "OUTPUT_PATHS",
     "PRESETS",
     "PRESET_KINDS",
+    "SHIPPED_MODELS",
     "ModelSpec",
     "Preset",
     "spec_for_preset",
 ]
+
+SHIPPED_MODELS: tuple[str, ...] = ("network1", "network2", "network3", "network2-range",
+                                   "network3-range")
+"""Names of the models shipped with the package, under ``napari_reflao/models/<name>/``."""
 
 DEFAULT_MODELS: dict[str, str] = {"mirror": "network2", "guide_star": "network3-range"}
 """The shipped model each correction mode uses when none is named: where the benchmark says
