@@ -38,6 +38,11 @@ Steps (paper.md row):
 ``planes`` (15)
     ``reflao correct --guide-star --sample-seed K --z-offsets-um ...`` with 1, 3 (2 um apart)
     and 5 planes (2.5 um apart) on 10 held-out samples: a number, no figure.
+``mapping`` (3)
+    ``python benchmarks/guide_star_mapping.py --seeds 12``: excitation Strehl after each
+    guide-star mapping, point scatterer and mirror-like reflector.
+``numbers`` (4, 7)
+    The recipe's RMS at scale 1 and 0.25 and its magnitudes; the paper CNN's parameter count.
 ``separation`` (8)
     ``python benchmarks/network1_separation.py --figure <out>/separation.png``, with
     ``--redraw`` (from ``benchmarks/results/network1-separation.json``) where that JSON exists
@@ -455,6 +460,32 @@ def _planes(ctx: Context) -> None:
     _write_json(ctx.results / "planes.json", out)
 
 
+def _mapping(ctx: Context) -> None:
+    """Row 3: the guide-star mappings per reflector (``benchmarks/guide_star_mapping.py``)."""
+    _python(ROOT / "benchmarks" / "guide_star_mapping.py",
+            ["--seeds", "12", "--json", _rel(ctx.results / "guide_star_mapping.json")])
+
+
+def _numbers(ctx: Context) -> None:
+    """Rows 4 and 7: the recipe's strength and magnitudes, the paper CNN's size."""
+    from napari_reflao.datasets import recipe_coefficients, recipe_rms
+    from napari_reflao.network import build_from_spec, count_parameters, spec_for_preset
+
+    c = recipe_coefficients(np.random.default_rng(0), n_modes=28, scale=1.0)
+    spec = spec_for_preset("network2", n_modes=28, architecture="paper")
+    out = {
+        "recipe_rms_rad": {"scale 1": recipe_rms(28, 1.0), "scale 0.25": recipe_rms(28, 0.25)},
+        "recipe_magnitudes_rad_scale_1": sorted(float(v) for v in np.abs(c[1:])),
+        "recipe_magnitudes_are_1.5pi_over_n": bool(np.allclose(
+            sorted(np.abs(c[1:]), reverse=True), 1.5 * np.pi / np.arange(1, 28))),
+        "paper_cnn_parameters_56_outputs": int(count_parameters(build_from_spec(spec))),
+    }
+    _write_json(ctx.results / "numbers.json", out)
+    print(f"  recipe RMS {out['recipe_rms_rad']['scale 1']:.3f} rad (scale 1), "
+          f"{out['recipe_rms_rad']['scale 0.25']:.3f} (0.25); paper CNN "
+          f"{out['paper_cnn_parameters_56_outputs']:,} parameters", flush=True)
+
+
 STEPS: dict[str, Step] = {s.name: s for s in (
     Step("reflected-focus", "1", lambda c: [c.out / "reflected-focus.png",
                                             c.results / "reflected-focus.json"],
@@ -470,6 +501,8 @@ STEPS: dict[str, Step] = {s.name: s for s in (
     Step("separation", "8", lambda c: [c.out / "separation.png"], _separation),
     Step("coverage", "12", lambda c: [c.results / "coverage.json"], _coverage),
     Step("planes", "15", lambda c: [c.results / "planes.json"], _planes),
+    Step("mapping", "3", lambda c: [c.results / "guide_star_mapping.json"], _mapping),
+    Step("numbers", "4, 7", lambda c: [c.results / "numbers.json"], _numbers),
 )}
 
 
