@@ -302,4 +302,6 @@ def test_watch_signal_is_for_a_closed_loop_on_a_rig_with_a_two_photon_detector(t
     assert "--watch-signal watches a closed loop" in capsys.readouterr().err
     cfg = _config_without_two_photon(tmp_path)
     assert main(["correct", "--closed-loop", "2", "--watch-signal", "--config", str(cfg)]) == 2
-    assert "--watch-signal needs a two-photon detector in the config" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--watch-signal needs a two-photon detector in the config" in err
+    assert "without one leave out --watch-signal" in err

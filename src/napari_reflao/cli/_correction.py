@@ -335,10 +335,11 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         if args.method in ("sensorless", "hybrid") or watch:
             if mic.two_photon is None:
                 what = "--watch-signal" if watch else f"--method {args.method}"
+                instead = "leave out --watch-signal" if watch else "use --method network"
                 raise ValueError(
                     f"{what} needs a two-photon detector in the config (a "
                     "laser-scanning two-photon image delivered as a camera labelled "
-                    "'TwoPhoton', see docs/hardware.md); without one use --method network"
+                    f"'TwoPhoton', see docs/hardware.md); without one {instead}"
                 )
             from napari_reflao.correction import TwoPhotonSignal
 
