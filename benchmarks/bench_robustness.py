@@ -38,9 +38,10 @@ Methods, each from a flat SLM:
     modes, ``napari_reflao.correction.visible_modes``): what mirror mode does without a
     two-photon detector (issue 16).
 ``closed_loop``
-    At most 3 iterations (``--loop-iterations``) of that 3-stack estimate (the Corrector's loop; mirror mode corrects
-    both halves), stopping when the predicted residual stops falling. In guide-star mode the loop
-    corrects the excitation only, so every stack shows the same (detection) aberration again.
+    At most 3 iterations (``--loop-iterations``) of that 3-stack estimate (the Corrector's
+    loop; mirror mode corrects both halves), stopping when the predicted residual stops
+    falling. In guide-star mode the loop corrects the excitation only, so every stack shows the
+    same (detection) aberration again.
 ``closed_loop_both``
     The same loop correcting the detection half as well (``detection=True``): from the second
     stack on, the network sees the *residual* aberration -- the small-residual stacks a
@@ -108,7 +109,7 @@ METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "clos
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
 HYBRID_BUDGET = 45  # frames in all (issue 16)
-LOOP_ITERATIONS = [3]  # updates a closed loop may make (--loop-iterations)
+LOOP_ITERATIONS = 3  # updates a closed loop may make (default of --loop-iterations)
 
 
 def _key(case: str, spectrum: str, rms: float, seed: int) -> str:
@@ -189,8 +190,8 @@ def _sensorless_alone(rig: Rig, method: str, budget: int) -> None:
     rig.mic.display(res.correction_rad, None)  # the search may end on a rejected probe
 
 
-def run_method(rig: Rig, corrector: Any, method: str,
-               row: dict[str, Any] | None = None) -> dict[str, Any]:
+def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None = None,
+               loop_iterations: int = LOOP_ITERATIONS) -> dict[str, Any]:
     """One method from a flat SLM; the true focus after it and every frame it took.
 
     The frames are the microscope's own counts (camera frames of every stack, two-photon
@@ -223,7 +224,7 @@ def run_method(rig: Rig, corrector: Any, method: str,
                 return tps.snap()
 
         res = corrector.closed_loop(
-            LOOP_ITERATIONS[0], z_offsets_um=list(Z_OFFSETS_UM),
+            loop_iterations, z_offsets_um=list(Z_OFFSETS_UM),
             detection=None if method == "closed_loop" else True,
             progress=lambda _done, _most: trace.append(rig.focus(rig.mic.exc_rad)[1]),
             signal=signal,
@@ -257,7 +258,8 @@ def run_method(rig: Rig, corrector: Any, method: str,
 
 
 def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: list[str],
-               sample: tuple[str, str, float, int]) -> dict[str, Any]:
+               sample: tuple[str, str, float, int],
+               loop_iterations: int = LOOP_ITERATIONS) -> dict[str, Any]:
     """The methods not yet run on one sample (``row``: what an earlier run measured, or None).
 
     A sample whose phase (with the mirror's defocus at z = +/-2 um) changes by more than pi
@@ -278,7 +280,7 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
             for m in methods:
                 if m in TWO_PHOTON_METHODS and CASES[case][3] != "mirror":
                     continue  # the hybrid is mirror mode's (issue 16)
-                out[m] = run_method(rig, corrector, m, out)
+                out[m] = run_method(rig, corrector, m, out, loop_iterations)
                 out[m]["pupil_px"] = pupil_px
             return out
         except PhaseStepError:
@@ -559,7 +561,7 @@ def main() -> None:
                    help="methods to run (default: all; with --summary-only: those the JSON has)")
     p.add_argument("--mirror-model", default="network2")
     p.add_argument("--guide-model", default="network3")
-    p.add_argument("--loop-iterations", type=int, default=3,
+    p.add_argument("--loop-iterations", type=int, default=LOOP_ITERATIONS,
                    help="most updates of the closed loops (default 3)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "robustness.json"))
@@ -574,11 +576,10 @@ def main() -> None:
     result = _load(path)
     settings = {"mirror_model": args.mirror_model, "guide_model": args.guide_model,
                 "z_offsets_um": list(Z_OFFSETS_UM), "config": Path(args.config).name}
-    if args.loop_iterations != 3:  # the runs before this option made 3
+    if args.loop_iterations != LOOP_ITERATIONS:  # the runs before this option made 3
         if args.loop_iterations < 1:
             p.error("--loop-iterations must be at least 1")
         settings["loop_iterations"] = args.loop_iterations
-    LOOP_ITERATIONS[0] = args.loop_iterations
     if result.get("settings", settings) != settings:
         raise SystemExit(f"{path} holds a run with other settings ({result['settings']}): "
                          "pass another --json, or delete it")
@@ -615,7 +616,7 @@ def main() -> None:
                             if not todo:
                                 continue
                             row = run_sample(rig, nets[CASES[case][3]], row, todo,
-                                             (case, spectrum, rms, seed))
+                                             (case, spectrum, rms, seed), args.loop_iterations)
                             result["rows"][key] = row
                             _save(path, result)
                         print(f"{case} {spectrum} {rms:g} rad: done "

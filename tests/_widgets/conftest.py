@@ -16,6 +16,23 @@ ROOT = Path(__file__).resolve().parents[2]
 SIM_CFG = ROOT / "mm_config" / "reflao_sim.cfg"
 
 
+@pytest.fixture
+def widget_classes() -> tuple[type, ...]:
+    """Every dock widget of the plugin, in the manifest's order."""
+    from napari_reflao._widgets import (
+        CalibrationWidget,
+        CorrectionWidget,
+        DatasetWidget,
+        FocusStackWidget,
+        MicroscopeWidget,
+        SLMWidget,
+        TrainingWidget,
+    )
+
+    return (MicroscopeWidget, FocusStackWidget, SLMWidget, DatasetWidget, TrainingWidget,
+            CorrectionWidget, CalibrationWidget)
+
+
 @pytest.fixture(autouse=True)
 def _offline_icons(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """superqt's icon lookups (pyconify) go to the network; serve a local SVG instead."""

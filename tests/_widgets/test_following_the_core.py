@@ -8,15 +8,9 @@ from qtpy.QtWidgets import QLabel
 from napari_reflao._widgets import (
     CalibrationWidget,
     CorrectionWidget,
-    DatasetWidget,
     FocusStackWidget,
-    MicroscopeWidget,
     SLMWidget,
-    TrainingWidget,
 )
-
-WIDGETS = (MicroscopeWidget, FocusStackWidget, SLMWidget, DatasetWidget, TrainingWidget,
-           CorrectionWidget, CalibrationWidget)
 
 
 def says_no_microscope(widget) -> list[str]:
@@ -36,8 +30,8 @@ def device_buttons(w) -> list:
 
 @pytest.mark.parametrize("loader", ["the core", "the Microscope widget"])
 def test_every_widget_follows_a_config_loaded_elsewhere(core, qtbot, wait_idle, sim_cfg, errors,
-                                                        loader):
-    widgets = [cls(mmcore=core) for cls in WIDGETS]
+                                                        loader, widget_classes):
+    widgets = [cls(mmcore=core) for cls in widget_classes]
     for w in widgets:
         qtbot.addWidget(w)
     before = {type(w).__name__ for w in widgets if says_no_microscope(w)}

@@ -16,20 +16,9 @@ import numpy as np
 import pytest
 
 from napari_reflao import _forms
-from napari_reflao._widgets import (
-    CalibrationWidget,
-    CorrectionWidget,
-    DatasetWidget,
-    FocusStackWidget,
-    MicroscopeWidget,
-    SLMWidget,
-    TrainingWidget,
-)
+from napari_reflao._widgets import TrainingWidget
 from napari_reflao._widgets._form import Form
 from napari_reflao.cli._main import build_parser
-
-WIDGETS = (MicroscopeWidget, FocusStackWidget, SLMWidget, DatasetWidget, TrainingWidget,
-           CorrectionWidget, CalibrationWidget)
 
 # (form, API name, CLI command, CLI option, CLI value that means the API's None)
 SHARED = [
@@ -194,8 +183,8 @@ def test_the_forms_are_remembered_as_json_and_reset_to_the_defaults(core, qtbot,
     assert third.params.epochs.value == 10 and not third.params.text("dataset")
 
 
-def test_every_widget_remembers_its_forms(core, qtbot, remembered):
-    for cls in WIDGETS:
+def test_every_widget_remembers_its_forms(core, qtbot, remembered, widget_classes):
+    for cls in widget_classes:
         w = cls(mmcore=core)
         qtbot.addWidget(w)
         assert w.forms, cls.__name__

@@ -591,14 +591,7 @@ class Corrector:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
         t0 = time.perf_counter()
         residuals: list[float] = []
-        measured = 0
-
-        def measure() -> float:
-            nonlocal measured
-            measured += 1
-            return float(signal())  # type: ignore[misc]
-
-        signals = [] if signal is None else [measure()]
+        signals = [] if signal is None else [float(signal())]
         stacks = 0
         iterations = 0
         stopped_by = "iterations"
@@ -620,7 +613,7 @@ class Corrector:
             self.apply(est, detection=detection, gain=gain)
             iterations += 1
             if signal is not None:
-                value = measure()
+                value = float(signal())
                 if value < signals[-1]:
                     self.revert()  # the signal says this update made the focus worse
                     iterations -= 1
@@ -629,5 +622,7 @@ class Corrector:
                 signals.append(value)
             if progress is not None:
                 progress(iterations, max_iterations)
+        # every measurement was kept in signals, but the one that stopped the loop
+        measured = len(signals) + (stopped_by == "signal")
         return LoopResult(self.exc_rad, residuals, iterations, stacks, time.perf_counter() - t0,
                           signals, measured, stopped_by)
