@@ -296,6 +296,13 @@ def test_a_closed_loop_watching_the_signal_counts_its_frames_and_never_keeps_a_d
     assert out["two_photon_after"] >= out["two_photon_before"]
 
 
+def test_a_watched_loop_says_what_it_measured_in_text_too(capsys):
+    argv = ["correct", "--guide-star", "--sample-seed", "2", "--closed-loop", "2",
+            "--watch-signal"]
+    assert main(argv) == 0
+    assert "two-photon signal watched: " in capsys.readouterr().out
+
+
 def test_watch_signal_is_for_a_closed_loop_on_a_rig_with_a_two_photon_detector(tmp_path,
                                                                                 capsys):
     assert main(["correct", "--watch-signal"]) == 2

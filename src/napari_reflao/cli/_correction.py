@@ -458,6 +458,12 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             print(f"  predicted residual {out['predicted_residual_before_rad']:.3f} -> "
                   f"{out['predicted_residual_after_rad']:.3f} rad RMS (from the reflected "
                   "stacks)")
+        if "signal_history" in out:
+            kept = " -> ".join(f"{v:.3g}" for v in out["signal_history"])
+            back = (" (the last update lowered it: taken back)"
+                    if out["stopped_by"] == "signal" else "")
+            print(f"  two-photon signal watched: {kept} counts/px over {out['iterations']} "
+                  f"kept updates{back}")
         if "strehl_before" in out:
             print(f"  Strehl {out['strehl_before']:.3f} -> {out['strehl_after']:.3f}, "
                   f"two-photon signal {out['two_photon_before']:.3f} -> "
