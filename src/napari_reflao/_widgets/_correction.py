@@ -425,7 +425,7 @@ class CorrectionWidget(ReflaoWidget):
                                     title="excitation correction displayed")
         watched = ""
         if loop.signal_measurements:
-            sig = " → ".join(f"{v:.1f}" for v in loop.signal_history)
+            sig = " → ".join(f"{v:.3g}" for v in loop.signal_history)
             watched = (f"; two-photon signal {sig} counts/px"
                        + (" (the last update lowered it: taken back)"
                           if loop.stopped_by == "signal" else ""))
