@@ -427,7 +427,7 @@ class CorrectionWidget(ReflaoWidget):
         if loop.signal_measurements:
             sig = " → ".join(f"{v:.3g}" for v in loop.signal_history)
             watched = (f"; two-photon signal {sig} counts/px"
-                       + (" (the last update lowered it: taken back)"
+                       + (" (one more update lowered it and was taken back)"
                           if loop.stopped_by == "signal" else ""))
         self.status.setText(
             f"closed loop: {loop.iterations} updates from {loop.stacks_used} stacks in "

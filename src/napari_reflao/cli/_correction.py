@@ -460,7 +460,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                   "stacks)")
         if "signal_history" in out:
             kept = " -> ".join(f"{v:.3g}" for v in out["signal_history"])
-            back = (" (the last update lowered it: taken back)"
+            back = (" (one more update lowered it and was taken back)"
                     if out["stopped_by"] == "signal" else "")
             print(f"  two-photon signal watched: {kept} counts/px over {out['iterations']} "
                   f"kept updates{back}")
