@@ -53,15 +53,22 @@ Methods, each from a flat SLM:
     measured signal is taken back and ends the loop): what issue 15 item 4 asks -- no kept
     update lowers the signal, the loop ends at or above its first update. Any case (guide stars
     are in fluorescent agarose, the mirror carries beads).
+``loop_search``
+    ``napari_reflao.correction.loop_and_search`` with its defaults: the watched loop above
+    (both halves, at most ``--loop-iterations`` updates), then a calibrated-curvature search of
+    Z4-Z21 on the two-photon frames (``N + 2`` a round, 3 rounds, each step kept only if the
+    signal rose): what guide stars do with a two-photon detector (issue 15). Any case; the
+    true signal after the loop alone is kept beside (``two_photon_after_loop``).
 ``hybrid``
     ``napari_reflao.correction.hybrid_correct`` with its defaults (issue 16): one stack at
     focus, its even modes applied (both halves), the blind odd modes Z7-Z10 and Z16-Z21
     searched on the two-photon detector's frames (``TwoPhoton``: shot noise, 100 ms frames;
     ``N + 2`` frames per round, 3 rounds), a last stack for the even modes, a guard frame
-    before and after; at most 45 frames in all. Mirror cases only, as the three below.
+    before and after; at most 45 frames in all. Mirror cases only.
 ``sensorless_same_budget``
     Classical modal sensorless AO alone (``2N + 1`` per round, log-parabola, bias 0.7 rad) from
-    a flat SLM with the frames the hybrid used on the same sample (45 if it did not run): the
+    a flat SLM with the frames the hybrid (guide stars: ``loop_search``) used on the same sample
+    (45 if neither ran): the
     lowest modes Z4.. that one round of that budget can hold.
 ``curvature_same_budget``
     The hybrid's own search (``N + 2``, calibrated curvature) alone, Z4-Z28 from a flat SLM,
@@ -104,7 +111,7 @@ CASES = {  # name: (Reflector, AberrationParity, LayerDistance_um, network role)
 SPECTRA = ("recipe", "smooth", "tissue")
 STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
 METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "closed_loop_watched",
-           "hybrid",
+           "loop_search", "hybrid",
            "sensorless_same_budget", "curvature_same_budget", "sensorless_converged")
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -240,10 +247,22 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
 
         res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET)
         extra["search_frames"] = res.search.measurements
+    elif method == "loop_search":
+        from napari_reflao.correction._hybrid import loop_and_search
+        from napari_reflao.correction._twophoton import TwoPhotonSignal
+
+        res = loop_and_search(corrector, TwoPhotonSignal(rig.mic),
+                              loop_iterations=loop_iterations, z_offsets_um=list(Z_OFFSETS_UM))
+        assert res.loop is not None
+        extra.update(updates_kept=res.loop.iterations, stopped_by=res.loop.stopped_by,
+                     search_frames=res.search.measurements,
+                     two_photon_after_loop=rig.focus(res.loop.correction_rad)[1])
     elif method in TWO_PHOTON_METHODS:
         budget = HYBRID_BUDGET
-        if row is not None and "hybrid" in row:
-            budget = int(row["hybrid"]["frames"])
+        for done in ("hybrid", "loop_search"):  # the frames the method it is set against used
+            if row is not None and done in row:
+                budget = int(row[done]["frames"])
+                break
         _sensorless_alone(rig, method, budget)
         extra["budget"] = budget
     else:
@@ -278,8 +297,8 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
                 out = {"case": case, "spectrum": spectrum, "rms_rad": rms, "seed": seed,
                        "strehl_before": s0, "two_photon_before": t0}
             for m in methods:
-                if m in TWO_PHOTON_METHODS and CASES[case][3] != "mirror":
-                    continue  # the hybrid is mirror mode's (issue 16)
+                if m == "hybrid" and CASES[case][3] != "mirror":
+                    continue  # the hybrid is mirror mode's (issue 16); guide: loop_search
                 out[m] = run_method(rig, corrector, m, out, loop_iterations)
                 out[m]["pupil_px"] = pupil_px
             return out
@@ -334,8 +353,11 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
             if all("rig_time_s" in r[m] for r in got):
                 cell[m]["rig_time_s_median"] = float(np.median([r[m]["rig_time_s"]
                                                                 for r in got]))
-            if m.startswith("closed_loop"):
+            if m.startswith("closed_loop") or m == "loop_search":
                 cell[m].update(_loop_checks(got, m))
+            if m == "loop_search":
+                cell[m]["two_photon_after_loop"] = _stats(
+                    np.array([r[m]["two_photon_after_loop"] for r in got]))
         cells[f"{case}/{spectrum}/{rms:g}"] = cell
     return cells
 
@@ -424,7 +446,8 @@ def figure(result: dict[str, Any], path: Path) -> None:
 
     A run with two-photon methods (issue 16) draws :func:`frames_figure` instead.
     """
-    if any(m in TWO_PHOTON_METHODS for m in result.get("methods", ())):
+    methods = result.get("methods", ())
+    if any(m in TWO_PHOTON_METHODS for m in methods) and "loop_search" not in methods:
         frames_figure(result, path)
         return
     import matplotlib
@@ -438,7 +461,7 @@ def figure(result: dict[str, Any], path: Path) -> None:
                              sharey=True)
     styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
     colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
-               "closed_loop_watched": "C7", "hybrid": "C2",
+               "closed_loop_watched": "C7", "loop_search": "C8", "hybrid": "C2",
                "one_shot_even": "C9", "sensorless_same_budget": "C3",
                "curvature_same_budget": "C5", "sensorless_converged": "C4"}
     for ax, case in zip(axes[0], cases, strict=True):

@@ -284,6 +284,32 @@ def test_the_hybrid_with_the_shipped_network_corrects_what_a_mirror_hides(capsys
     assert out["rig_time_s"] > 0.1 * out["two_photon_frames"]
 
 
+def test_the_guide_star_hybrid_is_a_watched_loop_then_a_search_and_counts_both(capsys):
+    argv = ["correct", "--guide-star", "--method", "hybrid", "--sample-seed", "3",
+            "--closed-loop", "2", "--rounds", "2", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["two_photon_after"] > 0.8 > out["two_photon_before"]
+    assert out["search_modes"] == list(range(4, 22))
+    assert 1 <= out["iterations"] <= 2 and out["camera_frames"] == 9 * out["stacks_used"] // 3
+    # the loop's checks (one before, one per update) and the search's frames, nothing else
+    assert out["two_photon_frames"] == (len(out["signal_history"]) + (out["stopped_by"] == "signal")
+                                        + out["measurements"])
+    h = out["metric_history"]
+    assert h[: len(out["signal_history"])] == out["signal_history"] and h[-1] >= h[0]
+
+
+def test_the_guide_star_hybrid_keeps_to_a_frame_budget_and_says_so_in_text(capsys):
+    argv = ["correct", "--guide-star", "--method", "hybrid", "--sample-seed", "3",
+            "--max-frames", "40"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "searched on the two-photon signal: Z4-Z21" in text
+    assert "two-photon signal over the search: " in text
+    assert main([*argv[:-1], "20"]) == 2
+    assert "give at least 31" in capsys.readouterr().err
+
+
 def test_a_closed_loop_watching_the_signal_counts_its_frames_and_never_keeps_a_drop(capsys):
     argv = ["correct", "--guide-star", "--sample-seed", "2", "--closed-loop", "2",
             "--watch-signal", "--json"]

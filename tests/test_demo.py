@@ -52,10 +52,24 @@ def test_the_main_job_with_the_shipped_network_corrects_the_excitation_focus(tmp
 
 
 def test_the_guide_star_experiment_with_the_shipped_network_corrects_too():
-    res = run_demo(seed=0, guide_star=True, out=None)
+    res = run_demo(seed=0, guide_star=True, out=None, method="network")
     assert res.model == "network3-range" and res.mode == "guide_star"
     assert res.strehl_before < 0.2 and res.strehl_after > 0.4, res.to_dict()
     assert res.rms_after_rad < 0.6 * res.rms_before_rad
+
+
+def test_the_guide_star_demo_takes_the_hybrid_past_the_network_and_counts_its_frames(capsys):
+    from napari_reflao.cli import main
+
+    alone = run_demo(seed=0, guide_star=True, out=None, method="network")
+    assert main(["demo", "--guide-star", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["method"] == "hybrid" and d["searched"] == list(range(4, 22))
+    assert d["two_photon_after"] > max(0.8, alone.two_photon_after)
+    assert d["meets_target"] and d["target_frames"] is None  # issue 15 caps no frames
+    # the loop's stacks (3 planes x 3 offsets an update) and its checks, then the search
+    assert d["frames_used"] % 9 == 0 and d["two_photon_frames"] > 0
+    assert d["frames_total"] == d["frames_used"] + d["two_photon_frames"]
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +155,7 @@ def test_the_api_runs_what_the_cli_runs_by_default():
     assert default == build_parser().parse_args(["demo"]).method == "auto"
 
 
-def test_auto_is_the_hybrid_where_there_is_a_two_photon_detector():
+def test_auto_is_the_hybrid_where_there_is_a_two_photon_detector():  # in either mode
     from types import SimpleNamespace
 
     from napari_reflao.demo import choose_method
@@ -149,7 +163,8 @@ def test_auto_is_the_hybrid_where_there_is_a_two_photon_detector():
     with_detector = SimpleNamespace(two_photon="TwoPhoton")
     without = SimpleNamespace(two_photon=None)
     assert choose_method("auto", with_detector, guide_star=False) == "hybrid"
-    assert choose_method("auto", with_detector, guide_star=True) == "network"
+    assert choose_method("auto", with_detector, guide_star=True) == "hybrid"
+    assert choose_method("auto", without, guide_star=True) == "network"
     assert choose_method("auto", without, guide_star=False) == "network"
     with pytest.raises(ValueError, match="two-photon detector"):
         choose_method("hybrid", without, guide_star=False)

@@ -286,10 +286,12 @@ def correction_params() -> list[Param]:
                        "path (docs/correction.md)"),
         Param("method", str, "auto",  # `reflao demo --method`'s default (run_demo's: network)
               choices=tuple((METHOD_LABELS.get(m, m), m) for m in DEMO_METHODS),
-              help="what Correct runs. auto: the hybrid in mirror mode when the config has a "
-                   "two-photon detector, else the network alone. hybrid: the network for the "
-                   "even modes, a two-photon search of the odd ones. network alone: in mirror "
-                   "mode only the even modes a stack can see"),
+              help="what Correct runs. auto: the hybrid when the config has a two-photon "
+                   "detector, else the network alone. hybrid: on a mirror the network for the "
+                   "even modes and a two-photon search of the odd ones; on guide stars the "
+                   "network's closed loop watching the two-photon signal (Iterations), then a "
+                   "two-photon search of Z4-Z21. network alone: in mirror mode only the even "
+                   "modes a stack can see"),
         arg_param(Corrector.apply, "gain", gt=0.0, max=1.5, step=0.05,
                   help="fraction of the prediction applied, in (0, 1.5]"),
         arg_param(Corrector.closed_loop, "max_iterations", label="Iterations", min=1,

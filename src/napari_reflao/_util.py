@@ -13,9 +13,25 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_fields", "check_float", "check_int", "from_plain", "sha256_file", "to_plain"]
+__all__ = ["check_fields", "check_float", "check_int", "from_plain", "noll_ranges", "sha256_file",
+           "to_plain"]
 
 _NONFINITE = ("inf", "-inf", "nan")
+
+
+def noll_ranges(modes: Any) -> str:
+    """Noll indices as text, runs of three or more as ranges.
+
+    ``[2, 3, 4, 7, 8]`` -> ``"Z2-Z4 Z7 Z8"``; ``"none"`` for no modes.
+    """
+    runs: list[list[int]] = []
+    for j in sorted(int(j) for j in modes):
+        if runs and j == runs[-1][-1] + 1:
+            runs[-1].append(j)
+        else:
+            runs.append([j])
+    return " ".join(f"Z{r[0]}-Z{r[-1]}" if len(r) > 2 else " ".join(f"Z{j}" for j in r)
+                    for r in runs) or "none"
 
 
 def sha256_file(path: str | Path) -> str:

@@ -7,8 +7,10 @@
 3. Acquire reflected focus stacks through the devices (at 1-3 axial positions), predict with
    the shipped network (``network2`` for the mirror, ``network3-range`` for guide stars:
    :data:`~napari_reflao.network.DEFAULT_MODELS`), display the
-   excitation correction on the SLM; in mirror mode with the config's two-photon detector (the
-   default), the hybrid correction searches the odd modes a mirror hides on two-photon frames.
+   excitation correction on the SLM. With the config's two-photon detector (the default) the
+   correction is the hybrid: in mirror mode it searches the odd modes a mirror hides on
+   two-photon frames; for guide stars the network's closed loop watches the two-photon signal
+   and a short search on it takes the focus past the network's precision.
 4. Validate by two-photon physics on the same simulated sample
    (:class:`~napari_reflao.truth.BenchTruth`): Strehl ratio and two-photon signal of the
    excitation focus before and after, bead images, line profiles
@@ -103,9 +105,19 @@ class DemoResult:
         return self.frames_used + self.two_photon_frames
 
     @property
+    def target_frames(self) -> int | None:
+        """The most frames the target allows: 45 on a mirror (issue 16), else ``None``.
+
+        Guide stars have no frame cap: issue 15 asks for the signal at every strength.
+        """
+        return TARGET_FRAMES if self.mode == "mirror" else None
+
+    @property
     def meets_target(self) -> bool:
-        """Issue 16's target: two-photon signal >= 0.8 after, with <= 45 frames in all."""
-        return self.two_photon_after >= TARGET_TWO_PHOTON and self.frames_total <= TARGET_FRAMES
+        """Two-photon signal >= 0.8 after, with at most :attr:`target_frames` frames in all."""
+        cap = self.target_frames
+        return (self.two_photon_after >= TARGET_TWO_PHOTON
+                and (cap is None or self.frames_total <= cap))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict (includes ``two_photon_gain``, ``frames_total``, the target)."""
@@ -115,6 +127,7 @@ class DemoResult:
         d["two_photon_gain"] = self.two_photon_gain
         d["frames_total"] = self.frames_total
         d["meets_target"] = self.meets_target
+        d["target_frames"] = self.target_frames
         return d
 
 
@@ -126,21 +139,20 @@ DEMO_METHODS = ("auto", "network", "hybrid")
 def choose_method(method: str, microscope: Any, guide_star: bool) -> str:
     """The correction the demo runs: ``"auto"`` is the best on the benchmark for the hardware.
 
-    In mirror mode with a two-photon detector that is the hybrid (docs/benchmarks.md: 0.8-0.97
-    median two-photon signal after, where the network alone gives 0.3-0.6); without a detector,
-    or for guide stars, the network alone.
+    With a two-photon detector that is the hybrid: in mirror mode
+    :func:`~napari_reflao.correction.hybrid_correct` (docs/benchmarks.md: 0.8-0.97 median
+    two-photon signal after, where the network alone gives 0.3-0.6), for guide stars
+    :func:`~napari_reflao.correction.loop_and_search` (docs/correction.md: >= 0.9 up to 2.2 rad,
+    where the network's loop stops at 0.6-0.8). Without a detector, the network alone.
     """
     if method not in DEMO_METHODS:
         raise ValueError(f"method must be one of {DEMO_METHODS}, got {method!r}")
     has_detector = getattr(microscope, "two_photon", None) is not None
     if method == "auto":
-        return "hybrid" if has_detector and not guide_star else "network"
+        return "hybrid" if has_detector else "network"
     if method == "hybrid" and not has_detector:
         raise ValueError("the hybrid correction needs a two-photon detector in the config "
                          "(a camera labelled 'TwoPhoton', docs/hardware.md)")
-    if method == "hybrid" and guide_star:
-        raise ValueError("the hybrid correction is for mirror mode; guide stars show every "
-                         "mode to the network (use method='network')")
     return method
 
 
@@ -191,9 +203,11 @@ def run_demo(
     method
         ``"network"``: one shot of the network from the stacks at ``z_offsets_um``;
         in mirror mode it applies only the even modes a reflected stack can see and leaves the
-        odd ones (``left_alone``). ``"hybrid"`` (mirror mode, needs the two-photon detector):
+        odd ones (``left_alone``). ``"hybrid"`` (needs the two-photon detector): in mirror mode
         :func:`~napari_reflao.correction.hybrid_correct` with its defaults (one stack per
-        network shot, the odd modes searched on two-photon frames, <= 45 frames).
+        network shot, the odd modes searched on two-photon frames, <= 45 frames); for guide
+        stars :func:`~napari_reflao.correction.loop_and_search` with its defaults (a watched
+        loop of up to 3 updates from the stacks at ``z_offsets_um``, then Z4-Z21 searched).
         ``"auto"`` (default): the best on the benchmark for the hardware present
         (:func:`choose_method`; what ``reflao demo`` and the widget run).
     """
@@ -202,6 +216,7 @@ def run_demo(
         Corrector,
         TwoPhotonSignal,
         hybrid_correct,
+        loop_and_search,
         visible_modes,
     )
     from napari_reflao.devices import bench_of
@@ -241,7 +256,11 @@ def run_demo(
         step()
         counted = mic.counts
         searched: list[int] = []
-        if chosen == "hybrid":
+        if chosen == "hybrid" and guide_star:
+            hybrid = loop_and_search(corrector, TwoPhotonSignal(mic),
+                                     z_offsets_um=list(z_offsets_um) if z_offsets_um else None)
+            searched = list(hybrid.search_modes)
+        elif chosen == "hybrid":
             hybrid = hybrid_correct(corrector, TwoPhotonSignal(mic))
             searched = list(hybrid.search_modes)
         else:

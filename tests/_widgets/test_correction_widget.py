@@ -148,6 +148,28 @@ def test_correct_runs_the_hybrid_on_a_rig_with_a_two_photon_detector(
     assert w.after.two_photon >= w.before.two_photon - 0.01
 
 
+def test_correct_on_guide_stars_runs_the_watched_loop_then_the_search(
+    aberrated, tiny_models, qtbot, wait_idle, errors
+):
+    aberrated.setProperty("Bench", "Reflector", "Beads in agarose")  # guide stars fluoresce
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.params.model.value = str(tiny_models["network3"])
+    w.params.mode.value = "guide_star"
+    w.params.max_iterations.value = 1
+    w.correct_button.clicked.emit(True)
+    wait_idle(w)
+    assert not errors
+    res = w.correction_result
+    assert res.loop is not None and res.loop.iterations <= 1
+    assert res.search_modes == tuple(range(4, 22))
+    assert "watched loop" in w.status.text() and "Z4-Z21" in w.status.text()
+    assert int(w.metrics.item(3, 1).text()) == res.counts.camera_frames
+    assert int(w.metrics.item(4, 1).text()) == res.counts.two_photon_frames > 20
+    # an untrained network cannot help; the loop and the search keep only what raised the signal
+    assert w.after.two_photon >= w.before.two_photon - 0.01
+
+
 def test_the_network_alone_in_mirror_mode_names_the_modes_it_left(
     aberrated, tiny_models, qtbot, wait_idle, errors
 ):

@@ -10,11 +10,13 @@ import pytest
 from napari_reflao.acquisition import from_config
 from napari_reflao.correction import (
     BLIND_MODES,
+    GUIDE_STAR_SEARCH_MODES,
     Corrector,
     TwoPhotonSignal,
     apply_visible,
     blind_modes,
     hybrid_correct,
+    loop_and_search,
     visible_modes,
 )
 from napari_reflao.devices import bench_of
@@ -138,3 +140,78 @@ def test_the_other_searches_run_in_the_hybrid_too(scope, search) -> None:
     res = hybrid_correct(corr, TwoPhotonSignal(scope), search=search, final_shot=False)
     assert truth(res.correction_rad).two_photon > before + 0.3
     assert res.counts.frames <= 45
+
+
+class BiasedGuideNetwork:
+    """A guide-star network whose precision ends somewhere: the truth plus a fixed error.
+
+    It reads the detection path's total aberration (the sample's plus what the detection half
+    shows) from the simulator's truth and adds ``error_rad`` to every estimate -- the part a
+    network's repeated estimates cannot remove, so a loop of them stops short by ``error_rad``.
+    """
+
+    def __init__(self, scope, error_rad: np.ndarray, gain: float = 1.0) -> None:
+        self.scope = scope
+        self.truth = BenchTruth(bench_of(scope.core), n_modes=J)
+        self.error = np.asarray(error_rad, dtype=float)
+        self.gain = gain
+
+    def __call__(self, stacks: np.ndarray) -> dict[str, np.ndarray]:
+        det = self.gain * (self.truth.aberration_rad() + self.scope.det_rad[:J]) + self.error
+        return {"det": np.tile(det, (len(stacks), 1))}
+
+
+def _guide_scope(scope):
+    scope.core.setProperty("Bench", "Reflector", "Beads in agarose")
+    return scope
+
+
+ERROR = np.zeros(J)
+ERROR[[4, 6, 10, 11]] = [0.35, -0.3, 0.3, -0.25]  # Z5, Z7, Z11, Z12
+
+
+def test_the_search_takes_the_loop_past_the_networks_precision(scope) -> None:
+    scope = _guide_scope(scope)
+    truth = BenchTruth(bench_of(scope.core), n_modes=J)
+    before = truth(None).two_photon
+    corr = Corrector(scope, BiasedGuideNetwork(scope, ERROR), mode="guide_star", n_modes=J)
+    res = loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=2)
+    assert res.loop is not None
+    after_loop = truth(res.loop.correction_rad).two_photon
+    after = truth(res.correction_rad).two_photon
+    # the loop stops where the network's error leaves it; the search takes the rest
+    assert before < 0.5 and after_loop < 0.85 and after > 0.95, (before, after_loop, after)
+    assert res.search_modes == tuple(range(4, J + 1))  # GUIDE_STAR_SEARCH_MODES within Z4..ZJ
+    assert GUIDE_STAR_SEARCH_MODES == tuple(range(4, 22))
+    # every frame counted by the microscope: the loop's stacks and checks, the search's frames
+    c = res.counts
+    assert c.stacks == 3 * res.loop.iterations and c.camera_frames == 3 * c.stacks
+    assert c.two_photon_frames == res.loop.signal_measurements + res.search.measurements
+    d = res.to_dict()
+    assert d["loop"]["updates_kept"] == res.loop.iterations
+    assert d["frames"] == c.frames
+
+
+def test_loop_and_search_never_leaves_the_focus_worse(scope) -> None:
+    scope = _guide_scope(scope)
+    truth = BenchTruth(bench_of(scope.core), n_modes=J)
+    before = truth(None).two_photon
+    corr = Corrector(scope, BiasedGuideNetwork(scope, ERROR, gain=-1.0), mode="guide_star",
+                     n_modes=J)  # a network that doubles the aberration
+    res = loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=2)
+    assert res.loop is not None and res.loop.iterations == 0 and res.loop.stopped_by == "signal"
+    assert truth(res.correction_rad).two_photon >= before - 0.01
+
+
+def test_loop_and_search_keeps_to_its_budget_and_says_what_it_needs(scope) -> None:
+    scope = _guide_scope(scope)
+    corr = Corrector(scope, BiasedGuideNetwork(scope, ERROR), mode="guide_star", n_modes=J)
+    res = loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=3, max_frames=40)
+    assert res.counts.frames <= 40
+    assert res.loop is not None and res.loop.iterations <= 2  # the search keeps its share
+    with pytest.raises(ValueError, match="at least 25"):
+        loop_and_search(corr, TwoPhotonSignal(scope), max_frames=20)
+    with pytest.raises(ValueError, match="loop_iterations"):
+        loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=0)
+    with pytest.raises(ValueError, match="search_modes"):
+        loop_and_search(corr, TwoPhotonSignal(scope), search_modes=[])

@@ -12,6 +12,7 @@ from magicgui.widgets import ComboBox
 from qtpy.QtWidgets import QSizePolicy, QTableWidgetItem
 
 from napari_reflao._forms import Param, correction_params
+from napari_reflao._util import noll_ranges
 from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import (
     connect_core,
@@ -439,7 +440,12 @@ class CorrectionWidget(ReflaoWidget):
         rig, form = self.rig, self.params.values()
 
         def body(task: Task) -> Any:
-            from napari_reflao.correction import TwoPhotonSignal, apply_visible, hybrid_correct
+            from napari_reflao.correction import (
+                TwoPhotonSignal,
+                apply_visible,
+                hybrid_correct,
+                loop_and_search,
+            )
             from napari_reflao.demo import choose_method
 
             corr = self._corrector_for(form)
@@ -448,7 +454,14 @@ class CorrectionWidget(ReflaoWidget):
             with rig.lock:
                 start = scope.counts
                 task.report(("start", self._focus(rig.exc_rad)))
-                if method == "hybrid":
+                if method == "hybrid" and form["mode"] == "guide_star":
+                    result = loop_and_search(corr, TwoPhotonSignal(scope),
+                                             loop_iterations=form["max_iterations"])
+                    assert result.loop is not None
+                    note = (f"hybrid: the network's watched loop ({result.loop.iterations} "
+                            "updates kept); two-photon search of "
+                            + noll_ranges(result.search_modes))
+                elif method == "hybrid":
                     result = hybrid_correct(corr, TwoPhotonSignal(scope))
                     note = ("hybrid: the network for " + _modes(result.network_modes)
                             + "; two-photon search of " + _modes(result.search_modes))

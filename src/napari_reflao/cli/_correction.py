@@ -8,6 +8,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING, Any
 
+from napari_reflao._util import noll_ranges
 from napari_reflao.cli._common import (
     EXIT_OK,
     Progress,
@@ -110,6 +111,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _demo_modes_text(res: Any) -> str:
     """Which modes the network set, which were searched or left alone (lines, or "")."""
+    if res.method == "hybrid" and res.mode == "guide_star":
+        return ("  method             hybrid: the network's closed loop watching the two-photon "
+                f"signal, then {noll_ranges(res.searched)} searched on two-photon frames\n")
     if res.method == "hybrid":
         return ("  method             hybrid: the network for the even modes, the odd ones "
                 f"searched on two-photon frames ({' '.join(f'Z{j}' for j in res.searched)})\n")
@@ -120,10 +124,12 @@ def _demo_modes_text(res: Any) -> str:
 
 
 def _demo_target_text(res: Any) -> str:
-    """Issue 16's target, met or by how much it was missed."""
-    from napari_reflao.demo import TARGET_FRAMES, TARGET_TWO_PHOTON
+    """The target of the mode (issue 16 on a mirror, issue 15 for guide stars): met or missed."""
+    from napari_reflao.demo import TARGET_TWO_PHOTON
 
-    goal = f"two-photon signal >= {TARGET_TWO_PHOTON:g} with <= {TARGET_FRAMES} frames"
+    goal = f"two-photon signal >= {TARGET_TWO_PHOTON:g}"
+    if res.target_frames is not None:
+        goal += f" with <= {res.target_frames} frames"
     if res.meets_target:
         return f"{goal}: met ({res.two_photon_after:.2f} with {res.frames_total} frames)"
     return (f"{goal}: missed ({res.two_photon_after:.2f} with {res.frames_total} frames)")
@@ -139,15 +145,19 @@ def _add_correct(subparsers: Any) -> None:
             "path) and displays the negated excitation prediction on the SLM (mirror mode: "
             "only the even modes a reflected stack can see, unless --all-modes); or runs "
             "classical modal sensorless AO on the config's two-photon detector (--method "
-            "sensorless), or the hybrid: one network shot for the even modes, a short search "
-            "of the odd ones on the two-photon detector (--method hybrid). Every camera and "
-            "two-photon frame is counted, with the time a real rig needs for them."
+            "sensorless), or the hybrid (--method hybrid): on a mirror one network shot for the "
+            "even modes and a short search of the odd ones on the two-photon detector; on guide "
+            "stars the network's closed loop watching the two-photon signal, then a short "
+            "search of Z4-Z21 on it. Every camera and two-photon frame is counted, with the "
+            "time a real rig needs for them."
         ),
     )
     _add_config_option(p)
     p.add_argument("--method", choices=("network", "sensorless", "hybrid"), default="network",
                    help="network (default), sensorless (needs a two-photon detector) or hybrid "
-                        "(mirror mode, needs a two-photon detector; docs/correction.md)")
+                        "(needs a two-photon detector; mirror: network + search of the odd "
+                        "modes, --guide-star: watched loop + search of Z4-Z21; "
+                        "docs/correction.md)")
     p.add_argument("--all-modes", action="store_true",
                    help="--method network in mirror mode: apply every mode, also the odd ones "
                         "a reflected stack cannot see (default: leave them as they are)")
@@ -157,11 +167,12 @@ def _add_correct(subparsers: Any) -> None:
                         "1; 0 or none: apply every mode)")
     p.add_argument("--no-uncertainty-gate", action="store_true",
                    help="apply every mode whatever its uncertainty (--uncertainty-threshold 0)")
-    p.add_argument("--max-frames", type=int_at_least(10), default=45, metavar="F",
-                   help="--method hybrid: camera and two-photon frames in all (default 45)")
+    p.add_argument("--max-frames", type=int_at_least(10), default=None, metavar="F",
+                   help="--method hybrid: camera and two-photon frames in all (default 45 on a "
+                        "mirror, no cap with --guide-star: at most 27 camera + 65 two-photon)")
     p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
-                   help="--method hybrid: the search of the blind modes (default curvature: "
-                        "N+2 frames a round with a calibrated curvature)")
+                   help="--method hybrid: the search (default curvature: N+2 frames a round "
+                        "with a calibrated curvature)")
     p.add_argument("--model", default=None, metavar="M",
                    help="model file or shipped name (default network2, or network3-range with "
                         "--guide-star)")
@@ -172,9 +183,11 @@ def _add_correct(subparsers: Any) -> None:
     p.add_argument("--matrix", default=None, metavar="FILE",
                    help="correspondence matrix for --mapping matrix (reflao calibrate matrix)")
     p.add_argument("--z-offsets-um", type=finite_float, nargs="*", default=None, metavar="Z",
-                   help="average the predictions of stacks at these reflector offsets")
+                   help="average the predictions of stacks at these reflector offsets "
+                        "(--method hybrid --guide-star: default -2 0 2)")
     p.add_argument("--closed-loop", type=int_at_least(0), default=0, metavar="N",
-                   help="up to N closed-loop iterations (default 0: one correction)")
+                   help="up to N closed-loop iterations (default 0: one correction; "
+                        "--method hybrid --guide-star: the watched loop's, default 3)")
     p.add_argument("--watch-signal", action="store_true",
                    help="--closed-loop: measure the two-photon signal (one frame) before the "
                         "loop and after every update, take back an update that lowers it and "
@@ -354,15 +367,27 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             correction = res.correction_rad
             out.update(measurements=res.measurements, stacks_used=0)
         elif args.method == "hybrid":
-            from napari_reflao.correction import Corrector, hybrid_correct
+            from napari_reflao.correction import Corrector, hybrid_correct, loop_and_search
 
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
             )
-            hyb = hybrid_correct(corr, signal, z_offsets_um=args.z_offsets_um or None,
-                                 search=args.search, max_frames=args.max_frames,
-                                 rounds=3 if args.rounds is None else args.rounds)
+            rounds = 3 if args.rounds is None else args.rounds
+            if args.guide_star:  # every mode is seen: the watched loop, then a short search
+                hyb = loop_and_search(
+                    corr, signal, loop_iterations=args.closed_loop or 3,
+                    z_offsets_um=(-2.0, 0.0, 2.0) if args.z_offsets_um is None
+                    else args.z_offsets_um or None,
+                    search=args.search, max_frames=args.max_frames, rounds=rounds)
+                assert hyb.loop is not None
+                out.update(iterations=hyb.loop.iterations, stopped_by=hyb.loop.stopped_by,
+                           signal_history=hyb.loop.signal_history)
+            else:
+                hyb = hybrid_correct(corr, signal, z_offsets_um=args.z_offsets_um or None,
+                                     search=args.search, rounds=rounds,
+                                     max_frames=45 if args.max_frames is None
+                                     else args.max_frames)
             correction = hyb.correction_rad
             out.update(stacks_used=hyb.counts.stacks, measurements=hyb.search.measurements,
                        network_modes=list(hyb.network_modes),
@@ -479,9 +504,11 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                   "|estimate|; --no-uncertainty-gate applies them): "
                   + " ".join(f"Z{j}" for j in sorted(unsure)))
         if "search_modes" in out:
-            print("  from the network: " + " ".join(f"Z{j}" for j in out["network_modes"])
-                  + "; searched on the two-photon signal: "
-                  + " ".join(f"Z{j}" for j in out["search_modes"]))
+            print(f"  from the network: {noll_ranges(out['network_modes'])}; searched on the "
+                  f"two-photon signal: {noll_ranges(out['search_modes'])}")
+            m = out["metric_history"]  # guide stars: the loop's kept signals, then the search
+            first = out["signal_history"][-1] if "signal_history" in out else m[0]
+            print(f"  two-photon signal over the search: {first:.3g} -> {m[-1]:.3g} counts/px")
         check = f" (+{out['check_stacks']} to check it)" if "check_stacks" in out else ""
         n = out.get("stacks_used", 0)
         t = out["counts"]["timing_ms"]

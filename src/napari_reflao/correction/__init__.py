@@ -18,6 +18,8 @@
   modes a reflected stack can see (:func:`visible_modes`: the even ones on a mirror) and
   searches the blind ones (:data:`BLIND_MODES`) on the two-photon signal; :func:`apply_visible`
   is mirror mode without a two-photon detector (the modes a stack cannot see left alone).
+  :func:`loop_and_search` is the guide stars' counterpart: the network's watched closed loop,
+  then a short search of its residual (:data:`GUIDE_STAR_SEARCH_MODES`) on the same signal.
 - **Calibration** (``_calibration``): :func:`centre_slm_half` centres an SLM half on the pupil;
   :func:`measure_correspondence` measures the excitation<->detection matrix the guide-star mode
   can use (:func:`save_matrix`, :func:`load_matrix`; ``_parity``: :func:`deviation_from_parity`,
@@ -41,12 +43,14 @@ from napari_reflao.correction._calibration import (
 from napari_reflao.correction._hybrid import (
     BLIND_MODES,
     DEFAULT_CURVATURE,
+    GUIDE_STAR_SEARCH_MODES,
     SEARCHES,
     HybridResult,
     apply_visible,
     blind_modes,
     calibrate_blind_curvature,
     hybrid_correct,
+    loop_and_search,
     mask_estimate,
     visible_modes,
 )
@@ -79,6 +83,7 @@ __all__ = [
     "BLIND_MODES",
     "DEFAULT_CURVATURE",
     "GUIDE_STAR_MAPPINGS",
+    "GUIDE_STAR_SEARCH_MODES",
     "SEARCHES",
     "CentringResult",
     "Corrector",
@@ -107,6 +112,7 @@ __all__ = [
     "frame_metric",
     "hybrid_correct",
     "load_matrix",
+    "loop_and_search",
     "mask_estimate",
     "measure_correspondence",
     "modal_sensorless",

@@ -43,18 +43,20 @@ if TYPE_CHECKING:
     from collections.abc import Sequence
 
     from napari_reflao.acquisition import FrameCounts, RigTiming
-    from napari_reflao.correction._network import Corrector, Estimate
+    from napari_reflao.correction._network import Corrector, Estimate, LoopResult
     from napari_reflao.correction._twophoton import TwoPhotonSignal
 
 __all__ = [
     "BLIND_MODES",
     "DEFAULT_CURVATURE",
+    "GUIDE_STAR_SEARCH_MODES",
     "SEARCHES",
     "HybridResult",
     "apply_visible",
     "blind_modes",
     "calibrate_blind_curvature",
     "hybrid_correct",
+    "loop_and_search",
     "mask_estimate",
     "visible_modes",
 ]
@@ -62,6 +64,12 @@ __all__ = [
 BLIND_MODES: tuple[int, ...] = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
 """Noll indices of the odd-m modes without tip/tilt up to Z28: what a mirror hides from the
 cameras and the two-photon signal of a plane still sees."""
+
+GUIDE_STAR_SEARCH_MODES: tuple[int, ...] = tuple(range(4, 22))
+"""Noll indices :func:`loop_and_search` refines by default, Z4-Z21 (defocus to the second
+spherical's neighbours; tip and tilt do not change the two-photon signal of a plane). Measured on
+the guide-star benchmark (docs/correction.md): Z4-Z15 leave 0.07-0.12 of the signal behind at
+2.2-3 rad, Z4-Z28 gains nothing over Z4-Z21 for 21 more frames."""
 
 SEARCHES = ("curvature", "modal", "model")
 """Sensorless searches :func:`hybrid_correct` can run (``N + 1`` with a calibrated curvature,
@@ -194,6 +202,7 @@ class HybridResult:
     timing: RigTiming
     elapsed_s: float
     estimates: list[Any] = field(default_factory=list)
+    loop: LoopResult | None = None
 
     @property
     def rig_time_s(self) -> float:
@@ -201,8 +210,8 @@ class HybridResult:
         return self.counts.rig_time_s(self.timing)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready summary (counts, rig time, modes, metrics, correction)."""
-        return {
+        """Plain JSON-ready summary: counts, rig time, modes, metrics, correction, the loop."""
+        d: dict[str, Any] = {
             "correction_rad": [float(v) for v in self.correction_rad],
             "network_modes": list(self.network_modes),
             "search_modes": list(self.search_modes),
@@ -214,6 +223,11 @@ class HybridResult:
             "rig_time_s": self.rig_time_s,
             "elapsed_s": self.elapsed_s,
         }
+        if self.loop is not None:
+            d["loop"] = {"updates_kept": self.loop.iterations, "stacks": self.loop.stacks_used,
+                         "stopped_by": self.loop.stopped_by,
+                         "signal_history": [float(v) for v in self.loop.signal_history]}
+        return d
 
 
 def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None,
@@ -391,3 +405,123 @@ def calibrate_blind_curvature(signal: TwoPhotonSignal, n_modes: int = 28, *,
     """
     return calibrate_curvature(signal, n_modes, [j for j in BLIND_MODES if j <= n_modes],
                                bias_rad=bias_rad)
+
+
+def loop_and_search(
+    corrector: Corrector,
+    signal: TwoPhotonSignal,
+    *,
+    loop_iterations: int = 3,
+    z_offsets_um: Sequence[float] | None = (-2.0, 0.0, 2.0),
+    detection: bool = True,
+    search_modes: Sequence[int] | None = None,
+    search: str = "curvature",
+    curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None = None,
+    bias_rad: float = 0.7,
+    rounds: int = 3,
+    max_frames: int | None = None,
+) -> HybridResult:
+    """The network's watched closed loop, then a short sensorless search of what it left.
+
+    Where a stack sees every mode (guide stars), the network's limit is precision, not
+    visibility: a 3-stack estimate of a 2.2 rad aberration leaves 0.5-0.7 of the two-photon
+    signal however often the loop repeats it (docs/correction.md). What is left is small and
+    close to the optimum, where a calibrated-curvature search (``N + 2`` two-photon frames a
+    round) converges in few rounds; from a flat SLM the same search starts where the metric is
+    flat and gets little (``curvature_same_budget`` on the benchmark). So:
+
+    1. :meth:`Corrector.closed_loop <napari_reflao.correction.Corrector.closed_loop>` with
+       ``signal=signal.snap``: up to ``loop_iterations`` network updates, each kept only if the
+       measured two-photon signal rose (one frame each, and one before the first);
+    2. :func:`~napari_reflao.correction.curvature_sensorless` (or ``"modal"`` / ``"model"``) on
+       ``search_modes`` from that correction; each round's step is kept only if the measured
+       signal rose, so neither stage makes the focus worse by more than one frame's noise.
+
+    Parameters
+    ----------
+    corrector
+        A :class:`~napari_reflao.correction.Corrector` on the microscope (network3-range for
+        guide stars); its microscope counts every frame.
+    signal
+        The two-photon metric on the same microscope
+        (:class:`~napari_reflao.correction.TwoPhotonSignal`).
+    loop_iterations
+        Most network updates (>= 1).
+    z_offsets_um
+        Reflector offsets of each estimate's stacks (default -2, 0, 2 um: nine camera frames
+        an update; ``None``: one stack at focus).
+    detection
+        Correct the detection half as well at every update (the next stack then shows the
+        residual, like the small-residual stacks a range-trained network has seen).
+    search_modes
+        Noll indices searched (default :data:`GUIDE_STAR_SEARCH_MODES` within ``Z4..ZJ``).
+    search, curvature, bias_rad, rounds
+        As :func:`hybrid_correct`.
+    max_frames
+        Frames in all (camera and two-photon); the search gets what the loop leaves.
+        ``None`` (default): no cap (a guide star at the defaults: 27 camera + 4 + 61 two-photon
+        frames at most).
+
+    Returns
+    -------
+    HybridResult
+        ``network_modes`` are the modes the loop applied, ``loop`` the loop's record,
+        ``metric_history`` the measured signal after the loop's kept updates and the search's
+        rounds.
+    """
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    if int(loop_iterations) < 1:
+        raise ValueError(f"loop_iterations must be >= 1, got {loop_iterations}")
+    mic: Any = corrector.microscope
+    t0 = time.perf_counter()
+    before = mic.counts
+    n = corrector.n_modes
+    s_modes = (tuple(j for j in GUIDE_STAR_SEARCH_MODES if j <= n) if search_modes is None
+               else tuple(int(j) for j in search_modes))
+    if not s_modes:
+        raise ValueError("search_modes is empty: name the Noll indices to search (e.g. 4..21)")
+    z = None if z_offsets_um is None else list(z_offsets_um)
+    if max_frames is not None:
+        per_update = mic.n_planes * (1 if z is None else len(z)) + 1
+        least = 1 + per_update + len(s_modes) + 2
+        if int(max_frames) < least:
+            raise ValueError(
+                f"max_frames={max_frames} cannot hold one network update ({per_update} frames "
+                f"with its two-photon check, and one before) and a search of {len(s_modes)} "
+                f"modes ({len(s_modes) + 2}): give at least {least}, or None for no cap"
+            )
+        # each update costs per_update frames: do not let the loop eat the search's share
+        loop_iterations = min(int(loop_iterations),
+                              (int(max_frames) - 1 - len(s_modes) - 2) // per_update)
+    loop = corrector.closed_loop(int(loop_iterations), z_offsets_um=z, detection=detection,
+                                 signal=signal.snap)
+    start = corrector.exc_rad
+    size = start.size
+    cap = None if max_frames is None else int(max_frames) - (mic.counts - before).frames
+    if search == "modal":
+        fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(s_modes) + 1)))
+        res = modal_sensorless(signal, size, s_modes, bias_rad=bias_rad, rounds=fit,
+                               start_rad=start)
+    else:
+        k = _curvature_vector(curvature, size)
+        if search == "curvature":
+            res = curvature_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
+                                       rounds=rounds, start_rad=start, max_measurements=cap)
+        else:
+            res = model_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
+                                   max_measurements=cap if cap is not None
+                                   else rounds * (len(s_modes) + 3) + 1, start_rad=start)
+    mic.display(res.correction_rad, corrector.det_rad)  # the search may end on a probe
+    applied = corrector.modes if corrector.modes is not None else tuple(range(2, n + 1))
+    return HybridResult(
+        correction_rad=corrector.exc_rad,
+        network_modes=tuple(int(j) for j in applied),
+        search_modes=s_modes,
+        search=res,
+        metric_history=list(loop.signal_history) + list(res.metric_history[1:]),
+        counts=mic.counts - before,
+        timing=mic.timing,
+        elapsed_s=time.perf_counter() - t0,
+        loop=loop,
+    )
