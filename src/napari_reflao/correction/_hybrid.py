@@ -245,6 +245,36 @@ def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.nd
     return np.asarray(curvature, dtype=float)
 
 
+def _search(
+    signal: TwoPhotonSignal,
+    search: str,
+    start: np.ndarray,
+    modes: tuple[int, ...],
+    *,
+    curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None,
+    bias_rad: float,
+    rounds: int,
+    cap: int | None,
+) -> SensorlessResult:
+    """One of :data:`SEARCHES` from ``start`` (radians) over ``modes``, in at most ``cap`` frames.
+
+    ``cap=None``: ``rounds`` rounds; the model-based search then gets as many frames as
+    ``rounds`` rounds of ``N + 3``.
+    """
+    size = start.size
+    if search == "modal":
+        fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(modes) + 1)))
+        return modal_sensorless(signal, size, modes, bias_rad=bias_rad, rounds=fit,
+                                start_rad=start)
+    k = _curvature_vector(curvature, size)
+    if search == "curvature":
+        return curvature_sensorless(signal, k, size, modes, bias_rad=bias_rad, rounds=rounds,
+                                    start_rad=start, max_measurements=cap)
+    return model_sensorless(signal, k, size, modes, bias_rad=bias_rad, start_rad=start,
+                            max_measurements=rounds * (len(modes) + 3) + 1 if cap is None
+                            else cap)
+
+
 def hybrid_correct(
     corrector: Corrector,
     signal: TwoPhotonSignal,
@@ -352,20 +382,8 @@ def hybrid_correct(
                 f"max_frames={max_frames} leaves {cap} two-photon frames for the search of "
                 f"{len(s_modes)} modes; it needs at least {len(s_modes) + 2}"
             )
-    if search == "modal":
-        fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(s_modes) + 1)))
-        res = modal_sensorless(signal, size, s_modes, bias_rad=bias_rad, rounds=fit,
-                               start_rad=start)
-    else:
-        k = _curvature_vector(curvature, size)
-        if cap is None:
-            cap = rounds * (len(s_modes) + 3) + 1
-        if search == "curvature":
-            res = curvature_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
-                                       rounds=rounds, start_rad=start, max_measurements=cap)
-        else:
-            res = model_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
-                                   max_measurements=cap, start_rad=start)
+    res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
+                  rounds=rounds, cap=cap)
     history = list(res.metric_history)
     if first is not None and res.metric < first:
         # the first shot lowered the signal and the search did not recover it: undo both
@@ -497,21 +515,9 @@ def loop_and_search(
     loop = corrector.closed_loop(int(loop_iterations), z_offsets_um=z, detection=detection,
                                  signal=signal.snap)
     start = corrector.exc_rad
-    size = start.size
     cap = None if max_frames is None else int(max_frames) - (mic.counts - before).frames
-    if search == "modal":
-        fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(s_modes) + 1)))
-        res = modal_sensorless(signal, size, s_modes, bias_rad=bias_rad, rounds=fit,
-                               start_rad=start)
-    else:
-        k = _curvature_vector(curvature, size)
-        if search == "curvature":
-            res = curvature_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
-                                       rounds=rounds, start_rad=start, max_measurements=cap)
-        else:
-            res = model_sensorless(signal, k, size, s_modes, bias_rad=bias_rad,
-                                   max_measurements=cap if cap is not None
-                                   else rounds * (len(s_modes) + 3) + 1, start_rad=start)
+    res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
+                  rounds=rounds, cap=cap)
     mic.display(res.correction_rad, corrector.det_rad)  # the search may end on a probe
     applied = corrector.modes if corrector.modes is not None else tuple(range(2, n + 1))
     return HybridResult(
