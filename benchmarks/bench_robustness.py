@@ -457,8 +457,8 @@ def figure(result: dict[str, Any], path: Path) -> None:
 
     cells = result["summary"]
     cases = [c for c in CASES if any(k.startswith(c + "/") for k in cells)]
-    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4), squeeze=False,
-                             sharey=True)
+    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases) + 2.5, 4), squeeze=False,
+                             sharey=True)  # + the legend beside the last panel
     styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
     colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
                "closed_loop_watched": "C7", "loop_search": "C8", "hybrid": "C2",
@@ -478,6 +478,11 @@ def figure(result: dict[str, Any], path: Path) -> None:
                       for _, k in keys]
                 ax.plot(x, ys, styles[spectrum], color=colours.get(m, "k"), marker="o", ms=3,
                         label=f"{m}, {spectrum}")
+                if m == "loop_search":  # the same run's loop before its search
+                    ys = [cells[k][m]["two_photon_after_loop"]["median"] if m in cells[k]
+                          else np.nan for _, k in keys]
+                    ax.plot(x, ys, styles[spectrum], color=colours[m], alpha=0.4, marker="x",
+                            ms=3, label=f"{m}: its loop alone, {spectrum}")
         ax.axhline(0.8, color="k", lw=0.5, ls="-.")
         ax.set_title({"even": "mirror, even modes, pupil plane", "layer": "mirror, 0.5 mm layer",
                       "guide": "guide stars, 0.5 mm layer"}[case])
@@ -485,10 +490,11 @@ def figure(result: dict[str, Any], path: Path) -> None:
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("two-photon signal of a plane (median; grey: before)")
-    axes[0][-1].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+    # beside the panels: with loop_search's extra lines a legend inside would hide the curves
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout(rect=(0, 0, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
