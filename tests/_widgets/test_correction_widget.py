@@ -164,6 +164,7 @@ def test_correct_on_guide_stars_runs_the_watched_loop_then_the_search(
     assert res.loop is not None and res.loop.iterations <= 1
     assert res.search_modes == tuple(range(4, 22))
     assert "watched loop" in w.status.text() and "Z4-Z21" in w.status.text()
+    assert w.bars.axes.get_title() == "excitation correction displayed"  # what the SLM shows
     assert int(w.metrics.item(3, 1).text()) == res.counts.camera_frames
     assert int(w.metrics.item(4, 1).text()) == res.counts.two_photon_frames > 20
     # an untrained network cannot help; the loop and the search keep only what raised the signal

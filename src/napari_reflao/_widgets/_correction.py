@@ -485,6 +485,8 @@ class CorrectionWidget(ReflaoWidget):
     def _corrected(self, result: tuple[Any, FocusTruth | None, Any, str]) -> None:
         res, metrics, frames, note = result
         self.correction_result = res
+        self.bars.show_coefficients({"excitation correction": self.rig.exc_rad},
+                                    title="excitation correction displayed")
         self._set_frames(*frames)
         used, rig_s = frames
         self._now(metrics, note)
