@@ -66,10 +66,10 @@ BLIND_MODES: tuple[int, ...] = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
 cameras and the two-photon signal of a plane still sees."""
 
 GUIDE_STAR_SEARCH_MODES: tuple[int, ...] = tuple(range(4, 22))
-"""Noll indices :func:`loop_and_search` refines by default, Z4-Z21 (defocus to the second
-spherical's neighbours; tip and tilt do not change the two-photon signal of a plane). Measured on
-the guide-star benchmark (docs/correction.md): Z4-Z15 leave 0.07-0.12 of the signal behind at
-2.2-3 rad, Z4-Z28 gains nothing over Z4-Z21 for 21 more frames."""
+"""Noll indices :func:`loop_and_search` refines by default, Z4-Z21: radial orders 2-5 (tip and
+tilt do not change the two-photon signal of a plane). Chosen on the guide-star benchmark
+(docs/correction.md, 5 samples a cell at 2.2 and 3 rad): Z4-Z15 left 0.03-0.16 of the signal
+behind, Z4-Z28 gained nothing over Z4-Z21 for 21 more frames."""
 
 SEARCHES = ("curvature", "modal", "model")
 """Sensorless searches :func:`hybrid_correct` can run (``N + 1`` with a calibrated curvature,
