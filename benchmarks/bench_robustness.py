@@ -198,7 +198,8 @@ def _sensorless_alone(rig: Rig, method: str, budget: int) -> None:
 
 
 def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None = None,
-               loop_iterations: int = LOOP_ITERATIONS) -> dict[str, Any]:
+               loop_iterations: int = LOOP_ITERATIONS,
+               search_min_gain: float | None = None) -> dict[str, Any]:
     """One method from a flat SLM; the true focus after it and every frame it took.
 
     The frames are the microscope's own counts (camera frames of every stack, two-photon
@@ -252,7 +253,8 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
         from napari_reflao.correction._twophoton import TwoPhotonSignal
 
         res = loop_and_search(corrector, TwoPhotonSignal(rig.mic),
-                              loop_iterations=loop_iterations, z_offsets_um=list(Z_OFFSETS_UM))
+                              loop_iterations=loop_iterations, z_offsets_um=list(Z_OFFSETS_UM),
+                              min_gain=search_min_gain)
         assert res.loop is not None
         extra.update(updates_kept=res.loop.iterations, stopped_by=res.loop.stopped_by,
                      search_frames=res.search.measurements,
@@ -278,7 +280,8 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
 
 def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: list[str],
                sample: tuple[str, str, float, int],
-               loop_iterations: int = LOOP_ITERATIONS) -> dict[str, Any]:
+               loop_iterations: int = LOOP_ITERATIONS,
+               search_min_gain: float | None = None) -> dict[str, Any]:
     """The methods not yet run on one sample (``row``: what an earlier run measured, or None).
 
     A sample whose phase (with the mirror's defocus at z = +/-2 um) changes by more than pi
@@ -299,7 +302,7 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
             for m in methods:
                 if m == "hybrid" and CASES[case][3] != "mirror":
                     continue  # the hybrid is mirror mode's (issue 16); guide: loop_search
-                out[m] = run_method(rig, corrector, m, out, loop_iterations)
+                out[m] = run_method(rig, corrector, m, out, loop_iterations, search_min_gain)
                 out[m]["pupil_px"] = pupil_px
             return out
         except PhaseStepError:
@@ -592,6 +595,9 @@ def main() -> None:
     p.add_argument("--guide-model", default="network3")
     p.add_argument("--loop-iterations", type=int, default=LOOP_ITERATIONS,
                    help="most updates of the closed loops (default 3)")
+    p.add_argument("--search-min-gain", type=float, default=None, metavar="F",
+                   help="loop_search: stop its search after a round that raised the measured "
+                        "signal by less than F (e.g. 0.02; default: all 3 rounds)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "robustness.json"))
     p.add_argument("--figure", default=str(ROOT / "docs" / "images" / "robustness.png"))
@@ -609,6 +615,8 @@ def main() -> None:
         if args.loop_iterations < 1:
             p.error("--loop-iterations must be at least 1")
         settings["loop_iterations"] = args.loop_iterations
+    if args.search_min_gain is not None:  # the runs before this option searched all rounds
+        settings["search_min_gain"] = args.search_min_gain
     if result.get("settings", settings) != settings:
         raise SystemExit(f"{path} holds a run with other settings ({result['settings']}): "
                          "pass another --json, or delete it")
@@ -645,7 +653,8 @@ def main() -> None:
                             if not todo:
                                 continue
                             row = run_sample(rig, nets[CASES[case][3]], row, todo,
-                                             (case, spectrum, rms, seed), args.loop_iterations)
+                                             (case, spectrum, rms, seed), args.loop_iterations,
+                                             args.search_min_gain)
                             result["rows"][key] = row
                             _save(path, result)
                         print(f"{case} {spectrum} {rms:g} rad: done "

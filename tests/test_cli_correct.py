@@ -310,6 +310,18 @@ def test_the_guide_star_hybrid_keeps_to_a_frame_budget_and_says_so_in_text(capsy
     assert "give at least 31" in capsys.readouterr().err
 
 
+def test_min_gain_is_refused_where_it_would_do_nothing(capsys):
+    assert main(["correct", "--method", "hybrid", "--min-gain", "0.02"]) == 2
+    assert "--min-gain ends the curvature search of --method hybrid --guide-star" in (
+        capsys.readouterr().err)
+    argv = ["correct", "--guide-star", "--method", "hybrid", "--sample-seed", "3",
+            "--closed-loop", "1", "--rounds", "6", "--min-gain", "0.02", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["measurements"] < 1 + 6 * (18 + 2)  # stopped before its sixth round
+    assert out["two_photon_after"] > out["two_photon_before"]
+
+
 def test_a_closed_loop_watching_the_signal_counts_its_frames_and_never_keeps_a_drop(capsys):
     argv = ["correct", "--guide-star", "--sample-seed", "2", "--closed-loop", "2",
             "--watch-signal", "--json"]

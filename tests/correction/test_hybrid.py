@@ -215,3 +215,21 @@ def test_loop_and_search_keeps_to_its_budget_and_says_what_it_needs(scope) -> No
         loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=0)
     with pytest.raises(ValueError, match="search_modes"):
         loop_and_search(corr, TwoPhotonSignal(scope), search_modes=[])
+
+
+def test_loop_and_search_refuses_an_early_stop_it_cannot_apply_before_any_frame(scope) -> None:
+    scope = _guide_scope(scope)
+    corr = Corrector(scope, BiasedGuideNetwork(scope, ERROR), mode="guide_star", n_modes=J)
+    before = scope.counts
+    with pytest.raises(ValueError, match="min_gain stops the curvature search"):
+        loop_and_search(corr, TwoPhotonSignal(scope), search="modal", min_gain=0.02)
+    with pytest.raises(ValueError, match="fraction >= 0"):
+        loop_and_search(corr, TwoPhotonSignal(scope), min_gain=-1.0)
+    assert (scope.counts - before).frames == 0
+    # six rounds allowed: the early stop ends the search once a round no longer gains 2 %
+    res = loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=1, rounds=6,
+                          min_gain=0.02)
+    n = len(res.search_modes)
+    assert res.search.measurements < 1 + 6 * (n + 2)
+    gains = np.diff(res.search.metric_history) / np.array(res.search.metric_history[:-1])
+    assert gains[-1] < 0.02 and np.all(gains[:-1] >= 0.02)

@@ -117,3 +117,23 @@ def test_n_plus_1_raises_the_two_photon_signal_of_a_real_focus() -> None:
     assert measure(np.zeros(J)) < 0.5
     assert res.metric > 0.97
     assert res.measurements <= 1 + 3 * 6 + 3
+
+
+def test_min_gain_ends_the_search_when_a_round_only_chases_the_noise() -> None:
+    # a Gaussian found in one round: the second round cannot raise it, so it is the last
+    full = curvature_sensorless(gaussian(optimum()), K, J, MODES, bias_rad=0.7, rounds=4,
+                                fit_scale=False)
+    thrifty = curvature_sensorless(gaussian(optimum()), K, J, MODES, bias_rad=0.7, rounds=4,
+                                   fit_scale=False, min_gain=0.02)
+    per_round = len(MODES) + 1  # probes and the accept check (+1 when a step is halved)
+    assert thrifty.measurements <= 1 + 2 * (per_round + 1) < full.measurements
+    np.testing.assert_allclose(thrifty.correction_rad, optimum(), atol=1e-9)
+    # far from the optimum every round gains more than 2 %: all rounds run
+    start = optimum() + np.where(K > 0, 0.9, 0.0)
+    far = curvature_sensorless(gaussian(optimum(), 0.25 * K), 0.25 * K, J, MODES,
+                               bias_rad=0.7, rounds=2, fit_scale=False, start_rad=start,
+                               min_gain=0.02)
+    assert len(far.metric_history) == 3 and far.metric_history[2] > far.metric_history[0]
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="min_gain"):
+            curvature_sensorless(gaussian(optimum()), K, J, MODES, min_gain=bad)

@@ -173,6 +173,10 @@ def _add_correct(subparsers: Any) -> None:
     p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
                    help="--method hybrid: the search (default curvature: N+2 frames a round "
                         "with a calibrated curvature)")
+    p.add_argument("--min-gain", type=float_at_least(0), default=None, metavar="F",
+                   help="--method hybrid --guide-star: end the search after a round that raised "
+                        "the signal by less than F (e.g. 0.02: one round where the loop left "
+                        "little; default: all --rounds)")
     p.add_argument("--model", default=None, metavar="M",
                    help="model file or shipped name (default network2, or network3-range with "
                         "--guide-star)")
@@ -329,6 +333,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
     if args.revert_if_worse and args.method != "network":
         raise ValueError("--revert-if-worse applies to --method network: its check is the "
                          "predicted residual of the reflected stacks")
+    if args.min_gain is not None and not (args.method == "hybrid" and args.guide_star
+                                          and args.search == "curvature"):
+        raise ValueError("--min-gain ends the curvature search of --method hybrid --guide-star "
+                         "early: use it with those (and --search curvature, the default)")
     mic = _open_microscope(args.config)
     try:
         bench = _bench_or_none(mic)
@@ -379,7 +387,8 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                     corr, signal, loop_iterations=args.closed_loop or 3,
                     z_offsets_um=(-2.0, 0.0, 2.0) if args.z_offsets_um is None
                     else args.z_offsets_um or None,
-                    search=args.search, max_frames=args.max_frames, rounds=rounds)
+                    search=args.search, max_frames=args.max_frames, rounds=rounds,
+                    min_gain=args.min_gain)
                 assert hyb.loop is not None
                 out.update(iterations=hyb.loop.iterations, stopped_by=hyb.loop.stopped_by,
                            signal_history=hyb.loop.signal_history)

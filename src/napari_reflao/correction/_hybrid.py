@@ -24,6 +24,7 @@ real rig needs for them at its stated frame times.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -255,11 +256,12 @@ def _search(
     bias_rad: float,
     rounds: int,
     cap: int | None,
+    min_gain: float | None = None,
 ) -> SensorlessResult:
     """One of :data:`SEARCHES` from ``start`` (radians) over ``modes``, in at most ``cap`` frames.
 
     ``cap=None``: ``rounds`` rounds; the model-based search then gets as many frames as
-    ``rounds`` rounds of ``N + 3``.
+    ``rounds`` rounds of ``N + 3``. ``min_gain``: the curvature search's early stop.
     """
     size = start.size
     if search == "modal":
@@ -269,7 +271,7 @@ def _search(
     k = _curvature_vector(curvature, size)
     if search == "curvature":
         return curvature_sensorless(signal, k, size, modes, bias_rad=bias_rad, rounds=rounds,
-                                    start_rad=start, max_measurements=cap)
+                                    start_rad=start, max_measurements=cap, min_gain=min_gain)
     return model_sensorless(signal, k, size, modes, bias_rad=bias_rad, start_rad=start,
                             max_measurements=rounds * (len(modes) + 3) + 1 if cap is None
                             else cap)
@@ -438,6 +440,7 @@ def loop_and_search(
     bias_rad: float = 0.7,
     rounds: int = 3,
     max_frames: int | None = None,
+    min_gain: float | None = None,
 ) -> HybridResult:
     """The network's watched closed loop, then a short sensorless search of what it left.
 
@@ -479,6 +482,10 @@ def loop_and_search(
         Frames in all (camera and two-photon); the search gets what the loop leaves.
         ``None`` (default): no cap (a guide star at the defaults: 27 camera + 4 + 61 two-photon
         frames at most).
+    min_gain
+        ``search="curvature"``: stop the search after a round that raised the measured signal
+        by less than this fraction (e.g. ``0.02``: where the loop left little, one round
+        instead of three; measured in docs/correction.md). ``None`` (default): all rounds.
 
     Returns
     -------
@@ -491,6 +498,11 @@ def loop_and_search(
         raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
     if int(loop_iterations) < 1:
         raise ValueError(f"loop_iterations must be >= 1, got {loop_iterations}")
+    if min_gain is not None and search != "curvature":  # refused before any frame is taken
+        raise ValueError(f"min_gain stops the curvature search early; search={search!r} "
+                         "runs its rounds or frames to the end: leave min_gain at None")
+    if min_gain is not None and not (math.isfinite(min_gain) and min_gain >= 0):
+        raise ValueError(f"min_gain must be a fraction >= 0 (e.g. 0.02) or None, got {min_gain}")
     mic: Any = corrector.microscope
     t0 = time.perf_counter()
     before = mic.counts
@@ -517,7 +529,7 @@ def loop_and_search(
     start = corrector.exc_rad
     cap = None if max_frames is None else int(max_frames) - (mic.counts - before).frames
     res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
-                  rounds=rounds, cap=cap)
+                  rounds=rounds, cap=cap, min_gain=min_gain)
     mic.display(res.correction_rad, corrector.det_rad)  # the search may end on a probe
     applied = corrector.modes if corrector.modes is not None else tuple(range(2, n + 1))
     return HybridResult(

@@ -224,6 +224,7 @@ def curvature_sensorless(
     max_step_rad: float | None = None,
     max_measurements: int | None = None,
     fit_scale: bool = True,
+    min_gain: float | None = None,
 ) -> SensorlessResult:
     """Maximise the metric with ``N + 2`` (or ``N + 1``) frames a round and a calibrated curvature.
 
@@ -254,6 +255,11 @@ def curvature_sensorless(
         optimum the metric of a real focus is flatter than the Gaussian calibrated near it
         (by 2x at a two-photon signal of 0.2): a fixed curvature then under-steps. Measured on
         the rig: docs/correction.md.
+    min_gain
+        Stop after a round whose kept step raised the measured metric by less than this
+        fraction (e.g. ``0.02``; a round whose step was refused counts as no gain): the frames
+        of rounds that could only chase the noise are saved. ``None`` (default): all
+        ``rounds``.
 
     Returns
     -------
@@ -265,6 +271,8 @@ def curvature_sensorless(
     b, cap = _bias_and_cap(bias_rad, max_step_rad)
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
+    if min_gain is not None and not (math.isfinite(min_gain) and min_gain >= 0):
+        raise ValueError(f"min_gain must be a fraction >= 0 (e.g. 0.02) or None, got {min_gain}")
     c = _start(n_modes, start_rad)
     m = _Counter(measure)
     centre = m.first(c)
@@ -301,9 +309,12 @@ def curvature_sensorless(
         for j in probe_modes:
             x = (diffs[j] / (scale * k[j - 1]) + delta * delta) / (2 * delta)
             step[j - 1] = float(np.clip(x, -cap, cap))
+        before = centre
         c, centre = _accept(m, c, centre, step, max_measurements)
         last_step = step
         m.keep(c, centre)
+        if min_gain is not None and centre < before * (1.0 + min_gain):
+            break
     return m.result(c, centre)
 
 
