@@ -169,7 +169,7 @@ def _add_correct(subparsers: Any) -> None:
                    help="apply every mode whatever its uncertainty (--uncertainty-threshold 0)")
     p.add_argument("--max-frames", type=int_at_least(10), default=None, metavar="F",
                    help="--method hybrid: camera and two-photon frames in all (default 45 on a "
-                        "mirror, no cap with --guide-star: at most 27 camera + 65 two-photon)")
+                        "mirror, no cap with --guide-star: about 27 camera + 65 two-photon)")
     p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
                    help="--method hybrid: the search (default curvature: N+2 frames a round "
                         "with a calibrated curvature)")

@@ -480,8 +480,8 @@ def loop_and_search(
         As :func:`hybrid_correct`.
     max_frames
         Frames in all (camera and two-photon); the search gets what the loop leaves.
-        ``None`` (default): no cap (a guide star at the defaults: 27 camera + 4 + 61 two-photon
-        frames at most).
+        ``None`` (default): no cap (a guide star at the defaults: 27 camera frames at most, and
+        4 + 61 two-photon frames, one more for each round whose step was halved).
     min_gain
         ``search="curvature"``: stop the search after a round that raised the measured signal
         by less than this fraction (e.g. ``0.02``: where the loop left little, one round
