@@ -142,8 +142,10 @@ def choose_method(method: str, microscope: Any, guide_star: bool) -> str:
     With a two-photon detector that is the hybrid: in mirror mode
     :func:`~napari_reflao.correction.hybrid_correct` (docs/benchmarks.md: 0.8-0.97 median
     two-photon signal after, where the network alone gives 0.3-0.6), for guide stars
-    :func:`~napari_reflao.correction.loop_and_search` (docs/correction.md: >= 0.9 up to 2.2 rad,
-    where the network's loop stops at 0.6-0.8). Without a detector, the network alone.
+    :func:`~napari_reflao.correction.loop_and_search` (docs/correction.md: 0.81-1.00 median
+    up to 2.5 rad RMS, where the network's loop alone stops at 0.5-0.7 from 2.2 rad on).
+    Without a detector, the network alone. ``guide_star`` names the mode; both modes choose
+    alike, the caller runs the mode's hybrid.
     """
     if method not in DEMO_METHODS:
         raise ValueError(f"method must be one of {DEMO_METHODS}, got {method!r}")
