@@ -447,7 +447,8 @@ def frames_figure(result: dict[str, Any], path: Path) -> None:
 def figure(result: dict[str, Any], path: Path) -> None:
     """Two-photon signal after against strength: one panel per case, a line per method/spectrum.
 
-    A run with two-photon methods (issue 16) draws :func:`frames_figure` instead.
+    A run with two-photon methods (issue 16) draws :func:`frames_figure` instead, unless it
+    has ``loop_search``, whose question is strength (issue 15), not a frame budget.
     """
     methods = result.get("methods", ())
     if any(m in TWO_PHOTON_METHODS for m in methods) and "loop_search" not in methods:
