@@ -271,11 +271,12 @@ def correction_params() -> list[Param]:
     """The Correction widget's form: :class:`~napari_reflao.correction.Corrector`'s keywords."""
     from napari_reflao.correction import Corrector
     from napari_reflao.demo import DEMO_METHODS
+    from napari_reflao.network.spec import SHIPPED_MODELS
 
     return [
         arg_param(Corrector.from_model, "model", annotation=str,
-                  help="a model folder, or a shipped model name (network1, network2, network3, "
-                       "network2-range, network3-range)"),
+                  help="a model folder, or a shipped model name ("
+                       + ", ".join(SHIPPED_MODELS) + ")"),
         arg_param(Corrector.__init__, "mode",
                   choices=(("mirror (network 1/2)", "mirror"),
                            ("guide star (network 3)", "guide_star"))),

@@ -24,7 +24,6 @@ real rig needs for them at its stated frame times.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -34,6 +33,7 @@ import numpy as np
 from napari_reflao.correction._search import (
     CurvatureCalibration,
     calibrate_curvature,
+    check_min_gain,
     curvature_sensorless,
     model_sensorless,
 )
@@ -501,8 +501,7 @@ def loop_and_search(
     if min_gain is not None and search != "curvature":  # refused before any frame is taken
         raise ValueError(f"min_gain stops the curvature search early; search={search!r} "
                          "runs its rounds or frames to the end: leave min_gain at None")
-    if min_gain is not None and not (math.isfinite(min_gain) and min_gain >= 0):
-        raise ValueError(f"min_gain must be a fraction >= 0 (e.g. 0.02) or None, got {min_gain}")
+    check_min_gain(min_gain)
     mic: Any = corrector.microscope
     t0 = time.perf_counter()
     before = mic.counts

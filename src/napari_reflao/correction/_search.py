@@ -212,6 +212,12 @@ def _accept(m: _Counter, c: np.ndarray, centre: float, step: np.ndarray,
     return c, centre
 
 
+def check_min_gain(min_gain: float | None) -> None:
+    """Refuse a ``min_gain`` (fraction of the metric) that is not a finite number >= 0 or None."""
+    if min_gain is not None and not (math.isfinite(min_gain) and min_gain >= 0):
+        raise ValueError(f"min_gain must be a fraction >= 0 (e.g. 0.02) or None, got {min_gain}")
+
+
 def curvature_sensorless(
     measure: Callable[[np.ndarray], float],
     curvature: CurvatureCalibration | np.ndarray,
@@ -271,8 +277,7 @@ def curvature_sensorless(
     b, cap = _bias_and_cap(bias_rad, max_step_rad)
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
-    if min_gain is not None and not (math.isfinite(min_gain) and min_gain >= 0):
-        raise ValueError(f"min_gain must be a fraction >= 0 (e.g. 0.02) or None, got {min_gain}")
+    check_min_gain(min_gain)
     c = _start(n_modes, start_rad)
     m = _Counter(measure)
     centre = m.first(c)

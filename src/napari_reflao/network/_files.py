@@ -55,8 +55,6 @@ _HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding
 _MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history included)
 
 
-
-
 class ModelFileError(ValueError):
     """A model file is missing, truncated, tampered with, or does not match what was asked for."""
 
