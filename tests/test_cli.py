@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -136,6 +137,53 @@ def test_help_and_version_exit_0(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--version"]) == 0
     assert "reflao" in capsys.readouterr().out
 
+
+
+def test_every_subcommand_lists_its_help_line_and_describes_itself(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from napari_reflao.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    listed = {a.dest: a.help for a in sub._choices_actions}
+    assert list(listed) == ["sensing", "stack", "simulate", "check", "train", "evaluate",
+                            "train-uncertainty", "demo", "correct", "calibrate"]
+    for name, command in sub.choices.items():
+        assert listed[name] and not listed[name].endswith("."), name
+        assert len(command.description or "") > 80, name
+        assert command.get_default("func").__name__ == "_cmd_" + name.replace("-", "_")
+    assert listed["calibrate"].startswith("SLM-half")  # an acronym keeps its capitals
+    assert listed["sensing"].startswith("which excitation")
+
+
+def test_a_subcommand_takes_its_words_from_its_docstring() -> None:
+    from napari_reflao.cli._common import Subcommand
+
+    def _cmd_tiny(args: argparse.Namespace) -> int:
+        """Count the beads.
+
+        Counts them, one by one,
+        and prints the number.
+        """
+        return 0
+
+    def _options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--n", type=int, default=3)
+
+    parser = argparse.ArgumentParser(prog="reflao")
+    Subcommand("tiny", _options, _cmd_tiny).add_to(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["tiny", "--n", "4"])
+    assert (args.n, args.func) == (4, _cmd_tiny)
+    assert Subcommand("tiny", _options, _cmd_tiny).help_texts() == (
+        "count the beads", "Counts them, one by one,\nand prints the number.")
+
+    def _cmd_mute(args: argparse.Namespace) -> int:
+        return 0
+
+    with pytest.raises(ValueError, match="_cmd_mute has no docstring"):
+        Subcommand("mute", _options, _cmd_mute).add_to(
+            argparse.ArgumentParser().add_subparsers())
 
 def test_operating_point_and_layer_draws_are_independent(
     capsys: pytest.CaptureFixture[str],

@@ -1,6 +1,6 @@
-"""What the subcommands share: exit codes, option parsers, path and device checks, JSON output.
+"""What the subcommands share: their record, exit codes, option parsers, path and device checks.
 
-Also the progress bars.
+Also JSON output and the progress bars.
 
 Only the standard library at import time, as the parser is built from it: what a helper needs
 beyond that (the optics, tqdm) it imports when called.
@@ -9,10 +9,12 @@ beyond that (the optics, tqdm) it imports when called.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -27,6 +29,59 @@ EXIT_USAGE = 2  # bad input, as argparse
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
 
 _N = TypeVar("_N", int, float)
+
+
+# ----------------------------------------------------------------------------- subcommands
+@dataclass(frozen=True)
+class Subcommand:
+    """One ``reflao`` subcommand: its name, its options and the function that does the work.
+
+    The words a user reads are ``run``'s docstring, kept in one place: its first line (less the
+    full stop, and the first letter in lower case unless the word is an acronym such as
+    ``SLM-half``) is the line ``reflao --help`` lists, the rest is the description
+    ``reflao <name> --help`` shows (argparse re-flows it).
+
+    Attributes
+    ----------
+    name
+        The word after ``reflao``.
+    options
+        Adds the subcommand's options to its parser.
+    run
+        Does the work on the parsed arguments and returns the exit code. Heavy imports (the
+        optics, torch, pymmcore-plus) go inside it, so that ``reflao --help`` stays fast.
+    """
+
+    name: str
+    options: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+    def help_texts(self) -> tuple[str, str]:
+        """The help line and the description, from ``run``'s docstring.
+
+        Raises
+        ------
+        ValueError
+            If ``run`` has no docstring (a bug: every subcommand documents itself).
+        """
+        doc = inspect.getdoc(self.run)
+        if not doc:
+            raise ValueError(f"reflao {self.name}: {self.run.__name__} has no docstring, which "
+                             "is its help; write one (or run Python without -OO)")
+        first, _, rest = doc.partition("\n")
+        line = first.strip().removesuffix(".")
+        if line[1:2].islower():
+            line = line[0].lower() + line[1:]
+        return line, rest.strip()
+
+    def add_to(self, subparsers: Any) -> argparse.ArgumentParser:
+        """Add this subcommand to the ``reflao`` parser's subparsers; returns its parser."""
+        help_line, description = self.help_texts()
+        p: argparse.ArgumentParser = subparsers.add_parser(
+            self.name, help=help_line, description=description)
+        self.options(p)
+        p.set_defaults(func=self.run)
+        return p
 
 
 # ----------------------------------------------------------------------------- option parsers

@@ -12,6 +12,7 @@ from napari_reflao._util import noll_ranges
 from napari_reflao.cli._common import (
     EXIT_OK,
     Progress,
+    Subcommand,
     add_layer_options,
     finite_float,
     float_at_least,
@@ -31,23 +32,7 @@ def _add_config_option(p: Any) -> None:
                    help="Micro-Manager config (default mm_config/reflao_sim.cfg)")
 
 
-def _add_demo(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "demo",
-        help="the end-to-end AO demo on the simulated microscope (the main job)",
-        description=(
-            "Loads mm_config/reflao_sim.cfg into UniMMCore, draws a seeded random sample "
-            "aberration (a mirror under an aberrating layer 0.5 mm above it, the paper's recipe "
-            "at --scale; --guide-star: guide stars and beads in agarose under the layer), "
-            "acquires reflected focus stacks through the devices, predicts with the shipped "
-            "network, corrects the excitation on the SLM and validates by two-photon physics: "
-            "prints Strehl ratio and two-photon signal before/after and writes a figure named "
-            "after the mode (OUT/demo-mirror.png, OUT/demo-guide-star.png). In mirror mode the "
-            "default (--method auto) is the hybrid correction when the config has a two-photon "
-            "detector (the simulated rig does): the network for the even modes, two-photon "
-            "frames for the odd ones a mirror hides; every frame is counted."
-        ),
-    )
+def _demo_options(p: argparse.ArgumentParser) -> None:
     add_layer_options(p, "layer strength: the paper's recipe times S", "reflector")
     p.add_argument("--guide-star", action="store_true",
                    help="guide stars and beads in agarose (network3) instead of a mirror")
@@ -66,10 +51,21 @@ def _add_demo(subparsers: Any) -> None:
                    help="folder of the figure, demo-mirror.png or demo-guide-star.png: one per "
                         "mode (default out/demo)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    """The end-to-end AO demo on the simulated microscope (the main job).
+
+    Loads mm_config/reflao_sim.cfg into UniMMCore, draws a seeded random sample aberration (a mirror
+    under an aberrating layer 0.5 mm above it, the paper's recipe at --scale; --guide-star: guide
+    stars and beads in agarose under the layer), acquires reflected focus stacks through the
+    devices, predicts with the shipped network, corrects the excitation on the SLM and validates by
+    two-photon physics: prints Strehl ratio and two-photon signal before/after and writes a figure
+    named after the mode (OUT/demo-mirror.png, OUT/demo-guide-star.png). In mirror mode the default
+    (--method auto) is the hybrid correction when the config has a two-photon detector (the
+    simulated rig does): the network for the even modes, two-photon frames for the odd ones a mirror
+    hides; every frame is counted.
+    """
     from napari_reflao.demo import run_demo
 
     with Progress(progress_wanted(args), desc="demo", unit="step") as progress:
@@ -135,23 +131,7 @@ def _demo_target_text(res: Any) -> str:
     return (f"{goal}: missed ({res.two_photon_after:.2f} with {res.frames_total} frames)")
 
 
-def _add_correct(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "correct",
-        help="estimate the aberration and correct the excitation on the SLM (any rig config)",
-        description=(
-            "Loads a Micro-Manager config, acquires reflected focus stacks, predicts with a "
-            "network (mirror mode: network1/2; --guide-star: network3 mapped to the excitation "
-            "path) and displays the negated excitation prediction on the SLM (mirror mode: "
-            "only the even modes a reflected stack can see, unless --all-modes); or runs "
-            "classical modal sensorless AO on the config's two-photon detector (--method "
-            "sensorless), or the hybrid (--method hybrid): on a mirror one network shot for the "
-            "even modes and a short search of the odd ones on the two-photon detector; on guide "
-            "stars the network's closed loop watching the two-photon signal, then a short "
-            "search of Z4-Z21 on it. Every camera and two-photon frame is counted, with the "
-            "time a real rig needs for them."
-        ),
-    )
+def _correct_options(p: argparse.ArgumentParser) -> None:
     _add_config_option(p)
     p.add_argument("--method", choices=("network", "sensorless", "hybrid"), default="network",
                    help="network (default), sensorless (needs a two-photon detector) or hybrid "
@@ -211,7 +191,6 @@ def _add_correct(subparsers: Any) -> None:
                         "a larger residual than before it, display what the SLM showed before "
                         "(default: keep the correction and warn)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_correct)
 
 
 def _threshold(text: str) -> float | None:
@@ -324,6 +303,17 @@ def _check_correction(corr: Any, z: Any, before_rad: float) -> dict[str, Any]:
 
 
 def _cmd_correct(args: argparse.Namespace) -> int:
+    """Estimate the aberration and correct the excitation on the SLM (any rig config).
+
+    Loads a Micro-Manager config, acquires reflected focus stacks, predicts with a network (mirror
+    mode: network1/2; --guide-star: network3 mapped to the excitation path) and displays the negated
+    excitation prediction on the SLM (mirror mode: only the even modes a reflected stack can see,
+    unless --all-modes); or runs classical modal sensorless AO on the config's two-photon detector
+    (--method sensorless), or the hybrid (--method hybrid): on a mirror one network shot for the
+    even modes and a short search of the odd ones on the two-photon detector; on guide stars the
+    network's closed loop watching the two-photon signal, then a short search of Z4-Z21 on it. Every
+    camera and two-photon frame is counted, with the time a real rig needs for them.
+    """
     import time
 
     t0 = time.perf_counter()
@@ -529,17 +519,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_calibrate(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "calibrate",
-        help="SLM-half centring, or the excitation<->detection correspondence matrix",
-        description=(
-            "centre: move a centre-symmetric pattern on one SLM half until the reflected focus "
-            "is point-symmetric (sets the SLM device's centre properties). matrix: display K "
-            "random excitation modulations on a mirror, read them with a detection network "
-            "(network3), fit the J x J matrix, save it (JSON) and its figure."
-        ),
-    )
+def _calibrate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("what", choices=("centre", "matrix"))
     _add_config_option(p)
     p.add_argument("--half", choices=("exc", "det"), default="exc", help="centre: which half")
@@ -551,10 +531,16 @@ def _add_calibrate(subparsers: Any) -> None:
     p.add_argument("--out", default="out/calibration", metavar="DIR", type=output_dir("--out"),
                    help="matrix: folder for matrix.json and matrix.png (default out/calibration)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_calibrate)
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
+    """SLM-half centring, or the excitation<->detection correspondence matrix.
+
+    centre: move a centre-symmetric pattern on one SLM half until the reflected focus is
+    point-symmetric (sets the SLM device's centre properties). matrix: display K random excitation
+    modulations on a mirror, read them with a detection network (network3), fit the J x J matrix,
+    save it (JSON) and its figure.
+    """
     import time
     from dataclasses import asdict
     from pathlib import Path
@@ -629,5 +615,9 @@ def _calibration_text(args: argparse.Namespace, out: dict[str, Any]) -> str:
     ])
 
 
-COMMANDS = (_add_demo, _add_correct, _add_calibrate)
-"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""
+COMMANDS = (
+    Subcommand("demo", _demo_options, _cmd_demo),
+    Subcommand("correct", _correct_options, _cmd_correct),
+    Subcommand("calibrate", _calibrate_options, _cmd_calibrate),
+)
+"""The subcommands of this group, in the order ``reflao --help`` lists them."""

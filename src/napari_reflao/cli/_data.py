@@ -13,6 +13,7 @@ from napari_reflao.cli._common import (
     EXIT_OK,
     EXIT_USAGE,
     Progress,
+    Subcommand,
     add_simulator_options,
     command_record,
     float_at_least,
@@ -31,22 +32,7 @@ if TYPE_CHECKING:
     import argparse
 
 
-def _add_simulate(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "simulate",
-        help="generate a training dataset (focus stacks + SLM coefficients) into a zarr store",
-        description=(
-            "Draw random excitation/detection modulations (the paper's recipe) and record the "
-            "three-plane focus stack of each, into a resumable zarr v3 store (docs/datasets.md). "
-            "--backend direct renders with the forward model (default optics: 128 px pupil, "
-            "192 px cameras, typical imperfections, mirror, camera noise on); --backend devices "
-            "drives the microscope of a Micro-Manager config. An interrupted run keeps every "
-            "completed chunk; run again with --resume to finish it. A damaged store (see "
-            "`reflao check`): --resume --repair re-renders exactly its damaged chunks from "
-            "(seed, index); without --kind and -n it reads everything from the store and only "
-            "repairs."
-        ),
-    )
+def _simulate_options(p: argparse.ArgumentParser) -> None:
     # required unless --repair (checked in _cmd_simulate, with argparse's message)
     p.add_argument("--kind", default=None, choices=DATASET_KINDS,
                    help="independent (Network 1), coupled (Network 2) or detection (Network 3); "
@@ -89,7 +75,6 @@ def _add_simulate(subparsers: Any) -> None:
                         "(a devices store needs --config)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (path, counts, timings) and no progress bar")
-    p.set_defaults(func=_cmd_simulate)
 
 
 def _acquisition_from_config(config: str) -> Any:
@@ -104,6 +89,16 @@ def _acquisition_from_config(config: str) -> Any:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    """Generate a training dataset (focus stacks + SLM coefficients) into a zarr store.
+
+    Draw random excitation/detection modulations (the paper's recipe) and record the three-plane
+    focus stack of each, into a resumable zarr v3 store (docs/datasets.md). --backend direct renders
+    with the forward model (default optics: 128 px pupil, 192 px cameras, typical imperfections,
+    mirror, camera noise on); --backend devices drives the microscope of a Micro-Manager config. An
+    interrupted run keeps every completed chunk; run again with --resume to finish it. A damaged
+    store (see `reflao check`): --resume --repair re-renders exactly its damaged chunks from (seed,
+    index); without --kind and -n it reads everything from the store and only repairs.
+    """
     from napari_reflao.datasets import generate_dataset
 
     if args.repair and args.overwrite:
@@ -209,29 +204,24 @@ def _repaired_text(report: Any) -> str:
     return "repaired: " + "; ".join(parts) if parts else "nothing to repair"
 
 
-def _add_check(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "check",
-        help="verify a dataset store: every chunk present and decoding (exit 2 if damaged)",
-        description=(
-            "Walk a whole dataset store (reading and decoding all its data once, about as long "
-            "as an epoch): the attributes, each array's metadata, every counted chunk of images "
-            "and coefficients present, decoding to the right shape and type, every sample "
-            "written, coefficients finite. Prints one line, 'all present and decoding' or the "
-            "damage and the command that repairs it (reflao simulate --resume --repair), then "
-            "every damaged file. Exit code 0 for a sound store, 2 for a damaged one."
-        ),
-    )
+def _check_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("store", metavar="STORE", help="directory of the zarr store")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (ok, problems, bad chunks, the repair command)")
-    p.set_defaults(func=_cmd_check)
 
 
 _MAX_LISTED = 20  # damaged files listed under the summary (the JSON has them all)
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    """Verify a dataset store: every chunk present and decoding (exit 2 if damaged).
+
+    Walk a whole dataset store (reading and decoding all its data once, about as long as an epoch):
+    the attributes, each array's metadata, every counted chunk of images and coefficients present,
+    decoding to the right shape and type, every sample written, coefficients finite. Prints one
+    line, 'all present and decoding' or the damage and the command that repairs it (reflao simulate
+    --resume --repair), then every damaged file. Exit code 0 for a sound store, 2 for a damaged one.
+    """
     from napari_reflao.datasets import verify_store
 
     with Progress(progress_wanted(args), desc="check", unit="chunk") as progress:
@@ -287,5 +277,8 @@ def draw_from_args(args: argparse.Namespace) -> Any:
     return Draw.parse(args.strength, args.spectra, args.near_zero or 0.0)
 
 
-COMMANDS = (_add_simulate, _add_check)
-"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""
+COMMANDS = (
+    Subcommand("simulate", _simulate_options, _cmd_simulate),
+    Subcommand("check", _check_options, _cmd_check),
+)
+"""The subcommands of this group, in the order ``reflao --help`` lists them."""

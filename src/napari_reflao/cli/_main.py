@@ -19,7 +19,7 @@ import sys
 from typing import TYPE_CHECKING, NoReturn
 
 from napari_reflao import __version__
-from napari_reflao.cli import _correction, _data, _optics, _training
+from napari_reflao.cli import _correction, _data, _optics, _training, _uncertainty
 from napari_reflao.cli._common import EXIT_BUG, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 if TYPE_CHECKING:
@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 # the groups of subcommands, in the order `reflao --help` lists them: a user's path from the
 # optics alone to data, networks and a corrected microscope
-_GROUPS = (_optics, _data, _training, _correction)
+_GROUPS = (_optics, _data, _training, _uncertainty, _correction)
 
 DEBUG_ENV = "REFLAO_DEBUG"
 """Environment variable: ``1`` (or ``true``, ``yes``) prints the traceback of any error."""
@@ -74,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="<command>")
     for group in _GROUPS:
-        for add_command in group.COMMANDS:
-            add_command(subparsers)
+        for command in group.COMMANDS:
+            command.add_to(subparsers)
     for sub in subparsers.choices.values():
         # also after the command (`reflao train ... --debug`); SUPPRESS keeps the global value
         sub.add_argument(

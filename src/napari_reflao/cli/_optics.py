@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 from napari_reflao.cli._common import (
     EXIT_OK,
+    Subcommand,
     add_layer_options,
     command_record,
     finite_float,
@@ -19,22 +20,7 @@ if TYPE_CHECKING:
     import argparse
 
 
-def _add_sensing(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "sensing",
-        help="which excitation/detection modes a setup can separate (Jacobian analysis)",
-        description=(
-            "Jacobian of the noise-free camera stack with respect to the excitation and detection "
-            "SLM coefficients, at one operating point: singular values, null space, and per mode "
-            "its sensitivity, separability and Cramer-Rao bound, per inversion parity, and "
-            "what they show: full rank means every mode is distinguishable in principle; a mode "
-            "counts as separable only when 1/separability, the noise amplification the other "
-            "unknowns cause, is at most 1/threshold (10x). "
-            "Larger grids and more modes are slower: the default (64 px pupil, 96 px camera, "
-            "15 modes) takes about a second; --pupil-size 128 --camera-size 192 --modes 28 a few "
-            "seconds."
-        ),
-    )
+def _sensing_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--modes", type=int, default=15, metavar="J",
                    help="Zernike modes per SLM half, Z1..ZJ (default 15)")
     p.add_argument("--pupil-size", type=int, default=64, metavar="N",
@@ -60,10 +46,19 @@ def _add_sensing(subparsers: Any) -> None:
     p.add_argument("--threshold", type=finite_float, default=None, metavar="T",
                    help="separability from which a mode counts as separable (default 0.1)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.set_defaults(func=_cmd_sensing)
 
 
 def _cmd_sensing(args: argparse.Namespace) -> int:
+    """Which excitation/detection modes a setup can separate (Jacobian analysis).
+
+    Jacobian of the noise-free camera stack with respect to the excitation and detection SLM
+    coefficients, at one operating point: singular values, null space, and per mode its sensitivity,
+    separability and Cramer-Rao bound, per inversion parity, and what they show: full rank means
+    every mode is distinguishable in principle; a mode counts as separable only when 1/separability,
+    the noise amplification the other unknowns cause, is at most 1/threshold (10x). Larger grids and
+    more modes are slower: the default (64 px pupil, 96 px camera, 15 modes) takes about a second;
+    --pupil-size 128 --camera-size 192 --modes 28 a few seconds.
+    """
     import numpy as np
 
     from napari_reflao.optics import ForwardModel, Imperfections, OpticalParams, Sample
@@ -107,17 +102,7 @@ def _random_coefficients(rng: Any, n_modes: int, rms_rad: float) -> Any:
     return c
 
 
-def _add_stack(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "stack",
-        help="simulate one reflected focus stack through a random aberrating layer",
-        description=(
-            "The simulated microscope on its own: a seeded random sample aberration (the paper's "
-            "planar-sample experiment: a mirror under an aberrating layer, default 0.5 mm above "
-            "it, the paper's recipe at --scale) is rendered into the three camera images; prints "
-            "the excitation Strehl ratio and two-photon signal and writes a figure."
-        ),
-    )
+def _stack_options(p: argparse.ArgumentParser) -> None:
     add_layer_options(p, "strength of the paper's recipe for the layer", "mirror")
     p.add_argument("--pupil-size", type=int, default=128, metavar="N",
                    help="pupil grid in pixels (default 128; 384-512 for --scale 1)")
@@ -126,10 +111,16 @@ def _add_stack(subparsers: Any) -> None:
     p.add_argument("--out", default="out/stack", metavar="DIR", type=output_dir("--out"),
                    help="output folder for stack.png and stack.npy (default out/stack)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_stack)
 
 
 def _cmd_stack(args: argparse.Namespace) -> int:
+    """Simulate one reflected focus stack through a random aberrating layer.
+
+    The simulated microscope on its own: a seeded random sample aberration (the paper's
+    planar-sample experiment: a mirror under an aberrating layer, default 0.5 mm above it, the
+    paper's recipe at --scale) is rendered into the three camera images; prints the excitation
+    Strehl ratio and two-photon signal and writes a figure.
+    """
     import time
     from pathlib import Path
 
@@ -207,5 +198,8 @@ def _cmd_stack(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = (_add_sensing, _add_stack)
-"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""
+COMMANDS = (
+    Subcommand("sensing", _sensing_options, _cmd_sensing),
+    Subcommand("stack", _stack_options, _cmd_stack),
+)
+"""The subcommands of this group, in the order ``reflao --help`` lists them."""

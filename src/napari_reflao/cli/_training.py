@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 from napari_reflao.cli._common import (
     EXIT_OK,
     Progress,
+    Subcommand,
     add_simulator_options,
     check_output_dir,
     command_record,
@@ -27,7 +28,6 @@ from napari_reflao.cli._common import (
     torch_device,
 )
 from napari_reflao.cli._data import add_draw_options, draw_from_args
-from napari_reflao.cli._uncertainty import add_train_uncertainty
 
 # the torch-free part of napari_reflao.network: the presets, without the networks
 from napari_reflao.network.spec import PRESET_KINDS, PRESETS, SHIPPED_MODELS
@@ -38,20 +38,7 @@ if TYPE_CHECKING:
     import argparse
 
 
-def _add_train(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "train",
-        help="train a network (paper CNN or ResNet) on a dataset store or on the fly",
-        description=(
-            "Train Network 1, 2 or 3 of the paper (MAE loss, Adam, learning rate 1e-4 by "
-            "default) on a zarr dataset store (--data, see `reflao simulate`) or on samples "
-            "drawn on the fly from the simulator (--on-the-fly; a fixed validation set is "
-            "rendered once). Writes OUT/checkpoint.safetensors every epoch, the best model by "
-            "validation MAE to OUT/model/ (model.safetensors + model.json) and OUT/history.json. "
-            "An interrupted run continues exactly with --resume. Several processes or GPUs: "
-            "torchrun --nproc-per-node K -m napari_reflao.cli train ... (docs/networks.md)."
-        ),
-    )
+def _train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", required=True, choices=PRESETS,
                    help="network1 (independent, exc+det), network2 (coupled, exc+det) or "
                         "network3 (detection only)")
@@ -108,7 +95,6 @@ def _add_train(subparsers: Any) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object at the end and no progress")
-    p.set_defaults(func=_cmd_train)
 
 
 def _add_simulator_options(p: Any) -> None:
@@ -123,6 +109,15 @@ def _add_simulator_options(p: Any) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    """Train a network (paper CNN or ResNet) on a dataset store or on the fly.
+
+    Train Network 1, 2 or 3 of the paper (MAE loss, Adam, learning rate 1e-4 by default) on a zarr
+    dataset store (--data, see `reflao simulate`) or on samples drawn on the fly from the simulator
+    (--on-the-fly; a fixed validation set is rendered once). Writes OUT/checkpoint.safetensors every
+    epoch, the best model by validation MAE to OUT/model/ (model.safetensors + model.json) and
+    OUT/history.json. An interrupted run continues exactly with --resume. Several processes or GPUs:
+    torchrun --nproc-per-node K -m napari_reflao.cli train ... (docs/networks.md).
+    """
     from pathlib import Path
 
     from napari_reflao.training import (
@@ -234,19 +229,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_evaluate(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "evaluate",
-        help="error of a trained network on held-out data (MAE vs random pairing, per parity)",
-        description=(
-            "Per-sample mean absolute error (radians, modes Z2..ZJ) of a model's excitation and "
-            "detection predictions on held-out data, against the error of a random pairing of "
-            "predictions and targets (the paper's histograms), per mode and per inversion "
-            "parity. --model is a model directory (OUT/model of `reflao train`) or a shipped "
-            "model (" + SHIPPED + "); --data a zarr store, or --simulate N renders N fresh "
-            "samples with the optics recorded in the model."
-        ),
-    )
+def _evaluate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, metavar="M",
                    help=f"model directory or file, or a shipped model name ({SHIPPED})")
     src = p.add_mutually_exclusive_group(required=True)
@@ -265,10 +248,17 @@ def _add_evaluate(subparsers: Any) -> None:
                    help="write the error histograms to this image (its folder must exist)")
     add_draw_options(p, "--simulate: ")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_evaluate)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    """Error of a trained network on held-out data (MAE vs random pairing, per parity).
+
+    Per-sample mean absolute error (radians, modes Z2..ZJ) of a model's excitation and detection
+    predictions on held-out data, against the error of a random pairing of predictions and targets
+    (the paper's histograms), per mode and per inversion parity. --model is a model directory
+    (OUT/model of `reflao train`) or a shipped model (listed under --model); --data a zarr store, or
+    --simulate N renders N fresh samples with the optics recorded in the model.
+    """
     import torch
 
     from napari_reflao.evaluation import evaluate_model
@@ -404,5 +394,8 @@ def _counted(batches: Any, total: int, progress: Any) -> Any:
         progress(min(done, total), total)
 
 
-COMMANDS = (_add_train, _add_evaluate, add_train_uncertainty)
-"""The subcommands' parser adders, in the order ``reflao --help`` lists them."""
+COMMANDS = (
+    Subcommand("train", _train_options, _cmd_train),
+    Subcommand("evaluate", _evaluate_options, _cmd_evaluate),
+)
+"""The subcommands of this group, in the order ``reflao --help`` lists them."""

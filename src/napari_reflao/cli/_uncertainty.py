@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from napari_reflao.cli._common import (
     EXIT_OK,
     Progress,
+    Subcommand,
     float_above,
     int_at_least,
     output_dir,
@@ -21,23 +22,7 @@ if TYPE_CHECKING:
     import argparse
 
 
-def add_train_uncertainty(subparsers: Any) -> None:
-    """Add ``reflao train-uncertainty`` to the ``reflao`` parser."""
-    p = subparsers.add_parser(
-        "train-uncertainty",
-        help="attach a calibrated per-mode uncertainty (variance head) to a trained network",
-        description=(
-            "Train a small variance head on the penultimate features of a frozen network with "
-            "a Gaussian negative log-likelihood of its errors on fresh simulated samples (the "
-            "optics recorded in the model, strengths log-uniform over --rms-range), fit one "
-            "temperature on a calibration split so that 68 % of its errors fall within +/- "
-            "sigma, and report the coverage on a held-out split overall and per strength bin. "
-            "Writes OUT/uncertainty.safetensors + uncertainty.json, OUT/uncertainty-report.json "
-            "and, with --attach, the head into the model directory (load_model then attaches "
-            "it; `reflao correct` uses it to leave alone what it cannot trust). Samples are "
-            "cached under OUT/cache: an interrupted run continues where it stopped."
-        ),
-    )
+def _train_uncertainty_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, metavar="M",
                    help="model directory or shipped name (" + ", ".join(SHIPPED_MODELS) + ")")
     p.add_argument("--out", required=True, metavar="DIR", type=output_dir("--out"),
@@ -66,10 +51,20 @@ def add_train_uncertainty(subparsers: Any) -> None:
     p.add_argument("--figure", default=None, metavar="F.png", type=output_file("--figure"),
                    help="write the reliability figure there")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_train_uncertainty)
 
 
 def _cmd_train_uncertainty(args: argparse.Namespace) -> int:
+    """Attach a calibrated per-mode uncertainty (variance head) to a trained network.
+
+    Train a small variance head on the penultimate features of a frozen network with a Gaussian
+    negative log-likelihood of its errors on fresh simulated samples (the optics recorded in the
+    model, strengths log-uniform over --rms-range), fit one temperature on a calibration split so
+    that 68 % of its errors fall within +/- sigma, and report the coverage on a held-out split
+    overall and per strength bin. Writes OUT/uncertainty.safetensors + uncertainty.json,
+    OUT/uncertainty-report.json and, with --attach, the head into the model directory (load_model
+    then attaches it; `reflao correct` uses it to leave alone what it cannot trust). Samples are
+    cached under OUT/cache: an interrupted run continues where it stopped.
+    """
     from napari_reflao.training._uncertainty import UncertaintyConfig, train_uncertainty
 
     lo, hi = args.rms_range
@@ -124,3 +119,9 @@ def _cmd_train_uncertainty(args: argparse.Namespace) -> int:
     if args.figure is not None:
         print(f"  figure: {args.figure}")
     return EXIT_OK
+
+
+COMMANDS = (
+    Subcommand("train-uncertainty", _train_uncertainty_options, _cmd_train_uncertainty),
+)
+"""The subcommands of this group, in the order ``reflao --help`` lists them."""
