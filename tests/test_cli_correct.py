@@ -350,3 +350,22 @@ def test_watch_signal_is_for_a_closed_loop_on_a_rig_with_a_two_photon_detector(t
     err = capsys.readouterr().err
     assert "--watch-signal needs a two-photon detector in the config" in err
     assert "without one leave out --watch-signal" in err
+
+
+def test_the_hybrid_reports_its_uncertainty_gate_and_honours_turning_it_off(capsys):
+    argv = ["correct", "--method", "hybrid", "--sample-seed", "0", "--json"]
+    assert main(argv) == 0
+    gated = json.loads(capsys.readouterr().out)
+    assert gated["uncertainty_threshold"] == 1.0
+    assert set(gated["uncertain_modes"]) <= set(gated["network_modes"])
+    assert len(gated["exc_sigma_rad"]) == 28
+    assert main([*argv, "--no-uncertainty-gate"]) == 0
+    free = json.loads(capsys.readouterr().out)
+    assert free["uncertainty_threshold"] is None
+    assert free["uncertain_modes"] == [] and free["uncertain_modes_det"] == []
+
+
+def test_sensorless_refuses_the_uncertainty_gate_options(capsys):
+    for extra in (["--no-uncertainty-gate"], ["--uncertainty-threshold", "2"]):
+        assert main(["correct", "--method", "sensorless", *extra]) == 2
+        assert "--method sensorless uses no network: leave them out" in capsys.readouterr().err

@@ -141,3 +141,19 @@ def test_guide_star_sigma_follows_the_mapping():
                        matrix=m)
     est = matrix.estimate(matrix.acquire())
     np.testing.assert_allclose(est.exc_sigma_rad[1:], SIGMA[1:] / 2)
+
+
+def test_revert_puts_back_the_estimate_whose_correction_is_displayed():
+    scope = SigmaScope(SAMPLE, SIGMA)
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    assert corr.last_applied is None
+    first = corr.correct()
+    second = corr.correct()
+    assert corr.last_applied is second
+    corr.revert()  # the SLM shows the first correction again, and the record says so
+    assert corr.last_applied is first
+    np.testing.assert_allclose(corr.exc_rad, scope.exc)
+    corr.reset()
+    assert corr.last_applied is None
+    corr.revert()
+    assert corr.last_applied is first

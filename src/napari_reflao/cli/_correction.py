@@ -327,6 +327,11 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                                           and args.search == "curvature"):
         raise ValueError("--min-gain ends the curvature search of --method hybrid --guide-star "
                          "early: use it with those (and --search curvature, the default)")
+    if args.method == "sensorless" and (args.no_uncertainty_gate
+                                        or args.uncertainty_threshold != 1.0):
+        raise ValueError("--uncertainty-threshold and --no-uncertainty-gate gate a network's "
+                         "modes; --method sensorless uses no network: leave them out")
+    gate = None if args.no_uncertainty_gate else args.uncertainty_threshold
     mic = _open_microscope(args.config)
     try:
         bench = _bench_or_none(mic)
@@ -370,6 +375,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
+                uncertainty_threshold=gate,
             )
             rounds = 3 if args.rounds is None else args.rounds
             if args.guide_star:  # every mode is seen: the watched loop, then a short search
@@ -392,6 +398,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                        network_modes=list(hyb.network_modes),
                        search_modes=list(hyb.search_modes), search=args.search,
                        metric_history=hyb.metric_history)
+            # of the network's modes, those its last update left alone (too uncertain)
+            out.update(_uncertainty_record(corr))
+            out["uncertain_modes"] = [j for j in out["uncertain_modes"]
+                                      if j in hyb.network_modes]
         else:
             from napari_reflao.correction import Corrector, load_matrix, visible_modes
 
@@ -403,8 +413,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode=mode, mapping=args.mapping, matrix=matrix, modes=modes,
-                uncertainty_threshold=None if args.no_uncertainty_gate
-                else args.uncertainty_threshold,
+                uncertainty_threshold=gate,
             )
             if modes is not None:
                 out["left_alone"] = [j for j in range(2, corr.n_modes + 1) if j not in modes]
@@ -499,9 +508,11 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                   "them on a two-photon detector, --all-modes applies the network's guess): "
                   + " ".join(f"Z{j}" for j in blind))
         if unsure:
-            print(f"  left alone (uncertain: sigma > {out['uncertainty_threshold']:g} x "
+            which = ("the network's last kept update left alone" if "search_modes" in out
+                     else "left alone")
+            print(f"  {which} (uncertain: sigma > {out['uncertainty_threshold']:g} x "
                   "|estimate|; --no-uncertainty-gate applies them): "
-                  + " ".join(f"Z{j}" for j in sorted(unsure)))
+                  + noll_ranges(sorted(unsure)))
         if "search_modes" in out:
             print(f"  from the network: {noll_ranges(out['network_modes'])}; searched on the "
                   f"two-photon signal: {noll_ranges(out['search_modes'])}")

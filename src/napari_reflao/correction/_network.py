@@ -314,6 +314,12 @@ class Corrector:
         for estimates that are not about the truth, e.g. the modes a mirror hides;
         docs/correction.md measures what it changes). ``None`` (or a network without a
         variance head) applies every mode.
+
+    Attributes
+    ----------
+    last_applied
+        The :class:`Estimate` whose correction the SLM shows: ``None`` before the first
+        :meth:`apply` and after :meth:`reset`; :meth:`revert` puts the previous one back.
     """
 
     def __init__(
@@ -357,8 +363,9 @@ class Corrector:
         self.uncertainty_threshold = (
             None if uncertainty_threshold is None else float(uncertainty_threshold)
         )
-        self._undo: list[tuple[np.ndarray, np.ndarray]] = []  # (exc, det) shown before each step
-        self.last_applied: Estimate | None = None  # what the last apply() displayed
+        # (exc, det, last_applied) before each step: revert() puts all three back
+        self._undo: list[tuple[np.ndarray, np.ndarray, Estimate | None]] = []
+        self.last_applied: Estimate | None = None  # the estimate whose correction is displayed
 
     @property
     def exc_rad(self) -> np.ndarray:
@@ -480,7 +487,7 @@ class Corrector:
             step_det[[j - 1 for j in gated["det"] if j <= n]] = 0.0
             new_det = det - gain * step_det
         self.microscope.display(new_exc, new_det)  # raises before the record changes if refused
-        self._undo.append((exc, det))
+        self._undo.append((exc, det, self.last_applied))
         self.last_applied = estimate
         return new_exc
 
@@ -515,17 +522,22 @@ class Corrector:
         return tuple(sorted(outside | set(self.gated_modes(estimate)["exc"])))
 
     def revert(self) -> None:
-        """Display the state before the last :meth:`apply` (no-op when there is none)."""
+        """Display the state before the last :meth:`apply` (no-op when there is none).
+
+        :attr:`last_applied` goes back with it: the estimate of the update still displayed.
+        """
         if self._undo:
-            exc, det = self._undo[-1]
+            exc, det, last = self._undo[-1]
             self.microscope.display(exc, det)
             self._undo.pop()
+            self.last_applied = last
 
     def reset(self) -> None:
         """Flat SLM on both halves (undone by :meth:`revert`)."""
-        previous = (self.exc_rad, self.det_rad)
+        previous = (self.exc_rad, self.det_rad, self.last_applied)
         self.microscope.display(None, None)
         self._undo.append(previous)
+        self.last_applied = None
 
     def _applied(self, exc_rad: np.ndarray) -> np.ndarray:
         """``exc_rad`` with the modes outside :attr:`modes` zeroed (a copy)."""
