@@ -181,7 +181,7 @@ def test_a_subcommand_takes_its_words_from_its_docstring() -> None:
     def _cmd_mute(args: argparse.Namespace) -> int:
         return 0
 
-    with pytest.raises(ValueError, match="_cmd_mute has no docstring"):
+    with pytest.raises(ValueError, match="_cmd_mute has no docstring"):  # unless python -OO
         Subcommand("mute", _options, _cmd_mute).add_to(
             argparse.ArgumentParser().add_subparsers())
 
@@ -245,3 +245,14 @@ def test_python_m_runs_the_command_line_as_torchrun_does() -> None:
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().startswith("reflao ")
+
+
+def test_the_command_line_runs_under_python_OO_which_strips_the_help() -> None:
+    code = ("import contextlib, io\nfrom napari_reflao.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
+            "    assert main(['sensing', '--help']) == 0\n"
+            "assert '--pupil-size' in out.getvalue()\n"
+            "assert main(['calibrate', 'centre', '--half', 'top']) == 2\n")
+    r = subprocess.run([sys.executable, "-OO", "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr

@@ -59,6 +59,9 @@ class Subcommand:
     def help_texts(self) -> tuple[str, str]:
         """The help line and the description, from ``run``'s docstring.
 
+        Under ``python -OO``, which strips docstrings, both are empty: the commands still run,
+        their ``--help`` lists the options only.
+
         Raises
         ------
         ValueError
@@ -66,8 +69,10 @@ class Subcommand:
         """
         doc = inspect.getdoc(self.run)
         if not doc:
+            if sys.flags.optimize >= 2:
+                return "", ""
             raise ValueError(f"reflao {self.name}: {self.run.__name__} has no docstring, which "
-                             "is its help; write one (or run Python without -OO)")
+                             "is its help; write one")
         first, _, rest = doc.partition("\n")
         line = first.strip().removesuffix(".")
         if line[1:2].islower():
