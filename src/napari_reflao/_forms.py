@@ -167,7 +167,7 @@ def field_param(cls: type, name: str, **form: Any) -> Param:
     elif f.default is not dataclasses.MISSING:
         default = f.default
     else:
-        default = f.default_factory()  # type: ignore[misc]
+        default = f.default_factory()  # type: ignore[operator]  # stub: may be MISSING
     hints = typing.get_type_hints(cls)
     meta = {k: v for k, v in f.metadata.items() if k in (*_LIMIT_KEYS, "help", "choices", "label")}
     if "choices" in meta:

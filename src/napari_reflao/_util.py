@@ -9,7 +9,7 @@ import hashlib
 import math
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -55,7 +55,7 @@ def check_int(value: object, name: str, minimum: int, *, below: str | None = Non
         raise ValueError(below.format(value=value))
     if not integer or value < minimum:  # type: ignore[operator]
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)  # type: ignore[call-overload]
+    return int(cast("int | np.integer[Any]", value))
 
 
 def check_float(

@@ -235,6 +235,7 @@ def _strata(
     by_rms = []
     for k in range(len(bins)):
         lo, hi = edges[k], edges[k + 1]
+        assert lo is not None  # edges[k] is bins[k] for k < len(bins)
         inside = rms >= lo if hi is None else (rms >= lo) & (rms < hi)
         members = np.flatnonzero(inside)
         if members.size:

@@ -74,3 +74,12 @@ def test_deleting_the_widget_stops_its_worker(sim_core, qtbot):
     task = w.runner._task
     w.deleteLater()
     qtbot.waitUntil(lambda: task.done.is_set(), timeout=10_000)
+
+
+def test_the_widget_shows_on_its_own_as_any_qt_widget(sim_core, qtbot):
+    # outside napari a script shows it with Qt's show(); nothing of ours may shadow that
+    w = FocusStackWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitUntil(w.isVisible, timeout=2000)
+    w.hide()

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
     import napari
     from magicgui.widgets import PushButton
-    from magicgui.widgets.bases import Widget
+    from magicgui.widgets.bases import ValueWidget, Widget
 
     from napari_reflao._forms import Param
 
@@ -74,12 +74,12 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         self.rig = rig_for(self.core)
         keep_roles_announced(self.core)  # for napari-micromanager's exposure box on this core
         self.runner = TaskRunner(self, busy_changed=self._on_busy)
-        self.gui = Container(labels=False)
+        self.gui: Container[Widget] = Container(labels=False)
         """The magicgui Container every part of the widget goes into (:meth:`add`)."""
         self.gui.margins = (0, 0, 0, 0)
         # the dock's height (napari tops a widget of Preferred height with a stretch)
         self.gui.native.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Expanding)
-        self._scrolled: list[Container] = []
+        self._scrolled: list[Container[Any]] = []
         self.forms: list[Form] = []
         """The widget's forms (:meth:`form`), reset together by :meth:`reset_defaults`."""
         self.box = QVBoxLayout(self)
@@ -137,8 +137,8 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         if not self.guarded(what, held) and restore is not None:
             restore()
 
-    def bind(self, widget: Widget, what: str, write: Callable[[Any], Any],
-             read: Callable[[], Any]) -> Widget:
+    def bind(self, widget: ValueWidget[Any], what: str, write: Callable[[Any], Any],
+             read: Callable[[], Any]) -> ValueWidget[Any]:
         """A control of device state: a change is ``write(value)`` (:meth:`on_devices`).
 
         A failure shows ``read()`` again; nothing is remembered (the device owns the state).
@@ -146,13 +146,13 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
 
         def changed(value: Any) -> None:
             self.on_devices(f"{what} = {value!r}", lambda: write(value),
-                            lambda: self.show(widget, read()))
+                            lambda: self.show_value(widget, read()))
 
         widget.changed.connect(changed)
         return widget
 
     @staticmethod
-    def show(widget: Widget, value: Any) -> None:
+    def show_value(widget: ValueWidget[Any], value: Any) -> None:
         """Show a device's value in its control (:meth:`bind`) without writing it back."""
         with widget.changed.blocked(), contextlib.suppress(ValueError, TypeError):
             widget.value = value
@@ -168,7 +168,7 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
                 self._scrolled.append(part)
                 part = part.root_native_widget
             if isinstance(part, QWidget):
-                slot = Container(labels=False)
+                slot: Container[Widget] = Container(labels=False)
                 slot.margins = (0, 0, 0, 0)
                 slot.native.layout().addWidget(part)
                 part = slot

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from magicgui.widgets import FloatSpinBox, Label
@@ -51,8 +51,9 @@ class CalibrationWidget(ReflaoWidget):
                                                      gui_only=True) for a in "xy")
         for k, w in enumerate((self.centre_x, self.centre_y)):
             w.native.setKeyboardTracking(False)
-            self.bind(w, "Setting the pupil centre", lambda v, k=k: self._set_centre(k, v),
-                      lambda k=k: self._centre()[k])
+            self.bind(w, "Setting the pupil centre",
+                      cast("Callable[[Any], Any]", lambda v, k=k: self._set_centre(k, v)),
+                      cast("Callable[[], Any]", lambda k=k: self._centre()[k]))
         self.centre_button = button("Centre", self.centre)
         self.centring_status = status_label()
         self.centring_form.extend([self.centre_x, self.centre_y])  # one column of fields
@@ -110,7 +111,7 @@ class CalibrationWidget(ReflaoWidget):
                 with w.changed.blocked():
                     w.min = self.core.getPropertyLowerLimit(scope.slm, prop)
                     w.max = self.core.getPropertyUpperLimit(scope.slm, prop)
-            self.show(w, v)
+            self.show_value(w, v)
 
     @gui_slot
     def _on_property(self, device: str, prop: str, value: Any) -> None:

@@ -133,7 +133,9 @@ def phase_image(coefficients: Any, size: int = 128) -> np.ndarray:
 
     c = np.array(coefficients, dtype=float).ravel()
     c[:1] = 0.0
-    phi = np.mod(phase_map(c if c.size else np.zeros(1), size), 2 * np.pi).astype(np.float32)
+    phi: np.ndarray = np.mod(phase_map(c if c.size else np.zeros(1), size), 2 * np.pi).astype(
+        np.float32
+    )
     phi[~pupil_disk(size)] = np.nan
     return phi
 

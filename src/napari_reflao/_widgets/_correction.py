@@ -32,7 +32,7 @@ from napari_reflao.slm import load_coefficients, save_coefficients
 
 if TYPE_CHECKING:
     from napari_reflao._widgets._tasks import Task
-    from napari_reflao.correction import Corrector
+    from napari_reflao.correction import Corrector, Estimate, HybridResult
     from napari_reflao.truth import BenchTruth, FocusTruth
 
 __all__ = ["SNAP", "CorrectionWidget", "focus_stack_of", "is_focus_stack"]
@@ -59,7 +59,7 @@ _LAYER_GAP_PX = 8
 
 def is_focus_stack(layer: Any) -> bool:
     """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
-    shape = getattr(getattr(layer, "data", None), "shape", ())
+    shape: tuple[int, ...] = getattr(getattr(layer, "data", None), "shape", ())
     return (type(layer).__name__ == "Image" and not getattr(layer, "rgb", False)
             and not getattr(layer, "multiscale", False) and len(shape) >= 3
             and shape[-3] == 3 and shape[-1] == shape[-2])
@@ -133,7 +133,7 @@ class CorrectionWidget(ReflaoWidget):
         self.correction_result: Any = None
         self.before: FocusTruth | None = None
         self.after: FocusTruth | None = None
-        self._cache: dict[bool, tuple[Any, Any]] = {}  # still? -> (Corrector, its key)
+        self._cache: dict[bool, tuple[Corrector, Any]] = {}  # still? -> (Corrector, its key)
         self._truth: BenchTruth | None = None
         # what a stack from a layer went through, as far as anyone knows: a flat SLM
         self._still = SimpleNamespace(exc_rad=np.zeros(1), det_rad=np.zeros(1))
@@ -454,6 +454,7 @@ class CorrectionWidget(ReflaoWidget):
             with rig.lock:
                 start = scope.counts
                 task.report(("start", self._focus(rig.exc_rad)))
+                result: HybridResult | Estimate
                 if method == "hybrid" and form["mode"] == "guide_star":
                     result = loop_and_search(corr, TwoPhotonSignal(scope),
                                              loop_iterations=form["max_iterations"])

@@ -90,9 +90,9 @@ class FocusStackWidget(ReflaoWidget):
         if scope is None:
             self.status.setText(f"no microscope: {self.rig.problem}")
             return
-        self.show(self.exposure, self._exposure())
+        self.show_value(self.exposure, self._exposure())
         if bench is not None:
-            self.show(self.auto_exposure, self._auto())
+            self.show_value(self.auto_exposure, self._auto())
         if not self.status.text() or self.status.text().startswith("no microscope"):
             self.status.setText(f"cameras: {', '.join(scope.cameras)}")
 
@@ -112,13 +112,13 @@ class FocusStackWidget(ReflaoWidget):
     def _on_exposure(self, camera: str, value: float) -> None:
         scope = self.rig.microscope
         if scope is not None and camera == scope.cameras[0]:
-            self.show(self.exposure, float(value))
+            self.show_value(self.exposure, float(value))
 
     @gui_slot
     def _on_property(self, device: str, prop: str, value: Any) -> None:
         scope = self.rig.microscope
         if scope is not None and device == scope.bench and prop == "ExposureMode":
-            self.show(self.auto_exposure, value == "Auto")
+            self.show_value(self.auto_exposure, value == "Auto")
 
     def _set_exposure(self, value: float) -> None:
         scope = self.rig.require_microscope()

@@ -30,7 +30,7 @@ from napari_reflao._forms import SET_AFTER
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable
 
-    from magicgui.widgets.bases import Widget
+    from magicgui.widgets.bases import ValueWidget, Widget
 
     from napari_reflao._forms import Param
 
@@ -56,7 +56,7 @@ def _signature_function(params: Iterable[Param], key: str) -> Callable[..., dict
     return form
 
 
-class Form(FunctionGui):  # type: ignore[misc]
+class Form(FunctionGui[..., dict[str, Any]]):
     """A magicgui form of ``params`` (:class:`~napari_reflao._forms.Param` s), in order.
 
     With ``persist`` the values are remembered in ``napari_reflao._widgets.<key>.json``.
@@ -140,7 +140,7 @@ class Form(FunctionGui):  # type: ignore[misc]
                     self.set(name, value)
 
 
-def align_labels(container: Container) -> None:
+def align_labels(container: Container[Any]) -> None:
     """Line up the fields of a labelled Container (and those inside it) in the labels' font.
 
     magicgui measures the labels in the application's default font, not the window style's:
@@ -179,14 +179,14 @@ def button(text: str, slot: Callable[[], Any], tooltip: str = "") -> PushButton:
     return b
 
 
-def row(*widgets: Widget) -> Container:
+def row(*widgets: Widget) -> Container[Widget]:
     """The widgets side by side, without labels or margins."""
     c = Container(widgets=list(widgets), layout="horizontal", labels=False)
     c.margins = (0, 0, 0, 0)
     return c
 
 
-def from_property(widget: Widget, text: Any) -> Any:
+def from_property(widget: ValueWidget[Any], text: Any) -> Any:
     """A device property's value (its text) as :func:`property_widget`'s widget shows it."""
     current = widget.value
     if isinstance(current, bool):
@@ -199,7 +199,7 @@ def to_property(value: Any) -> Any:
     return ("On" if value else "Off") if isinstance(value, bool) else value
 
 
-def property_widget(core: Any, device: str, prop: str, label: str) -> Widget:
+def property_widget(core: Any, device: str, prop: str, label: str) -> ValueWidget[Any]:
     """A magicgui widget for a device property: its type, allowed values and limits.
 
     The device is the one source: a property with allowed values is a combo box (``On`` /

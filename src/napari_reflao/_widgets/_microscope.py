@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from magicgui.widgets import Container, Label
 from qtpy.QtWidgets import QTableWidgetItem
@@ -17,7 +17,9 @@ from napari_reflao._widgets._tasks import show_failure
 from napari_reflao.devices import DEFAULT_CONFIG, find_config
 
 if TYPE_CHECKING:
-    from magicgui.widgets.bases import Widget
+    from collections.abc import Callable
+
+    from magicgui.widgets.bases import ValueWidget, Widget
 
 __all__ = ["MicroscopeWidget"]
 
@@ -58,10 +60,10 @@ class MicroscopeWidget(ReflaoWidget):
         self.devices = table(["Label", "Type", "Device", "State"], stretch=2)
         self.devices.setMinimumHeight(150)
         self.sample_title = Label(value="<b>Sample (simulated bench)</b>")
-        self.sample = Container(labels=True)
+        self.sample: Container[Widget] = Container(labels=True)
         """The bench's sample properties (:data:`SAMPLE_PROPERTIES`), rebuilt per config."""
         self.sample.margins = (0, 0, 0, 0)
-        self._sample_controls: dict[str, Widget] = {}
+        self._sample_controls: dict[str, ValueWidget[Any]] = {}
         self.add(self.status, self.devices, self.sample_title, self.sample)
         self.gui.native.layout().addStretch(1)
 
@@ -157,8 +159,10 @@ class MicroscopeWidget(ReflaoWidget):
             if core.hasProperty(bench, prop):
                 w = property_widget(core, bench, prop, text)
                 self.bind(w, f"Setting {bench}.{prop}",
-                          lambda v, p=prop: core.setProperty(bench, p, to_property(v)),
-                          lambda w=w, p=prop: from_property(w, core.getProperty(bench, p)))
+                          cast("Callable[[Any], Any]",
+                               lambda v, p=prop: core.setProperty(bench, p, to_property(v))),
+                          cast("Callable[[], Any]",
+                               lambda w=w, p=prop: from_property(w, core.getProperty(bench, p))))
                 self._sample_controls[prop] = w
                 self.sample.append(w)
         align_labels(self.sample)
@@ -168,4 +172,4 @@ class MicroscopeWidget(ReflaoWidget):
         scope = self.rig.microscope
         if scope is not None and device == scope.bench and prop in self._sample_controls:
             w = self._sample_controls[prop]
-            self.show(w, from_property(w, value))
+            self.show_value(w, from_property(w, value))

@@ -60,8 +60,8 @@ def find_two_photon(core: Any, two_photon: str | bool | None) -> str | None:
         raise ValueError(
             f"two_photon must be a camera label, None or False, got {two_photon!r}"
         )
-    marked = sorted(c for c in loaded if core.hasProperty(c, "ReflaoRole")
-                    and core.getProperty(c, "ReflaoRole") == TWO_PHOTON_ROLE)
+    marked: list[str] = sorted(c for c in loaded if core.hasProperty(c, "ReflaoRole")
+                               and core.getProperty(c, "ReflaoRole") == TWO_PHOTON_ROLE)
     if len(marked) > 1:
         raise ValueError(f"several cameras say they are the two-photon detector ({marked}): "
                          "pass two_photon=<label>")

@@ -230,7 +230,7 @@ def _bench_or_none(mic: Any) -> Any:
 
 
 # the sample `reflao demo` draws by default (its --seed, --scale, --layer-distance-um)
-_DEMO_SAMPLE = {"seed": 0, "scale": 0.25, "layer_distance_um": 500.0}
+_DEMO_SAMPLE: dict[str, Any] = {"seed": 0, "scale": 0.25, "layer_distance_um": 500.0}
 
 
 def _put_sample(mic: Any, bench: Any, args: argparse.Namespace) -> dict[str, Any] | None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -36,7 +36,7 @@ def _unit_steps(model: Any, half: str) -> np.ndarray:
     phi = np.asarray(model.slm_phase(np.eye(model.n_modes), half), dtype=np.float64)
     dx = np.abs(np.diff(phi, axis=-1)).max(axis=(-2, -1))
     dy = np.abs(np.diff(phi, axis=-2)).max(axis=(-2, -1))
-    return np.maximum(dx, dy)
+    return cast("np.ndarray", np.maximum(dx, dy))
 
 
 def _unsampled(model: Any, coefficients: np.ndarray) -> list[tuple[int, str]]:

@@ -53,7 +53,7 @@ class _HalfSampler:
     def _combine(self, v: np.ndarray) -> np.ndarray:
         """Bilinear sum of the four neighbours' reflectances ``v`` (4, P), in place."""
         v *= self.weights
-        out = v[0] + v[1]
+        out: np.ndarray = v[0] + v[1]
         out += v[2]
         out += v[3]
         out += self.outside

@@ -24,7 +24,7 @@ Both take normalised stacks ``(B, P, M, M)`` (floats in ``[0, 1]``) and output
 from __future__ import annotations
 
 import weakref
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import nn
@@ -297,7 +297,7 @@ def penultimate_features(model: nn.Module, x: torch.Tensor) -> tuple[torch.Tenso
     head = getattr(model, "head", None)
     if not (isinstance(head, nn.Sequential) and isinstance(head[-1], nn.Linear)):
         raise ValueError(f"{type(model).__name__} has no head ending in a linear output layer")
-    h = model.features(x)
+    h = cast("nn.Module", model.features)(x)
     for layer in list(head)[:-1]:
         h = layer(h)
     h = torch.flatten(h, 1)
@@ -326,6 +326,9 @@ class UncertaintyHead(nn.Module):
     """
 
     LOG_VAR_RANGE = (-16.0, 8.0)  # sigma from 3e-4 to 55 rad
+    feature_mean: torch.Tensor  # buffers (register_buffer)
+    feature_std: torch.Tensor
+    sigma_scale: torch.Tensor
 
     def __init__(
         self, n_features: int, n_outputs: int, *, hidden: int = 256, dropout: float = 0.1

@@ -130,8 +130,8 @@ def predict(
             features, y = penultimate_features(model, x)
             chunks.append(y.float().cpu().numpy())
             sigmas.append(head.sigma(head(features, y)).float().cpu().numpy())
-    y = np.concatenate(chunks) if chunks else np.zeros((0, spec.n_outputs), np.float32)
-    out = split_outputs(y, spec)
+    outputs = np.concatenate(chunks) if chunks else np.zeros((0, spec.n_outputs), np.float32)
+    out = split_outputs(outputs, spec)
     out["exc_sigma"] = out["det_sigma"] = None
     if head is not None:
         sig = np.concatenate(sigmas) if sigmas else np.zeros((0, spec.n_outputs), np.float32)

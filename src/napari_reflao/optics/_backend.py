@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import threading
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -89,7 +89,7 @@ class NumpyBackend:
             add_noise(counts, camera, _parallel_normal(rng, counts.shape), np)
         counts += np.float32(camera.background_counts)
         np.clip(counts, 0, 255, out=counts)
-        return np.rint(counts, out=counts).astype(np.uint8)
+        return cast("np.ndarray", np.rint(counts, out=counts).astype(np.uint8))
 
     def swap_last(self, a: Array) -> Array:
         """Contiguous copy with the last two axes swapped."""
@@ -112,7 +112,7 @@ def normal_table() -> np.ndarray:
     k = np.arange(1 << _TABLE_BITS)
     z = ndtri((k + 0.5) / (1 << _TABLE_BITS))
     z /= np.sqrt(np.mean(z**2))
-    out = z.astype(np.float32)
+    out: np.ndarray = z.astype(np.float32)
     out.setflags(write=False)
     return out
 
@@ -198,7 +198,7 @@ class TorchBackend:
         return self.torch.amax(a, dim=axis)
 
     def to_numpy(self, a: Array) -> np.ndarray:
-        return a.detach().cpu().numpy()
+        return cast("np.ndarray", a.detach().cpu().numpy())
 
     def concat(self, arrays: list[Array], axis: int) -> Array:
         return self.torch.cat(arrays, dim=axis)

@@ -9,18 +9,21 @@ between them is a separable matrix DFT, exact for any output sampling.
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 
 from napari_reflao.optics.pupil import focal_coordinates, pupil_polar
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from napari_reflao.optics.parameters import Imperfections, OpticalParams
 
 __all__ = ["PhaseStepError", "max_phase_step"]
 
 Array = Any
+_T = TypeVar("_T")
 
 
 class PhaseStepError(ValueError):
@@ -72,11 +75,11 @@ class _Grids:
         self._rs = self._r2[np.abs(self._r2) <= self.imperfections.beam_fill + 1e-9]
         self._cache: OrderedDict[Any, Any] = OrderedDict()
 
-    def _const(self, key: Any, make: Any) -> Any:
+    def _const(self, key: Any, make: Callable[[], _T]) -> _T:
         """Memoised constant; least recently used entries beyond 32 are dropped."""
         if key in self._cache:
             self._cache.move_to_end(key)
-            return self._cache[key]
+            return cast("_T", self._cache[key])
         value = self._cache[key] = make()
         while len(self._cache) > 32:
             self._cache.popitem(last=False)
@@ -94,7 +97,7 @@ class _Grids:
 
     def to_numpy(self, a: Array) -> np.ndarray:
         """Backend array -> numpy array."""
-        return self.xp.to_numpy(a)
+        return cast("np.ndarray", self.xp.to_numpy(a))
 
     @property
     def pupil_mask(self) -> np.ndarray:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from math import factorial
+from typing import cast
 
 import numpy as np
 
@@ -139,9 +140,9 @@ def zernike(j: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
     n, m = noll_to_nm(j)
     r = zernike_radial(n, m, rho)
     if m == 0:
-        return np.sqrt(n + 1.0) * r
+        return cast("np.ndarray", np.sqrt(n + 1.0) * r)
     ang = np.cos(m * theta) if m > 0 else np.sin(-m * theta)
-    return np.sqrt(2.0 * (n + 1.0)) * r * ang
+    return cast("np.ndarray", np.sqrt(2.0 * (n + 1.0)) * r * ang)
 
 
 @lru_cache(maxsize=32)
@@ -241,6 +242,6 @@ def fit_coefficients(
     a = basis[:, mask].T  # (pixels, J)
     b = phase[..., mask]  # (..., pixels)
     sol, *_ = np.linalg.lstsq(a, b.reshape(-1, b.shape[-1]).T, rcond=None)
-    out = sol.T.reshape(*phase.shape[:-2], n_modes)
+    out: np.ndarray = sol.T.reshape(*phase.shape[:-2], n_modes)
     out[..., 0] = 0.0
     return out

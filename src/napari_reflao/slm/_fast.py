@@ -74,7 +74,7 @@ class FastPatternRenderer(PatternRenderer):
 
     def __init__(self, layout: SLMLayout | None = None, n_modes: int = 28) -> None:
         super().__init__(layout, n_modes)
-        self._plans: dict[str, tuple[Any, ...]] = {}
+        self._plans: dict[str, tuple[Any, ...] | None] = {}
         # the last halves drawn, per half: (coefficient bytes, read-only uint8 half)
         self._recent: dict[str, list[tuple[bytes, np.ndarray]]] = {"exc": [], "det": []}
         self._recent_lock = threading.Lock()

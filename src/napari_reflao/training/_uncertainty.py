@@ -36,7 +36,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -124,7 +124,7 @@ def strength_rad(coeffs: np.ndarray, spec: ModelSpec) -> np.ndarray:
     """Per-sample strength: RMS over Z2..ZJ of the first output path's true aberration."""
     row = _output_columns(spec)[0]
     c = np.asarray(coeffs)[:, row, 1:]
-    return np.sqrt(np.sum(c.astype(float) ** 2, axis=1))
+    return cast("np.ndarray", np.sqrt(np.sum(c.astype(float) ** 2, axis=1)))
 
 
 class _Renderer:
@@ -233,7 +233,7 @@ def _collect(
             f, y = _features(model, spec, images)
             part = {"features": f.astype(np.float16), "outputs": y, "coeffs": coeffs}
             tmp = path.with_name(f".{path.stem}.tmp.npz")
-            np.savez(tmp, **part)
+            np.savez(tmp, **part)  # type: ignore[arg-type]  # stub: **kwds vs allow_pickle: bool
             os.replace(tmp, path)
             parts.append(part)
         if progress is not None:
@@ -244,7 +244,7 @@ def _collect(
 def _residuals(data: dict[str, np.ndarray], spec: ModelSpec) -> np.ndarray:
     """``truth - prediction`` ``(n, len(outputs) * J)`` in the network's output order."""
     truth = np.concatenate([data["coeffs"][:, r] for r in _output_columns(spec)], axis=1)
-    return (truth - data["outputs"]).astype(np.float32)
+    return cast("np.ndarray", (truth - data["outputs"]).astype(np.float32))
 
 
 def _mode_mask(spec: ModelSpec) -> np.ndarray:
@@ -278,7 +278,7 @@ def _fit_head(
     with torch.no_grad():
         head.feature_mean.copy_(f_tr.mean(0))
         head.feature_std.copy_(f_tr.std(0).clamp_min(1e-3))
-        last = head.net[-1]
+        last = cast("nn.Linear", head.net[-1])
         last.weight.mul_(0.01)
         last.bias.copy_(torch.log((r_tr**2).mean(0).clamp_min(1e-8)))
 
@@ -510,8 +510,8 @@ def train_uncertainty(
     raw_ca = _raw_sigma(head, splits["calib"])
     err_ca = _residuals(splits["calib"], spec)
     scale = np.ones(spec.n_outputs)
-    for k in np.flatnonzero(mask):
-        scale[k] = fit_scale(err_ca[:, k], raw_ca[:, k])
+    for col in np.flatnonzero(mask):
+        scale[col] = fit_scale(err_ca[:, col], raw_ca[:, col])
     with torch.no_grad():
         head.sigma_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
     test = splits["test"]
