@@ -314,3 +314,39 @@ def test_the_widget_is_narrow(viewer, aberrated, tiny_models, qtbot, wait_idle, 
     assert not errors
     assert w.minimumSizeHint().width() <= 380
     assert dock.minimumSizeHint().width() <= 400
+
+
+class _FlatScope:
+    """What a Corrector needs of a microscope: an SLM record and a stack."""
+
+    exc_rad = det_rad = np.zeros(8)
+
+    def display(self, exc, det):
+        self.exc_rad, self.det_rad = np.asarray(exc, float), np.asarray(det, float)
+
+    def snap_stack(self):
+        stack = np.full((3, 16, 16), 2, np.uint8)
+        stack[:, 8, 8] = 200  # a reflected focus
+        return stack
+
+
+def test_the_status_names_the_modes_the_uncertainty_gate_kept_off():
+    from napari_reflao._widgets._correction import uncertain_note
+    from napari_reflao.correction import Corrector
+
+    exc = np.array([0, 0.5, -0.4, 0.3, 0.05, -0.02, 0.6, 0.1])
+    sigma = np.array([0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.2])  # Z5, Z6, Z8: sigma > |estimate|
+
+    def predictor(stacks):
+        k = len(stacks)
+        return {"exc": np.tile(exc, (k, 1)), "det": np.tile(exc, (k, 1)),
+                "exc_sigma": np.tile(sigma, (k, 1)), "det_sigma": np.tile(sigma, (k, 1))}
+
+    corr = Corrector(_FlatScope(), predictor, n_modes=8)
+    assert uncertain_note(corr) == ""  # nothing applied yet
+    corr.correct()
+    assert uncertain_note(corr) == "; uncertain, left alone: Z5 Z6 Z8"
+    assert uncertain_note(corr, among=(2, 3, 4, 5, 6)) == "; uncertain, left alone: Z5 Z6"
+    off = Corrector(_FlatScope(), predictor, n_modes=8, uncertainty_threshold=None)
+    off.correct()
+    assert uncertain_note(off) == ""

@@ -42,6 +42,20 @@ def _modes(modes: Any) -> str:
     return " ".join(f"Z{j}" for j in modes) or "none"
 
 
+def uncertain_note(corrector: Any, among: Any = None) -> str:
+    """``"; uncertain, left alone: Z…"``: the excitation modes the uncertainty gate kept off.
+
+    Of the update the SLM shows (``corrector.last_applied``), those of ``among`` (Noll
+    indices; ``None``: all) whose sigma exceeded the gate; ``""`` when there are none, the gate
+    is off, the network has no variance head or nothing was applied.
+    """
+    est = getattr(corrector, "last_applied", None)
+    if est is None:
+        return ""
+    gated = [j for j in corrector.gated_modes(est)["exc"] if among is None or j in among]
+    return "; uncertain, left alone: " + noll_ranges(gated) if gated else ""
+
+
 SNAP = "snap"
 """The stack source that snaps a fresh stack (the other sources are image layers)."""
 PREDICTION_FILE = Param(
@@ -460,21 +474,23 @@ class CorrectionWidget(ReflaoWidget):
                                              loop_iterations=form["max_iterations"])
                     assert result.loop is not None
                     note = (f"hybrid: the network's watched loop ({result.loop.iterations} "
-                            "updates kept); two-photon search of "
+                            "updates kept" + uncertain_note(corr) + "); two-photon search of "
                             + noll_ranges(result.search_modes))
                 elif method == "hybrid":
                     result = hybrid_correct(corr, TwoPhotonSignal(scope))
                     note = ("hybrid: the network for " + _modes(result.network_modes)
+                            + uncertain_note(corr, result.network_modes)
                             + "; two-photon search of " + _modes(result.search_modes))
                 else:
                     est = corr.estimate(corr.acquire())
                     if form["mode"] == "mirror":
                         _, left = apply_visible(corr, est, detection=form["detection"])
+                        seen = [j for j in range(2, corr.n_modes + 1) if j not in left]
                         note = ("network alone; left alone (a reflected stack cannot see them): "
-                                + _modes(left))
+                                + _modes(left) + uncertain_note(corr, seen))
                     else:
                         corr.apply(est, detection=form["detection"])
-                        note = "network alone"
+                        note = "network alone" + uncertain_note(corr)
                     result = est
                 frames = self._counted(scope, start)
             return result, self._focus(rig.exc_rad), frames, note
