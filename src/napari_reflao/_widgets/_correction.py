@@ -473,9 +473,10 @@ class CorrectionWidget(ReflaoWidget):
                     result = loop_and_search(corr, TwoPhotonSignal(scope),
                                              loop_iterations=form["max_iterations"])
                     assert result.loop is not None
-                    note = (f"hybrid: the network's watched loop ({result.loop.iterations} "
-                            "updates kept" + uncertain_note(corr) + "); two-photon search of "
-                            + noll_ranges(result.search_modes))
+                    kept = result.loop.iterations
+                    note = (f"hybrid: the network's watched loop ({kept} "
+                            f"update{'' if kept == 1 else 's'} kept" + uncertain_note(corr)
+                            + "); two-photon search of " + noll_ranges(result.search_modes))
                 elif method == "hybrid":
                     result = hybrid_correct(corr, TwoPhotonSignal(scope))
                     note = ("hybrid: the network for " + _modes(result.network_modes)
