@@ -301,6 +301,11 @@ def correction_params() -> list[Param]:
               help="closed loop: one two-photon frame before the loop and after every update; "
                    "an update that lowers the signal is taken back and ends the loop (needs a "
                    "two-photon detector)"),
+        arg_param(Corrector.__init__, "uncertainty_threshold", annotation=float,
+                  label="Uncertainty gate", gt=0.0, step=0.1, off=0.0, widget={"max": 100.0},
+                  help="with a network that has a variance head (the shipped ones): leave alone "
+                       "a mode whose sigma exceeds this times its estimate (default 1); 0: off, "
+                       "every mode applied (reflao correct --uncertainty-threshold)"),
         arg_param(Corrector.apply, "detection", label="correct detection too",
                   help="Apply: also correct the detection half. The closed loop always corrects "
                        "it in mirror mode with a network that predicts it (network 1/2), so that "

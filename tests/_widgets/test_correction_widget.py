@@ -350,3 +350,20 @@ def test_the_status_names_the_modes_the_uncertainty_gate_kept_off():
     off = Corrector(_FlatScope(), predictor, n_modes=8, uncertainty_threshold=None)
     off.correct()
     assert uncertain_note(off) == ""
+
+
+def test_the_uncertainty_gate_field_sets_the_corrector_and_zero_turns_it_off(
+    aberrated, tiny_models, qtbot
+):
+    w = CorrectionWidget(mmcore=aberrated)
+    qtbot.addWidget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    assert w.params.uncertainty_threshold.value == 1.0  # Corrector's default
+    corr = w._corrector_for(w.params.values())
+    assert corr.uncertainty_threshold == 1.0
+    w.params.uncertainty_threshold.value = 2.5
+    assert w._corrector_for(w.params.values()) is corr  # the same corrector, its undo kept
+    assert corr.uncertainty_threshold == 2.5
+    w.params.uncertainty_threshold.value = 0.0
+    w._corrector_for(w.params.values())
+    assert corr.uncertainty_threshold is None  # 0: off, as --uncertainty-threshold 0

@@ -40,6 +40,7 @@ SHARED = [
     ("correction", "mapping", "correct", "--mapping", None),
     ("correction", "method", "demo", "--method", None),
     ("correction", "watch_signal", "correct", "--watch-signal", None),
+    ("correction", "uncertainty_threshold", "correct", "--uncertainty-threshold", 0),
     ("centring", "half", "calibrate", "--half", None),
     ("calibration", "model", "calibrate", "--model", None),
     ("calibration", "n_modulations", "calibrate", "--modulations", None),

@@ -229,6 +229,8 @@ class CorrectionWidget(ReflaoWidget):
             cached = Corrector.from_model(scope, str(path), mode=mode, mapping=mapping,
                                           matrix=matrix)
             self._cache[still] = (cached, key)
+        # the gate is the corrector's setting, not its state: changed in place, undo kept
+        cached.uncertainty_threshold = form["uncertainty_threshold"]
         return cached
 
     @property
