@@ -157,3 +157,18 @@ def test_revert_puts_back_the_estimate_whose_correction_is_displayed():
     assert corr.last_applied is None
     corr.revert()
     assert corr.last_applied is first
+
+
+def test_the_gate_counts_only_the_modes_an_update_could_change():
+    from napari_reflao.correction import mask_estimate
+
+    scope = SigmaScope(SAMPLE, SIGMA)
+    est = Estimate(SAMPLE, None, {}, SIGMA)  # Z5, Z6, Z8 too uncertain
+    limited = Corrector(scope, scope.predictor, n_modes=J, modes=(4, 5, 6))
+    assert limited.gated_modes(est)["exc"] == (5, 6)  # Z8 is not limited's to change
+    assert limited.left_alone(est) == (2, 3, 5, 6, 7, 8)
+    # a mode masked out of an update carries no sigma: not counted as kept off by the gate
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    masked = mask_estimate(est, (2, 3, 4, 5))
+    np.testing.assert_array_equal(masked.exc_sigma_rad, [0, 0.1, 0.1, 0.1, 0.1, 0, 0, 0])
+    assert corr.gated_modes(masked)["exc"] == (5,)

@@ -482,15 +482,14 @@ class CorrectionWidget(ReflaoWidget):
                 elif method == "hybrid":
                     result = hybrid_correct(corr, TwoPhotonSignal(scope))
                     note = ("hybrid: the network for " + _modes(result.network_modes)
-                            + uncertain_note(corr, result.network_modes)
+                            + uncertain_note(corr)
                             + "; two-photon search of " + _modes(result.search_modes))
                 else:
                     est = corr.estimate(corr.acquire())
                     if form["mode"] == "mirror":
                         _, left = apply_visible(corr, est, detection=form["detection"])
-                        seen = [j for j in range(2, corr.n_modes + 1) if j not in left]
                         note = ("network alone; left alone (a reflected stack cannot see them): "
-                                + _modes(left) + uncertain_note(corr, seen))
+                                + _modes(left) + uncertain_note(corr))
                     else:
                         corr.apply(est, detection=form["detection"])
                         note = "network alone" + uncertain_note(corr)

@@ -400,8 +400,6 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                        metric_history=hyb.metric_history)
             # of the network's modes, those its last update left alone (too uncertain)
             out.update(_uncertainty_record(corr))
-            out["uncertain_modes"] = [j for j in out["uncertain_modes"]
-                                      if j in hyb.network_modes]
         else:
             from napari_reflao.correction import Corrector, load_matrix, visible_modes
 
@@ -437,11 +435,8 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                 first = _residual_rad(est.exc_rad)
             correction = corr.exc_rad
             out.update(_uncertainty_record(corr))
-            # the modes the gate took out of those it would have applied, then all left alone
-            unseen = set(out.get("left_alone", []))
-            out["uncertain_modes"] = [j for j in out["uncertain_modes"] if j not in unseen]
-            if out["uncertain_modes"]:
-                out["left_alone"] = sorted(unseen | set(out["uncertain_modes"]))
+            if out["uncertain_modes"] and corr.last_applied is not None:
+                out["left_alone"] = list(corr.left_alone(corr.last_applied))  # gated ones too
             out.update(_check_correction(corr, z, first), reverted=False)
             if out["predicted_residual_after_rad"] > first:
                 undo = ("it is taken off again (--revert-if-worse): the SLM shows what it "

@@ -122,14 +122,21 @@ def mask_estimate(estimate: Estimate, modes: Sequence[int]) -> Estimate:
     """A copy of ``estimate`` whose excitation part keeps only ``modes`` (Noll indices).
 
     :meth:`Corrector.apply <napari_reflao.correction.Corrector.apply>` displays
-    ``current - estimate``: a mode zeroed here is left as the SLM shows it.
+    ``current - estimate``: a mode zeroed here is left as the SLM shows it. Its sigma is zeroed
+    with it (when the estimate has one): the mode is no step of this update, so the uncertainty
+    gate (:meth:`Corrector.gated_modes <napari_reflao.correction.Corrector.gated_modes>`) does
+    not count it among the modes it kept off.
     """
     exc = np.asarray(estimate.exc_rad, dtype=float)
     keep = np.zeros(exc.size, dtype=bool)
     for j in modes:
         if 1 <= int(j) <= exc.size:
             keep[int(j) - 1] = True
-    return replace(estimate, exc_rad=np.where(keep, exc, 0.0))
+    sigma = estimate.exc_sigma_rad
+    if sigma is not None:
+        s = np.asarray(sigma, dtype=float)
+        sigma = np.where(keep[: s.size], s[: keep.size], 0.0)
+    return replace(estimate, exc_rad=np.where(keep, exc, 0.0), exc_sigma_rad=sigma)
 
 
 def apply_visible(

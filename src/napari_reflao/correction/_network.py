@@ -496,7 +496,9 @@ class Corrector:
 
         A mode ``j`` is left alone when ``sigma_j > uncertainty_threshold * |estimate_j|``;
         none when the gate is off (``uncertainty_threshold=None``) or the estimate carries no
-        sigma. ``{"exc": (...), "det": (...)}``.
+        sigma. On the excitation half only the modes :meth:`apply` would change count (those
+        of :attr:`modes`; the others are left alone anyway, :meth:`left_alone`).
+        ``{"exc": (...), "det": (...)}``.
         """
         out: dict[str, tuple[int, ...]] = {"exc": (), "det": ()}
         if self.uncertainty_threshold is None:
@@ -508,7 +510,9 @@ class Corrector:
             v, s = np.asarray(value, dtype=float), np.asarray(sigma, dtype=float)
             k = min(v.size, s.size)
             bad = s[1:k] > self.uncertainty_threshold * np.abs(v[1:k])
-            out[name] = tuple(int(j) + 2 for j in np.flatnonzero(bad))
+            gated = (int(j) + 2 for j in np.flatnonzero(bad))
+            out[name] = tuple(j for j in gated
+                              if name == "det" or self.modes is None or j in self.modes)
         return out
 
     def left_alone(self, estimate: Estimate) -> tuple[int, ...]:
