@@ -5,6 +5,14 @@ its header, so the file alone is self-describing) and ``model.json`` (:class:`Mo
 the SHA-256 of the weights file). :func:`load_model` never unpickles: it reads safetensors only,
 checks the hash, and validates the architecture, ``J``, kind and input shape against the
 metadata and the tensor shapes.
+
+Storage precision: a file may hold its weights in float32 or float16 (:data:`WEIGHTS_DTYPES`).
+With ``weights_dtype="float16"`` every tensor of two or more dimensions (convolution kernels,
+weight matrices: 99.9 % of a network's values) is stored in float16 and the one-dimensional ones
+(biases, normalisation statistics, a variance head's temperatures) stay float32; the shipped
+models are stored so, half the size, with predictions unchanged within 0.006 rad
+(docs/networks.md). Loading casts every tensor to the module's dtype (float32), so inference and
+fine-tuning always run on float32 weights.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ __all__ = [
     "UNCERTAINTY_FORMAT",
     "UNCERTAINTY_METADATA_FILE",
     "UNCERTAINTY_WEIGHTS_FILE",
+    "WEIGHTS_DTYPES",
     "WEIGHTS_FILE",
     "ModelFileError",
     "load_model",
@@ -53,6 +62,9 @@ WEIGHTS_FILE = "model.safetensors"
 METADATA_FILE = "model.json"
 _HEADER_KEY = "napari_reflao.model"  # safetensors header metadata entry holding the spec JSON
 _MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history included)
+WEIGHTS_DTYPES = ("float32", "float16")
+"""How a model file may store its floating-point weights (loaded as float32 either way)."""
+_FLOAT16_MAX = 65504.0  # largest finite float16
 
 
 class ModelFileError(ValueError):
@@ -63,11 +75,40 @@ class _StaleHeadError(ModelFileError):
     """A variance head beside a model was trained on other weights (the model was replaced)."""
 
 
-def _state_tensors(model: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+def _state_tensors(model: nn.Module, weights_dtype: str = "float32") -> dict[str, torch.Tensor]:
+    """The module's tensors as they are written: on the CPU, in ``weights_dtype`` storage.
+
+    ``"float16"`` stores the floating tensors of two or more dimensions in float16 (refusing any
+    value beyond float16's range) and keeps the others as they are.
+    """
+    if weights_dtype not in WEIGHTS_DTYPES:
+        raise ValueError(
+            f"weights_dtype must be one of {', '.join(map(repr, WEIGHTS_DTYPES))}, "
+            f"got {weights_dtype!r}"
+        )
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if weights_dtype == "float32":
+        return tensors
+    for k, t in tensors.items():
+        if not t.is_floating_point() or t.dim() < 2:
+            continue
+        peak = float(t.abs().max()) if t.numel() else 0.0
+        if not peak <= _FLOAT16_MAX:
+            raise ValueError(
+                f"tensor {k!r} holds {peak:.3g}, beyond float16's range (+/-{_FLOAT16_MAX:g}): "
+                "save it with weights_dtype='float32'"
+            )
+        tensors[k] = t.to(torch.float16)
+    return tensors
 
 
-def save_model(model: nn.Module, spec: ModelSpec, path: str | os.PathLike[str]) -> Path:
+def save_model(
+    model: nn.Module,
+    spec: ModelSpec,
+    path: str | os.PathLike[str],
+    *,
+    weights_dtype: str = "float32",
+) -> Path:
     """Write a model directory: ``model.safetensors`` + ``model.json``.
 
     Parameters
@@ -78,17 +119,28 @@ def save_model(model: nn.Module, spec: ModelSpec, path: str | os.PathLike[str]) 
         Its metadata; checked against the module's tensor shapes before anything is written.
     path
         Target directory; created, or replaced as a whole (the new files are written next to
-        it first, so a crash never leaves a half-written model).
+        it first, so a crash never leaves a half-written model; a variance head in it is
+        replaced too: save it again with :func:`save_uncertainty`).
+    weights_dtype
+        Storage of the weights, one of :data:`WEIGHTS_DTYPES`: ``"float32"`` (default, what
+        training writes) or ``"float16"`` (half the file: the shipped models; tensors of two or
+        more dimensions in float16, the others float32). :func:`load_model` reads either into
+        float32.
 
     Returns
     -------
     pathlib.Path
         The model directory.
+
+    Raises
+    ------
+    ValueError
+        An unknown ``weights_dtype``, or a weight beyond float16's range (+/-65504).
     """
     from safetensors.torch import save_file
 
     model = _unwrap(model)
-    tensors = _state_tensors(model)
+    tensors = _state_tensors(model, weights_dtype)
     _check_tensors(spec, {k: tuple(v.shape) for k, v in tensors.items()}, "the module")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -292,14 +344,7 @@ def load_model(
             f"{weights} is not a readable safetensors file (truncated or corrupted?): {exc}"
         ) from None
     module = build_from_spec(spec)
-    expected = module.state_dict()
-    for k, t in tensors.items():
-        if t.dtype != expected[k].dtype:
-            raise ModelFileError(
-                f"tensor {k!r} in {weights} has dtype {t.dtype}, expected {expected[k].dtype}"
-            )
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise ModelFileError(f"tensor {k!r} in {weights} contains NaN or inf")
+    tensors = _as_module_dtypes(tensors, module.state_dict(), weights)
     module.load_state_dict(tensors, strict=True)
     module.eval()
     if path.is_dir() and (path / UNCERTAINTY_METADATA_FILE).is_file():
@@ -312,6 +357,29 @@ def load_model(
     if device is not None:
         module.to(device)
     return module, spec
+
+
+def _as_module_dtypes(
+    tensors: dict[str, torch.Tensor], expected: Mapping[str, torch.Tensor], weights: Path
+) -> dict[str, torch.Tensor]:
+    """The file's tensors cast to the module's dtypes; refuses other dtypes, NaN and inf.
+
+    A floating tensor may be stored in any of :data:`WEIGHTS_DTYPES` (float16 is widened to the
+    module's float32 exactly); an integer tensor (a batch-norm counter) must match exactly.
+    """
+    stored = {getattr(torch, d) for d in WEIGHTS_DTYPES}
+    out = {}
+    for k, t in tensors.items():
+        want = expected[k].dtype
+        if t.dtype != want and not (want.is_floating_point and t.dtype in stored):
+            allowed = " or ".join(WEIGHTS_DTYPES) if want.is_floating_point else str(want)
+            raise ModelFileError(
+                f"tensor {k!r} in {weights} has dtype {t.dtype}, expected {allowed}"
+            )
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ModelFileError(f"tensor {k!r} in {weights} contains NaN or inf")
+        out[k] = t.to(want)
+    return out
 
 
 def resolve_model_path(name_or_path: str | os.PathLike[str]) -> Path:
@@ -352,7 +420,11 @@ _UNCERTAINTY_HEADER_KEY = "napari_reflao.uncertainty"
 
 
 def save_uncertainty(
-    head: UncertaintyHead, meta: Mapping[str, Any], path: str | os.PathLike[str]
+    head: UncertaintyHead,
+    meta: Mapping[str, Any],
+    path: str | os.PathLike[str],
+    *,
+    weights_dtype: str = "float32",
 ) -> Path:
     """Write a variance head beside a model: ``uncertainty.safetensors`` + ``uncertainty.json``.
 
@@ -368,6 +440,9 @@ def save_uncertainty(
         Directory (a model directory, or any folder); created if missing. The weights are
         written first and the JSON last, each atomically: a crash leaves no ``uncertainty.json``
         pointing at other weights (the loader checks the hash).
+    weights_dtype
+        Storage of the weights, as :func:`save_model`'s: ``"float16"`` keeps the feature
+        statistics and the temperatures (one-dimensional) in float32.
 
     Returns
     -------
@@ -387,7 +462,7 @@ def save_uncertainty(
         "sigma_scale": [float(v) for v in head.sigma_scale],
     }
     record.pop("weights_sha256", None)
-    tensors = _state_tensors(head)
+    tensors = _state_tensors(head, weights_dtype)
     weights = path / UNCERTAINTY_WEIGHTS_FILE
     tmp = weights.with_name(f".{weights.name}.tmp")
     save_file(tensors, str(tmp), metadata={_UNCERTAINTY_HEADER_KEY: json.dumps(record)})
@@ -483,13 +558,11 @@ def load_uncertainty(
     except unreadable as exc:
         raise ModelFileError(f"{weights} is not a readable safetensors file: {exc}") from None
     for k, t in tensors.items():
-        if tuple(t.shape) != tuple(expected[k].shape) or t.dtype != expected[k].dtype:
+        if tuple(t.shape) != tuple(expected[k].shape):
             raise ModelFileError(
-                f"tensor {k!r} in {weights} has shape {tuple(t.shape)} {t.dtype}, expected "
-                f"{tuple(expected[k].shape)} {expected[k].dtype}"
+                f"tensor {k!r} in {weights} has shape {tuple(t.shape)}, expected "
+                f"{tuple(expected[k].shape)}"
             )
-        if not bool(torch.isfinite(t).all()):
-            raise ModelFileError(f"tensor {k!r} in {weights} contains NaN or inf")
-    head.load_state_dict(tensors, strict=True)
+    head.load_state_dict(_as_module_dtypes(tensors, expected, weights), strict=True)
     head.eval()
     return head, meta
