@@ -27,6 +27,9 @@ class _Cameras(_Grids):
     _cam_t: Array
     _cam_lt: Array
     fft_workers: int | None
+    #: torch backend: use the pruned FFT for the cameras too (where the grid allows) instead of
+    #: the matrix DFT -- several times faster on a CPU; the numpy backend always does
+    fft_cameras: bool = False
 
     def _camera_dfts(self, e0: float) -> tuple[np.ndarray, np.ndarray]:
         """Right factors ``(N, P*M)`` (planes side by side) and left ``(P, M, N)`` of the cameras.
@@ -85,7 +88,8 @@ class _Cameras(_Grids):
             p, n = self.params, self._n
             nf = n / (2.0 * p.camera_pitch)
             m = p.camera_size_px
-            if self.xp.name != "numpy" or abs(nf - round(nf)) > 1e-9 or round(nf) < max(n, m):
+            fft_ok = self.xp.name == "numpy" or getattr(self, "fft_cameras", False)
+            if not fft_ok or abs(nf - round(nf)) > 1e-9 or round(nf) < max(n, m):
                 return None
             nf_i = round(nf)
             a, b = (n - 1) / 2.0, (m - 1) / 2.0
@@ -94,10 +98,11 @@ class _Cameras(_Grids):
             pres = []
             for delta in p.defocus_planes_rad:
                 f = base * np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
-                pres.append(f.astype(self.xp.cdtype))  # separable: the same factor per axis
+                pres.append(f)  # separable: the same factor per axis
             k = np.arange(m)
             post1 = np.exp(2j * np.pi * k * a / nf_i) * np.exp(-2j * np.pi * a * b / nf_i)
-            return nf_i, pres, np.outer(post1, post1).astype(self.xp.cdtype)
+            xp = self.xp
+            return nf_i, [xp.complex(f) for f in pres], xp.complex(np.outer(post1, post1))
 
         return self._const("fft_factors", make)
 
@@ -108,6 +113,15 @@ class _Cameras(_Grids):
         """
         xp = self.xp
         fft = self._fft_factors()
+        if fft is not None and xp.name != "numpy":
+            # the same pruned FFT on torch (differentiable): pad, transform, keep M outputs
+            nf, pres, post = fft
+            m = self.params.camera_size_px
+            for pre in pres:
+                x = xp.torch.fft.fft(pupil * pre, n=nf, dim=-1)[..., :m]
+                y = xp.torch.fft.fft(x * pre[:, None], n=nf, dim=-2)[..., :m, :]
+                yield y * post if phase_exact else y
+            return
         if fft is not None:
             import scipy.fft
 

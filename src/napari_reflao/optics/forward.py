@@ -511,7 +511,7 @@ class ForwardModel(_Propagation, _Cameras):
                     -2j * np.pi * (x2 * x0 + y2 * y0)
                 )
                 q2 = xp.complex(wave) * xp.exp_i(self._layer_phase_ext(sample.layer_rad))
-                ret = _apply(q2, from_layer, from_layer.T)[None] * amp[:, None, None]
+                ret = _apply(q2, from_layer, from_layer.T) * amp[:, None, None]
             else:
                 x, y = pupil_coordinates(n)
                 wave = xp.complex(np.exp(-2j * np.pi * (x * x0 + y * y0)))
@@ -532,9 +532,13 @@ class ForwardModel(_Propagation, _Cameras):
         xp = self.xp
         _, pd = self._pupil_phases(sample)
         if sample.has_finite_layer:
-            assert sample.layer_rad is not None
-            pd = pd + xp.real(self._sample_phase(sample.layer_rad))
+            pd = pd + self._layer_pupil_phase(sample)
         return self._camera_intensity(self._disk * xp.exp_i(pd) * det_field)
+
+    def _layer_pupil_phase(self, sample: Sample) -> Array:
+        """A finite-distance layer's phase on the pupil grid (the isoplanatic return of a bead)."""
+        assert sample.layer_rad is not None
+        return self.xp.real(self._sample_phase(sample.layer_rad))
 
     def intensity_stack(self, exc_rad: Any, det_rad: Any, sample: Sample | None = None) -> Array:
         """Noise-free camera intensities ``(B, P, M, M)`` (or ``(P, M, M)`` for 1-D inputs).
