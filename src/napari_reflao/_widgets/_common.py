@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import weakref
 from typing import TYPE_CHECKING, Any, TypeVar, cast
@@ -76,23 +77,52 @@ def gui_slot(func: F) -> F:
     return cast("F", ensure_main_thread(call))
 
 
-def _disconnect(signal: Any, ref: weakref.WeakMethod[Any], *_: Any) -> None:
-    slot = ref()
-    if slot is None:  # psygnal already dropped its weak connection
-        return
+def _accepted_args(func: Any) -> int | None:
+    """How many positional arguments ``func`` takes (``None``: any number)."""
+    import inspect
+
     try:
-        signal.disconnect(slot)
-    except (TypeError, ValueError, RuntimeError):  # already disconnected
-        pass
+        params = inspect.signature(func).parameters.values()
+    except (TypeError, ValueError):
+        return None
+    kinds = inspect.Parameter
+    if any(p.kind is kinds.VAR_POSITIONAL for p in params):
+        return None
+    return sum(p.kind in (kinds.POSITIONAL_ONLY, kinds.POSITIONAL_OR_KEYWORD) for p in params)
+
+
+def _alive(widget: QWidget | None) -> bool:
+    if widget is None:
+        return False
+    try:
+        widget.objectName()
+    except RuntimeError:  # wrapped C/C++ object has been deleted
+        return False
+    return True
 
 
 def connect_core(widget: QWidget, signal: Any, slot: Any) -> None:
-    """Connect a core or rig signal to a bound method of ``widget`` until it is destroyed.
+    """Connect a core or rig signal to a bound method of ``widget`` for as long as it lives.
 
-    pymmcore-widgets' pattern: the widget never outlives its connections to the core.
+    The signal holds a relay that keeps the widget only weakly and, once the widget is gone
+    (its Python object collected or its Qt object deleted), disconnects itself at the next
+    emission instead of calling it. Nothing runs while Qt destroys the widget: a Python slot
+    on ``destroyed`` runs inside the C++ destructor, during the viewer's teardown, which
+    crashed the process on close (issue 27).
     """
-    signal.connect(slot)
-    widget.destroyed.connect(functools.partial(_disconnect, signal, weakref.WeakMethod(slot)))
+    owner = weakref.ref(widget)
+    name = slot.__name__
+    n_args = _accepted_args(slot)
+
+    def relay(*args: Any) -> Any:
+        w = owner()
+        if not _alive(w):
+            with contextlib.suppress(TypeError, ValueError, RuntimeError):
+                signal.disconnect(relay)
+            return None
+        return getattr(w, name)(*(args if n_args is None else args[:n_args]))
+
+    signal.connect(relay)
 
 
 def show_image(
