@@ -7,7 +7,8 @@
   excitation the SLM shows, as a camera (``TwoPhoton`` in ``reflao_sim.cfg``).
 - :class:`MeadowlarkSLM` -- the real SLM through the Blink SDK (``mm_config/reflao_rig.cfg``).
 - :func:`load_config` -- load a config, reporting bad lines as ``file:line: problem``;
-  :func:`find_config` -- where a config lies (default :data:`DEFAULT_CONFIG`, the simulated rig).
+  :func:`find_config` -- where a config lies (default :data:`DEFAULT_CONFIG`, the simulated rig);
+  :func:`shipped_configs` -- the configs that come with the package, by file name.
 - :func:`announce_current_devices` -- tell the core's listeners which Python devices are
   its camera, SLM, ... (UniMMCore announces them as ``""``; :func:`load_config` calls it).
 
@@ -30,6 +31,7 @@ from napari_reflao.devices._config import (
     announce_current_devices,
     find_config,
     load_config,
+    shipped_configs,
     validate_config,
 )
 from napari_reflao.devices._meadowlark import MeadowlarkSLM, find_blink_sdk
@@ -65,6 +67,7 @@ __all__ = [
     "find_blink_sdk",
     "find_config",
     "load_config",
+    "shipped_configs",
     "symmetry_breaking",
     "validate_config",
 ]

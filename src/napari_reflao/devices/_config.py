@@ -52,6 +52,7 @@ __all__ = [
     "announce_current_devices",
     "find_config",
     "load_config",
+    "shipped_configs",
     "validate_config",
 ]
 
@@ -120,9 +121,11 @@ def find_config(name: str | Path = DEFAULT_CONFIG) -> Path | None:
     """Where a config file lies: its resolved path, or ``None`` when it is nowhere.
 
     An absolute ``name`` is taken as it is. A relative one is looked up under the working
-    directory, in the installed package (wheels ship ``mm_config/reflao_sim.cfg`` there) and
-    in the source checkout of an editable install, in that order. ``$NAPARI_REFLAO_CONFIG``,
-    when set, replaces :data:`DEFAULT_CONFIG`.
+    directory, in the installed package (wheels ship every ``mm_config/*.cfg`` there) and in
+    the source checkout of an editable install, in that order. A bare file name (no folder)
+    not in the working directory is also looked up among the shipped configs
+    (:func:`shipped_configs`), so ``reflao_demo_adapters.cfg`` names the package's copy.
+    ``$NAPARI_REFLAO_CONFIG``, when set, replaces :data:`DEFAULT_CONFIG`.
     """
     if str(name) == DEFAULT_CONFIG:
         name = os.environ.get("NAPARI_REFLAO_CONFIG", DEFAULT_CONFIG)
@@ -130,10 +133,35 @@ def find_config(name: str | Path = DEFAULT_CONFIG) -> Path | None:
     if p.is_absolute():
         return p if p.is_file() else None
     package = Path(__file__).resolve().parents[1]  # .../napari_reflao
-    for c in (Path.cwd() / p, package / p, package.parents[1] / p):  # cwd, wheel, src layout
+    candidates = [Path.cwd() / p, package / p, package.parents[1] / p]  # cwd, wheel, src layout
+    if len(p.parts) == 1:
+        candidates += [d / p for d in _config_dirs()]
+    for c in candidates:
         if c.is_file():
             return c.resolve()
     return None
+
+
+def _config_dirs() -> list[Path]:
+    """The folders holding the shipped configs: the package's (a wheel), the source checkout's."""
+    package = Path(__file__).resolve().parents[1]
+    return [d for d in (package / "mm_config", package.parents[1] / "mm_config") if d.is_dir()]
+
+
+def shipped_configs() -> dict[str, Path]:
+    """The configs that come with napari-reflao, by file name (``reflao_sim.cfg``, ...).
+
+    Returns
+    -------
+    dict of str to pathlib.Path
+        File name -> where it lies: in the installed package (a wheel), else in the source
+        checkout of an editable install; sorted by name.
+    """
+    found: dict[str, Path] = {}
+    for d in _config_dirs():
+        for f in sorted(d.glob("*.cfg")):
+            found.setdefault(f.name, f.resolve())
+    return dict(sorted(found.items()))
 
 
 def _cut(text: str, limit: int) -> str:
@@ -270,7 +298,9 @@ def validate_config(path: str | Path, core: Any = None) -> list[ConfigProblem]:
     p = Path(path)
     name = str(p)
     if not p.is_file():
-        return [ConfigProblem(name, 0, "config file does not exist")]
+        names = ", ".join(shipped_configs()) or "none installed"
+        return [ConfigProblem(name, 0, "config file does not exist; the shipped configs load by "
+                                       f"name ({names}; `reflao config` lists them)")]
     text, problems = _read_config(p)
     if text is None:
         return problems
@@ -391,7 +421,8 @@ def load_config(core: Any, path: str | Path, *, adapter_paths: Sequence[str] | N
     core
         A ``UniMMCore`` (Python ``#py pyDevice`` lines need it).
     path
-        The ``.cfg`` file.
+        The ``.cfg`` file, or the name of a shipped config (``reflao_demo_adapters.cfg``:
+        :func:`find_config`) when no such file is here.
     adapter_paths
         Device adapter folders to search for C++ ``Device`` lines (e.g.
         ``[mm_test_adapters.device_adapter_path()]``); default: the core's current paths.
@@ -402,7 +433,8 @@ def load_config(core: Any, path: str | Path, *, adapter_paths: Sequence[str] | N
         Listing every problem found before loading, the line that failed while loading, or the
         Python device that failed to initialise (UniMMCore only logs those).
     """
-    p = Path(path).expanduser().resolve()
+    p = Path(path).expanduser()
+    p = (p if p.is_file() else find_config(p) or p).resolve()  # a shipped config by name
     if adapter_paths is not None:
         core.setDeviceAdapterSearchPaths([str(a) for a in adapter_paths])
     problems = validate_config(p, core)
