@@ -5,6 +5,10 @@
   Network 3 with :func:`excitation_from_detection`) and displays the conjugate phase; one shot,
   or :meth:`Corrector.closed_loop`. Its state is the microscope's record of what the SLM shows;
   it keeps only its undo steps.
+- **Refinement** (``_refine``): :class:`Refiner` fits the differentiable forward model to
+  the stacks already taken, started from the network's estimate (the return phase, with each
+  stack's exposure and dark pedestal; Levenberg–Marquardt, Fisher sigmas);
+  ``Corrector(refine=...)`` puts it in every estimate.
 - **Modal sensorless AO** (``_sensorless``): :func:`modal_sensorless` maximises a scalar metric
   (e.g. the two-photon signal) with ``2N + 1`` measurements per round: the classical baseline,
   and the fallback where there is no reflection to sense.
@@ -65,6 +69,7 @@ from napari_reflao.correction._network import (
     excitation_from_detection,
 )
 from napari_reflao.correction._parity import deviation_from_parity
+from napari_reflao.correction._refine import Refinement, Refiner, refiner_for
 from napari_reflao.correction._search import (
     CurvatureCalibration,
     calibrate_curvature,
@@ -93,6 +98,8 @@ __all__ = [
     "HybridResult",
     "LoopResult",
     "Predictor",
+    "Refinement",
+    "Refiner",
     "SensorlessResult",
     "StackMicroscope",
     "TwoPhotonMicroscope",
@@ -117,6 +124,7 @@ __all__ = [
     "measure_correspondence",
     "modal_sensorless",
     "model_sensorless",
+    "refiner_for",
     "save_matrix",
     "visible_modes",
 ]

@@ -50,6 +50,8 @@ from napari_reflao.slm import coefficient_vector
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
+    from napari_reflao.correction._refine import Refinement, Refiner
+
 __all__ = [
     "GUIDE_STAR_MAPPINGS",
     "Corrector",
@@ -187,6 +189,12 @@ class Estimate:
         one sample share its aberration, so their errors are far from independent and
         ``sigma / sqrt(K)`` would be overconfident). In guide-star mode the detection sigma is
         carried through the mapping (identity; halved even modes; ``|M^-1|`` for the matrix).
+    refinement
+        With refinement on (:class:`Corrector` ``refine``): the fit of the forward model to
+        the stacks that replaced the network's estimate in the modes it saw
+        (:class:`~napari_reflao.correction.Refinement`); ``None`` otherwise.
+    network_exc_rad
+        With refinement: the network's own excitation estimate, before the fit.
     """
 
     exc_rad: np.ndarray
@@ -194,6 +202,8 @@ class Estimate:
     per_stack: dict[str, np.ndarray | None] = field(default_factory=dict)
     exc_sigma_rad: np.ndarray | None = None
     det_sigma_rad: np.ndarray | None = None
+    refinement: Refinement | None = None
+    network_exc_rad: np.ndarray | None = None
 
     @property
     def n_stacks(self) -> int:
@@ -314,6 +324,17 @@ class Corrector:
         for estimates that are not about the truth, e.g. the modes a mirror hides;
         docs/correction.md measures what it changes). ``None`` (or a network without a
         variance head) applies every mode.
+    refine
+        Refine each estimate by fitting the differentiable forward model to the stacks
+        (:class:`~napari_reflao.correction.Refiner`, started from the network's estimate): a
+        :class:`Refiner` (its optics must be the rig's), ``True`` for one with the default
+        optics (:meth:`from_model` uses the model's), or ``False`` (the network alone). The
+        fit sees the return phase: in guide-star mode the sample's return aberration, in
+        mirror mode the combined ``(-1)^m s_exc + s_det``, whose change is shared between the
+        two paths at least norm; modes whose fitted sigma exceeds ``refine_max_sigma_rad`` keep
+        the network's estimate.
+    refine_max_sigma_rad
+        Largest Fisher sigma (radians) of a mode the refinement's value replaces the network's.
 
     Attributes
     ----------
@@ -334,6 +355,8 @@ class Corrector:
         outputs: Sequence[str] = ("exc", "det"),
         modes: Sequence[int] | None = None,
         uncertainty_threshold: float | None = 1.0,
+        refine: bool | Refiner = False,
+        refine_max_sigma_rad: float = 0.1,
     ) -> None:
         if uncertainty_threshold is not None and not (
             math.isfinite(uncertainty_threshold) and uncertainty_threshold >= 0
@@ -363,6 +386,22 @@ class Corrector:
         self.uncertainty_threshold = (
             None if uncertainty_threshold is None else float(uncertainty_threshold)
         )
+        if not (math.isfinite(refine_max_sigma_rad) and refine_max_sigma_rad > 0):
+            raise ValueError(f"refine_max_sigma_rad must be a number > 0, got "
+                             f"{refine_max_sigma_rad!r}")
+        self.refine_max_sigma_rad = float(refine_max_sigma_rad)
+        self.refiner: Refiner | None = None
+        if refine is True:
+            from napari_reflao.correction._refine import Refiner
+
+            self.refiner = Refiner(n_modes=n_modes)
+        elif refine is not False:
+            if getattr(refine, "n_modes", None) != n_modes:
+                raise ValueError(
+                    f"the refiner fits {getattr(refine, 'n_modes', None)} modes but the "
+                    f"corrector has n_modes={n_modes}: build the Refiner with n_modes={n_modes}")
+            self.refiner = refine
+        self._acquired: tuple[np.ndarray, list[float] | None] | None = None
         # (exc, det, last_applied) before each step: revert() puts all three back
         self._undo: list[tuple[np.ndarray, np.ndarray, Estimate | None]] = []
         self.last_applied: Estimate | None = None  # the estimate whose correction is displayed
@@ -399,6 +438,10 @@ class Corrector:
             return predict(net, spec, stacks)
 
         kwargs.setdefault("n_modes", spec.n_modes)
+        if kwargs.get("refine") is True:
+            from napari_reflao.correction._refine import refiner_for
+
+            kwargs["refine"] = refiner_for(spec.optical_params, int(kwargs["n_modes"]))
         if "mode" not in kwargs:
             kwargs["mode"] = "mirror" if "exc" in outputs else "guide_star"
         corr = cls(microscope, predictor, outputs=outputs, **kwargs)
@@ -407,20 +450,36 @@ class Corrector:
 
     # ------------------------------------------------------------------ estimate
     def acquire(self, z_offsets_um: Sequence[float] | None = None) -> np.ndarray:
-        """Snap one stack ``(1, P, M, M)`` or one per axial offset ``(K, P, M, M)``."""
+        """Snap one stack ``(1, P, M, M)`` or one per axial offset ``(K, P, M, M)``.
+
+        The offsets (micrometres) are remembered with the stacks: :meth:`estimate` of the
+        array returned here knows where each stack was taken (what refinement needs).
+        """
         if z_offsets_um is None:
-            return np.asarray(self.microscope.snap_stack())[None]
+            out = np.asarray(self.microscope.snap_stack())[None]
+            self._acquired = (out, None)
+            return out
         snap_stacks = getattr(self.microscope, "snap_stacks", None)
         if snap_stacks is None:
             raise ValueError("this microscope cannot snap stacks at several z positions")
-        return np.asarray(snap_stacks(list(z_offsets_um)))
+        out = np.asarray(snap_stacks(list(z_offsets_um)))
+        self._acquired = (out, [float(z) for z in z_offsets_um])
+        return out
 
-    def estimate(self, stacks: np.ndarray) -> Estimate:
+    def estimate(
+        self, stacks: np.ndarray, z_offsets_um: Sequence[float] | None = None
+    ) -> Estimate:
         """Average the predictions of ``stacks`` ``(K, P, M, M)`` (the paper averages 3-5 planes).
+
+        With refinement on, the forward model is then fitted to the stacks, started from that
+        average (:attr:`refiner`). ``z_offsets_um``: the reflector's axial offset of each stack
+        (micrometres); default the offsets :meth:`acquire` took these stacks at, else 0.
 
         Raises ``ValueError`` for an empty or saturated stack (nothing is displayed).
         """
         s = np.asarray(stacks)
+        if z_offsets_um is None and self._acquired is not None and stacks is self._acquired[0]:
+            z_offsets_um = self._acquired[1]
         if s.ndim == 3:
             s = s[None]
         for k, stack in enumerate(s):
@@ -456,7 +515,74 @@ class Corrector:
         for sig in (exc_sigma, det_sigma):
             if sig is not None:
                 sig[0] = 0.0
-        return Estimate(exc_mean, det_mean, per_stack, exc_sigma, det_sigma)
+        est = Estimate(exc_mean, det_mean, per_stack, exc_sigma, det_sigma)
+        if self.refiner is not None:
+            est = self._refined(est, s, z_offsets_um)
+        return est
+
+    def _refined(
+        self, est: Estimate, stacks: np.ndarray, z_offsets_um: Sequence[float] | None
+    ) -> Estimate:
+        """``est`` with the modes a fit of the forward model to ``stacks`` saw replaced.
+
+        The fit's unknown is the return phase ``r`` beyond what the SLM shows. Guide-star
+        mode: ``r`` is the sample's return aberration (the network's detection estimate minus
+        the displayed detection pattern), mapped to the excitation as the network's is. Mirror
+        mode: ``r = P s_exc + s_det`` (``P = diag((-1)^m)``); the fit's change ``delta`` of
+        ``r`` is shared at least norm, ``s_exc += P delta / 2``, ``s_det += delta / 2``.
+        """
+        from napari_reflao.optics.zernike import parity_vector
+
+        assert self.refiner is not None
+        n = self.n_modes
+        exc_shown = coefficient_vector(self.exc_rad, n)
+        det_shown = coefficient_vector(self.det_rad, n)
+        par = parity_vector(n)
+        k = stacks.shape[0]
+        z = [0.0] * k if z_offsets_um is None else [float(v) for v in z_offsets_um]
+        if len(z) != k:
+            raise ValueError(f"{k} stacks but {len(z)} z offsets")
+        if self.mode == "guide_star":
+            assert est.det_rad is not None
+            start = est.det_rad - det_shown
+            reflector = "point" if self.mapping == "point" else "mirror"
+        else:
+            s_exc = est.exc_rad - exc_shown
+            s_det = (np.zeros(n) if est.det_rad is None
+                     else coefficient_vector(est.det_rad, n) - det_shown)
+            start = par * s_exc + s_det
+            reflector = "mirror"
+        fit = self.refiner.refine(stacks, start, reflector=reflector, exc_slm_rad=exc_shown,
+                                  det_slm_rad=det_shown, z_offsets_um=z)
+        seen = np.zeros(n, dtype=bool)
+        seen[[j - 1 for j in fit.seen_modes(self.refine_max_sigma_rad)]] = True
+        delta = np.where(seen, fit.return_rad - start, 0.0)
+        exc_sigma = None if est.exc_sigma_rad is None else est.exc_sigma_rad.copy()
+        det_sigma = None if est.det_sigma_rad is None else est.det_sigma_rad.copy()
+        if self.mode == "guide_star":
+            r = start + delta
+            det = r + det_shown
+            exc = excitation_from_detection(r, self.mapping, self.matrix) + exc_shown
+            if det_sigma is not None:
+                det_sigma = np.where(seen, fit.sigma_rad, det_sigma)
+                exc_sigma = _mapped_sigma(det_sigma, self.mapping, self.matrix)
+        else:
+            exc = est.exc_rad + par * delta / 2.0
+            det = None if est.det_rad is None else coefficient_vector(est.det_rad, n) + delta / 2
+            # the even modes of a twice-crossed sample arrive doubled: each path's share is
+            # known to half the fit's sigma; the odd split stays as uncertain as the network
+            even = seen & (par > 0)
+            if exc_sigma is not None:
+                exc_sigma = np.where(even, fit.sigma_rad / 2.0, exc_sigma)
+            if det_sigma is not None:
+                det_sigma = np.where(even, fit.sigma_rad / 2.0, det_sigma)
+        exc = np.asarray(exc, dtype=float)
+        exc[0] = 0.0
+        for sig in (exc_sigma, det_sigma):
+            if sig is not None:
+                sig[0] = 0.0
+        return Estimate(exc, det, est.per_stack, exc_sigma, det_sigma, refinement=fit,
+                        network_exc_rad=est.exc_rad)
 
     # ------------------------------------------------------------------ correct
     def apply(

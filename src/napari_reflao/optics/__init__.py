@@ -3,6 +3,7 @@
 Import from here, not from the underscore modules.
 """
 
+from napari_reflao.optics.differentiable import DifferentiableModel
 from napari_reflao.optics.forward import (
     ForwardModel,
     InsufficientMemoryError,
@@ -49,6 +50,7 @@ from napari_reflao.optics.zernike import (
 __all__ = [
     "BeadField",
     "CameraModel",
+    "DifferentiableModel",
     "ForwardModel",
     "Imperfections",
     "InsufficientMemoryError",

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from napari_reflao._util import check_fields
+from napari_reflao._util import check_fields, from_plain
 from napari_reflao.optics.pupil import Registration
 
 __all__ = ["CameraModel", "Imperfections", "OpticalParams", "Registration", "Sample"]
@@ -307,3 +307,37 @@ class Sample:
             and self.layer_distance_um is not None
             and math.isfinite(self.layer_distance_um)
         )
+
+
+def optics_from_plain(optical_params: Any) -> dict[str, Any]:
+    """The instrument recorded in a model's or a dataset's ``optical_params`` (plain data).
+
+    Parameters
+    ----------
+    optical_params
+        ``{"optics": {"params": ..., "imperfections": ...}, "camera": ...}`` as
+        :attr:`ModelSpec.optical_params <napari_reflao.network.ModelSpec.optical_params>` holds
+        it (other keys are ignored).
+
+    Returns
+    -------
+    dict
+        ``"params"`` (:class:`OpticalParams`), ``"imperfections"`` (:class:`Imperfections`) and
+        ``"camera"`` (:class:`CameraModel`), each only where recorded.
+    """
+    d = dict(optical_params or {})
+    optics = d.get("optics") or {}
+    built: dict[str, Any] = {}
+    if optics.get("params"):
+        params = from_plain(dict(optics["params"]))
+        params["defocus_planes_rad"] = tuple(params["defocus_planes_rad"])
+        built["params"] = OpticalParams(**params)
+    if optics.get("imperfections"):
+        imp = from_plain(dict(optics["imperfections"]))
+        for k in ("exc_registration", "det_registration"):
+            if k in imp:
+                imp[k] = Registration(**imp[k])
+        built["imperfections"] = Imperfections(**imp)
+    if d.get("camera"):
+        built["camera"] = CameraModel(**from_plain(dict(d["camera"])))
+    return built

@@ -116,29 +116,11 @@ class SimulatorSource:
             Other constructor arguments (``seed``, ``val_size``...); they override the recorded
             ``scale``, ``coupling`` and ``draw``.
         """
-        from napari_reflao.optics import (
-            CameraModel,
-            Imperfections,
-            OpticalParams,
-            Registration,
-            Sample,
-        )
+        from napari_reflao.optics import Sample
+        from napari_reflao.optics.parameters import optics_from_plain
 
         d = dict(optical_params)
-        optics = d.get("optics") or {}
-        built: dict[str, Any] = {}
-        if optics.get("params"):
-            params = from_plain(dict(optics["params"]))
-            params["defocus_planes_rad"] = tuple(params["defocus_planes_rad"])
-            built["params"] = OpticalParams(**params)
-        if optics.get("imperfections"):
-            imp = from_plain(dict(optics["imperfections"]))
-            for k in ("exc_registration", "det_registration"):
-                if k in imp:
-                    imp[k] = Registration(**imp[k])
-            built["imperfections"] = Imperfections(**imp)
-        if d.get("camera"):
-            built["camera"] = CameraModel(**from_plain(dict(d["camera"])))
+        built: dict[str, Any] = optics_from_plain(d)
         if d.get("sample"):
             sample = from_plain(dict(d["sample"]))
             sample["guide_star_um"] = tuple(sample.get("guide_star_um", (0.0, 0.0)))
