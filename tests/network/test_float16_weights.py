@@ -15,6 +15,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from napari_reflao.network import (
+    SHIPPED_MODELS,
     ModelFileError,
     UncertaintyHead,
     build_from_spec,
@@ -22,6 +23,7 @@ from napari_reflao.network import (
     load_uncertainty,
     penultimate_features,
     predict,
+    resolve_model_path,
     save_model,
     save_uncertainty,
     spec_for_preset,
@@ -199,3 +201,20 @@ def test_the_ship_script_converts_in_place_and_regenerates_the_heads_hash(tmp_pa
                         "--check", "0"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert load_model(path)[1].training["weights_storage"]["float32_weights_sha256"] == f32_sha
+
+
+@pytest.mark.parametrize("name", SHIPPED_MODELS)
+def test_every_shipped_model_is_stored_in_float16_with_its_lineage(name):
+    path = resolve_model_path(name)
+    stored = _dtypes(path / WEIGHTS_FILE)
+    assert {d for d, ndim in stored.values() if ndim >= 2} == {"F16"}
+    meta = json.loads((path / METADATA_FILE).read_text())
+    storage = meta["training"]["weights_storage"]
+    assert storage["dtype"] == "float16"
+    assert len(storage["float32_weights_sha256"]) == 64
+    assert storage["float32_weights_sha256"] != meta["weights_sha256"]
+    if (path / UNCERTAINTY_METADATA_FILE).is_file():  # its head belongs to this file
+        head = json.loads((path / UNCERTAINTY_METADATA_FILE).read_text())
+        assert head["model_weights_sha256"] == meta["weights_sha256"]
+        assert head["weights_storage"]["model_float32_weights_sha256"] == (
+            storage["float32_weights_sha256"])
