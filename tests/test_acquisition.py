@@ -488,3 +488,96 @@ def test_the_rig_time_adds_the_stated_times_of_what_was_done(scope) -> None:
     for bad in ({"slm_displays": -1}, {"stacks": 1.5}):
         with pytest.raises(ValueError):
             FrameCounts(**bad)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- steps: failure restores, undo
+
+
+def shown_now(scope: Microscope) -> tuple[np.ndarray, dict[str, str]]:
+    """The frame the SLM device displays (read back from it) and its calibration properties."""
+    from napari_reflao.devices import GEOMETRY_PROPERTIES
+
+    frame = np.array(scope.core.getSLMImage(scope.slm), copy=True)
+    return frame, {p: scope.core.getProperty(scope.slm, p) for p in GEOMETRY_PROPERTIES}
+
+
+def assert_shows(scope: Microscope, expected: tuple[np.ndarray, dict[str, str]],
+                 exc: np.ndarray, det: np.ndarray) -> None:
+    frame, geometry = shown_now(scope)
+    np.testing.assert_array_equal(frame, expected[0])
+    assert geometry == expected[1]
+    np.testing.assert_array_equal(scope.exc_rad, padded(exc))
+    np.testing.assert_array_equal(scope.det_rad, padded(det))
+
+
+class Cancelled(Exception):
+    pass
+
+
+def test_a_step_that_fails_shows_exactly_what_the_slm_showed_before(scope) -> None:
+    exc, det = coefficients(60)
+    scope.display(exc, det)
+    before = shown_now(scope)
+    with pytest.raises(Cancelled), scope.transaction("Centre"):
+        scope.core.setProperty(scope.slm, "ExcCentreX_px", 470.0)  # a scan moves the pupil
+        scope.display(*coefficients(61))
+        scope.display(None, None)
+        raise Cancelled  # a cancel half-way
+    assert_shows(scope, before, exc, det)
+    assert scope.history == ("display",)  # the failed step left nothing to undo
+
+
+def test_a_cancelled_batch_or_calibration_restores_both_halves_and_the_pupil(scope) -> None:
+    from napari_reflao.correction import centre_slm_half
+
+    exc, det = coefficients(62)
+    scope.display(exc, det)
+    before = shown_now(scope)
+
+    def cancel_at(n: int):
+        def progress(done: int, total: int) -> None:
+            if done >= n:
+                raise Cancelled
+        return progress
+
+    with pytest.raises(Cancelled), scope.transaction("Centre"):
+        centre_slm_half(scope, "exc", steps=3, rounds=1, progress=cancel_at(3))
+    assert_shows(scope, before, exc, det)
+    stacks = scope.acquire([coefficients(63), coefficients(64), coefficients(65)])
+    next(stacks)
+    scope.core.setProperty("CamFocus", "SimulatedFault", "Error")  # a camera fails mid-batch
+    with pytest.raises(CameraError):
+        next(stacks)
+    assert_shows(scope, before, exc, det)
+
+
+def test_undo_goes_back_one_step_whatever_the_step_displayed(scope) -> None:
+    a, b = coefficients(66), coefficients(67)
+    flat = shown_now(scope)
+    scope.display(*a)
+    shows_a = shown_now(scope)
+    with scope.transaction("Correct"):  # one action, many displays and a new pupil centre
+        scope.display(*b)
+        scope.core.setProperty(scope.slm, "DetCentreY_px", 570.0)
+        scope.display(b[0], None)
+        scope.display(None, b[1])
+    with scope.transaction("nothing"):  # a step that changed nothing is no step
+        pass
+    assert scope.history == ("display", "Correct")
+    assert scope.undo() == "Correct"
+    assert_shows(scope, shows_a, *a)
+    assert scope.undo() == "display"
+    assert_shows(scope, flat, np.zeros(J), np.zeros(J))
+    assert scope.undo() is None and scope.history == ()
+
+
+def test_a_failure_inside_an_inner_step_restores_its_own_start(scope) -> None:
+    a, b = coefficients(68), coefficients(69)
+    with scope.transaction("outer"):
+        scope.display(*a)
+        shows_a = shown_now(scope)
+        with pytest.raises(Cancelled), scope.transaction("inner"):
+            scope.display(*b)
+            raise Cancelled
+        assert_shows(scope, shows_a, *a)
+    assert scope.history == ("outer",)

@@ -34,18 +34,25 @@ A :class:`Microscope` wraps a pymmcore-plus core loaded from a config (simulated
   camera frame, two-photon frame and axial move; :class:`RigTiming` turns counts into the
   time a real rig needs.
 
+- **Steps and undo.** :meth:`Microscope.transaction` makes a block one step: a failure or a
+  cancel inside shows again exactly what the SLM showed before (frame, record, calibration),
+  and :meth:`Microscope.undo` goes back one step (:attr:`Microscope.history`).
+
 A camera that fails or times out raises :class:`CameraError`, naming the camera.
 """
 
 from napari_reflao.acquisition._counts import FrameCounts, RigTiming
+from napari_reflao.acquisition._history import HISTORY_STEPS, SLMState
 from napari_reflao.acquisition._mda import StackMDAEngine
 from napari_reflao.acquisition._microscope import CameraError, Microscope, from_config
 
 __all__ = [
+    "HISTORY_STEPS",
     "CameraError",
     "FrameCounts",
     "Microscope",
     "RigTiming",
+    "SLMState",
     "StackMDAEngine",
     "from_config",
 ]

@@ -2,11 +2,13 @@
 
 It is also the one record of what each SLM half shows (:attr:`Microscope.exc_rad`,
 :attr:`Microscope.det_rad`, :attr:`Microscope.slm_changed`): every display through it updates
-the record, so nothing above it keeps its own copy.
+the record, so nothing above it keeps its own copy; and of what it showed before each step
+(:meth:`Microscope.transaction`, :meth:`Microscope.undo`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -28,12 +30,13 @@ from napari_reflao.acquisition._devices import (
     find_two_photon,
     slm_layout,
 )
+from napari_reflao.acquisition._history import SLMHistory, SLMState, SLMStep
 from napari_reflao.acquisition._mda import StackMDAEngine
 from napari_reflao.acquisition._notifications import (
     stop_notifications,
     stop_notifications_at_exit,
 )
-from napari_reflao.devices import load_config
+from napari_reflao.devices import GEOMETRY_PROPERTIES, load_config
 from napari_reflao.slm import (
     FastPatternRenderer,
     check_frame,
@@ -106,6 +109,15 @@ class Microscope:
     (zeros). A display the SLM refuses leaves the record as it was. Frames sent to the core
     directly (``setSLMImage``) bypass the record.
 
+    **Steps, undo.** A step is one action (:meth:`transaction`; a :meth:`display`,
+    :meth:`display_frame` or :meth:`acquire` outside one is a step of its own). A failure or a
+    cancel (any exception) inside a step shows again exactly what the SLM showed before it:
+    the same frame on both halves, the same record and the same calibration (pupil centres,
+    radii, rotation, flip, 2 pi grey level). :meth:`undo` goes back one step;
+    :attr:`history` names the steps it can go back (the last :data:`HISTORY_STEPS
+    <napari_reflao.acquisition.HISTORY_STEPS>`). MDA displays (:class:`StackMDAEngine`) are no
+    steps.
+
     **What it did.** :attr:`counts` counts every SLM display, focus stack, camera frame,
     two-photon frame and axial move made through it (:class:`FrameCounts`); ``scope.counts -
     before`` is what a piece of work took, and :meth:`rig_time_s` the time a real rig needs
@@ -115,6 +127,8 @@ class Microscope:
     slm_changed = Signal(object, object)
     """``(exc_rad, det_rad)`` now shown (``(J,)`` radians each, copies); emitted after each
     successful display, in the thread that displayed."""
+    history_changed = Signal()
+    """A step was added to :attr:`history` or undone."""
 
     def __init__(
         self,
@@ -158,6 +172,9 @@ class Microscope:
         self._n_modes = int(n_modes)
         self._renderer: FastPatternRenderer | None = None
         self._owns_core = False
+        self._history = SLMHistory()
+        self._steps = threading.local()  # per thread: how deep inside transaction() it is
+        self._frame: np.ndarray | None = None  # the frame shown (None: unknown, read it back)
         # (exc, det) shown, replaced as one tuple: a reader never sees halves of two displays
         self._shown = (np.zeros(self._n_modes), np.zeros(self._n_modes))
         # what the SLM showed before is unknown (a pattern left by an earlier script): flatten
@@ -270,8 +287,9 @@ class Microscope:
             For coefficients that are not a finite 1-D vector; the record stays as it was.
         """
         shown = self._as_record(exc_rad, det_rad)
-        self._show(self.frame(exc_rad, det_rad))
-        self._record(*shown)
+        with self._own_step("display"):
+            self._show(self.frame(exc_rad, det_rad))
+            self._record(*shown)
 
     def display_frame(self, frame: np.ndarray) -> None:
         """Show a uint8 SLM frame and return once the SLM has settled.
@@ -291,15 +309,18 @@ class Microscope:
         layout = self.layout
         f = check_frame(frame, layout.shape)
         fitted = coefficients_from_frame(f, self._shown[0].size, layout)
-        self._show(f)
-        self._record(fitted[0], fitted[1])
+        with self._own_step("display frame"):
+            self._show(f)
+            self._record(fitted[0], fitted[1])
 
     def _show(self, frame: np.ndarray) -> None:
         """Check a frame, show it and wait until settled; raises before showing a bad frame."""
         core = self.core
         f = check_frame(frame, (core.getSLMHeight(self.slm), core.getSLMWidth(self.slm)))
+        self._frame = None  # a device that fails half-way shows what it shows: read it back
         core.setSLMImage(self.slm, f)
         core.displaySLMImage(self.slm)
+        self._frame = np.array(f, copy=True)
         self._count(slm_displays=1)
         self.wait_for_slm()
 
@@ -317,14 +338,17 @@ class Microscope:
     def _record_event(self, event: useq.MDAEvent) -> None:
         """Record what an MDA event's SLM image shows (see :class:`StackMDAEngine`)."""
         shown = event.metadata.get("reflao")
+        frame = np.asarray(event.slm_image)
+        layout = self.layout
+        # the frame shown, for a step's state (None: read back from the device when needed)
+        self._frame = (np.array(frame, copy=True)
+                       if frame.dtype == np.uint8 and frame.shape == layout.shape else None)
         if shown is not None:  # an event of :meth:`mda_events`: its coefficients
             self._record(*self._as_record(shown.get("exc_rad"), shown.get("det_rad")))
             return
-        frame = np.asarray(event.slm_image)
-        layout = self.layout
         if frame.ndim == 0:  # one grey level everywhere: a uniform phase, flat
             self._record(*self._as_record(None, None))
-        elif frame.dtype == np.uint8 and frame.shape == layout.shape:
+        elif self._frame is not None:
             fitted = coefficients_from_frame(frame, self._shown[0].size, layout)
             self._record(fitted[0], fitted[1])
         # else pymmcore-plus refused the frame (it only logs that): the SLM shows what it showed
@@ -341,6 +365,120 @@ class Microscope:
             if remaining_ms > 0:
                 time.sleep(remaining_ms / 1e3 + 5e-5)
         core.waitForDevice(self.slm)
+
+    # ------------------------------------------------------------------ steps
+    def state(self) -> SLMState:
+        """What the SLM shows now: frame, record and calibration (:class:`SLMState`)."""
+        frame = self._frame
+        if frame is None:  # shown behind the record's back (an MDA's odd frame): ask the SLM
+            try:
+                frame = np.array(self.core.getSLMImage(self.slm), dtype=np.uint8, copy=True)
+            except Exception:
+                frame = self.frame(*self._shown)
+        exc, det = self._shown
+        return SLMState(frame, exc.copy(), det.copy(), self._geometry())
+
+    def _geometry(self) -> tuple[tuple[str, str], ...]:
+        core, slm = self.core, self.slm
+        return tuple((name, str(core.getProperty(slm, name)))
+                     for name in GEOMETRY_PROPERTIES if core.hasProperty(slm, name))
+
+    def restore(self, state: SLMState) -> None:
+        """Show ``state`` again exactly: its calibration, its frame, its record.
+
+        Not a step (:meth:`undo` and a failed :meth:`transaction` use it); nothing is shown
+        when the SLM shows ``state`` already.
+        """
+        if self.state().same_as(state):
+            return
+        core, slm = self.core, self.slm
+        for name, value in state.geometry:
+            if str(core.getProperty(slm, name)) != value:
+                core.setProperty(slm, name, value)
+        self._show(state.frame)
+        self._record(state.exc_rad.copy(), state.det_rad.copy())
+
+    def _depth(self) -> int:
+        return int(getattr(self._steps, "depth", 0))
+
+    @contextlib.contextmanager
+    def transaction(self, name: str) -> Iterator[SLMState]:
+        """One step: what the block displays is undone whole by :meth:`undo`, or by a failure.
+
+        Parameters
+        ----------
+        name
+            What the step is (``"Correct (hybrid)"``), for :attr:`history`.
+
+        Yields
+        ------
+        SLMState
+            What the SLM showed before the step.
+
+        Notes
+        -----
+        Any exception in the block (a failure, a cancel, ``KeyboardInterrupt``) shows again
+        what the SLM showed before the block (:meth:`restore`) and propagates; should that
+        fail too, the exception carries a note saying so. A transaction inside another (in
+        the same thread) is part of the outer step; its failure restores what the SLM showed
+        at its own start. A block that changes nothing adds no step.
+        """
+        depth = self._depth()
+        before = self.state()
+        self._steps.depth = depth + 1
+        try:
+            yield before
+        except BaseException as e:
+            self._restore_after(before, e)
+            raise
+        finally:
+            self._steps.depth = depth
+        if depth == 0:
+            self._push(name, before)
+
+    @contextlib.contextmanager
+    def _own_step(self, name: str) -> Iterator[None]:
+        """A :meth:`transaction` when no step is open in this thread, else part of it."""
+        if self._depth():
+            yield
+        else:
+            with self.transaction(name):
+                yield
+
+    def _restore_after(self, before: SLMState, error: BaseException) -> None:
+        try:
+            self.restore(before)
+        except Exception as e:
+            error.add_note(
+                f"the SLM could not be shown again as it was before ({type(e).__name__}: {e}): "
+                "check the SLM, then display a known pattern (SLM widget: Zero)")
+
+    def _push(self, name: str, before: SLMState) -> None:
+        if not self.state().same_as(before):
+            self._history.push(SLMStep(name, before))
+            self.history_changed.emit()
+
+    @property
+    def history(self) -> tuple[str, ...]:
+        """The steps :meth:`undo` can go back, oldest first (their names)."""
+        return self._history.names
+
+    def undo(self) -> str | None:
+        """Show what the SLM showed before the last step; its name (``None``: no step left).
+
+        A failure to show it (the SLM refuses the frame) propagates; the step then stays in
+        :attr:`history`.
+        """
+        step = self._history.pop()
+        if step is None:
+            return None
+        try:
+            self.restore(step.before)
+        except Exception:
+            self._history.push(step)
+            raise
+        self.history_changed.emit()
+        return step.name
 
     # ------------------------------------------------------------------ cameras
     @property
@@ -550,22 +688,34 @@ class Microscope:
             return renderer.frame(exc, det), self._as_record(exc, det)
 
         shown: tuple[np.ndarray, np.ndarray] | None = None
+        own_step = self._depth() == 0
+        start = self.state()
         try:
             with ThreadPoolExecutor(max_workers=1) as pool:
                 pending: Future[Any] | None = pool.submit(draw, first)
                 while pending is not None:
                     frame, pair = pending.result()
-                    core.setSLMImage(self.slm, check_frame(frame, shape))
+                    frame = check_frame(frame, shape)
+                    self._frame = None
+                    core.setSLMImage(self.slm, frame)
                     core.displaySLMImage(self.slm)
+                    self._frame = np.array(frame, copy=True)
                     self._count(slm_displays=1)
                     shown = pair
                     nxt = next(pairs, None)
                     pending = None if nxt is None else pool.submit(draw, nxt)
                     self.wait_for_slm()
                     yield self.snap_stack()
+        except Exception as e:  # a step of its own fails whole: the SLM shows what it showed
+            if own_step and shown is not None:
+                shown = None
+                self._restore_after(start, e)
+            raise
         finally:
             if shown is not None:
                 self._record(*shown)
+                if own_step:
+                    self._push("acquire", start)
 
     def _z_control(self) -> tuple[str, str | None, float]:
         """(kind, label, current z): the bench mirror, or the focus stage."""
