@@ -87,3 +87,19 @@ def test_spectrum_std_is_zero_for_piston_tip_and_tilt():
     for s in ("smooth", "tissue"):
         std = spectrum_std(s, 28)
         assert np.all(std[:3] == 0) and np.all(std[3:] > 0)
+
+
+@pytest.mark.parametrize("parity", [None, "even", "odd"])
+def test_a_concentrated_aberration_holds_most_of_its_rms_in_one_or_two_modes(parity) -> None:
+    from napari_reflao.optics.spectra import CONCENTRATED_FRACTION
+
+    for seed in range(20):
+        c = sample_aberration(seed, "concentrated", 1.7, parity=parity)
+        assert np.sqrt(np.sum(c[1:] ** 2)) == pytest.approx(1.7)
+        assert np.all(c[:3] == 0.0)  # no piston, tip or tilt
+        power = np.sort(c**2)[::-1] / np.sum(c**2)
+        assert power[:2].sum() >= CONCENTRATED_FRACTION - 1e-12
+        assert power[2:].sum() <= 1 - CONCENTRATED_FRACTION + 1e-12
+    # random which: the dominant mode changes from draw to draw
+    tops = {int(np.argmax(np.abs(sample_aberration(s, "concentrated", 1.0)))) for s in range(20)}
+    assert len(tops) > 5

@@ -117,7 +117,8 @@ class Refiner:
     tolerance
         Converged when an accepted step lowers the cost by less than this fraction.
     window_px
-        Side of the central camera window fitted (pixels, at most the camera's): the light of
+        Side of the central camera window fitted (pixels, at most the camera's; default 128 or
+        the camera's size if smaller): the light of
         a focus aberrated by up to ~2.5 rad RMS lies within the central 128 x 128 of the
         default 192; the rest is dark noise, whose omission costs little information and a
         window saves most of the time (the fit's cost grows with its area).
@@ -135,7 +136,7 @@ class Refiner:
         modes: Sequence[int] | None = None,
         max_iterations: int = 25,
         tolerance: float = 1e-4,
-        window_px: int | None = 128,
+        window_px: int | None = None,
         device: Any = None,
     ) -> None:
         from dataclasses import replace
@@ -148,7 +149,11 @@ class Refiner:
             raise ValueError(f"tolerance must be a number > 0, got {tolerance!r}")
         params = params if params is not None else OpticalParams()
         self.camera_px = params.camera_size_px
-        window = self.camera_px if window_px is None else int(window_px)
+        if window_px is None:
+            window = min(128, self.camera_px)
+            window -= (self.camera_px - window) % 2
+        else:
+            window = int(window_px)
         if not 8 <= window <= self.camera_px or (self.camera_px - window) % 2:
             raise ValueError(
                 f"window_px must be 8..{self.camera_px} pixels and differ from the camera's "

@@ -172,7 +172,8 @@ class SimulatedBenchDevice(HubDevice):
         these).
     AberrationSpectrum
         ``Recipe`` (the paper's), ``Smooth`` (falling with radial order, no tip/tilt) or
-        ``Tissue`` (spherical, astigmatism, coma): see :mod:`napari_reflao.optics.spectra`.
+        ``Tissue`` (spherical, astigmatism, coma) or ``Concentrated`` (most of the RMS in one
+        or two modes): see :mod:`napari_reflao.optics.spectra`.
     AberrationRMS_rad
         RMS wavefront of the layer, radians; 0 = the strength ``AberrationScale`` gives
         (scale x 5.98 rad for 28 modes), for every spectrum.

@@ -4,7 +4,7 @@ The paper's recipe (:func:`napari_reflao.datasets.recipe_coefficients`) gives ev
 same norm and a flat-ish harmonic spectrum shuffled over the modes. A real sample has an unknown
 strength and a spectrum that falls with radial order. This module draws coefficient vectors
 (Noll ``Z_1 .. Z_J``, RMS-normalised modes, radians, piston 0) of an exact RMS wavefront from
-one of three spectra (:data:`SPECTRA`):
+one of four spectra (:data:`SPECTRA`):
 
 ``"recipe"``
     The paper's shape: the harmonic sequence ``1 / n`` shuffled over ``Z_2 .. Z_J`` with random
@@ -18,6 +18,11 @@ one of three spectra (:data:`SPECTRA`):
     Dominated by what refractive-index mismatch and tilted interfaces give in tissue: primary
     and secondary spherical aberration, astigmatism and coma (see :data:`TISSUE_WEIGHTS`), with a
     weak floor on every other mode from defocus up. No piston, tip or tilt.
+``"concentrated"``
+    Most of the RMS in one or two modes, random which (from defocus up), with random signs:
+    :data:`CONCENTRATED_FRACTION` of the variance, split at random between the two; the rest on
+    a ``"smooth"`` floor over the other modes. What a depth-induced spherical aberration or a
+    tilted coverslip's astigmatism and coma look like. No piston, tip or tilt.
 
 Because the modes are orthonormal, the RMS wavefront of a vector is ``sqrt(sum_{j>=2} c_j^2)``;
 every draw is scaled to exactly ``rms_rad``. ``parity="even"`` keeps only the even-m modes
@@ -35,9 +40,15 @@ import numpy as np
 from napari_reflao._util import check_float, check_int
 from napari_reflao.optics.zernike import noll_to_nm, parity_vector
 
-__all__ = ["SPECTRA", "TISSUE_WEIGHTS", "sample_aberration", "spectrum_std"]
+__all__ = [
+    "CONCENTRATED_FRACTION",
+    "SPECTRA",
+    "TISSUE_WEIGHTS",
+    "sample_aberration",
+    "spectrum_std",
+]
 
-SPECTRA: tuple[str, ...] = ("recipe", "smooth", "tissue")
+SPECTRA: tuple[str, ...] = ("recipe", "smooth", "tissue", "concentrated")
 """Names of the aberration spectra :func:`sample_aberration` draws from."""
 
 TISSUE_WEIGHTS: dict[int, float] = {
@@ -49,6 +60,9 @@ TISSUE_WEIGHTS: dict[int, float] = {
     16: 0.3, 17: 0.3,  # secondary coma
 }
 """Relative standard deviation of the dominant modes of the ``"tissue"`` spectrum (Noll j)."""
+
+CONCENTRATED_FRACTION = 0.85
+"""Share of the variance of a ``"concentrated"`` draw in its one or two dominant modes."""
 
 _TISSUE_FLOOR = 0.1  # relative std of every other mode from Z4 (defocus) up
 _SMOOTH_EXPONENT = -11.0 / 6.0
@@ -134,6 +148,22 @@ def sample_aberration(
     if spectrum == "recipe":
         harmonic = 1.0 / np.arange(1, idx.size + 1)
         c[idx] = gen.permutation(harmonic) * gen.choice([-1.0, 1.0], size=idx.size)
+    elif spectrum == "concentrated":
+        idx = idx[idx >= 3]  # from Z4 (defocus) up
+        if idx.size == 0:
+            raise ValueError(f"the 'concentrated' spectrum has no {parity} mode in "
+                             f"Z4..Z{n_modes}")
+        floor = spectrum_std("smooth", n_modes)
+        c[idx] = gen.standard_normal(idx.size) * floor[idx]
+        count = min(int(gen.integers(1, 3)), idx.size)
+        main = gen.choice(idx, size=count, replace=False)
+        c[main] = 0.0
+        rest = float(np.sum(c**2))
+        if rest > 0:
+            c *= math.sqrt((1.0 - CONCENTRATED_FRACTION) / rest)
+        share = np.array([1.0]) if count == 1 else np.array([u := gen.uniform(0.3, 0.7), 1 - u])
+        signs = gen.choice([-1.0, 1.0], size=count)
+        c[main] = signs * np.sqrt(CONCENTRATED_FRACTION * share)
     else:
         std = spectrum_std(spectrum, n_modes)
         idx = idx[std[idx] > 0]
