@@ -581,3 +581,26 @@ def test_a_failure_inside_an_inner_step_restores_its_own_start(scope) -> None:
             raise Cancelled
         assert_shows(scope, shows_a, *a)
     assert scope.history == ("outer",)
+
+
+def test_a_watcher_sees_every_frame_and_can_stop_a_step_in_the_middle(scope) -> None:
+    exc, det = coefficients(70)
+    scope.display(exc, det)
+    before = shown_now(scope)
+    seen: list[int] = []
+
+    def watch(counts) -> None:
+        seen.append(counts.frames)
+        if counts.slm_displays - start.slm_displays >= 2:
+            raise Cancelled
+
+    start = scope.counts
+    with pytest.raises(Cancelled), scope.watching(watch), scope.transaction("Correct"):
+        scope.display(*coefficients(71))
+        scope.snap_stack()
+        scope.display(*coefficients(72))  # the watcher stops the step here
+        scope.snap_stack()
+    assert seen == [start.frames, *(start.frames + k for k in (1, 2, 3)), start.frames + 3]
+    assert_shows(scope, before, exc, det)
+    scope.display(None, None)  # no watcher outside the block
+    assert len(seen) == 5

@@ -165,3 +165,35 @@ def test_a_locked_acquisition_stops_between_samples_when_check_raises(rig):
     with pytest.raises(Cancelled):
         acq.display(None, None)
     assert _lock_is_free(rig, wait_s=5)  # the lock was let go
+
+
+def test_every_action_is_one_step_and_undo_goes_back_one_action(rig):
+    seen = []
+    rig.history_changed.connect(lambda: seen.append(rig.history))
+    exc = np.zeros(28)
+    exc[4] = 0.5
+    rig.display(exc, None, step="SLM: Apply")
+    flat_exc = rig.exc_rad
+    with rig.step("Correct") as scope:  # one action, several displays
+        scope.display(2 * exc, None)
+        scope.display(3 * exc, exc)
+    assert rig.history == ("SLM: Apply", "Correct")
+    assert rig.undo() == "Correct"
+    np.testing.assert_array_equal(rig.exc_rad, flat_exc)
+    assert not rig.det_rad.any()
+    assert seen == [("SLM: Apply",), ("SLM: Apply", "Correct"), ("SLM: Apply",)]
+    rig.load_config(SIM_CFG)  # a new config: a new rig state, nothing of the old one to undo
+    assert rig.history == () and rig.undo() is None
+
+
+def test_a_failed_action_leaves_the_slm_as_it_was(rig):
+    exc = np.zeros(28)
+    exc[5] = 0.7
+    rig.display(exc, None)
+    frame = np.array(rig.core.getSLMImage(rig.microscope.slm))
+    with pytest.raises(RuntimeError, match="a failure"), rig.step("Apply") as scope:
+        scope.display(None, exc)
+        raise RuntimeError("a failure after the display")
+    np.testing.assert_array_equal(rig.core.getSLMImage(rig.microscope.slm), frame)
+    np.testing.assert_array_equal(rig.exc_rad, exc)
+    assert rig.history == ("display",)

@@ -15,6 +15,10 @@ exactly as long. It is Qt-free; the widgets in ``napari_reflao._widgets`` are th
   :class:`~napari_reflao.correction.Corrector` or a script on ``rig.microscope`` is seen alike.
   ``None`` is a flat half everywhere, as in :meth:`Microscope.display
   <napari_reflao.acquisition.Microscope.display>`.
+- **Steps and undo.** Every user action is one step (:meth:`Rig.step`: the lock and the
+  microscope's :meth:`~napari_reflao.acquisition.Microscope.transaction`): a failure or a cancel
+  inside shows again exactly what the SLM showed before it, and :meth:`Rig.undo` goes back one
+  action (:attr:`Rig.history`, :attr:`Rig.history_changed`). A new config starts a new history.
 - **The lock.** A task that uses the devices takes :attr:`Rig.lock` for its whole length (a
   correction, a centring, a correspondence measurement), so nothing else displays between its
   display and its snap; :meth:`display`, :meth:`snap_stack` and :meth:`read_back` take it per
@@ -106,6 +110,8 @@ class Rig:
     slm_changed = Signal(object, object)
     """``(exc_rad, det_rad)`` now shown (``(J,)`` radians each): the microscope's signal,
     relayed; also emitted with the new record when the microscope is rebuilt."""
+    history_changed = Signal()
+    """A step was added to :attr:`history` or undone, or the microscope was rebuilt."""
     dataset_ready = Signal(str)
     model_ready = Signal(str)
     correspondence_ready = Signal(object)
@@ -217,6 +223,7 @@ class Rig:
             self._set_microscope(scope)
         self.microscope_changed.emit()
         self.slm_changed.emit(self.exc_rad, self.det_rad)  # a new microscope shows a flat frame
+        self.history_changed.emit()  # and has nothing to undo
         return scope
 
     def _set_microscope(self, scope: Microscope | None) -> None:
@@ -224,9 +231,11 @@ class Rig:
         old = self._microscope
         if old is not None:
             old.slm_changed.disconnect(self._relay_slm)
+            old.history_changed.disconnect(self.history_changed.emit)
         self._microscope = scope
         if scope is not None:
             scope.slm_changed.connect(self._relay_slm)
+            scope.history_changed.connect(self.history_changed.emit)
 
     def _relay_slm(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
         self.slm_changed.emit(exc_rad, det_rad)
@@ -277,14 +286,49 @@ class Rig:
         scope = self._microscope
         return np.zeros(self.n_modes) if scope is None else scope.det_rad
 
-    def display(self, exc_rad: Any, det_rad: Any) -> None:
+    def display(self, exc_rad: Any, det_rad: Any, step: str = "display") -> None:
         """Show coefficients (radians) on both halves under the lock and wait until settled.
 
-        ``None`` is a flat half; to keep a half, pass what it shows (``rig.det_rad``).
+        ``None`` is a flat half; to keep a half, pass what it shows (``rig.det_rad``). One
+        step of :attr:`history`, named ``step``.
+        """
+        with self.step(step) as scope:
+            scope.display(exc_rad, det_rad)
+
+    @contextlib.contextmanager
+    def step(self, name: str, wait_s: float | None = None) -> Iterator[Microscope]:
+        """One user action on the microscope: the lock (:meth:`hold`) and one step.
+
+        A failure or a cancel (any exception) in the block shows again exactly what the SLM
+        showed before it, frame, record and calibration
+        (:meth:`Microscope.transaction <napari_reflao.acquisition.Microscope.transaction>`);
+        :meth:`undo` undoes the whole block. Yields the microscope.
+
+        Raises
+        ------
+        NoMicroscopeError
+            Without a microscope.
+        DevicesBusyError
+            When another task keeps the devices longer than ``wait_s``.
         """
         scope = self.require_microscope()
-        with self.lock:
-            scope.display(exc_rad, det_rad)
+        with self.hold(wait_s), scope.transaction(name):
+            yield scope
+
+    @property
+    def history(self) -> tuple[str, ...]:
+        """The actions :meth:`undo` can go back, oldest first (none without a microscope)."""
+        scope = self._microscope
+        return () if scope is None else scope.history
+
+    def undo(self, wait_s: float | None = None) -> str | None:
+        """Show what the SLM showed before the last action (under the lock); its name.
+
+        ``None`` when there is nothing to undo.
+        """
+        scope = self.require_microscope()
+        with self.hold(wait_s):
+            return scope.undo()
 
     def read_back(self) -> tuple[np.ndarray, np.ndarray]:
         """Fit the coefficients to the frame the SLM holds (set behind the microscope's back).

@@ -45,7 +45,7 @@ from napari_reflao.slm import (
 )
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator, Sequence
+    from collections.abc import Callable, Iterable, Iterator, Sequence
     from concurrent.futures import Future
 
     import useq
@@ -392,10 +392,15 @@ class Microscope:
         if self.state().same_as(state):
             return
         core, slm = self.core, self.slm
-        for name, value in state.geometry:
-            if str(core.getProperty(slm, name)) != value:
-                core.setProperty(slm, name, value)
-        self._show(state.frame)
+        hooks = getattr(self._steps, "hooks", None)
+        self._steps.hooks = []  # a watcher that cancels the step must not cancel its undoing
+        try:
+            for name, value in state.geometry:
+                if str(core.getProperty(slm, name)) != value:
+                    core.setProperty(slm, name, value)
+            self._show(state.frame)
+        finally:
+            self._steps.hooks = hooks if hooks is not None else []
         self._record(state.exc_rad.copy(), state.det_rad.copy())
 
     def _depth(self) -> int:
@@ -618,7 +623,27 @@ class Microscope:
     # ------------------------------------------------------------------ counts
     def _count(self, **increments: int) -> None:
         with self._counts_lock:
-            self._counts = self._counts + FrameCounts(**increments)
+            self._counts = counts = self._counts + FrameCounts(**increments)
+        for hook in tuple(getattr(self._steps, "hooks", ())):
+            hook(counts)
+
+    @contextlib.contextmanager
+    def watching(self, hook: Callable[[FrameCounts], None]) -> Iterator[None]:
+        """Call ``hook(counts)`` after every display, frame and move of this thread in the block.
+
+        ``counts`` is :attr:`counts` then. For progress (frames taken so far) and for a cancel
+        in the middle of a library call that has no hook of its own (a hybrid correction): an
+        exception the hook raises stops the work right there, and the :meth:`transaction`
+        around it shows again what the SLM showed before.
+        """
+        hooks = getattr(self._steps, "hooks", None)
+        if hooks is None:
+            hooks = self._steps.hooks = []
+        hooks.append(hook)
+        try:
+            yield
+        finally:
+            hooks.remove(hook)
 
     @property
     def counts(self) -> FrameCounts:
