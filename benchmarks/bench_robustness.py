@@ -26,7 +26,8 @@ the sample is put on the bench through its device properties (``AberrationSpectr
 
 Spectra (:mod:`napari_reflao.optics.spectra`): ``recipe`` (the paper's training recipe, tip and
 tilt included), ``smooth`` (falling with radial order, no tip/tilt), ``tissue`` (spherical,
-astigmatism, coma). Strengths: RMS wavefront of the sample in radians.
+astigmatism, coma), ``concentrated`` (85 % of the variance in one or two random modes).
+Strengths: RMS wavefront of the sample in radians.
 
 Methods, each from a flat SLM:
 
@@ -76,6 +77,10 @@ Methods, each from a flat SLM:
 ``sensorless_converged``
     Modal sensorless AO over Z4-Z28 (bias 0.7 rad) until a round raises the metric by less
     than 2 % (at most 8 rounds of 51 frames).
+``<method>+refine``
+    ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search`` or ``hybrid``
+    with every estimate refined: the forward model fitted to the stacks the method took,
+    started from the network (``Corrector(refine=...)``, issue 25); the same frames.
 
 Figures of merit, from the bench's true optics (:class:`napari_reflao.truth.BenchTruth`): the
 two-photon signal of a fluorescent plane relative to diffraction limited (tilt-invariant; what
@@ -108,11 +113,14 @@ CASES = {  # name: (Reflector, AberrationParity, LayerDistance_um, network role)
     "layer": ("Beads on mirror", "All", 500.0, "mirror"),
     "guide": ("Beads in agarose", "All", 500.0, "guide"),
 }
-SPECTRA = ("recipe", "smooth", "tissue")
+SPECTRA = ("recipe", "smooth", "tissue", "concentrated")
 STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
 METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "closed_loop_watched",
            "loop_search", "hybrid",
-           "sensorless_same_budget", "curvature_same_budget", "sensorless_converged")
+           "sensorless_same_budget", "curvature_same_budget", "sensorless_converged",
+           "one_shot+refine", "one_shot_even+refine", "closed_loop_watched+refine",
+           "loop_search+refine", "hybrid+refine")
+REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
 HYBRID_BUDGET = 45  # frames in all (issue 16)
@@ -206,6 +214,19 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
     frames); ``rig_time_s`` is what a real rig needs for them at the devices' stated times
     (SLM settle, camera exposure, 100 ms two-photon frames, 20 ms per axial move).
     """
+    if method.endswith(REFINE):
+        from napari_reflao.correction import refiner_for
+
+        if getattr(corrector, "_bench_refiner", None) is None:
+            corrector._bench_refiner = refiner_for(corrector.spec.optical_params,
+                                                   corrector.n_modes)
+        corrector.refiner = corrector._bench_refiner
+        try:
+            out = run_method(rig, corrector, method[: -len(REFINE)], row, loop_iterations,
+                             search_min_gain)
+        finally:
+            corrector.refiner = None
+        return out
     rig.mic.display(None, None)
     before = rig.mic.counts
     t0 = time.perf_counter()
@@ -300,7 +321,7 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
                 out = {"case": case, "spectrum": spectrum, "rms_rad": rms, "seed": seed,
                        "strehl_before": s0, "two_photon_before": t0}
             for m in methods:
-                if m == "hybrid" and CASES[case][3] != "mirror":
+                if m.removesuffix(REFINE) == "hybrid" and CASES[case][3] != "mirror":
                     continue  # the hybrid is mirror mode's (issue 16); guide: loop_search
                 out[m] = run_method(rig, corrector, m, out, loop_iterations, search_min_gain)
                 out[m]["pupil_px"] = pupil_px
@@ -463,11 +484,14 @@ def figure(result: dict[str, Any], path: Path) -> None:
     cases = [c for c in CASES if any(k.startswith(c + "/") for k in cells)]
     fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases) + 2.5, 4), squeeze=False,
                              sharey=True)  # + the legend beside the last panel
-    styles = {"recipe": "-", "smooth": "--", "tissue": ":"}
+    styles = {"recipe": "-", "smooth": "--", "tissue": ":", "concentrated": "-."}
     colours = {"before": "0.6", "one_shot": "C0", "closed_loop": "C1", "closed_loop_both": "C6",
                "closed_loop_watched": "C7", "loop_search": "C8", "hybrid": "C2",
                "one_shot_even": "C9", "sensorless_same_budget": "C3",
-               "curvature_same_budget": "C5", "sensorless_converged": "C4"}
+               "curvature_same_budget": "C5", "sensorless_converged": "C4",
+               "one_shot+refine": "navy", "one_shot_even+refine": "teal",
+               "closed_loop_watched+refine": "black", "loop_search+refine": "darkgreen",
+               "hybrid+refine": "darkred"}
     for ax, case in zip(axes[0], cases, strict=True):
         for spectrum in SPECTRA:
             keys = sorted((float(k.split("/")[2]), k) for k in cells

@@ -5,8 +5,9 @@ Each drives the microscope of a Micro-Manager config (the simulated rig by defau
 
 from __future__ import annotations
 
+import argparse
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from napari_reflao._util import noll_ranges
 from napari_reflao.cli._common import (
@@ -22,10 +23,6 @@ from napari_reflao.cli._common import (
     progress_wanted,
 )
 from napari_reflao.network.spec import DEFAULT_MODELS
-
-if TYPE_CHECKING:
-    import argparse
-
 
 def _add_config_option(p: Any) -> None:
     p.add_argument("--config", default=None, metavar="CFG",
@@ -147,6 +144,10 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                         "1; 0 or none: apply every mode)")
     p.add_argument("--no-uncertainty-gate", action="store_true",
                    help="apply every mode whatever its uncertainty (--uncertainty-threshold 0)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="--method network / hybrid: refine every network estimate by fitting "
+                        "the forward model to the stacks already taken (no extra frame; "
+                        "default on; docs/correction.md)")
     p.add_argument("--max-frames", type=int_at_least(10), default=None, metavar="F",
                    help="--method hybrid: camera and two-photon frames in all (default 45 on a "
                         "mirror, no cap with --guide-star: about 27 camera + 65 two-photon)")
@@ -290,6 +291,20 @@ def _residual_rad(c: Any) -> float:
     return float(np.sqrt(np.sum(np.asarray(c, dtype=float)[1:] ** 2)))
 
 
+def _refinement_record(corr: Any) -> dict[str, Any]:
+    """What the refinement of the estimate displayed last did (``{"refined": False}``: none)."""
+    est = corr.last_applied
+    fit = None if est is None else est.refinement
+    if fit is None:
+        return {"refined": False}
+    return {"refined": True, "refinement": {
+        "iterations": fit.iterations, "stopped_by": fit.stopped_by,
+        "reduced_chi2": round(float(fit.reduced_chi2), 3),
+        "start_reduced_chi2": round(float(fit.start_reduced_chi2), 3),
+        "seen_modes": list(fit.seen_modes(corr.refine_max_sigma_rad)),
+        "elapsed_s": round(float(fit.elapsed_s), 3)}}
+
+
 def _check_correction(corr: Any, z: Any, before_rad: float) -> dict[str, Any]:
     """Acquire again after a correction: its predicted residual against the one before it.
 
@@ -332,6 +347,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         raise ValueError("--uncertainty-threshold and --no-uncertainty-gate gate a network's "
                          "modes; --method sensorless uses no network: leave them out")
     gate = None if args.no_uncertainty_gate else args.uncertainty_threshold
+    if args.method == "sensorless" and args.refine is not None:
+        raise ValueError("--refine / --no-refine refine a network's estimate; --method "
+                         "sensorless uses no network: leave them out")
+    refine = args.refine is not False
     mic = _open_microscope(args.config)
     try:
         bench = _bench_or_none(mic)
@@ -375,7 +394,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
-                uncertainty_threshold=gate,
+                uncertainty_threshold=gate, refine=refine,
             )
             rounds = 3 if args.rounds is None else args.rounds
             if args.guide_star:  # every mode is seen: the watched loop, then a short search
@@ -400,6 +419,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                        metric_history=hyb.metric_history)
             # of the network's modes, those its last update left alone (too uncertain)
             out.update(_uncertainty_record(corr))
+            out.update(_refinement_record(corr))
         else:
             from napari_reflao.correction import Corrector, load_matrix, visible_modes
 
@@ -411,7 +431,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode=mode, mapping=args.mapping, matrix=matrix, modes=modes,
-                uncertainty_threshold=gate,
+                uncertainty_threshold=gate, refine=refine,
             )
             if modes is not None:
                 out["left_alone"] = [j for j in range(2, corr.n_modes + 1) if j not in modes]
@@ -435,6 +455,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                 first = _residual_rad(est.exc_rad)
             correction = corr.exc_rad
             out.update(_uncertainty_record(corr))
+            out.update(_refinement_record(corr))
             if out["uncertain_modes"] and corr.last_applied is not None:
                 out["left_alone"] = list(corr.left_alone(corr.last_applied))  # gated ones too
             out.update(_check_correction(corr, z, first), reverted=False)
@@ -486,6 +507,12 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             print(f"  predicted residual {out['predicted_residual_before_rad']:.3f} -> "
                   f"{out['predicted_residual_after_rad']:.3f} rad RMS (from the reflected "
                   "stacks)")
+        if out.get("refined"):
+            r = out["refinement"]
+            print(f"  refined (the forward model fitted to the stacks, --no-refine: the network "
+                  f"alone): reduced chi2 {r['start_reduced_chi2']:.2f} -> "
+                  f"{r['reduced_chi2']:.2f} in {r['iterations']} iterations, "
+                  f"{r['elapsed_s']:.2f} s; modes it saw: {noll_ranges(r['seen_modes'])}")
         if "signal_history" in out:
             kept = " -> ".join(f"{v:.3g}" for v in out["signal_history"])
             back = (" (one more update lowered it and was taken back)"
