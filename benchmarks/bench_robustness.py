@@ -221,11 +221,16 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
             corrector._bench_refiner = refiner_for(corrector.spec.optical_params,
                                                    corrector.n_modes)
         corrector.refiner = corrector._bench_refiner
+        corrector.last_applied = None
         try:
             out = run_method(rig, corrector, method[: -len(REFINE)], row, loop_iterations,
                              search_min_gain)
         finally:
             corrector.refiner = None
+        fit = None if corrector.last_applied is None else corrector.last_applied.refinement
+        if fit is not None:  # the refinement of the estimate left displayed
+            out["refinement"] = {"reduced_chi2": fit.reduced_chi2, "iterations": fit.iterations,
+                                 "stopped_by": fit.stopped_by, "elapsed_s": fit.elapsed_s}
         return out
     rig.mic.display(None, None)
     before = rig.mic.counts

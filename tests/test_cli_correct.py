@@ -108,7 +108,10 @@ def test_sample_options_need_the_simulated_rig(capsys, monkeypatch):
 
 # ----------------------------------------------------------------------------- worse: said, undone
 def _growing_predictions(monkeypatch) -> list:
-    """A network whose predicted aberration grows with every stack: 0.1, 0.2... rad of Z5."""
+    """A network whose predicted aberration grows with every stack: 0.1, 0.2... rad of Z5.
+
+    (The tests that use it judge the network's own estimate: they pass --no-refine.)
+    """
     import numpy as np
 
     import napari_reflao.network
@@ -138,7 +141,7 @@ def test_a_correction_the_stacks_say_made_things_worse_is_reported(
     untrained_network2, monkeypatch, capsys
 ):
     _growing_predictions(monkeypatch)
-    argv = ["correct", "--model", str(untrained_network2), "--sample-scale", "0", "--json"]
+    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--sample-scale", "0", "--json"]
     assert main(argv) == 0
     captured = capsys.readouterr()
     out = json.loads(captured.out)
@@ -158,7 +161,7 @@ def test_revert_if_worse_puts_back_what_the_slm_showed(untrained_network2, monke
     import numpy as np
 
     displayed = _growing_predictions(monkeypatch)
-    argv = ["correct", "--model", str(untrained_network2), "--sample-scale", "0",
+    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--sample-scale", "0",
             "--revert-if-worse"]
     assert main(argv) == 0
     captured = capsys.readouterr()
@@ -184,7 +187,7 @@ def test_a_correction_that_helps_is_kept_without_warnings(untrained_network2, mo
         return {"exc": c, "det": c.copy()}
 
     monkeypatch.setattr(napari_reflao.network, "predict", predict)
-    argv = ["correct", "--model", str(untrained_network2), "--revert-if-worse", "--json"]
+    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--revert-if-worse", "--json"]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["predicted_residual_before_rad"] == pytest.approx(0.3)
@@ -369,3 +372,23 @@ def test_sensorless_refuses_the_uncertainty_gate_options(capsys):
     for extra in (["--no-uncertainty-gate"], ["--uncertainty-threshold", "2"]):
         assert main(["correct", "--method", "sensorless", *extra]) == 2
         assert "--method sensorless uses no network: leave them out" in capsys.readouterr().err
+
+
+def test_correct_refines_the_network_estimate_by_default_and_not_with_no_refine(capsys):
+    argv = ["correct", "--guide-star", "--sample-seed", "3", "--sample-scale", "0.17",
+            "--z-offsets-um", "-2", "0", "2", "--json"]
+    assert main(argv) == 0
+    refined = json.loads(capsys.readouterr().out)
+    assert main([*argv, "--no-refine"]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert refined["refined"] is True and alone["refined"] is False
+    fit = refined["refinement"]
+    assert fit["reduced_chi2"] < fit["start_reduced_chi2"] and fit["seen_modes"]
+    # the same frames, a better focus (the bench's true optics)
+    assert refined["camera_frames"] == alone["camera_frames"]
+    assert refined["two_photon_after"] > alone["two_photon_after"]
+
+
+def test_refine_is_refused_where_no_network_estimates(capsys):
+    assert main(["correct", "--method", "sensorless", "--refine"]) == 2
+    assert "--method sensorless uses no network" in capsys.readouterr().err
