@@ -9,7 +9,7 @@ what is wrong in the words of :mod:`~napari_reflao.datasets._errors`.
 from __future__ import annotations
 
 import json
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, TypeGuard
 
 import numpy as np
@@ -87,7 +87,7 @@ def lookup(tree: Any, dotted: str) -> Any:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def _zarr() -> Any:
