@@ -17,8 +17,8 @@
 # model.json (training.init... chain); docs/networks.md explains the choices. Deviation: stage
 # nw3-ft4 ran its first epoch in float32 and the rest in bfloat16; here it is bfloat16 from the
 # start. Drop --precision bfloat16 on a CPU without AVX-512 BF16 / AMX (it is slower there).
-# After the last stage: the held-out evaluation, the figure, and the model is copied into
-# src/napari_reflao/models/<name>/.
+# After the last stage: the model is stored into src/napari_reflao/models/<name>/ with float16
+# weights (scripts/ship_model.py), then the held-out evaluation and the figure.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${REFLAO_DATA:-$HOME/reflao-data}"
@@ -48,9 +48,10 @@ stage() {  # stage PRESET RUN STORE INIT EPOCHS LR DECAY DECAY_START PATIENCE SE
 
 ship() {  # ship NAME RUN KIND
   local name=$1 out=$2 kind=$3
-  run mkdir -p "src/napari_reflao/models/$name"
-  run cp "$DATA/$out/model/model.safetensors" "$DATA/$out/model/model.json" \
-      "src/napari_reflao/models/$name/"
+  # float16 weights, replacing the predecessor (docs/networks.md, "Committing a model file");
+  # its variance head is then stale: `reflao train-uncertainty --attach` trains a new one
+  run python scripts/ship_model.py "$DATA/$out/model" "src/napari_reflao/models/$name" \
+      --data "$DATA/$kind-test.zarr"
   local report="docs/evaluation-$name.json"
   [ "$DRY" = 1 ] && report=/dev/null
   run reflao evaluate --model "src/napari_reflao/models/$name" --data "$DATA/$kind-test.zarr" \
