@@ -58,7 +58,9 @@ cmp -s "$work/my_rig.cfg" "$repo/mm_config/reflao_rig.cfg" || {
   --out "$work/demo-adapters" >"$work/demo-adapters.log" 2>&1 || {
   cat "$work/demo-adapters.log"; echo "check_wheel: reflao demo on reflao_demo_adapters.cfg failed" >&2
   exit 1; }
-"$work/venv/bin/reflao" demo --out "$work/demo" 2>"$work/demo.err" | tee "$work/demo.log" | tail -n 4
+"$work/venv/bin/reflao" demo --out "$work/demo" >"$work/demo.log" 2>"$work/demo.err" || {
+  cat "$work/demo.log" "$work/demo.err"; echo "check_wheel: reflao demo failed" >&2; exit 1; }
+tail -n 3 "$work/demo.log"
 if grep -q ERROR "$work/demo.err"; then
   cat "$work/demo.err"; echo "check_wheel: the demo printed an ERROR line" >&2; exit 1
 fi
