@@ -77,9 +77,12 @@ Methods, each from a flat SLM:
 ``sensorless_converged``
     Modal sensorless AO over Z4-Z28 (bias 0.7 rad) until a round raises the metric by less
     than 2 % (at most 8 rounds of 51 frames).
+``loop_search_45``
+    ``loop_search`` within 45 frames in all (``max_frames=45``: two network updates of the
+    watched loop, then what is left for the search), the hybrid's budget (issue 25).
 ``<method>+refine``
-    ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search`` or ``hybrid``
-    with every estimate refined: the forward model fitted to the stacks the method took,
+    ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search``,
+    ``loop_search_45`` or ``hybrid`` with every estimate refined: the forward model fitted to the stacks the method took,
     started from the network (``Corrector(refine=...)``, issue 25); the same frames.
 
 Figures of merit, from the bench's true optics (:class:`napari_reflao.truth.BenchTruth`): the
@@ -118,8 +121,9 @@ STRENGTHS_RAD = (0.25, 0.5, 1.0, 1.5, 2.2, 3.0)
 METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "closed_loop_watched",
            "loop_search", "hybrid",
            "sensorless_same_budget", "curvature_same_budget", "sensorless_converged",
-           "one_shot+refine", "one_shot_even+refine", "closed_loop_watched+refine",
-           "loop_search+refine", "hybrid+refine")
+           "loop_search_45", "one_shot+refine", "one_shot_even+refine",
+           "closed_loop_watched+refine", "loop_search+refine", "loop_search_45+refine",
+           "hybrid+refine")
 REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -274,13 +278,14 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
 
         res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET)
         extra["search_frames"] = res.search.measurements
-    elif method == "loop_search":
+    elif method in ("loop_search", "loop_search_45"):
         from napari_reflao.correction._hybrid import loop_and_search
         from napari_reflao.correction._twophoton import TwoPhotonSignal
 
         res = loop_and_search(corrector, TwoPhotonSignal(rig.mic),
                               loop_iterations=loop_iterations, z_offsets_um=list(Z_OFFSETS_UM),
-                              min_gain=search_min_gain)
+                              min_gain=search_min_gain,
+                              max_frames=HYBRID_BUDGET if method == "loop_search_45" else None)
         assert res.loop is not None
         extra.update(updates_kept=res.loop.iterations, stopped_by=res.loop.stopped_by,
                      search_frames=res.search.measurements,

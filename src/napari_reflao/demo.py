@@ -93,6 +93,7 @@ class DemoResult:
     rig_time_s: float = 0.0
     left_alone: list[int] = field(default_factory=list)
     searched: list[int] = field(default_factory=list)
+    refined: bool = False
 
     @property
     def two_photon_gain(self) -> float:
@@ -171,6 +172,7 @@ def run_demo(
     figures: bool = True,
     progress: Callable[[int, int], Any] | None = None,
     method: str = "auto",
+    refine: bool = True,
 ) -> DemoResult:
     """Run the simulated AO experiment end to end; see the module docstring.
 
@@ -212,6 +214,10 @@ def run_demo(
         loop of up to 3 updates from the stacks at ``z_offsets_um``, then Z4-Z21 searched).
         ``"auto"`` (default): the best on the benchmark for the hardware present
         (:func:`choose_method`; what ``reflao demo`` and the widget run).
+    refine
+        Refine every network estimate by fitting the forward model to the stacks already
+        taken (``Corrector(refine=...)``, no extra frame; default on, as ``reflao correct``);
+        ``False``: the network alone.
     """
     from napari_reflao.acquisition import from_config
     from napari_reflao.correction import (
@@ -253,7 +259,7 @@ def run_demo(
         visible = None if guide_star or chosen == "hybrid" else visible_modes("mirror")
         corrector = Corrector.from_model(
             mic, name, mode="guide_star" if guide_star else "mirror", mapping="point",
-            modes=visible,
+            modes=visible, refine=bool(refine),
         )
         step()
         counted = mic.counts
@@ -319,6 +325,7 @@ def run_demo(
             rig_time_s=mic.rig_time_s(used),
             left_alone=[] if visible is None else [j for j in range(2, 29) if j not in visible],
             searched=searched,
+            refined=bool(refine),
         )
     finally:
         mic.close()

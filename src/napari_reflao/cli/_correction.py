@@ -44,6 +44,9 @@ def _demo_options(p: argparse.ArgumentParser) -> None:
                    help="auto (default): the best on the benchmark for the hardware present "
                         "(mirror + two-photon detector: hybrid; else network); network: the "
                         "network alone (mirror mode: the even modes only)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="refine every network estimate by fitting the forward model to the "
+                        "stacks already taken (default on; --no-refine: the network alone)")
     p.add_argument("--out", default="out/demo", metavar="DIR", type=output_dir("--out"),
                    help="folder of the figure, demo-mirror.png or demo-guide-star.png: one per "
                         "mode (default out/demo)")
@@ -77,6 +80,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             out=args.out,
             progress=progress,
             method=args.method,
+            refine=args.refine,
         )
     d = res.to_dict()
     if args.json:
@@ -104,6 +108,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _demo_modes_text(res: Any) -> str:
     """Which modes the network set, which were searched or left alone (lines, or "")."""
+    refined = ("  estimate           the network's, refined by fitting the forward model to the "
+               "stacks (--no-refine: the network alone)\n" if res.refined else "")
+    return refined + _demo_method_text(res)
+
+
+def _demo_method_text(res: Any) -> str:
+    """The method line(s) of the demo's report."""
     if res.method == "hybrid" and res.mode == "guide_star":
         return ("  method             hybrid: the network's closed loop watching the two-photon "
                 f"signal, then {noll_ranges(res.searched)} searched on two-photon frames\n")
