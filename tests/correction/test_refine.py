@@ -128,3 +128,21 @@ def test_refiner_refuses_what_it_cannot_fit() -> None:
         refiner.refine(np.zeros((1, 3, 96, 96), np.uint8), np.zeros(J), reflector="bead")
     with pytest.raises(ValueError, match="n_modes"):
         Corrector(object(), lambda s: {}, refine=refiner, n_modes=28)  # type: ignore[arg-type]
+
+
+def test_a_fit_far_from_the_noise_starts_again_and_keeps_the_best() -> None:
+    """Started at the twin of the truth, the first fit ends in a wrong basin, far above the
+    noise; the fit starts again and finds the truth."""
+    rng = np.random.default_rng(6)
+    fm = ForwardModel(PARAMS, Imperfections.typical(), J)
+    truth = sample_aberration(7, "recipe", 2.0, J)
+    stacks = _stacks(fm, Sample(reflector="point", det_rad=truth), rng)
+    start = -truth  # the twin of the truth: as far off as a guess can be
+    once = Refiner(PARAMS, Imperfections.typical(), J, window_px=64, restart_chi2=None).refine(
+        stacks, start, reflector="point", z_offsets_um=Z_UM)
+    again = Refiner(PARAMS, Imperfections.typical(), J, window_px=64).refine(
+        stacks, start, reflector="point", z_offsets_um=Z_UM)
+    assert once.starts == 1 and once.reduced_chi2 > 5.0
+    assert again.starts == 3 and again.reduced_chi2 == pytest.approx(1.0, abs=0.1)
+    assert np.sqrt(np.mean((again.return_rad[1:] - truth[1:]) ** 2)) < 0.02
+    assert np.array_equal(again.start_rad, start)

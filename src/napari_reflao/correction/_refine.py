@@ -75,6 +75,9 @@ class Refinement:
         Per stack: counts per unit normalised intensity, dark offset (counts).
     elapsed_s
         Wall time of the fit (seconds).
+    starts
+        Fits tried: 1, or 3 when the first ended far above the noise (``restart_chi2``) and
+        the fit started again (low orders first; from a flat guess) and kept the best.
     """
 
     return_rad: np.ndarray
@@ -89,6 +92,7 @@ class Refinement:
     scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pedestal: np.ndarray = field(default_factory=lambda: np.zeros(0))
     elapsed_s: float = 0.0
+    starts: int = 1
 
     def seen_modes(self, max_sigma_rad: float = 0.05) -> tuple[int, ...]:
         """Fitted modes whose sigma is at most ``max_sigma_rad`` (radians): what the stack saw."""
@@ -116,6 +120,11 @@ class Refiner:
         Most Levenberg–Marquardt Jacobians a fit evaluates.
     tolerance
         Converged when an accepted step lowers the cost by less than this fraction.
+    restart_chi2
+        A fit that ends with a reduced chi-square above this did not find the optimum's basin
+        (the noise gives 1): it is tried again from two other starts -- the low orders
+        (``Z2..Z11``) first with the rest held, then all; and from a flat guess -- and the best
+        of the three is kept (``None``: never).
     window_px
         Side of the central camera window fitted (pixels, at most the camera's; default 128 or
         the camera's size if smaller): the light of
@@ -136,6 +145,7 @@ class Refiner:
         modes: Sequence[int] | None = None,
         max_iterations: int = 25,
         tolerance: float = 1e-4,
+        restart_chi2: float | None = 2.0,
         window_px: int | None = None,
         device: Any = None,
     ) -> None:
@@ -173,6 +183,10 @@ class Refiner:
         self.modes = fitted
         self.max_iterations = max_iterations
         self.tolerance = float(tolerance)
+        if restart_chi2 is not None and not (math.isfinite(restart_chi2) and restart_chi2 > 1):
+            raise ValueError(f"restart_chi2 must be a number > 1 (the noise gives 1) or None, "
+                             f"got {restart_chi2!r}")
+        self.restart_chi2 = None if restart_chi2 is None else float(restart_chi2)
 
     # ------------------------------------------------------------------ the known light
     def base_field(
@@ -273,9 +287,25 @@ class Refiner:
         base = self.base_field(reflector, exc_slm_rad if exc_slm_rad is not None else
                                np.zeros(1), det_slm_rad if det_slm_rad is not None else
                                np.zeros(1), zs)
-        fit = _Fit(self, base, s, start)
+        fit = _Fit(self, base, s)
         with torch.no_grad():
-            out = fit.run()
+            out = fit.run(start, self.modes)
+            if self.restart_chi2 is not None and out.reduced_chi2 > self.restart_chi2:
+                # the start lay outside the basin of the optimum (chi2 far above the noise):
+                # the low orders first with the rest held, then all; and from a flat guess
+                tries = []
+                low = tuple(j for j in self.modes if j <= 11)
+                if low and low != self.modes:
+                    first = fit.run(start, low)
+                    tries.append(fit.run(first.return_rad, self.modes))
+                    tries[-1].evaluations += first.evaluations
+                tries.append(fit.run(np.zeros(self.n_modes), self.modes))
+                best = min([out, *tries], key=lambda f: f.reduced_chi2)
+                best.starts = 1 + len(tries)
+                best.evaluations = out.evaluations + sum(f.evaluations for f in tries)
+                best.start_rad = start.copy()
+                best.start_reduced_chi2 = out.start_reduced_chi2
+                out = best
         out.elapsed_s = time.perf_counter() - t0
         return out
 
@@ -283,7 +313,7 @@ class Refiner:
 class _Fit:
     """One Levenberg–Marquardt fit of ``(r, scale_k, pedestal_k)`` to ``K`` stacks."""
 
-    def __init__(self, refiner: Refiner, base: Any, stacks: np.ndarray, start: np.ndarray):
+    def __init__(self, refiner: Refiner, base: Any, stacks: np.ndarray):
         m = refiner.model
         self.r, self.m, self.torch = refiner, m, m.torch
         torch = self.torch
@@ -291,11 +321,7 @@ class _Fit:
         self.data = torch.as_tensor(stacks, device=base.device).to(dt)
         self.valid = (self.data < 255).to(dt)  # saturated pixels say only "at least 255"
         self.base = base
-        self.idx = [j - 1 for j in refiner.modes]
-        zern = m._zern.reshape(m.n_modes, m._n, m._n)
-        self.zern = zern
-        self.zfit = zern[self.idx]  # (F, N, N)
-        self.start = start
+        self.zern = m._zern.reshape(m.n_modes, m._n, m._n)
         self.k = stacks.shape[0]
         cam = refiner.camera
         self.ppc, self.read2 = float(cam.photons_per_count), float(cam.read_noise_counts) ** 2
@@ -343,7 +369,12 @@ class _Fit:
         mu = i * a[:, None, None, None] + b[:, None, None, None]
         return float(((self.data - mu) ** 2 * w).sum())
 
-    def run(self) -> Refinement:
+    def run(self, start: np.ndarray, modes: tuple[int, ...]) -> Refinement:
+        """Fit ``modes`` (Noll) from ``start`` (``(J,)`` radians; the others held there)."""
+        self.start = np.asarray(start, dtype=float).copy()
+        self.modes = tuple(modes)
+        self.idx = [j - 1 for j in self.modes]
+        self.zfit = self.zern[self.idx]  # (F, N, N)
         torch = self.torch
         r = self.r
         coeffs = self.start.copy()
@@ -413,7 +444,7 @@ class _Fit:
             pass
         return Refinement(
             return_rad=coeffs, start_rad=self.start.copy(), sigma_rad=sigma,
-            fitted_modes=r.modes, iterations=iterations, evaluations=evaluations,
+            fitted_modes=self.modes, iterations=iterations, evaluations=evaluations,
             reduced_chi2=chi2, start_reduced_chi2=start_chi2, stopped_by=stopped_by,
             scale=a.cpu().numpy(), pedestal=b.cpu().numpy())
 
