@@ -219,18 +219,13 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
     (SLM settle, camera exposure, 100 ms two-photon frames, 20 ms per axial move).
     """
     if method.endswith(REFINE):
-        from napari_reflao.correction import refiner_for
-
-        if getattr(corrector, "_bench_refiner", None) is None:
-            corrector._bench_refiner = refiner_for(corrector.spec.optical_params,
-                                                   corrector.n_modes)
-        corrector.refiner = corrector._bench_refiner
+        corrector.use_refinement(True)
         corrector.last_applied = None
         try:
             out = run_method(rig, corrector, method[: -len(REFINE)], row, loop_iterations,
                              search_min_gain)
         finally:
-            corrector.refiner = None
+            corrector.use_refinement(False)
         fit = None if corrector.last_applied is None else corrector.last_applied.refinement
         if fit is not None:  # the refinement of the estimate left displayed
             out["refinement"] = {"reduced_chi2": fit.reduced_chi2, "iterations": fit.iterations,

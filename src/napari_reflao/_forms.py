@@ -306,6 +306,11 @@ def correction_params() -> list[Param]:
                   help="with a network that has a variance head (the shipped ones): leave alone "
                        "a mode whose sigma exceeds this times its estimate (default 1); 0: off, "
                        "every mode applied (reflao correct --uncertainty-threshold)"),
+        Param("refine", bool, True, label="refine with the forward model",  # --refine
+              help="fit the forward model to the stacks already taken, started from the "
+                   "network's estimate (no extra frame; about a second a fit): the aberration "
+                   "a stack holds, beyond what the network reads (reflao correct --refine; "
+                   "docs/correction.md)"),
         arg_param(Corrector.apply, "detection", label="correct detection too",
                   help="Apply: also correct the detection half. The closed loop always corrects "
                        "it in mirror mode with a network that predicts it (network 1/2), so that "

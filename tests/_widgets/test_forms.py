@@ -41,6 +41,7 @@ SHARED = [
     ("correction", "method", "demo", "--method", None),
     ("correction", "watch_signal", "correct", "--watch-signal", None),
     ("correction", "uncertainty_threshold", "correct", "--uncertainty-threshold", 0),
+    ("correction", "refine", "demo", "--refine", None),
     ("centring", "half", "calibrate", "--half", None),
     ("calibration", "model", "calibrate", "--model", None),
     ("calibration", "n_modulations", "calibrate", "--modulations", None),

@@ -146,3 +146,15 @@ def test_a_fit_far_from_the_noise_starts_again_and_keeps_the_best() -> None:
     assert again.starts == 3 and again.reduced_chi2 == pytest.approx(1.0, abs=0.1)
     assert np.sqrt(np.mean((again.return_rad[1:] - truth[1:]) ** 2)) < 0.02
     assert np.array_equal(again.start_rad, start)
+
+
+def test_refinement_is_a_setting_turned_on_and_off_with_its_refiner_kept() -> None:
+    refiner = Refiner(PARAMS, n_modes=J, window_px=64)
+    corr = Corrector(object(), lambda s: {}, n_modes=J, refine=refiner)  # type: ignore[arg-type]
+    corr.use_refinement(False)
+    assert corr.refiner is None
+    corr.use_refinement(True)
+    assert corr.refiner is refiner  # the same one: built once
+    bare = Corrector(object(), lambda s: {}, n_modes=J)  # type: ignore[arg-type]
+    bare.use_refinement(True)
+    assert isinstance(bare.refiner, Refiner) and bare.refiner.n_modes == J

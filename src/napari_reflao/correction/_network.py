@@ -448,6 +448,29 @@ class Corrector:
         corr.spec = spec  # type: ignore[attr-defined]
         return corr
 
+    def use_refinement(self, on: bool = True) -> None:
+        """Turn refinement on or off (the ``refine`` setting; undo steps are kept).
+
+        On: the :attr:`refiner` given before, else one with the model's instrument
+        (:func:`~napari_reflao.correction.refiner_for` of ``spec.optical_params`` after
+        :meth:`from_model`; the default optics otherwise), built once and kept.
+        """
+        if not on:
+            if self.refiner is not None:
+                self._kept_refiner = self.refiner
+            self.refiner = None
+            return
+        if self.refiner is not None:
+            return
+        kept = getattr(self, "_kept_refiner", None)
+        if kept is None:
+            from napari_reflao.correction._refine import Refiner, refiner_for
+
+            spec = getattr(self, "spec", None)
+            kept = (Refiner(n_modes=self.n_modes) if spec is None
+                    else refiner_for(spec.optical_params, self.n_modes))
+        self.refiner = kept
+
     # ------------------------------------------------------------------ estimate
     def acquire(self, z_offsets_um: Sequence[float] | None = None) -> np.ndarray:
         """Snap one stack ``(1, P, M, M)`` or one per axial offset ``(K, P, M, M)``.
