@@ -158,3 +158,31 @@ def test_refinement_is_a_setting_turned_on_and_off_with_its_refiner_kept() -> No
     bare = Corrector(object(), lambda s: {}, n_modes=J)  # type: ignore[arg-type]
     bare.use_refinement(True)
     assert isinstance(bare.refiner, Refiner) and bare.refiner.n_modes == J
+
+
+def test_a_fit_that_does_not_explain_the_stacks_leaves_the_network_estimate() -> None:
+    """Stacks of a bead (an extended emitter the point model cannot describe): the fit ends far
+    above the noise and the corrector keeps the network's estimate whole."""
+    rng = np.random.default_rng(8)
+    fm = ForwardModel(PARAMS, Imperfections.typical(), J)
+    truth = sample_aberration(9, "recipe", 1.0, J)
+    sample = Sample(reflector="bead", det_rad=truth, bead_diameter_um=3.0)
+    guess = truth + np.r_[0.0, rng.normal(0.0, 0.2, J - 1)]
+
+    class Rig:
+        exc_rad = np.zeros(J)
+        det_rad = np.zeros(J)
+
+        def display(self, exc, det):
+            self.exc_rad = np.asarray(exc, float)
+            self.det_rad = np.asarray(det, float)
+
+        def snap_stacks(self, z_um):
+            return _stacks(fm, sample, rng)
+
+    corr = Corrector(Rig(), lambda s: {"det": np.repeat(guess[None], len(s), axis=0)},
+                     mode="guide_star", outputs=("det",), n_modes=J,
+                     refine=Refiner(PARAMS, Imperfections.typical(), J, window_px=64))
+    est = corr.estimate(corr.acquire(list(Z_UM)))
+    assert est.refinement is not None and est.refinement.reduced_chi2 > corr.refine_max_chi2
+    assert np.allclose(est.exc_rad[1:], guess[1:])

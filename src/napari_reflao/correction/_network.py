@@ -335,6 +335,10 @@ class Corrector:
         the network's estimate.
     refine_max_sigma_rad
         Largest Fisher sigma (radians) of a mode the refinement's value replaces the network's.
+    refine_max_chi2
+        A fit whose reduced chi-square stays above this (after its restarts) did not explain the
+        stacks -- a wrong basin, or a sample the model cannot describe: the network's estimate
+        is kept whole (the noise gives 1; :attr:`Estimate.refinement` still records the fit).
 
     Attributes
     ----------
@@ -357,6 +361,7 @@ class Corrector:
         uncertainty_threshold: float | None = 1.0,
         refine: bool | Refiner = False,
         refine_max_sigma_rad: float = 0.1,
+        refine_max_chi2: float = 2.0,
     ) -> None:
         if uncertainty_threshold is not None and not (
             math.isfinite(uncertainty_threshold) and uncertainty_threshold >= 0
@@ -390,6 +395,10 @@ class Corrector:
             raise ValueError(f"refine_max_sigma_rad must be a number > 0, got "
                              f"{refine_max_sigma_rad!r}")
         self.refine_max_sigma_rad = float(refine_max_sigma_rad)
+        if not (math.isfinite(refine_max_chi2) and refine_max_chi2 >= 1):
+            raise ValueError(f"refine_max_chi2 must be a number >= 1 (the noise gives 1), got "
+                             f"{refine_max_chi2!r}")
+        self.refine_max_chi2 = float(refine_max_chi2)
         self.refiner: Refiner | None = None
         if refine is True:
             from napari_reflao.correction._refine import Refiner
@@ -578,7 +587,8 @@ class Corrector:
         fit = self.refiner.refine(stacks, start, reflector=reflector, exc_slm_rad=exc_shown,
                                   det_slm_rad=det_shown, z_offsets_um=z)
         seen = np.zeros(n, dtype=bool)
-        seen[[j - 1 for j in fit.seen_modes(self.refine_max_sigma_rad)]] = True
+        if fit.reduced_chi2 <= self.refine_max_chi2:  # else the fit did not explain the stacks
+            seen[[j - 1 for j in fit.seen_modes(self.refine_max_sigma_rad)]] = True
         delta = np.where(seen, fit.return_rad - start, 0.0)
         exc_sigma = None if est.exc_sigma_rad is None else est.exc_sigma_rad.copy()
         det_sigma = None if est.det_sigma_rad is None else est.det_sigma_rad.copy()
