@@ -66,10 +66,16 @@ def test_the_guide_star_demo_takes_the_hybrid_past_the_network_and_counts_its_fr
     d = json.loads(capsys.readouterr().out)
     assert d["method"] == "hybrid" and d["searched"] == list(range(4, 22))
     assert d["two_photon_after"] > max(0.8, alone.two_photon_after)
-    assert d["meets_target"] and d["target_frames"] is None  # issue 15 caps no frames
+    # refined (the default), within the mirror's 45 frames (issue 25)
+    assert d["refined"] and d["target_frames"] == 45
+    assert d["meets_target"] and d["frames_total"] <= 45
     # the loop's stacks (3 planes x 3 offsets an update) and its checks, then the search
     assert d["frames_used"] % 9 == 0 and d["two_photon_frames"] > 0
     assert d["frames_total"] == d["frames_used"] + d["two_photon_frames"]
+    # the network alone: no frame cap (issue 15)
+    assert main(["demo", "--guide-star", "--no-refine", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert not d["refined"] and d["target_frames"] is None and d["frames_total"] > 45
 
 
 @pytest.fixture(scope="module")

@@ -107,11 +107,11 @@ class DemoResult:
 
     @property
     def target_frames(self) -> int | None:
-        """The most frames the target allows: 45 on a mirror (issue 16), else ``None``.
-
-        Guide stars have no frame cap: issue 15 asks for the signal at every strength.
+        """The most frames the target allows: 45 on a mirror (issue 16) and, refined, on guide
+        stars too (issue 25); ``None`` for guide stars with the network alone (issue 15 asks
+        for the signal at every strength, with no cap).
         """
-        return TARGET_FRAMES if self.mode == "mirror" else None
+        return TARGET_FRAMES if self.mode == "mirror" or self.refined else None
 
     @property
     def meets_target(self) -> bool:
@@ -210,8 +210,9 @@ def run_demo(
         odd ones (``left_alone``). ``"hybrid"`` (needs the two-photon detector): in mirror mode
         :func:`~napari_reflao.correction.hybrid_correct` with its defaults (one stack per
         network shot, the odd modes searched on two-photon frames, <= 45 frames); for guide
-        stars :func:`~napari_reflao.correction.loop_and_search` with its defaults (a watched
-        loop of up to 3 updates from the stacks at ``z_offsets_um``, then Z4-Z21 searched).
+        stars :func:`~napari_reflao.correction.loop_and_search` (a watched loop of network
+        updates from the stacks at ``z_offsets_um``, then Z4-Z21 searched; refined: within 45
+        frames in all, else up to 3 updates and 3 rounds).
         ``"auto"`` (default): the best on the benchmark for the hardware present
         (:func:`choose_method`; what ``reflao demo`` and the widget run).
     refine
@@ -265,8 +266,11 @@ def run_demo(
         counted = mic.counts
         searched: list[int] = []
         if chosen == "hybrid" and guide_star:
+            # refined, two network updates and the search fit in the mirror's 45 frames and
+            # reach >= 0.89 up to 2 rad (docs/correction.md); the network alone needs ~93
             hybrid = loop_and_search(corrector, TwoPhotonSignal(mic),
-                                     z_offsets_um=list(z_offsets_um) if z_offsets_um else None)
+                                     z_offsets_um=list(z_offsets_um) if z_offsets_um else None,
+                                     max_frames=TARGET_FRAMES if refine else None)
             searched = list(hybrid.search_modes)
         elif chosen == "hybrid":
             hybrid = hybrid_correct(corrector, TwoPhotonSignal(mic))

@@ -160,8 +160,8 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                         "the forward model to the stacks already taken (no extra frame; "
                         "default on; docs/correction.md)")
     p.add_argument("--max-frames", type=int_at_least(10), default=None, metavar="F",
-                   help="--method hybrid: camera and two-photon frames in all (default 45 on a "
-                        "mirror, no cap with --guide-star: about 27 camera + 65 two-photon)")
+                   help="--method hybrid: camera and two-photon frames in all (default 45; "
+                        "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon)")
     p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
                    help="--method hybrid: the search (default curvature: N+2 frames a round "
                         "with a calibrated curvature)")
@@ -413,8 +413,9 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                     corr, signal, loop_iterations=args.closed_loop or 3,
                     z_offsets_um=(-2.0, 0.0, 2.0) if args.z_offsets_um is None
                     else args.z_offsets_um or None,
-                    search=args.search, max_frames=args.max_frames, rounds=rounds,
-                    min_gain=args.min_gain)
+                    search=args.search, rounds=rounds, min_gain=args.min_gain,
+                    max_frames=args.max_frames if args.max_frames is not None
+                    else 45 if refine else None)
                 assert hyb.loop is not None
                 out.update(iterations=hyb.loop.iterations, stopped_by=hyb.loop.stopped_by,
                            signal_history=hyb.loop.signal_history)
