@@ -156,7 +156,7 @@ def main() -> None:
                       flush=True)
     report = {
         "benchmark": "forward",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": machine(),
         "results": results,
     }

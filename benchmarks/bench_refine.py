@@ -2,7 +2,8 @@
 
 Usage::
 
-    python benchmarks/bench_refine.py [--repeats 5] [--threads 2] [--json benchmarks/results/refine.json]
+    python benchmarks/bench_refine.py [--repeats 5] [--threads 2]
+        [--json benchmarks/results/refine.json]
 
 Guide star (point, the return aberration in the pupil) and mirror (a twice-crossed pupil-plane
 sample), 28 modes, the default optics (128 px pupil grid, 192 px cameras, fitted on the central

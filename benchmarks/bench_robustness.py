@@ -82,8 +82,9 @@ Methods, each from a flat SLM:
     watched loop, then what is left for the search), the hybrid's budget (issue 25).
 ``<method>+refine``
     ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search``,
-    ``loop_search_45`` or ``hybrid`` with every estimate refined: the forward model fitted to the stacks the method took,
-    started from the network (``Corrector(refine=...)``, issue 25); the same frames.
+    ``loop_search_45`` or ``hybrid`` with every estimate refined: the forward model fitted
+    to the stacks the method took, started from the network (``Corrector(refine=...)``,
+    issue 25); the same frames.
 
 Figures of merit, from the bench's true optics (:class:`napari_reflao.truth.BenchTruth`): the
 two-photon signal of a fluorescent plane relative to diffraction limited (tilt-invariant; what

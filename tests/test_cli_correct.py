@@ -141,7 +141,8 @@ def test_a_correction_the_stacks_say_made_things_worse_is_reported(
     untrained_network2, monkeypatch, capsys
 ):
     _growing_predictions(monkeypatch)
-    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--sample-scale", "0", "--json"]
+    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--sample-scale", "0",
+            "--json"]
     assert main(argv) == 0
     captured = capsys.readouterr()
     out = json.loads(captured.out)
@@ -187,7 +188,8 @@ def test_a_correction_that_helps_is_kept_without_warnings(untrained_network2, mo
         return {"exc": c, "det": c.copy()}
 
     monkeypatch.setattr(napari_reflao.network, "predict", predict)
-    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--revert-if-worse", "--json"]
+    argv = ["correct", "--no-refine", "--model", str(untrained_network2), "--revert-if-worse",
+            "--json"]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["predicted_residual_before_rad"] == pytest.approx(0.3)

@@ -107,9 +107,10 @@ class DemoResult:
 
     @property
     def target_frames(self) -> int | None:
-        """The most frames the target allows: 45 on a mirror (issue 16) and, refined, on guide
-        stars too (issue 25); ``None`` for guide stars with the network alone (issue 15 asks
-        for the signal at every strength, with no cap).
+        """The most frames the target allows (``None``: no cap).
+
+        45 on a mirror (issue 16) and, refined, on guide stars too (issue 25); no cap for guide
+        stars with the network alone (issue 15 asks for the signal at every strength).
         """
         return TARGET_FRAMES if self.mode == "mirror" or self.refined else None
 

@@ -7,8 +7,8 @@ import pytest
 
 pytest.importorskip("torch")
 
-from napari_reflao.correction import Corrector, Refiner  # noqa: E402
-from napari_reflao.optics import (  # noqa: E402
+from napari_reflao.correction import Corrector, Refiner
+from napari_reflao.optics import (
     CameraModel,
     ForwardModel,
     Imperfections,
@@ -16,7 +16,7 @@ from napari_reflao.optics import (  # noqa: E402
     Sample,
     parity_vector,
 )
-from napari_reflao.optics.spectra import sample_aberration  # noqa: E402
+from napari_reflao.optics.spectra import sample_aberration
 
 J = 15
 PARAMS = OpticalParams(pupil_size_px=64, camera_size_px=96)

@@ -24,6 +24,7 @@ from napari_reflao.cli._common import (
 )
 from napari_reflao.network.spec import DEFAULT_MODELS
 
+
 def _add_config_option(p: Any) -> None:
     p.add_argument("--config", default=None, metavar="CFG",
                    help="Micro-Manager config (default mm_config/reflao_sim.cfg)")
