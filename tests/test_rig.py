@@ -197,3 +197,55 @@ def test_a_failed_action_leaves_the_slm_as_it_was(rig):
     np.testing.assert_array_equal(rig.core.getSLMImage(rig.microscope.slm), frame)
     np.testing.assert_array_equal(rig.exc_rad, exc)
     assert rig.history == ("display",)
+
+
+def test_the_calibration_is_kept_per_config_and_comes_back_with_it(tmp_path):
+    from pymmcore_plus.experimental.unicore import UniMMCore
+
+    def fresh_rig():
+        rig = rig_for(UniMMCore())
+        rig.calibration_dir = tmp_path / "calibration"
+        rig.load_config(SIM_CFG)
+        return rig
+
+    rig = fresh_rig()
+    assert rig.calibration_note == "" and rig.correspondence is None
+    with rig.step("Centre the exc half") as scope:  # what a centring leaves
+        scope.core.setProperty(scope.slm, "ExcCentreX_px", 473.5)
+        scope.core.setProperty(scope.slm, "ExcCentreY_px", 552.0)
+        scope.display(None, None)
+    matrix = np.diag([(-1.0) ** (j % 2) for j in range(28)])
+    rig.set_correspondence(matrix)
+    rig.core.unloadAllDevices()
+
+    again = fresh_rig()  # a restart: a new core, the same config
+    slm = again.microscope.slm
+    assert float(again.core.getProperty(slm, "ExcCentreX_px")) == 473.5
+    assert float(again.core.getProperty(slm, "ExcCentreY_px")) == 552.0
+    assert again.microscope.layout.exc.centre_x_px == 473.5  # drawn with it
+    np.testing.assert_array_equal(again.correspondence, matrix)
+    assert "restored" in again.calibration_note and "matrix" in again.calibration_note
+    assert again.undo() is None  # restoring is no step to undo
+    again.core.unloadAllDevices()
+
+    script = rig_for(UniMMCore())  # a script's rig saves and restores nothing
+    script.load_config(SIM_CFG)
+    assert float(script.core.getProperty(script.microscope.slm, "ExcCentreX_px")) == 480.0
+    assert script.correspondence is None
+    script.core.unloadAllDevices()
+
+
+def test_a_damaged_saved_calibration_is_named_and_the_config_loads_without_it(tmp_path):
+    from pymmcore_plus.experimental.unicore import UniMMCore
+
+    from napari_reflao.rig import calibration_file
+
+    folder = tmp_path / "calibration"
+    folder.mkdir()
+    calibration_file(folder, SIM_CFG).write_text("{not json")
+    rig = rig_for(UniMMCore())
+    rig.calibration_dir = folder
+    rig.load_config(SIM_CFG)
+    assert "could not be used" in rig.calibration_note and "calibrate again" in rig.calibration_note
+    assert float(rig.core.getProperty(rig.microscope.slm, "ExcCentreX_px")) == 480.0
+    rig.core.unloadAllDevices()

@@ -27,6 +27,13 @@ exactly as long. It is Qt-free; the widgets in ``napari_reflao._widgets`` are th
   on the GUI thread uses :meth:`hold` with a short wait, so that it never freezes the GUI
   behind a long task.
 
+- **Calibration per config.** With :attr:`Rig.calibration_dir` set (the widgets set it), the
+  SLM's calibration (pupil centres, radii, rotation, flip, 2 pi grey level: its geometry
+  properties) and the correspondence matrix are saved per config file whenever they change
+  (:meth:`Rig.save_calibration`), and put back when that config is loaded again
+  (:attr:`Rig.calibration_note` says from when and where). Scripts leave it ``None``: nothing is
+  saved or restored behind their back.
+
 - **Long acquisitions.** :class:`LockedAcquisition` is the microscope for
   ``iter_generate(backend="devices", acquisition=...)``: it takes the lock per chunk of samples,
   not for the whole run, so that a live view or an SLM edit gets the devices between chunks.
@@ -38,7 +45,11 @@ thread itself (``superqt.utils.ensure_main_thread``).
 from __future__ import annotations
 
 import contextlib
+import datetime
+import hashlib
 import itertools
+import json
+import logging
 import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,7 +58,7 @@ import numpy as np
 from psygnal import Signal
 
 from napari_reflao.acquisition import Microscope
-from napari_reflao.devices import bench_of, load_config
+from napari_reflao.devices import GEOMETRY_PROPERTIES, bench_of, load_config
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Iterator
@@ -65,6 +76,17 @@ __all__ = [
 
 DEFAULT_MODES = 28
 _ATTR = "_napari_reflao_rig"
+logger = logging.getLogger(__name__)
+
+
+def calibration_file(folder: str | Path, config: str | Path) -> Path:
+    """Where the calibration of the rig that ``config`` describes is kept in ``folder``.
+
+    One JSON file per config file (its resolved path), named after it.
+    """
+    resolved = str(Path(config).expanduser().resolve())
+    key = hashlib.sha256(resolved.encode()).hexdigest()[:12]
+    return Path(folder) / f"{Path(config).stem}-{key}.json"
 
 
 class NoMicroscopeError(ValueError):
@@ -102,7 +124,13 @@ class Rig:
         The config file loaded through :meth:`load_config`, or ``None``.
     last_dataset, last_model, correspondence
         The latest dataset store path, trained model path and correspondence matrix ``(J, J)``
-        produced by a widget (defaults for the next one), or ``None``.
+        produced by a widget (defaults for the next one), or ``None``. The matrix belongs to
+        the rig: a new config replaces it (with the one saved for that config, or ``None``).
+    calibration_dir
+        Folder of the calibrations saved per config (:meth:`save_calibration`); ``None``
+        (default): none saved, none restored.
+    calibration_note
+        What the last config load restored of a saved calibration ("" when nothing).
     """
 
     microscope_changed = Signal()
@@ -126,6 +154,9 @@ class Rig:
         self.last_dataset: str | None = None
         self.last_model: str | None = None
         self.correspondence: np.ndarray | None = None
+        self.calibration_dir: Path | None = None
+        self.calibration_note = ""
+        self._saved_calibration: dict[str, Any] | None = None  # as last written or read
         self._notices = itertools.count(1)  # systemConfigurationLoaded notifications, numbered
         self._last_notice = 0
         self._built_for = 0  # the last notice the current microscope accounts for
@@ -213,6 +244,7 @@ class Rig:
     def _rebuild(self) -> Microscope | None:
         with self.lock:
             self._built_for = self._last_notice
+            self._restore_calibration()
             try:
                 scope: Microscope | None = Microscope(self.core, n_modes=self.n_modes)
             except Exception as e:  # no SLM / camera: not an error until someone needs it
@@ -224,7 +256,96 @@ class Rig:
         self.microscope_changed.emit()
         self.slm_changed.emit(self.exc_rad, self.det_rad)  # a new microscope shows a flat frame
         self.history_changed.emit()  # and has nothing to undo
+        self.correspondence_ready.emit(self.correspondence)  # this rig's, or None
         return scope
+
+    # ------------------------------------------------------------------ calibration
+    def _config_file(self) -> str | None:
+        path = self.config_path
+        if path is None:
+            with contextlib.suppress(Exception):
+                path = self.core.systemConfigurationFile() or None
+        return path
+
+    def _calibration(self) -> dict[str, Any] | None:
+        """The calibration the devices hold now (geometry, matrix), or ``None`` without an SLM."""
+        slm = self.core.getSLMDevice()
+        if not slm:
+            return None
+        geometry = {name: str(self.core.getProperty(slm, name)) for name in GEOMETRY_PROPERTIES
+                    if self.core.hasProperty(slm, name)}
+        matrix = None if self.correspondence is None else np.asarray(
+            self.correspondence, float).tolist()
+        return {"geometry": geometry, "correspondence": matrix}
+
+    def save_calibration(self) -> Path | None:
+        """Save the SLM's calibration and the correspondence matrix for the loaded config.
+
+        Written to :func:`calibration_file` in :attr:`calibration_dir` when it changed since it
+        was last saved or restored. ``None`` (nothing written) without a folder, a config
+        file or an SLM, or when nothing changed.
+        """
+        config = self._config_file()
+        if self.calibration_dir is None or config is None:
+            return None
+        now = self._calibration()
+        if now is None or now == self._saved_calibration:
+            return None
+        path = calibration_file(self.calibration_dir, config)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record = {"config": str(Path(config).resolve()),
+                  "saved": datetime.datetime.now().isoformat(timespec="seconds"), **now}
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(record, indent=1))
+        tmp.replace(path)  # never a torn file
+        self._saved_calibration = now
+        return path
+
+    def set_correspondence(self, matrix: np.ndarray | None) -> None:
+        """Use ``matrix`` (``(J, J)``) as this rig's correspondence matrix; saved, announced."""
+        self.correspondence = None if matrix is None else np.asarray(matrix, float)
+        self._autosave()
+        self.correspondence_ready.emit(self.correspondence)
+
+    def _autosave(self) -> None:
+        try:
+            self.save_calibration()
+        except OSError as e:  # a full disk must not fail the action that changed it
+            logger.warning("the calibration could not be saved: %s", e)
+
+    def _restore_calibration(self) -> None:
+        """Put back the calibration saved for the config just loaded (before the microscope)."""
+        self.correspondence = None  # the old rig's
+        self.calibration_note = ""
+        self._saved_calibration = None
+        config = self._config_file()
+        slm = self.core.getSLMDevice()
+        if self.calibration_dir is None or config is None or not slm:
+            return
+        path = calibration_file(self.calibration_dir, config)
+        if not path.is_file():
+            return
+        try:
+            record = json.loads(path.read_text())
+            for name, value in record.get("geometry", {}).items():
+                if name in GEOMETRY_PROPERTIES and self.core.hasProperty(slm, name):
+                    self.core.setProperty(slm, name, value)
+            matrix = record.get("correspondence")
+            if matrix is not None:
+                m = np.asarray(matrix, float)
+                if m.ndim != 2 or m.shape[0] != m.shape[1] or not np.isfinite(m).all():
+                    raise ValueError(f"the correspondence matrix is not square: {m.shape}")
+                self.correspondence = m
+        except Exception as e:  # a damaged file: say so, load the config without it
+            self.calibration_note = (f"the saved calibration {path} could not be used ({e}); "
+                                     "calibrate again (it is then saved anew)")
+            logger.warning("%s", self.calibration_note)
+            return
+        self._saved_calibration = self._calibration()
+        what = "pupil geometry" + (" and correspondence matrix"
+                                   if self.correspondence is not None else "")
+        self.calibration_note = (f"{what} restored from the calibration saved "
+                                 f"{record.get('saved', '?')} ({path.name})")
 
     def _set_microscope(self, scope: Microscope | None) -> None:
         """Use ``scope`` from now on, relaying its signal instead of the previous one's."""
@@ -232,10 +353,12 @@ class Rig:
         if old is not None:
             old.slm_changed.disconnect(self._relay_slm)
             old.history_changed.disconnect(self.history_changed.emit)
+            old.history_changed.disconnect(self._autosave)
         self._microscope = scope
         if scope is not None:
             scope.slm_changed.connect(self._relay_slm)
             scope.history_changed.connect(self.history_changed.emit)
+            scope.history_changed.connect(self._autosave)  # a centring, a centre typed, undo
 
     def _relay_slm(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
         self.slm_changed.emit(exc_rad, det_rad)

@@ -16,9 +16,9 @@ from qtpy.QtWidgets import QSizePolicy, QVBoxLayout, QWidget
 
 from napari_reflao._widgets._common import connect_core, default_core
 from napari_reflao._widgets._docking import follow_dock
-from napari_reflao._widgets._form import Form, align_labels, button, row
+from napari_reflao._widgets._form import Form, align_labels, button, reset_progress, row
 from napari_reflao._widgets._micromanager import keep_roles_announced
-from napari_reflao._widgets._tasks import TaskRunner, show_failure
+from napari_reflao._widgets._tasks import TaskRunner, describe_error, show_failure
 from napari_reflao.rig import rig_for
 
 if TYPE_CHECKING:
@@ -26,17 +26,32 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     import napari
-    from magicgui.widgets import PushButton
+    from magicgui.widgets import ProgressBar, PushButton
     from magicgui.widgets.bases import ValueWidget, Widget
+    from qtpy.QtWidgets import QLabel
 
     from napari_reflao._forms import Param
+    from napari_reflao._widgets._tasks import Task
 
-__all__ = ["GUI_WAIT_S", "ReflaoWidget", "ResumableWidget"]
+__all__ = ["GUI_WAIT_S", "ReflaoWidget", "ResumableWidget", "calibration_folder"]
 
 GUI_WAIT_S = 2.0
 """How long a control on the GUI thread waits for the devices (:meth:`Rig.hold
 <napari_reflao.rig.Rig.hold>`) before it says they are busy, rather than freezing the GUI
 behind a correction or calibration that holds them."""
+
+
+def calibration_folder() -> Path:
+    """Where the widgets keep each config's SLM calibration and correspondence matrix.
+
+    ``napari_reflao.calibration`` in magicgui's user cache folder, beside the remembered form
+    values (``~/.cache/magicgui`` on Linux; see :class:`~napari_reflao.rig.Rig`).
+    """
+    from pathlib import Path
+
+    from magicgui._util import user_cache_dir
+
+    return Path(user_cache_dir()) / "napari_reflao.calibration"
 
 
 class ReflaoWidget(QWidget):  # type: ignore[misc]
@@ -72,6 +87,8 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         self.viewer = napari_viewer
         self.core = mmcore if mmcore is not None else default_core()
         self.rig = rig_for(self.core)
+        if self.rig.calibration_dir is None:  # the GUI keeps each config's calibration
+            self.rig.calibration_dir = calibration_folder()
         keep_roles_announced(self.core)  # for napari-micromanager's exposure box on this core
         self.runner = TaskRunner(self, busy_changed=self._on_busy)
         self.gui: Container[Widget] = Container(labels=False)
@@ -216,6 +233,57 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
 
     def _on_busy(self, busy: bool) -> None:
         """A task started (``True``) or ended: override to enable / disable controls."""
+
+    def run_task(
+        self,
+        name: str,
+        body: Callable[[Task], Any],
+        *,
+        status: QLabel | None = None,
+        working: str = "",
+        bar: ProgressBar | None = None,
+        slm_step: bool = False,
+        on_done: Callable[[Any], None] | None = None,
+        on_progress: Callable[[Any], None] | None = None,
+        after_failure: Callable[[], None] | None = None,
+    ) -> bool:
+        """Start a task whose status line and progress bar end saying what became of it.
+
+        ``status`` reads ``working`` while it runs; after a failure ``"<name> failed: <cause>"``
+        (also a notification), after a cancel ``"<name> cancelled"`` (``slm_step``: the task
+        was one :meth:`Rig.step <napari_reflao.rig.Rig.step>`, so both add that the SLM shows
+        again what it showed before); ``bar`` then goes back to idle (after a success it keeps
+        what it reached).
+        ``on_done(result)`` writes the status of a success; ``after_failure()`` runs after a
+        failure or a cancel. False when another task runs.
+        """
+        import html
+
+        restored = "; the SLM shows what it showed before" if slm_step else ""
+
+        def failed(exc: BaseException) -> None:
+            show_failure(name, exc)
+            if status is not None:
+                status.setText(f"<b>{html.escape(name)} failed</b>{restored}: "
+                               f"{html.escape(describe_error(exc))}")
+            ended_badly()
+
+        def cancelled() -> None:
+            if status is not None:
+                status.setText(f"<b>{html.escape(name)} cancelled</b>{restored}.")
+            ended_badly()
+
+        def ended_badly() -> None:
+            if bar is not None:
+                reset_progress(bar)
+            if after_failure is not None:
+                after_failure()
+
+        started = self.runner.start(name, body, on_progress=on_progress, on_done=on_done,
+                                    on_error=failed, on_cancelled=cancelled)
+        if started and status is not None and working:
+            status.setText(working)
+        return started
 
 
 class ResumableWidget(ReflaoWidget):

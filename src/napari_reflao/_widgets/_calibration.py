@@ -12,7 +12,7 @@ from magicgui.widgets import FloatSpinBox, Label
 from napari_reflao._forms import Param, calibration_params, centring_params
 from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import gui_slot, status_label
-from napari_reflao._widgets._form import button, progress_bar, set_progress
+from napari_reflao._widgets._form import busy_progress, button, progress_bar, set_progress
 from napari_reflao._widgets._plots import HeatmapCanvas
 
 if TYPE_CHECKING:
@@ -38,7 +38,9 @@ class CalibrationWidget(ReflaoWidget):
     excitation modulations on a mirror and reads them with a detection network (Network 3):
     the least-squares matrix ``d = M e`` is drawn as a heatmap (an inverting reflector gives
     ``diag((-1)^m)``) and becomes the Correction widget's guide-star mapping. Both run on the
-    rig's microscope and hold the rig's lock for their whole length.
+    rig's microscope as one step each (:meth:`Rig.step <napari_reflao.rig.Rig.step>`): a cancel
+    or a failure shows again what the SLM showed before (both halves and the pupil centres),
+    and the Correction widget's *Revert* undoes them; so does it a centre typed in.
     """
 
     def _build(self) -> None:
@@ -52,7 +54,7 @@ class CalibrationWidget(ReflaoWidget):
         for k, w in enumerate((self.centre_x, self.centre_y)):
             w.native.setKeyboardTracking(False)
             self.bind(w, "Setting the pupil centre",
-                      cast("Callable[[Any], Any]", lambda v, k=k: self._set_centre(k, v)),
+                      cast("Callable[[Any], Any]", lambda v, k=k: self._type_centre(k, v)),
                       cast("Callable[[], Any]", lambda k=k: self._centre()[k]))
         self.centre_button = button("Centre", self.centre)
         self.centring_status = status_label()
@@ -86,6 +88,19 @@ class CalibrationWidget(ReflaoWidget):
     # ------------------------------------------------------------------ state
     @gui_slot
     def _refresh(self) -> None:
+        """A config was loaded or unloaded: this rig's centres, matrix, and what was restored."""
+        if self.rig.correspondence is not self.matrix:  # the matrix belongs to the rig
+            self.matrix = self.rig.correspondence
+            if self.matrix is None:
+                self.heatmap.show_matrix(None)
+                self.matrix_status.setText("")
+            else:
+                self._show_matrix(self.matrix, "restored with the config's calibration")
+        scope = self.rig.microscope
+        if scope is not None:
+            note = self.rig.calibration_note
+            self.centring_status.setText(f"SLM {scope.slm}: " + (
+                f"{note}" if note else "ready to centre (no saved calibration for this config)"))
         self._show_centre()
         self._on_busy(self.runner.is_busy)
 
@@ -93,6 +108,7 @@ class CalibrationWidget(ReflaoWidget):
         ok = self.rig.microscope is not None
         for w in (self.centre_button, self.measure_button, self.centre_x, self.centre_y):
             w.enabled = ok and not busy
+            w.tooltip = None if ok else "load a config in the Microscope widget first"
         self.cancel_button.enabled = busy
 
     def _centre_props(self) -> tuple[str, str]:
@@ -103,8 +119,6 @@ class CalibrationWidget(ReflaoWidget):
         if scope is None:
             self.centring_status.setText(f"no microscope: {self.rig.problem}")
             return
-        if self.centring_status.text().startswith("no microscope"):  # a config was loaded
-            self.centring_status.setText(f"SLM {scope.slm}: ready to centre")
         for w, v, prop in zip((self.centre_x, self.centre_y), self._centre(),
                               self._centre_props(), strict=True):
             if self.core.hasPropertyLimits(scope.slm, prop):  # the device's limits
@@ -117,7 +131,11 @@ class CalibrationWidget(ReflaoWidget):
     def _on_property(self, device: str, prop: str, value: Any) -> None:
         scope = self.rig.microscope
         if scope is not None and device == scope.slm and prop in self._centre_props():
-            self._show_centre()
+            # later, not inside the emission: a Python device emits while it holds its lock
+            # (a centre typed in here sets it on this thread) and _show_centre asks it again
+            from qtpy.QtCore import QTimer
+
+            QTimer.singleShot(0, self._show_centre)
 
     @gui_slot
     def _on_model_ready(self, path: str) -> None:
@@ -135,6 +153,11 @@ class CalibrationWidget(ReflaoWidget):
     def _set_centre(self, axis: int, value: float) -> None:
         self.core.setProperty(self.rig.require_microscope().slm, self._centre_props()[axis], value)
 
+    def _type_centre(self, axis: int, value: float) -> None:
+        """A centre typed in: one step (undone by the Correction widget's *Revert*)."""
+        with self.rig.step(f"pupil centre {'xy'[axis]} = {value:g} px"):
+            self._set_centre(axis, value)
+
     # ------------------------------------------------------------------ centring
     def centre(self) -> None:
         """Centre the chosen half on the pupil (worker thread)."""
@@ -146,14 +169,13 @@ class CalibrationWidget(ReflaoWidget):
         rig = self.rig
 
         def body(task: Task) -> Any:
-            with rig.lock:
-                return centre_slm_half(rig.require_microscope(), half,
-                                       progress=_reporter(task), **kwargs)
+            with rig.step(f"Centre the {half} half") as scope:
+                return centre_slm_half(scope, half, progress=_reporter(task), **kwargs)
 
-        self.progress.native.setRange(0, 0)  # busy until the first stack says how many come
-        self.centring_status.setText(f"centring the {HALVES[half]} half …")
-        self.runner.start(f"Centring the {half} SLM half", body, on_progress=self._progress,
-                          on_done=self._centred)
+        if self.run_task(f"Centring the {half} SLM half", body, status=self.centring_status,
+                         working=f"centring the {HALVES[half]} half …", bar=self.progress,
+                         slm_step=True, on_progress=self._progress, on_done=self._centred):
+            busy_progress(self.progress)  # until the first stack says how many come
 
     def _progress(self, item: tuple[int, int]) -> None:  # (done, total)
         set_progress(self.progress, *item)
@@ -192,23 +214,23 @@ class CalibrationWidget(ReflaoWidget):
             def predict_det(stacks: np.ndarray) -> np.ndarray:
                 return np.asarray(predict(net, spec, stacks)["det"])
 
-            with rig.lock:
+            with rig.step("Measure the correspondence matrix") as scope:
                 m, _exc, _det = measure_correspondence(
-                    rig.require_microscope(), predict_det, k, n_modes=spec.n_modes, scale=scale,
+                    scope, predict_det, k, n_modes=spec.n_modes, scale=scale,
                     seed=seed, progress=_reporter(task),
                 )
             return m
 
-        set_progress(self.progress, 0, k)
-        self.matrix_status.setText(f"displaying {k} excitation modulations …")
-        self.runner.start("Correspondence matrix", body, on_progress=self._progress,
-                          on_done=lambda m: self.set_matrix(m, f"measured ({k} modulations)"))
+        if self.run_task("Correspondence matrix", body, status=self.matrix_status,
+                         working=f"displaying {k} excitation modulations …", bar=self.progress,
+                         slm_step=True, on_progress=self._progress,
+                         on_done=lambda m: self.set_matrix(m, f"measured ({k} modulations)")):
+            set_progress(self.progress, 0, k)
 
     def set_matrix(self, matrix: np.ndarray, origin: str = "") -> None:
         """Show a correspondence matrix and hand it to the Correction widget."""
         self.matrix = np.asarray(matrix, float)
-        self.rig.correspondence = self.matrix
-        self.rig.correspondence_ready.emit(self.matrix)
+        self.rig.set_correspondence(self.matrix)  # saved with the config's calibration
         self._show_matrix(self.matrix, origin)
 
     def _show_matrix(self, matrix: np.ndarray, origin: str) -> None:

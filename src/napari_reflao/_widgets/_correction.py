@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
@@ -24,6 +25,7 @@ from napari_reflao._widgets._common import (
     wrap_path,
 )
 from napari_reflao._widgets._focus_stack import show_stack
+from napari_reflao._widgets._form import progress_bar, set_progress
 from napari_reflao._widgets._plots import BarCanvas
 from napari_reflao._widgets._slm import COEFFICIENT_FILTER, show_phase_pair
 from napari_reflao._widgets._tasks import show_failure
@@ -36,6 +38,8 @@ if TYPE_CHECKING:
     from napari_reflao.truth import BenchTruth, FocusTruth
 
 __all__ = ["SNAP", "CorrectionWidget", "focus_stack_of", "is_focus_stack"]
+
+logger = logging.getLogger(__name__)
 
 
 def _modes(modes: Any) -> str:
@@ -129,8 +133,12 @@ class CorrectionWidget(ReflaoWidget):
         self.correct_button, self.loop_button, self.cancel_button = self.buttons(
             ("Correct", self.correct), ("Closed loop", self.closed_loop),
             ("Cancel", self.runner.cancel))
+        self.revert_button.tooltip = "nothing to undo"
         self.save_button, self.load_button, _ = self.file_buttons(
             self.params, "the prediction", self.save, self.load)
+        self.progress = progress_bar()
+        """Progress of Correct (frames taken) and Closed loop (updates)."""
+        self.add(self.progress)
 
         self.bars = BarCanvas(self, "predicted aberration")
         self.bars.setMinimumWidth(0)
@@ -155,6 +163,7 @@ class CorrectionWidget(ReflaoWidget):
         self.source.changed.connect(lambda *_: self._on_busy(self.runner.is_busy))
         self.connect_signal(self.rig.model_ready, self._on_model_ready)
         self.connect_signal(self.rig.microscope_changed, self._on_microscope)
+        self.connect_signal(self.rig.history_changed, self._on_history)
         if self.viewer is not None:  # the layer choices follow the layer list
             events = self.viewer.layers.events
             for signal in (events.inserted, events.removed, events.moved, events.changed):
@@ -187,7 +196,27 @@ class CorrectionWidget(ReflaoWidget):
 
     @gui_slot
     def _on_microscope(self) -> None:
-        self._cache.pop(False, None)  # a new core state: forget the undo steps
+        self._cache.pop(False, None)  # a new core state: forget the microscope's corrector
+        self.clear_results()  # they belonged to the old rig
+        self._on_busy(self.runner.is_busy)
+
+    def clear_results(self) -> None:
+        """Forget and clear what the last actions showed: estimate, table, bars, layers."""
+        self.estimate = self.loop_result = self.correction_result = None
+        self.before = self.after = None
+        self.metrics.clearContents()
+        self.bars.show_coefficients({}, title="predicted aberration")
+        if self.viewer is not None:
+            for name in (*PREDICTION_LAYERS, *FOCUS_LAYERS):
+                if name in self.viewer.layers:
+                    self.viewer.layers.remove(name)
+        scope = self.rig.microscope
+        self.status.setText("" if scope is not None else
+                            f"no microscope: {self.rig.problem}. Load a config in the "
+                            "Microscope widget, or predict from a focus-stack layer")
+
+    @gui_slot
+    def _on_history(self) -> None:
         self._on_busy(self.runner.is_busy)
 
     def _on_busy(self, busy: bool) -> None:
@@ -197,7 +226,10 @@ class CorrectionWidget(ReflaoWidget):
         for b in (self.loop_button, self.correct_button):
             b.enabled = ok and not busy
         self.apply_button.enabled = ok and not busy and self.estimate is not None
-        self.revert_button.enabled = ok and not busy and self._corrector is not None
+        history = self.rig.history
+        self.revert_button.enabled = ok and not busy and bool(history)
+        self.revert_button.tooltip = (f"undo the last action: {history[-1]}" if history
+                                      else "nothing to undo")
         self.cancel_button.enabled = busy
 
     # ------------------------------------------------------------------ corrector
@@ -247,7 +279,12 @@ class CorrectionWidget(ReflaoWidget):
             return None
         if self._truth is None or self._truth.bench is not bench:
             self._truth = BenchTruth(bench, self.rig.n_modes)
-        return self._truth(exc_rad, focus_px=_FOCUS_CROP_PX)
+        try:
+            return self._truth(exc_rad, focus_px=_FOCUS_CROP_PX)
+        except ValueError as e:  # e.g. a phase too steep for the bench's pupil grid
+            # the ground truth is a view of the simulation, not part of the action: n/a
+            logger.warning("the simulated ground truth is not available: %s", e)
+            return None
 
     def _counted(self, scope: Any, start: Any) -> tuple[Any, float]:
         """Frames since ``start`` (the microscope's counts) and their time on a rig (s)."""
@@ -270,9 +307,9 @@ class CorrectionWidget(ReflaoWidget):
                 estimate = self._corrector_for(form, still=True).estimate(stack)
                 return estimate, None, None, (FrameCounts(), 0.0)  # no frame taken
 
-            self.status.setText(f"predicting from {source.name} …")
-            self.runner.start("Prediction", from_layer,
-                              on_done=lambda r: self._predicted(r, source))
+            self.run_task("Prediction", from_layer, status=self.status,
+                          working=f"predicting from {source.name} …",
+                          on_done=lambda r: self._predicted(r, source))
             return
 
         def body(task: Task) -> Any:
@@ -284,8 +321,8 @@ class CorrectionWidget(ReflaoWidget):
                 frames = self._counted(scope, start)
             return corr.estimate(stack), stack[0], self._focus(shown), frames
 
-        self.status.setText("predicting …")
-        self.runner.start("Prediction", body, on_done=self._predicted)
+        self.run_task("Prediction", body, status=self.status, working="predicting …",
+                      on_done=self._predicted)
 
     def _predicted(self, result: tuple[Any, np.ndarray | None, FocusTruth | None, Any],
                    layer: Any = None) -> None:
@@ -308,7 +345,8 @@ class CorrectionWidget(ReflaoWidget):
             + ("" if det is None else f", detection RMS {float(rms_wavefront(det)):.3f} rad")
             + (" (bars: ± one standard deviation)" if any(
                 v is not None for v in _sigmas(estimate)) else "")
-            + ". <b>Apply</b> displays the correction."
+            + (". <b>Apply</b> displays the correction." if self.rig.microscope is not None
+               else ". Load a config (Microscope widget) to apply it.")
         )
 
     def show_estimate(self, estimate: Any, beside: Any = None, title: str = "") -> None:
@@ -368,27 +406,32 @@ class CorrectionWidget(ReflaoWidget):
 
         def body(task: Task) -> Any:
             corr = self._corrector_for(form)
-            with rig.lock:
+            with rig.step("Apply"):
                 shown = corr.apply(estimate, detection=form["detection"], gain=form["gain"])
             return self._focus(shown)
 
-        self.runner.start("Applying the correction", body,
-                          on_done=lambda m: self._now(m, "correction applied"))
+        self.run_task("Applying the correction", body, status=self.status, slm_step=True,
+                      working="applying …",
+                      on_done=lambda m: self._now(m, "correction applied"))
 
     def revert(self) -> None:
-        """Display the state before the last apply (worker thread)."""
-        corr, rig = self._corrector, self.rig
-        if corr is None:
-            return
+        """Undo the last action on the SLM (any widget's, :meth:`Rig.undo`; worker thread).
+
+        The SLM shows exactly what it showed before that action: both halves and the pupil
+        geometry.
+        """
+        rig = self.rig
 
         def body(task: Task) -> Any:
-            with rig.lock:
-                corr.revert()
-                shown = rig.exc_rad
-            return self._focus(shown)
+            name = rig.undo()
+            return name, self._focus(rig.exc_rad)
 
-        self.runner.start("Reverting the correction", body,
-                          on_done=lambda m: self._now(m, "reverted to the previous SLM state"))
+        def done(result: tuple[str | None, FocusTruth | None]) -> None:
+            name, metrics = result
+            self._now(metrics, "nothing to undo" if name is None else
+                      f"undone: {name} (the SLM shows what it showed before)")
+
+        self.run_task("Revert", body, status=self.status, working="reverting …", on_done=done)
 
     def closed_loop(self) -> None:
         """Predict and correct until the predicted residual stops falling (worker thread)."""
@@ -398,11 +441,13 @@ class CorrectionWidget(ReflaoWidget):
             corr = self._corrector_for(form)
 
             def progress(done: int, total: int) -> None:
-                task.report(("update", self._focus(rig.exc_rad)))
+                task.check()
+                task.report(("update", self._focus(rig.exc_rad), done, total))
+
+            def frames_taken(counts: Any) -> None:  # where a cancel stops it, at once
                 task.check()
 
-            scope = rig.require_microscope()
-            with rig.lock:
+            with rig.step("Closed loop") as scope, scope.watching(frames_taken):
                 start = scope.counts
                 signal = None
                 if form["watch_signal"]:
@@ -418,18 +463,24 @@ class CorrectionWidget(ReflaoWidget):
                 frames = self._counted(scope, start)
             return result, self._focus(result.correction_rad), frames
 
-        self.status.setText("closed loop …")
-        self.runner.start("Closed-loop correction", body, on_progress=self._loop_step,
-                          on_done=self._loop_done)
+        if self.run_task("Closed-loop correction", body, status=self.status, slm_step=True,
+                         working="closed loop …", bar=self.progress,
+                         on_progress=self._loop_step, on_done=self._loop_done):
+            set_progress(self.progress, 0, form["max_iterations"])
+            self.progress.native.setFormat("%v / %m updates")
 
-    def _loop_step(self, item: tuple[str, FocusTruth | None]) -> None:
-        what, metrics = item
+    def _loop_step(self, item: tuple[Any, ...]) -> None:
+        what, metrics, *done = item
         if what == "start":
             self.before, self.after = metrics, None
             self._set_metrics(0, metrics, None)
+            self._set_metrics(1, None, None)
             if metrics is not None:
                 self._show_focus()
+        elif what == "frames":
+            set_progress(self.progress, done[0])
         else:
+            set_progress(self.progress, *done)
             self._now(metrics, "closed loop: correction updated")
 
     def _loop_done(self, result: tuple[Any, FocusTruth | None, Any]) -> None:
@@ -437,6 +488,8 @@ class CorrectionWidget(ReflaoWidget):
         self.loop_result = loop
         self._set_frames(*frames)
         self._now(metrics, "")
+        if loop.residual_rms_rad:  # the network's last reading of what is left
+            self._set_metrics(1, metrics, float(loop.residual_rms_rad[-1]))
         res = ", ".join(f"{r:.3f}" for r in loop.residual_rms_rad)
         self.bars.show_coefficients({"excitation correction": loop.correction_rad},
                                     title="excitation correction displayed")
@@ -457,6 +510,7 @@ class CorrectionWidget(ReflaoWidget):
 
         def body(task: Task) -> Any:
             from napari_reflao.correction import (
+                DarkFrameError,
                 TwoPhotonSignal,
                 apply_visible,
                 hybrid_correct,
@@ -467,9 +521,13 @@ class CorrectionWidget(ReflaoWidget):
             corr = self._corrector_for(form)
             scope = rig.require_microscope()
             method = choose_method(form["method"], scope, form["mode"] == "guide_star")
-            with rig.lock:
-                start = scope.counts
-                task.report(("start", self._focus(rig.exc_rad)))
+            start = scope.counts
+
+            def frames_taken(counts: Any) -> None:  # progress, and where a cancel stops it
+                task.check()
+                task.report(("frames", None, (counts - start).frames))
+
+            def run(method: str) -> tuple[HybridResult | Estimate, str]:
                 result: HybridResult | Estimate
                 if method == "hybrid" and form["mode"] == "guide_star":
                     result = loop_and_search(corr, TwoPhotonSignal(scope),
@@ -494,12 +552,30 @@ class CorrectionWidget(ReflaoWidget):
                         corr.apply(est, detection=form["detection"])
                         note = "network alone" + uncertain_note(corr)
                     result = est
-                frames = self._counted(scope, start)
-            return result, self._focus(rig.exc_rad), frames, note
+                return result, note
 
-        self.status.setText("correcting …")
-        self.runner.start("Correction", body, on_progress=self._loop_step,
-                          on_done=self._corrected)
+            with rig.step(f"Correct ({form['method']})"), scope.watching(frames_taken):
+                task.report(("start", self._focus(rig.exc_rad)))
+                fallback = ""
+                try:  # part of the step; a failure restores what it started from
+                    with scope.transaction(method):
+                        result, note = run(method)
+                except DarkFrameError:
+                    if method != "hybrid" or form["method"] != "auto":
+                        raise
+                    # the default sample (a mirror) does not fluoresce: no signal to search on
+                    fallback = ("auto: the two-photon frame is dark (the sample does not "
+                                "fluoresce), so the network alone; ")
+                    result, note = run("network")
+                frames = self._counted(scope, start)
+            return result, self._focus(rig.exc_rad), frames, fallback + note
+
+        if self.run_task("Correction", body, status=self.status, slm_step=True,
+                         working="correcting …", bar=self.progress,
+                         on_progress=self._loop_step, on_done=self._corrected):
+            expected = _expected_frames(self.rig, self.params.values())
+            set_progress(self.progress, 0, expected)
+            self.progress.native.setFormat(f"%v frames (about {expected})")
 
     def _corrected(self, result: tuple[Any, FocusTruth | None, Any, str]) -> None:
         res, metrics, frames, note = result
@@ -508,6 +584,8 @@ class CorrectionWidget(ReflaoWidget):
                                     title="excitation correction displayed")
         self._set_frames(*frames)
         used, rig_s = frames
+        set_progress(self.progress, used.frames, used.frames)
+        self.progress.native.setFormat("%v frames")
         self._now(metrics, note)
         self.status.setText(
             self.status.text() + f" ({used.camera_frames} camera + {used.two_photon_frames} "
@@ -559,6 +637,22 @@ class CorrectionWidget(ReflaoWidget):
                 contrast_limits=(0.0, top), scale=(_FOCUS_ZOOM, _FOCUS_ZOOM),
                 translate=place("focus", 0, k * (_FOCUS_ZOOM * _FOCUS_CROP_PX + 8)),
             )
+
+
+def _expected_frames(rig: Any, form: dict[str, Any]) -> int:
+    """About how many frames *Correct* takes with the form's settings (the progress bar's end).
+
+    At the defaults, measured on the simulated rig: the hybrid at most 45 (its frame budget),
+    the watched loop and search about 27 camera + 65 two-photon frames, the network alone one
+    stack.
+    """
+    scope = rig.microscope
+    planes = 3 if scope is None else int(scope.n_planes)
+    if form["method"] == "network" or scope is None or scope.two_photon is None:
+        return planes
+    if form["mode"] == "guide_star":
+        return 3 * planes * int(form["max_iterations"]) + 65
+    return 45
 
 
 def _sigmas(estimate: Any) -> tuple[Any, Any]:

@@ -35,8 +35,8 @@ if TYPE_CHECKING:
     from napari_reflao._forms import Param
 
 __all__ = [
-    "Form", "align_labels", "button", "from_property", "progress_bar",
-    "property_widget", "row", "set_progress", "to_property",
+    "Form", "align_labels", "busy_progress", "button", "from_property", "progress_bar",
+    "property_widget", "reset_progress", "row", "set_progress", "to_property",
 ]
 
 
@@ -159,9 +159,14 @@ def align_labels(container: Container[Any]) -> None:
 
 
 def progress_bar(text: str = "%v / %m") -> ProgressBar:
-    """A magicgui progress bar that reads ``text`` (Qt's ``%v``: value, ``%m``: maximum)."""
+    """A magicgui progress bar that reads ``text`` (Qt's ``%v``: value, ``%m``: maximum).
+
+    Blank until :func:`set_progress` first moves it (an idle bar reading "0%" says nothing),
+    and again after :func:`reset_progress`.
+    """
     bar = ProgressBar(value=0, min=0, max=1)
-    bar.native.setFormat(text)
+    bar.native.setProperty("reflao_format", text)
+    bar.native.setFormat("")
     return bar
 
 
@@ -169,7 +174,23 @@ def set_progress(bar: ProgressBar, done: int, total: int | None = None) -> None:
     """Move a progress bar to ``done`` (of ``total``, when given)."""
     if total is not None:
         bar.max = max(int(total), 1)
+    text = bar.native.property("reflao_format")
+    if text is not None:
+        bar.native.setFormat(text)
     bar.value = min(int(done), bar.max)
+
+
+def busy_progress(bar: ProgressBar, text: str = "") -> None:
+    """A progress bar that moves without saying how far (the total is not known yet)."""
+    bar.native.setFormat(text)
+    bar.native.setRange(0, 0)
+
+
+def reset_progress(bar: ProgressBar) -> None:
+    """A progress bar back to idle: empty and blank."""
+    bar.native.setRange(0, 1)
+    bar.value = 0
+    bar.native.setFormat("")
 
 
 def button(text: str, slot: Callable[[], Any], tooltip: str = "") -> PushButton:

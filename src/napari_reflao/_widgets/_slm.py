@@ -87,7 +87,9 @@ class SLMWidget(ReflaoWidget):
     The editor and the layers ``SLM: excitation phase`` and ``SLM: detection phase`` follow
     what the SLM shows (the microscope's record: also a correction applied elsewhere, or a
     script's ``rig.microscope.display``): the phase over the pupil, wrapped to ``[0, 2 pi)``,
-    with a cyclic colormap.
+    with a cyclic colormap. Edits not yet displayed change the editor only (the status line
+    says so), never the layers. *Apply*, *Zero* and *Load* are one step each
+    (:meth:`Rig.step <napari_reflao.rig.Rig.step>`): the Correction widget's *Revert* undoes them.
     """
 
     layer_names = ("SLM: excitation phase", "SLM: detection phase")
@@ -130,6 +132,12 @@ class SLMWidget(ReflaoWidget):
         self._on_slm(self.rig.exc_rad, self.rig.det_rad)
         self._refresh()
 
+    def _slm_status(self) -> str:
+        scope = self.rig.microscope
+        if scope is None:
+            return f"editing only (no microscope: {self.rig.problem})"
+        return f"SLM {scope.slm}"
+
     # ------------------------------------------------------------------ editor
     def coefficients(self) -> tuple[np.ndarray, np.ndarray]:
         """The editor's (exc, det) coefficients, ``(J,)`` radians each (piston 0)."""
@@ -149,24 +157,24 @@ class SLMWidget(ReflaoWidget):
                 spin = self._spins[(half, j)]
                 with spin.changed.blocked():
                     spin.value = float(v[j - 1])
-        self._preview()
 
     def _edited(self) -> None:
         if self.params.apply_on_edit.value:
             self.apply()
-        else:
-            self._preview()
+        elif self.rig.microscope is not None:
+            self.status.setText("edited, <b>not displayed</b>: <b>Apply</b> shows it (the "
+                                "layers show what the SLM shows)")
 
-    def _preview(self) -> None:
-        exc, det = self.coefficients()
-        show_phase_pair(self.viewer, self.layer_names, exc, det)
+    def _show_layers(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
+        show_phase_pair(self.viewer, self.layer_names, exc_rad, det_rad)
 
     # ------------------------------------------------------------------ actions
-    def apply(self) -> None:
+    def apply(self, step: str = "SLM: Apply") -> None:
         """Display the editor's coefficients (worker thread; waits for the SLM to settle).
 
-        While a display is in flight, a new request is queued (the latest edit wins), so that
-        *apply on edit* keeps up with a spin box held down.
+        One step named ``step`` (the Correction widget's *Revert* undoes it). While a display
+        is in flight, a new request is queued (the latest edit wins), so that *apply on edit*
+        keeps up with a spin box held down.
         """
         if self.runner.is_busy:
             self._pending = True
@@ -174,9 +182,19 @@ class SLMWidget(ReflaoWidget):
         self._pending = False
         exc, det = self.coefficients()
         rig = self.rig
-        self.runner.start("Displaying the SLM pattern", lambda task: rig.display(exc, det),
-                          on_done=lambda _: self.status.setText("displayed"),
-                          on_finally=self._after_display)
+
+        def done(_: Any) -> None:
+            self.status.setText(f"displayed ({step.removeprefix('SLM: ')})")
+            self._after_display()
+
+        self.run_task("Displaying the SLM pattern", lambda task: rig.display(exc, det, step=step),
+                      status=self.status, slm_step=True, on_done=done,
+                      after_failure=self._display_failed)
+
+    def _display_failed(self) -> None:
+        """The editor shows what the SLM shows again (the record), dropping queued edits."""
+        self._pending = False
+        self._on_slm(self.rig.exc_rad, self.rig.det_rad)
 
     _pending = False
 
@@ -187,17 +205,17 @@ class SLMWidget(ReflaoWidget):
             QTimer.singleShot(0, self.apply)  # once the runner is idle
 
     def zero(self) -> None:
-        """Flat SLM on both halves."""
+        """Flat SLM on both halves (one step)."""
         n = self.rig.n_modes
         self.set_coefficients(np.zeros(n), np.zeros(n))
         if self.rig.microscope is not None:
-            self.apply()
+            self.apply("SLM: Zero")
 
     def read_back(self) -> None:
         """Fit the coefficients to the frame the SLM holds (worker thread)."""
         rig = self.rig
-        self.runner.start("Reading the SLM frame", lambda task: rig.read_back(),
-                          on_done=lambda _: self.status.setText("read back from the SLM frame"))
+        self.run_task("Reading the SLM frame", lambda task: rig.read_back(), status=self.status,
+                      on_done=lambda _: self.status.setText("read back from the SLM frame"))
 
     def save(self, path: str | Path) -> Path:
         """Save the editor's coefficients (``.npy`` or ``.json``)."""
@@ -214,13 +232,15 @@ class SLMWidget(ReflaoWidget):
 
             show_warning(f"{Path(path).name}: modes beyond Z{n} were dropped")
         self.set_coefficients(exc, det)
-        self.status.setText(f"loaded {Path(path).name}")
+        self.status.setText(f"loaded {Path(path).name}" + (
+            "" if self.rig.microscope is not None else " (editing only: no microscope)"))
         if apply and self.rig.microscope is not None:
-            self.apply()
+            self.apply(f"SLM: Load {Path(path).name}")
 
     # ------------------------------------------------------------------ state
     @gui_slot
     def _on_slm(self, exc_rad: np.ndarray, det_rad: np.ndarray) -> None:
+        self._show_layers(exc_rad, det_rad)  # what is displayed, whatever the editor holds
         if self._pending:  # newer edits are on their way to the SLM: keep them
             return
         self.set_coefficients(exc_rad, det_rad)
@@ -230,10 +250,7 @@ class SLMWidget(ReflaoWidget):
         scope = self.rig.microscope
         for b in (self.apply_button, self.read_button):
             b.enabled = scope is not None and not self.runner.is_busy
-        if scope is None:
-            self.status.setText(f"editing only (no microscope: {self.rig.problem})")
-        else:
-            self.status.setText(f"SLM {scope.slm}")
+        self.status.setText(self._slm_status())
 
     def _on_busy(self, busy: bool) -> None:
         ok = self.rig.microscope is not None

@@ -11,9 +11,11 @@ napari :class:`~napari.qt.threading.GeneratorWorker`. ``body`` is either
   may stop (used to wrap blocking library calls through a callback).
 
 The outcome comes back through ``on_done(result)``, ``on_cancelled()`` or ``on_error(exc)``
-(default: a napari error notification ``"<name> failed: <cause>"``). The worker never raises
-into superqt (which treats a ``RuntimeError`` from a worker as a deleted object and drops it):
-every exception is caught and handed to ``on_error``.
+(default: a napari error notification ``"<name> failed: <cause>"``). An expected error (bad
+input, a device or file problem: :func:`is_expected`) is one line, on the terminal too; any
+other exception is a bug, logged with its traceback and a request to report it. The worker
+never raises into superqt (which treats a ``RuntimeError`` from a worker as a deleted object and
+drops it): every exception is caught and handed to ``on_error``.
 
 Cancelling: ``runner.cancel()`` (a Cancel button), napari's own task manager (closing the viewer
 cancels busy tasks through ``worker.quit``, which we route to the same stop flag), and the
@@ -36,9 +38,22 @@ from qtpy.QtCore import QObject, Signal  # type: ignore[attr-defined]
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator
 
-__all__ = ["Task", "TaskCancelled", "TaskRunner", "describe_error", "show_failure"]
+__all__ = [
+    "BUG_REPORTS",
+    "Task",
+    "TaskCancelled",
+    "TaskRunner",
+    "describe_error",
+    "failure_text",
+    "is_expected",
+    "log_failure",
+    "show_failure",
+]
 
 logger = logging.getLogger(__name__)
+
+BUG_REPORTS = "https://github.com/napari-reflao/napari-reflao/issues"
+"""Where a bug (an unexpected exception) is to be reported."""
 
 
 class TaskCancelled(Exception):
@@ -59,9 +74,44 @@ def describe_error(exc: BaseException) -> str:
     return "; ".join(parts)
 
 
+def is_expected(exc: BaseException) -> bool:
+    """Whether ``exc`` is an expected failure rather than a bug.
+
+    Expected: what a user can fix from the message -- bad input or settings (``ValueError``,
+    and its kin: a config, store, model or phase-step error, a dark frame), files
+    (``OSError``), devices (a camera, the devices busy, a timeout).
+    """
+    from napari_reflao.acquisition import CameraError
+    from napari_reflao.rig import DevicesBusyError
+
+    return isinstance(exc, (ValueError, OSError, CameraError, DevicesBusyError, TimeoutError))
+
+
+def log_failure(what: str, exc: BaseException) -> None:
+    """Log a failure: one line when expected (:func:`is_expected`), else with its traceback."""
+    if is_expected(exc):
+        logger.warning("%s failed: %s", what, describe_error(exc))
+    else:
+        logger.error("%s failed (a bug; please report it at %s)", what, BUG_REPORTS,
+                     exc_info=exc)
+
+
+def failure_text(what: str, exc: BaseException) -> str:
+    """``"<what> failed: <cause>"``; for a bug, where to report it."""
+    text = f"{what} failed: {describe_error(exc)}"
+    if not is_expected(exc):
+        text += (f" (this is a bug in napari-reflao: please report it at {BUG_REPORTS} with "
+                 "the traceback from the terminal)")
+    return text
+
+
 def show_failure(what: str, exc: BaseException) -> None:
-    """A napari error notification ``"<what> failed: <cause>"`` (the one wording of failures)."""
-    show_error(f"{what} failed: {describe_error(exc)}")
+    """A napari error notification ``"<what> failed: <cause>"`` (the one wording of failures).
+
+    Logged by :func:`log_failure`: an expected error without a traceback, a bug with one.
+    """
+    log_failure(what, exc)
+    show_error(failure_text(what, exc))
 
 
 class Task:
@@ -215,7 +265,6 @@ class TaskRunner(QObject):  # type: ignore[misc]
         name = task.name if task is not None else "task"
         try:
             if outcome.error is not None:
-                logger.error("%s failed", name, exc_info=outcome.error)
                 if handlers.get("error") is not None:
                     handlers["error"](outcome.error)
                 else:
