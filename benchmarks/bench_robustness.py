@@ -495,8 +495,9 @@ def figure(result: dict[str, Any], path: Path) -> None:
                "closed_loop_watched": "C7", "loop_search": "C8", "hybrid": "C2",
                "one_shot_even": "C9", "sensorless_same_budget": "C3",
                "curvature_same_budget": "C5", "sensorless_converged": "C4",
+               "loop_search_45": "C8", "loop_search_45+refine": "black",
                "one_shot+refine": "navy", "one_shot_even+refine": "teal",
-               "closed_loop_watched+refine": "black", "loop_search+refine": "darkgreen",
+               "closed_loop_watched+refine": "dimgrey", "loop_search+refine": "darkgreen",
                "hybrid+refine": "darkred"}
     for ax, case in zip(axes[0], cases, strict=True):
         for spectrum in SPECTRA:

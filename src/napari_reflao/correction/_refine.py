@@ -204,32 +204,14 @@ class Refiner:
         if reflector not in ("mirror", "point"):
             raise ValueError(f"reflector must be 'mirror' or 'point', got {reflector!r}")
         m = self.model
-        zs = [float(z) for z in z_offsets_um]
-        sample = Sample(reflector=reflector)  # type: ignore[arg-type]
         with m.torch.no_grad():
-            m._active = self._phases_at(zs)
-            try:
-                exc = m._exc_pupil(m.slm_field(m._modes(exc_slm_rad, "exc_slm_rad"), "exc"),
-                                   sample)
-                return m._return_pupil(exc, m.slm_field(m._modes(det_slm_rad, "det_slm_rad"),
-                                                        "det"), sample)
-            finally:
-                m._active = None
-
-    def _phases_at(self, zs: list[float]) -> dict[str, Any]:
-        from napari_reflao.optics.pupil import mirror_defocus_phase, pupil_polar
-
-        m, p = self.model, self.model.params
-        rho = pupil_polar(m._n)[0]
-        z = np.stack([mirror_defocus_phase(rho, v, p.wavelength_um, p.na, p.n_immersion)
-                      * m._mask for v in zs])
-        zt = m.xp.real(z)
-        return {"phases": (zt, zt)}
+            return m.return_field(Sample(reflector=reflector),  # type: ignore[arg-type]
+                                  exc_slm_rad=exc_slm_rad, det_slm_rad=det_slm_rad,
+                                  mirror_z_um=[float(z) for z in z_offsets_um])
 
     def _planes(self, pupil: Any) -> Any:
         """Camera fields ``(B, P, M, M)`` of return pupils ``(B, N, N)`` (linear in the field)."""
-        m = self.model
-        return m.torch.stack(list(m._camera_planes(m._pinhole(pupil), phase_exact=False)), dim=1)
+        return self.model.camera_fields(pupil)
 
     # ------------------------------------------------------------------ the fit
     def refine(
@@ -321,15 +303,15 @@ class _Fit:
         self.data = torch.as_tensor(stacks, device=base.device).to(dt)
         self.valid = (self.data < 255).to(dt)  # saturated pixels say only "at least 255"
         self.base = base
-        self.zern = m._zern.reshape(m.n_modes, m._n, m._n)
+        self.zern = m.pupil_basis  # (J, N, N)
         self.k = stacks.shape[0]
         cam = refiner.camera
         self.ppc, self.read2 = float(cam.photons_per_count), float(cam.read_noise_counts) ** 2
 
     def _field(self, coeffs: np.ndarray) -> Any:
-        torch, m = self.torch, self.m
-        c = torch.as_tensor(coeffs, dtype=m._zern.dtype, device=self.base.device)
-        phi = (c @ m._zern).reshape(m._n, m._n)
+        torch = self.torch
+        c = torch.as_tensor(coeffs, dtype=self.zern.dtype, device=self.base.device)
+        phi = torch.tensordot(c, self.zern, dims=1)  # (N, N)
         return self.base * torch.polar(torch.ones_like(phi), phi)  # (K, N, N)
 
     def _intensity(self, coeffs: np.ndarray, jacobian: bool) -> tuple[Any, Any]:

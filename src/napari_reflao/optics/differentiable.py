@@ -145,6 +145,52 @@ class DifferentiableModel(ForwardModel):
             the broadcast batch of the arguments and of ``mirror_z_um``. Equal to
             :meth:`ForwardModel.intensity_stack` for the same inputs.
         """
+        geometry, active, exc, det = self._light(sample, exc_slm_rad, det_slm_rad, exc_rad,
+                                                 det_rad, layer_rad, mirror_z_um)
+        self._active = active
+        try:
+            return self._intensity(self._exc_pupil(exc, geometry), det, geometry)
+        finally:
+            self._active = None
+
+    def return_field(
+        self,
+        sample: Sample,
+        *,
+        exc_slm_rad: Any = None,
+        det_slm_rad: Any = None,
+        exc_rad: Any = None,
+        det_rad: Any = None,
+        layer_rad: Any = None,
+        mirror_z_um: Sequence[float] | None = None,
+    ) -> Any:
+        """Complex return field in the objective pupil after the detection SLM, ``(B, N, N)``.
+
+        The arguments are those of :meth:`intensity` (a mirror or a point guide star; an
+        incoherent bead has no return field). Its camera fields are
+        :meth:`~ForwardModel.camera_fields`; a pupil phase ``phi`` of the return light (what a
+        refinement fits) multiplies it, ``field * exp(i phi)``.
+        """
+        if sample.reflector == "bead":
+            raise ValueError("an incoherent bead has no return pupil field; use intensity")
+        geometry, active, exc, det = self._light(sample, exc_slm_rad, det_slm_rad, exc_rad,
+                                                 det_rad, layer_rad, mirror_z_um)
+        self._active = active
+        try:
+            return self._return_pupil(self._exc_pupil(exc, geometry), det, geometry)
+        finally:
+            self._active = None
+
+    @property
+    def pupil_basis(self) -> Any:
+        """Zernike modes ``Z_1 .. Z_J`` on the pupil grid, ``(J, N, N)`` (piston 0, 0 outside)."""
+        return self._zern.reshape(self.n_modes, self._n, self._n)
+
+    def _light(
+        self, sample: Sample, exc_slm_rad: Any, det_slm_rad: Any, exc_rad: Any, det_rad: Any,
+        layer_rad: Any, mirror_z_um: Sequence[float] | None,
+    ) -> tuple[Sample, dict[str, Any], Any, Any]:
+        """The geometry, the phases the hooks return, and both SLM fields of one evaluation."""
         n, xp = self._n, self.xp
         has_layer = layer_rad is not None or sample.layer_rad is not None
         finite = has_layer and sample.layer_distance_um is not None
@@ -160,13 +206,12 @@ class DifferentiableModel(ForwardModel):
         rho = pupil_polar(n)[0]
         zphase = np.stack([mirror_defocus_phase(rho, z, p.wavelength_um, p.na, p.n_immersion)
                            * self._mask for z in zs])
-        z_t = xp.real(zphase)  # (Z, N, N)
+        pe = pd = xp.real(zphase)  # (Z, N, N)
 
         def given(arg: Any, own: Any, name: str) -> Any:
             value = arg if arg is not None else own
             return None if value is None else self._modes(value, name)
 
-        pe = pd = z_t
         e = given(exc_rad, sample.exc_rad, "exc_rad")
         d = given(det_rad, sample.det_rad, "det_rad")
         lay = given(layer_rad, sample.layer_rad, "layer_rad")
@@ -185,14 +230,7 @@ class DifferentiableModel(ForwardModel):
         active["phases"] = (pe, pd)
         exc_slm = self._modes(exc_slm_rad if exc_slm_rad is not None else np.zeros(1), "exc_slm")
         det_slm = self._modes(det_slm_rad if det_slm_rad is not None else np.zeros(1), "det_slm")
-        self._active = active
-        try:
-            exc_pupil = self._exc_pupil(self.slm_field(exc_slm, "exc"), geometry)
-            det_field = self.slm_field(det_slm, "det")
-            out = self._intensity(exc_pupil, det_field, geometry)
-        finally:
-            self._active = None
-        return out
+        return geometry, active, self.slm_field(exc_slm, "exc"), self.slm_field(det_slm, "det")
 
     def counts(self, intensity: Any, scale: Any, pedestal: Any) -> Any:
         """Mean camera counts ``scale * I + pedestal`` (before noise and 8-bit rounding).
