@@ -410,6 +410,7 @@ class Corrector:
                     f"the refiner fits {getattr(refine, 'n_modes', None)} modes but the "
                     f"corrector has n_modes={n_modes}: build the Refiner with n_modes={n_modes}")
             self.refiner = refine
+        self._kept_refiner = self.refiner  # what use_refinement(True) puts back
         self._acquired: tuple[np.ndarray, list[float] | None] | None = None
         # (exc, det, last_applied) before each step: revert() puts all three back
         self._undo: list[tuple[np.ndarray, np.ndarray, Estimate | None]] = []
@@ -464,21 +465,18 @@ class Corrector:
         (:func:`~napari_reflao.correction.refiner_for` of ``spec.optical_params`` after
         :meth:`from_model`; the default optics otherwise), built once and kept.
         """
+        if self.refiner is not None:
+            self._kept_refiner = self.refiner
         if not on:
-            if self.refiner is not None:
-                self._kept_refiner = self.refiner
             self.refiner = None
             return
-        if self.refiner is not None:
-            return
-        kept = getattr(self, "_kept_refiner", None)
-        if kept is None:
+        if self._kept_refiner is None:
             from napari_reflao.correction._refine import Refiner, refiner_for
 
             spec = getattr(self, "spec", None)
-            kept = (Refiner(n_modes=self.n_modes) if spec is None
-                    else refiner_for(spec.optical_params, self.n_modes))
-        self.refiner = kept
+            self._kept_refiner = (Refiner(n_modes=self.n_modes) if spec is None
+                                  else refiner_for(spec.optical_params, self.n_modes))
+        self.refiner = self._kept_refiner
 
     # ------------------------------------------------------------------ estimate
     def acquire(self, z_offsets_um: Sequence[float] | None = None) -> np.ndarray:
