@@ -18,7 +18,14 @@ excitation path and a right half for the detection path (:data:`HALVES`).
 Import from here, not from the underscore modules.
 """
 
-from napari_reflao.slm._checks import check_frame, check_grey_level, coefficient_vector
+from napari_reflao.slm._checks import (
+    MAX_PATTERN_RAD,
+    check_frame,
+    check_grey_level,
+    check_pattern_range,
+    coefficient_vector,
+    pattern_bound_rad,
+)
 from napari_reflao.slm._fast import FastPatternRenderer
 from napari_reflao.slm._files import load_coefficients, save_coefficients
 from napari_reflao.slm._layout import HALVES, SLMGeometry, SLMLayout
@@ -27,17 +34,20 @@ from napari_reflao.slm._render import PatternRenderer, frame_from_coefficients, 
 
 __all__ = [
     "HALVES",
+    "MAX_PATTERN_RAD",
     "FastPatternRenderer",
     "PatternRenderer",
     "SLMGeometry",
     "SLMLayout",
     "check_frame",
     "check_grey_level",
+    "check_pattern_range",
     "coefficient_vector",
     "coefficients_from_frame",
     "frame_from_coefficients",
     "half_field_at",
     "load_coefficients",
+    "pattern_bound_rad",
     "pattern_phase",
     "phase_from_frame",
     "save_coefficients",

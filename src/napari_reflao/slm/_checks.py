@@ -1,4 +1,4 @@
-"""The two checks every SLM path shares: a coefficient vector, and a frame a device can show."""
+"""The checks every SLM path shares: coefficients, their pattern's range, a frame to show."""
 
 from __future__ import annotations
 
@@ -43,6 +43,46 @@ def coefficient_vector(c: Any, n_modes: int, name: str = "coefficients") -> np.n
     k = min(out.size, a.size)
     out[1:k] = a[1:k]
     return out
+
+
+MAX_PATTERN_RAD = 1.0e4
+"""Largest phase (radians) a pattern may reach, bounded by ``sum_j |c_j| max|Z_j|``: up to it
+the frame renderer (float32) draws every pixel within one grey level of the exact float64
+pattern (measured: 1e5 rad gives 16 grey levels on a fifth of the pupil, 1e6 rad 128). An
+aberration correction reaches tens of radians; more than this is a units mistake."""
+
+
+def pattern_bound_rad(c: np.ndarray) -> float:
+    """Upper bound of ``|sum_j c_j Z_j|`` over the pupil (radians): ``sum_j |c_j| max|Z_j|``.
+
+    ``c``: Noll ``Z_1 .. Z_J`` (radians; piston ignored). ``max|Z_j|`` is ``sqrt(n + 1)`` for
+    ``m = 0`` and ``sqrt(2 (n + 1))`` otherwise (RMS-normalised, reached on the rim, which the
+    pattern holds beyond the pupil circle).
+    """
+    from napari_reflao.optics.zernike import noll_to_nm
+
+    a = np.abs(np.asarray(c, dtype=float).ravel())
+    peaks = np.array([np.sqrt((2.0 if m else 1.0) * (n + 1))
+                      for n, m in (noll_to_nm(j) for j in range(1, a.size + 1))])
+    return float(np.dot(a[1:], peaks[1:]))
+
+
+def check_pattern_range(c: np.ndarray, name: str = "coefficients") -> None:
+    """Refuse coefficients whose pattern the renderer cannot draw faithfully.
+
+    Raises
+    ------
+    ValueError
+        When :func:`pattern_bound_rad` exceeds :data:`MAX_PATTERN_RAD`, naming ``name``, the
+        bound and the limit.
+    """
+    bound = pattern_bound_rad(c)
+    if bound > MAX_PATTERN_RAD:
+        raise ValueError(
+            f"{name}: the pattern reaches up to {bound:.3g} rad (sum of |c_j| max|Z_j|), above "
+            f"the {MAX_PATTERN_RAD:.0e} rad the SLM frames are drawn faithfully to (within one "
+            "grey level); coefficients are radians of phase: check their units and size"
+        )
 
 
 def check_frame(frame: Any, shape: tuple[int, int]) -> np.ndarray:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from napari_reflao.optics.zernike import zernike
-from napari_reflao.slm._checks import coefficient_vector
+from napari_reflao.slm._checks import check_pattern_range, coefficient_vector
 from napari_reflao.slm._layout import SLMGeometry, SLMLayout
 
 
@@ -84,6 +84,7 @@ class PatternRenderer:
             raise ValueError(
                 f"{half}_rad has {a.size} modes; this renderer was built for {self.n_modes}"
             )
+        check_pattern_range(a, f"{half}_rad")  # beyond it the float32 frame is wrong, silently
         return a[1:]
 
     def frame(self, exc_rad: np.ndarray | None, det_rad: np.ndarray | None) -> np.ndarray:
