@@ -288,3 +288,22 @@ def test_a_centring_survives_a_restart_of_the_gui(sim_cfg, qtbot, wait_idle, err
     assert w2.centre_x.value == 470.5
     assert not errors
     again.unloadAllDevices()
+
+
+def test_correct_shows_the_two_photon_frames_and_the_stack_after(viewer, sim_core, tiny_models,
+                                                                 qtbot, wait_idle, errors):
+    from napari_reflao._widgets._correction import TWO_PHOTON_LAYERS
+
+    sim_core.setProperty("Bench", "Reflector", "Beads on mirror")  # what fluoresces
+    w = CorrectionWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.method.value = "network"
+    w.correct_button.clicked.emit(True)
+    wait_idle(w, 120_000)
+    assert not errors
+    before, after = (viewer.layers[name] for name in TWO_PHOTON_LAYERS)
+    assert before.data.shape == after.data.shape == (256, 256) and after.data.max() > 0
+    assert tuple(before.contrast_limits) == tuple(after.contrast_limits)  # one scale
+    assert "focus stack: at focus" in viewer.layers  # the cameras with the correction on
+    assert int(w.metrics.item(4, 1).text()) == 0  # the views are not the correction's frames

@@ -38,6 +38,7 @@ PLACES: dict[str, tuple[float, float]] = {
     "slm": (212.0, 0.0),  # two 128-px phase maps
     "prediction": (212.0, 292.0),
     "focus": (212.0, 584.0),  # two excitation foci, 32 px shown at 4x
+    "two_photon": (360.0, 584.0),  # two two-photon frames, shown 128 px wide, under the foci
 }
 """Where each group of layers sits in the canvas (world pixels, (row, col) of its corner), so
 that the groups of different widgets tile instead of piling up at the origin."""

@@ -70,6 +70,9 @@ METRIC_ROWS = ("Strehl (exc.)", "two-photon signal", "predicted RMS (rad)", "cam
                "two-photon frames", "rig time (s)")
 PREDICTION_LAYERS = ("prediction: excitation phase", "prediction: detection phase")
 FOCUS_LAYERS = ("excitation focus: before", "excitation focus: after")
+TWO_PHOTON_LAYERS = ("two-photon: before", "two-photon: after")
+"""The two-photon detector's frames before and after *Correct* (a rig with a detector)."""
+TWO_PHOTON_WIDTH_PX = 128
 _FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 lambda / NA wide
 _FOCUS_ZOOM = 4  # shown 128 px wide
 _LAYER_GAP_PX = 8
@@ -207,7 +210,7 @@ class CorrectionWidget(ReflaoWidget):
         self.metrics.clearContents()
         self.bars.show_coefficients({}, title="predicted aberration")
         if self.viewer is not None:
-            for name in (*PREDICTION_LAYERS, *FOCUS_LAYERS):
+            for name in (*PREDICTION_LAYERS, *FOCUS_LAYERS, *TWO_PHOTON_LAYERS):
                 if name in self.viewer.layers:
                     self.viewer.layers.remove(name)
         scope = self.rig.microscope
@@ -521,7 +524,6 @@ class CorrectionWidget(ReflaoWidget):
             corr = self._corrector_for(form)
             scope = rig.require_microscope()
             method = choose_method(form["method"], scope, form["mode"] == "guide_star")
-            start = scope.counts
 
             def frames_taken(counts: Any) -> None:  # progress, and where a cancel stops it
                 task.check()
@@ -554,21 +556,27 @@ class CorrectionWidget(ReflaoWidget):
                     result = est
                 return result, note
 
-            with rig.step(f"Correct ({form['method']})"), scope.watching(frames_taken):
-                task.report(("start", self._focus(rig.exc_rad)))
-                fallback = ""
-                try:  # part of the step; a failure restores what it started from
-                    with scope.transaction(method):
-                        result, note = run(method)
-                except DarkFrameError:
-                    if method != "hybrid" or form["method"] != "auto":
-                        raise
-                    # the default sample (a mirror) does not fluoresce: no signal to search on
-                    fallback = ("auto: the two-photon frame is dark (the sample does not "
-                                "fluoresce), so the network alone; ")
-                    result, note = run("network")
-                frames = self._counted(scope, start)
-            return result, self._focus(rig.exc_rad), frames, fallback + note
+            with rig.hold():  # the views before and after, outside the step's count
+                views: dict[str, Any] = {"two_photon_before": _two_photon(scope)}
+                start = scope.counts
+                with rig.step(f"Correct ({form['method']})"), scope.watching(frames_taken):
+                    task.report(("start", self._focus(rig.exc_rad)))
+                    fallback = ""
+                    try:  # part of the step; a failure restores what it started from
+                        with scope.transaction(method):
+                            result, note = run(method)
+                    except DarkFrameError:
+                        if method != "hybrid" or form["method"] != "auto":
+                            raise
+                        # the default sample (a mirror) does not fluoresce: no signal to
+                        # search on
+                        fallback = ("auto: the two-photon frame is dark (the sample does not "
+                                    "fluoresce), so the network alone; ")
+                        result, note = run("network")
+                    frames = self._counted(scope, start)
+                views["stack_after"] = _view(scope.snap_stack)
+                views["two_photon_after"] = _two_photon(scope)
+            return result, self._focus(rig.exc_rad), frames, fallback + note, views
 
         if self.run_task("Correction", body, status=self.status, slm_step=True,
                          working="correcting …", bar=self.progress,
@@ -577,9 +585,13 @@ class CorrectionWidget(ReflaoWidget):
             set_progress(self.progress, 0, expected)
             self.progress.native.setFormat(f"%v frames (about {expected})")
 
-    def _corrected(self, result: tuple[Any, FocusTruth | None, Any, str]) -> None:
-        res, metrics, frames, note = result
+    def _corrected(self, result: tuple[Any, FocusTruth | None, Any, str, dict[str, Any]]
+                   ) -> None:
+        res, metrics, frames, note, views = result
         self.correction_result = res
+        if views["stack_after"] is not None:  # the cameras with the correction on
+            show_stack(self.viewer, views["stack_after"])
+        self._show_two_photon(views["two_photon_before"], views["two_photon_after"])
         self.bars.show_coefficients({"excitation correction": self.rig.exc_rad},
                                     title="excitation correction displayed")
         self._set_frames(*frames)
@@ -624,6 +636,20 @@ class CorrectionWidget(ReflaoWidget):
         for row, text in enumerate(values):
             self.metrics.setItem(row, column, QTableWidgetItem(text))
 
+    def _show_two_photon(self, before: np.ndarray | None, after: np.ndarray | None) -> None:
+        """The two-photon detector's frames before and after, side by side, on one scale."""
+        frames = [f for f in (before, after) if f is not None]
+        if not frames:
+            return
+        top = max(float(max(f.max() for f in frames)), 1.0)
+        for k, frame in enumerate((before, after)):
+            if frame is None:
+                continue
+            zoom = TWO_PHOTON_WIDTH_PX / frame.shape[-1]
+            show_image(self.viewer, TWO_PHOTON_LAYERS[k], frame, colormap="inferno",
+                       contrast_limits=(0.0, top), scale=(zoom, zoom),
+                       translate=place("two_photon", 0, k * (TWO_PHOTON_WIDTH_PX + 8)))
+
     def _show_focus(self) -> None:
         """Excitation focus layers (before / after) on one intensity scale."""
         pair = (self.before, self.after)
@@ -637,6 +663,20 @@ class CorrectionWidget(ReflaoWidget):
                 contrast_limits=(0.0, top), scale=(_FOCUS_ZOOM, _FOCUS_ZOOM),
                 translate=place("focus", 0, k * (_FOCUS_ZOOM * _FOCUS_CROP_PX + 8)),
             )
+
+
+def _view(snap: Any) -> Any:
+    """What ``snap()`` gives, or ``None`` when it fails (a view, not part of the action)."""
+    try:
+        return snap()
+    except Exception as e:
+        logger.warning("a view after the correction could not be taken: %s", e)
+        return None
+
+
+def _two_photon(scope: Any) -> np.ndarray | None:
+    """One two-photon frame (``None`` without a detector or when it fails)."""
+    return None if scope.two_photon is None else _view(scope.snap_two_photon)
 
 
 def _expected_frames(rig: Any, form: dict[str, Any]) -> int:
