@@ -307,3 +307,24 @@ def test_correct_shows_the_two_photon_frames_and_the_stack_after(viewer, sim_cor
     assert tuple(before.contrast_limits) == tuple(after.contrast_limits)  # one scale
     assert "focus stack: at focus" in viewer.layers  # the cameras with the correction on
     assert int(w.metrics.item(4, 1).text()) == 0  # the views are not the correction's frames
+
+
+def test_a_model_trained_for_the_other_mode_is_not_taken_silently(sim_core, tiny_models, qtbot,
+                                                                   wait_idle, errors):
+    w = CorrectionWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    from napari_reflao.network.spec import DEFAULT_MODELS
+
+    w.params.mode.value = "guide_star"
+    assert w.params.model.value == DEFAULT_MODELS["guide_star"]
+    w.rig.model_ready.emit(str(tiny_models["network2"]))  # trained in the Training widget
+    qtbot.waitUntil(lambda: "kept the guide-star model" in w.status.text())
+    assert w.params.model.value == DEFAULT_MODELS["guide_star"]
+    w.rig.model_ready.emit(str(tiny_models["network3"]))
+    qtbot.waitUntil(lambda: w.params.model.value == str(tiny_models["network3"]))
+    # typed in by hand: used, with a warning in the status line
+    w.params.model.value = str(tiny_models["network2"])
+    w.predict()
+    wait_idle(w)
+    assert not errors
+    assert "Warning" in w.status.text() and "trained for mirror stacks" in w.status.text()

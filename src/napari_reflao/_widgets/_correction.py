@@ -78,6 +78,25 @@ _FOCUS_ZOOM = 4  # shown 128 px wide
 _LAYER_GAP_PX = 8
 
 
+MODE_NAMES = {"mirror": "mirror", "guide_star": "guide-star"}
+
+
+def model_preset(path: str | Path) -> str | None:
+    """The preset (``network1`` ...) a model folder records in its ``model.json``, if any."""
+    meta = Path(path) / "model.json"
+    try:
+        preset = json.loads(meta.read_text()).get("preset")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return preset if isinstance(preset, str) else None
+
+
+def preset_mode(preset: str | None) -> str | None:
+    """The mode a preset is trained for: network 1/2 mirror, network 3 guide star, else None."""
+    return {"network1": "mirror", "network2": "mirror", "network3": "guide_star"}.get(
+        preset or "")
+
+
 def is_focus_stack(layer: Any) -> bool:
     """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
     shape: tuple[int, ...] = getattr(getattr(layer, "data", None), "shape", ())
@@ -159,6 +178,7 @@ class CorrectionWidget(ReflaoWidget):
         self.before: FocusTruth | None = None
         self.after: FocusTruth | None = None
         self._cache: dict[bool, tuple[Corrector, Any]] = {}  # still? -> (Corrector, its key)
+        self._mismatch = ""  # the model was trained for the other mode (a warning)
         self._truth: BenchTruth | None = None
         # what a stack from a layer went through, as far as anyone knows: a flat SLM
         self._still = SimpleNamespace(exc_rad=np.zeros(1), det_rad=np.zeros(1))
@@ -194,6 +214,14 @@ class CorrectionWidget(ReflaoWidget):
 
     @gui_slot
     def _on_model_ready(self, path: str) -> None:
+        """A model trained in the viewer becomes the model, when it fits the mode."""
+        preset, mode = model_preset(path), self.params.mode.value
+        fits = preset_mode(preset)
+        if fits is not None and fits != mode:
+            self.status.setText(
+                f"newly trained {wrap_path(path)} is a {preset} ({MODE_NAMES[fits]}) network: "
+                f"kept the {MODE_NAMES[mode]} model; switch Mode to use it")
+            return
         self.params.model.value = path
         self.status.setText(f"model: the newly trained {wrap_path(path)}")
 
@@ -264,6 +292,12 @@ class CorrectionWidget(ReflaoWidget):
             cached = Corrector.from_model(scope, str(path), mode=mode, mapping=mapping,
                                           matrix=matrix)
             self._cache[still] = (cached, key)
+        fits = preset_mode(getattr(getattr(cached, "spec", None), "preset", None))
+        if fits is not None and fits != mode:  # refused above for network 3 in mirror mode
+            self._mismatch = (f"{path.name} was trained for {MODE_NAMES[fits]} stacks, the mode "
+                              f"is {MODE_NAMES[mode]}")
+        else:
+            self._mismatch = ""
         # the gate is the corrector's setting, not its state: changed in place, undo kept
         cached.uncertainty_threshold = form["uncertainty_threshold"]
         return cached
@@ -350,6 +384,7 @@ class CorrectionWidget(ReflaoWidget):
                 v is not None for v in _sigmas(estimate)) else "")
             + (". <b>Apply</b> displays the correction." if self.rig.microscope is not None
                else ". Load a config (Microscope widget) to apply it.")
+            + (f" <b>Warning</b>: {self._mismatch}." if self._mismatch else "")
         )
 
     def show_estimate(self, estimate: Any, beside: Any = None, title: str = "") -> None:
