@@ -96,11 +96,11 @@ class CalibrationWidget(ReflaoWidget):
                 self.matrix_status.setText("")
             else:
                 self._show_matrix(self.matrix, "restored with the config's calibration")
-        scope = self.rig.microscope
-        if scope is not None:
+        if self.rig.microscope is not None:
             note = self.rig.calibration_note
-            self.centring_status.setText(f"SLM {scope.slm}: " + (
-                f"{note}" if note else "ready to centre (no saved calibration for this config)"))
+            self.centring_status.setText(
+                note[:1].upper() + note[1:] if note else
+                "Ready to centre (no calibration saved for this config yet).")
         self._show_centre()
         self._on_busy(self.runner.is_busy)
 
