@@ -7,7 +7,7 @@ Usage::
 
 Guide star (point, the return aberration in the pupil) and mirror (a twice-crossed pupil-plane
 sample), 28 modes, the default optics (128 px pupil grid, 192 px cameras, fitted on the central
-128 px), three 8-bit noisy stacks at -2, 0, +2 um, started 0.15 rad a mode from the truth (a
+96 px), three 8-bit noisy stacks at -2, 0, +2 um, started 0.15 rad a mode from the truth (a
 network's error) at 1.0 and 2.0 rad RMS. Reports the wall time of ``Refiner.refine`` (after one
 warm-up fit, which builds the model's constants), its iterations, and the fitted error against
 the Fisher sigma.
