@@ -83,3 +83,25 @@ def test_the_widget_shows_on_its_own_as_any_qt_widget(sim_core, qtbot):
     w.show()
     qtbot.waitUntil(w.isVisible, timeout=2000)
     w.hide()
+
+
+def test_exposure_is_not_editable_while_auto_exposure_sets_it(sim_core, qtbot):
+    w = FocusStackWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    assert w.auto_exposure.value and not w.exposure.enabled  # the simulated rig: auto
+    assert "untick" in w.exposure.tooltip
+    w.auto_exposure.value = False
+    qtbot.waitUntil(lambda: w.exposure.enabled)
+    w.auto_exposure.value = True
+    qtbot.waitUntil(lambda: not w.exposure.enabled)
+
+
+def test_a_few_saturated_pixels_are_counted_not_rounded_to_zero_percent():
+    from napari_reflao._widgets._focus_stack import saturation_note
+
+    stack = np.zeros((3, 192, 192), np.uint8)
+    assert saturation_note(stack) == ""
+    stack[1, 5, 7] = 255
+    assert saturation_note(stack) == ", <b>1 pixel saturated (0.0009 %)</b>"
+    stack[2, :10, :10] = 255
+    assert "101 pixels saturated (0.091 %)" in saturation_note(stack)

@@ -21,7 +21,8 @@ def says_no_microscope(widget) -> list[str]:
 def device_buttons(w) -> list:
     """The controls that need the microscope, per widget."""
     return {
-        FocusStackWidget: lambda: [w.snap_button, w.live_button, w.exposure],
+        # (and the exposure, when auto exposure is off: test_focus_stack_widget)
+        FocusStackWidget: lambda: [w.snap_button, w.live_button],
         SLMWidget: lambda: [w.apply_button, w.read_button],
         CorrectionWidget: lambda: [w.predict_button, w.loop_button],
         CalibrationWidget: lambda: [w.centre_button, w.measure_button, w.centre_x, w.centre_y],

@@ -43,6 +43,15 @@ def show_stack(viewer: napari.viewer.Viewer | None, stack: np.ndarray) -> list[A
     ]
 
 
+def saturation_note(stack: np.ndarray) -> str:
+    """``", <b>12 pixels saturated (0.011 %)</b>"``, or ``""`` when none reads 255."""
+    n = int(np.count_nonzero(stack >= 255))
+    if not n:
+        return ""
+    return (f", <b>{n} pixel{'' if n == 1 else 's'} saturated "
+            f"({100 * n / stack.size:.2g} %)</b>")
+
+
 class FocusStackWidget(ReflaoWidget):
     """Snap the focus stack, or stream it live, into image layers updated in place.
 
@@ -93,6 +102,7 @@ class FocusStackWidget(ReflaoWidget):
         self.show_value(self.exposure, self._exposure())
         if bench is not None:
             self.show_value(self.auto_exposure, self._auto())
+            self._exposure_follows_mode(self._auto())
         if not self.status.text() or self.status.text().startswith("no microscope"):
             self.status.setText(f"cameras: {', '.join(scope.cameras)}")
 
@@ -119,6 +129,16 @@ class FocusStackWidget(ReflaoWidget):
         scope = self.rig.microscope
         if scope is not None and device == scope.bench and prop == "ExposureMode":
             self.show_value(self.auto_exposure, value == "Auto")
+            self._exposure_follows_mode(value == "Auto")
+
+    def _exposure_follows_mode(self, auto: bool) -> None:
+        """Auto exposure sets the scale itself: the Exposure field is then not editable."""
+        if auto:
+            self.exposure.enabled = False
+            self.exposure.tooltip = "auto exposure is on: untick it to set the exposure"
+        else:
+            self.exposure.enabled = self.rig.microscope is not None and not self.runner.is_busy
+            self.exposure.tooltip = None
 
     def _set_exposure(self, value: float) -> None:
         scope = self.rig.require_microscope()
@@ -181,8 +201,6 @@ class FocusStackWidget(ReflaoWidget):
         self.last_stack = stack
         show_stack(self.viewer, stack)
         peak = int(stack.max())
-        saturated = float(np.mean(stack >= 255)) * 100
         self.status.setText(
             f"{prefix}: {stack.shape[0]} \u00d7 {stack.shape[1]} \u00d7 {stack.shape[2]} px, peak "
-            f"{peak} counts" + (f", <b>{saturated:.2f} % saturated</b>" if saturated else "")
-        )
+            f"{peak} counts" + saturation_note(stack))
