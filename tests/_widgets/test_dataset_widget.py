@@ -60,3 +60,32 @@ def test_an_existing_store_is_not_overwritten_silently(core, qtbot, tmp_path, wa
     w.generate()
     wait_idle(w)
     assert errors and "exists" in errors[-1]
+
+
+def test_an_existing_store_is_explained_with_the_widgets_own_controls(core, qtbot, tmp_path,
+                                                                      wait_idle, errors):
+    w = DatasetWidget(mmcore=core)
+    qtbot.addWidget(w)
+    _form(w, tmp_path / "d.zarr", 4, backend="direct")
+    w.generate()
+    wait_idle(w)
+    assert not errors
+    w.generate()  # again, overwrite not ticked
+    wait_idle(w)
+    assert len(errors) == 1
+    assert "tick 'overwrite'" in errors[0] and "press Resume" in errors[0]
+    assert "overwrite=True" not in errors[0] and "--overwrite" not in errors[0]
+    assert "not generated" in w.status.text()
+
+
+def test_resume_says_why_it_raised_a_lowered_sample_count(core, qtbot, tmp_path, wait_idle):
+    w = DatasetWidget(mmcore=core)
+    qtbot.addWidget(w)
+    _form(w, tmp_path / "d.zarr", 4, backend="direct")
+    w.generate()
+    wait_idle(w)
+    w.params.n_samples.value = 2
+    w.generate(resume=True)
+    assert "raised from 2 to the 4" in w.status.text() and "does not shrink" in w.status.text()
+    wait_idle(w)
+    assert len(open_store(tmp_path / "d.zarr")) == 4

@@ -59,8 +59,9 @@ class DatasetWidget(ResumableWidget):
         if path is None:
             return show_failure("Dataset", ValueError("choose the output store first"))
         backend = form["backend"] or "direct"
+        grown = ""
         if resume:
-            self._grow_count_to_store(path)
+            grown = self._grow_count_to_store(path)
             form["n_samples"] = self.params.n_samples.value
         options: dict[str, Any] = {
             **form, "backend": backend, "resume": resume,
@@ -86,22 +87,41 @@ class DatasetWidget(ResumableWidget):
 
         set_progress(self.progress, 0, options["n_samples"])
         self._done = 0
-        self.status.setText(("resuming " if resume else "generating ") + wrap_path(path))
+        self.status.setText(("resuming " if resume else "generating ") + wrap_path(path) + grown)
         self.runner.start(
             f"Dataset {path.name}", body, on_progress=self._on_progress, on_done=self._finished,
-            on_cancelled=lambda: self._cancelled(path),
+            on_cancelled=lambda: self._cancelled(path), on_error=self._failed,
         )
 
-    def _grow_count_to_store(self, path: Path) -> None:
-        """A store only grows: resuming with fewer samples than it holds means "finish it"."""
+    def _failed(self, exc: BaseException) -> None:
+        """A failure, in the widget's words where the API's would name a keyword."""
+        from napari_reflao.datasets import StoreExistsError
+
+        if isinstance(exc, StoreExistsError) and "already exists" in str(exc):
+            path = self.params.values()["path"]
+            exc = StoreExistsError(
+                f"{path} already exists: tick 'overwrite' to replace it, or press Resume to "
+                "continue it")
+        show_failure("Dataset", exc)
+        self.status.setText(f"<b>not generated</b>: {wrap_path(exc)}")
+
+    def _grow_count_to_store(self, path: Path) -> str:
+        """A store only grows: resuming with fewer samples than it holds means "finish it".
+
+        Returns the status line's note saying so ("" when the count was not raised).
+        """
         from napari_reflao.datasets import open_store
 
         try:
             target = open_store(path).n_target
         except Exception:  # no store there: resume starts a new one
-            return
-        if self.params.n_samples.value < target:
-            self.params.n_samples.value = target
+            return ""
+        asked = self.params.n_samples.value
+        if asked >= target:
+            return ""
+        self.params.n_samples.value = target
+        return (f" (Samples raised from {asked} to the {target} the store was started with: a "
+                "store does not shrink; Cancel stops it early and keeps what is done)")
 
     def _on_progress(self, item: Any) -> None:
         if item and item[0] == "snap":
