@@ -38,6 +38,8 @@ def test_every_widget_follows_a_config_loaded_elsewhere(core, qtbot, wait_idle, 
     before = {type(w).__name__ for w in widgets if says_no_microscope(w)}
     assert before == {"MicroscopeWidget", "FocusStackWidget", "SLMWidget", "CalibrationWidget"}
     assert not any(c.enabled for w in widgets for c in device_buttons(w))
+    # a grey control says why (issue 27)
+    assert all("load a config" in (c.tooltip or "") for w in widgets for c in device_buttons(w))
 
     if loader == "the core":  # a script, a console or napari-micromanager
         core.loadSystemConfiguration(str(sim_cfg))

@@ -254,9 +254,15 @@ class CorrectionWidget(ReflaoWidget):
         ok = self.rig.microscope is not None
         from_layer = not isinstance(self.source.value, str)
         self.predict_button.enabled = (ok or from_layer) and not busy
-        for b in (self.loop_button, self.correct_button):
+        self.predict_button.tooltip = None if ok or from_layer else (
+            "load a config in the Microscope widget first, or choose a focus-stack layer "
+            "under Stack")
+        for b in (self.loop_button, self.correct_button, self.apply_button):
             b.enabled = ok and not busy
+            b.tooltip = None if ok else "load a config in the Microscope widget first"
         self.apply_button.enabled = ok and not busy and self.estimate is not None
+        if ok and self.estimate is None:
+            self.apply_button.tooltip = "predict (or load a prediction) first"
         history = self.rig.history
         self.revert_button.enabled = ok and not busy and bool(history)
         self.revert_button.tooltip = (f"undo the last action: {history[-1]}" if history

@@ -94,6 +94,7 @@ class FocusStackWidget(ReflaoWidget):
         ok = scope is not None
         for w in (self.snap_button, self.live_button, self.exposure):
             w.enabled = ok and not (self.runner.is_busy and w is not self.live_button)
+            w.tooltip = None if ok else "load a config in the Microscope widget first"
         bench = scope.bench if scope is not None else None
         self.auto_exposure.visible = bench is not None
         if scope is None:

@@ -250,6 +250,10 @@ class SLMWidget(ReflaoWidget):
         scope = self.rig.microscope
         for b in (self.apply_button, self.read_button):
             b.enabled = scope is not None and not self.runner.is_busy
+            b.tooltip = None if scope is not None else (
+                "load a config in the Microscope widget first (the editor works without one)")
+        self.read_button.tooltip = self.read_button.tooltip or (
+            "fit the coefficients to the frame the SLM holds")
         self.status.setText(self._slm_status())
 
     def _on_busy(self, busy: bool) -> None:
