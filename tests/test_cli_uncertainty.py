@@ -39,8 +39,9 @@ def unsure_network3(tmp_path_factory):
 
 
 def test_correct_leaves_alone_every_mode_its_network_is_unsure_of(unsure_network3, capsys):
-    argv = ["correct", "--guide-star", "--model", str(unsure_network3), "--sample-seed", "1",
-            "--json"]
+    # the network's own estimate and sigma (refinement would replace both where it fits)
+    argv = ["correct", "--no-refine", "--guide-star", "--model", str(unsure_network3),
+            "--sample-seed", "1", "--json"]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["exc_sigma_rad"][1:] == pytest.approx([1000.0] * 27, rel=1e-5)
@@ -55,8 +56,21 @@ def test_correct_leaves_alone_every_mode_its_network_is_unsure_of(unsure_network
         assert any(v != 0 for v in out["correction_rad"])
 
 
+def test_a_refined_estimate_carries_the_fits_sigma_into_the_gate(unsure_network3, capsys):
+    argv = ["correct", "--guide-star", "--model", str(unsure_network3), "--sample-seed", "1",
+            "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["refined"] and out["refinement"]["reduced_chi2"] <= 2.0
+    # the fit saw every mode: its Fisher sigma (mrad) replaces the network's 1000 rad
+    assert max(out["exc_sigma_rad"][1:]) < 0.1
+    assert out["uncertain_modes"] == []
+    assert any(v != 0 for v in out["correction_rad"])
+
+
 def test_correct_says_which_modes_it_left_alone_as_uncertain(unsure_network3, capsys):
-    argv = ["correct", "--guide-star", "--model", str(unsure_network3), "--sample-seed", "1"]
+    argv = ["correct", "--no-refine", "--guide-star", "--model", str(unsure_network3),
+            "--sample-seed", "1"]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "left alone (uncertain: sigma > 1 x |estimate|" in text and "Z28" in text

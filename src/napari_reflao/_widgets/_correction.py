@@ -306,6 +306,9 @@ class CorrectionWidget(ReflaoWidget):
             self._mismatch = ""
         # the gate is the corrector's setting, not its state: changed in place, undo kept
         cached.uncertainty_threshold = form["uncertainty_threshold"]
+        # a stack from a layer came from an SLM state and axial position nobody recorded: the
+        # fit would assume a flat SLM at focus, so the network reads it alone
+        cached.use_refinement(bool(form.get("refine", True)) and not still)
         return cached
 
     @property
