@@ -184,3 +184,29 @@ def test_check_and_simulate_show_progress_on_a_terminal_only(tmp_path, capsys, m
     monkeypatch.setattr(_common, "_on_terminal", lambda: False)  # piped
     assert main(["check", str(store)]) == 0
     assert capsys.readouterr().err == ""
+
+
+def test_simulate_through_the_devices_takes_a_shipped_config_by_name(tmp_path, monkeypatch,
+                                                                     capsys):
+    """`--config reflao_sim.cfg` from a folder that holds no such file: the shipped one."""
+    from napari_reflao.acquisition import Microscope
+    from napari_reflao.cli import main
+    from napari_reflao.devices import find_config
+
+    monkeypatch.chdir(tmp_path)
+
+    def argv(config: str) -> list[str]:
+        return ["simulate", "--kind", "detection", "-n", "2", "--out", str(tmp_path / "s"),
+                "--backend", "devices", "--config", config, "--modes", "6", "--json"]
+
+    assert main(argv("reflao_sim.cfg")) == 0
+    assert json.loads(capsys.readouterr().out)["n_completed"] == 2
+    store = open_store(tmp_path / "s")
+    assert store.attrs["config"] == str(find_config("reflao_sim.cfg"))  # where it was found
+    mic = Microscope.from_config("reflao_sim.cfg")
+    try:
+        assert mic.config_path == str(find_config("reflao_sim.cfg"))  # where it lies
+    finally:
+        mic.close()
+    assert main(argv("nowhere.cfg")) == 2
+    assert "`reflao config` lists the shipped ones" in capsys.readouterr().err

@@ -36,7 +36,7 @@ from napari_reflao.acquisition._notifications import (
     stop_notifications,
     stop_notifications_at_exit,
 )
-from napari_reflao.devices import GEOMETRY_PROPERTIES, load_config
+from napari_reflao.devices import GEOMETRY_PROPERTIES, find_config, load_config
 from napari_reflao.slm import (
     FastPatternRenderer,
     check_frame,
@@ -218,7 +218,8 @@ class Microscope:
         load_config(core, path, adapter_paths=adapter_paths)
         scope = cls(core, **kwargs)
         scope._owns_core = True
-        scope.config_path = str(Path(path).resolve())
+        found = find_config(path)  # a shipped config's bare name is where it was found
+        scope.config_path = str(found if found is not None else Path(path).resolve())
         return scope
 
     config_path: str | None = None

@@ -77,15 +77,20 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
                    help="print one JSON object (path, counts, timings) and no progress bar")
 
 
-def _acquisition_from_config(config: str) -> Any:
-    """Build the devices backend's acquisition object from a Micro-Manager config."""
-    from pathlib import Path
+def _acquisition_from_config(config: str) -> tuple[Any, str]:
+    """The devices backend's acquisition object from a Micro-Manager config, and its path.
 
+    ``config`` is a path or a shipped config's file name (``reflao_sim.cfg``); the path is
+    where it was found (what the store records, with its hash).
+    """
     from napari_reflao.acquisition import from_config
+    from napari_reflao.devices import find_config
 
-    if not Path(config).is_file():
-        raise ValueError(f"config file {config} does not exist")
-    return from_config(config)
+    found = find_config(config)
+    if found is None:
+        raise ValueError(f"config file {config} does not exist (`reflao config` lists the "
+                         "shipped ones)")
+    return from_config(found), str(found)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -122,8 +127,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                              "defines the devices' optics")
         if args.config is None:
             raise ValueError("--backend devices needs --config CFG (a Micro-Manager config file)")
-        acquisition = _acquisition_from_config(args.config)
-        options.update(acquisition=acquisition, config=args.config)
+        acquisition, config = _acquisition_from_config(args.config)
+        options.update(acquisition=acquisition, config=config)
     else:
         if args.config is not None:
             raise ValueError("--config is only used with --backend devices")
@@ -171,12 +176,12 @@ def _repair_only(args: argparse.Namespace) -> int:
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: a repair reads the optics and the layout from "
                          "the store; give --kind and -n to repair and then continue a store")
-    acquisition = None
+    acquisition, config = None, None
     if args.config is not None:  # a devices store: re-acquire on this microscope
-        acquisition = _acquisition_from_config(args.config)
+        acquisition, config = _acquisition_from_config(args.config)
     try:
         with Progress(progress_wanted(args), desc="repair", unit="sample") as progress:
-            report = repair_store(args.out, acquisition=acquisition, config=args.config,
+            report = repair_store(args.out, acquisition=acquisition, config=config,
                                   progress=progress)
     finally:
         if acquisition is not None:

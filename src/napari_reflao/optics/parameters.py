@@ -20,7 +20,14 @@ import numpy as np
 from napari_reflao._util import check_fields, from_plain
 from napari_reflao.optics.pupil import Registration
 
-__all__ = ["CameraModel", "Imperfections", "OpticalParams", "Registration", "Sample"]
+__all__ = [
+    "CameraModel",
+    "Imperfections",
+    "OpticalParams",
+    "Registration",
+    "Sample",
+    "optics_from_plain",
+]
 
 Reflector = Literal["mirror", "point", "bead"]
 
