@@ -568,10 +568,6 @@ class Corrector:
         exc_shown = coefficient_vector(self.exc_rad, n)
         det_shown = coefficient_vector(self.det_rad, n)
         par = parity_vector(n)
-        k = stacks.shape[0]
-        z = [0.0] * k if z_offsets_um is None else [float(v) for v in z_offsets_um]
-        if len(z) != k:
-            raise ValueError(f"{k} stacks but {len(z)} z offsets")
         if self.mode == "guide_star":
             assert est.det_rad is not None
             start = est.det_rad - det_shown
@@ -583,7 +579,7 @@ class Corrector:
             start = par * s_exc + s_det
             reflector = "mirror"
         fit = self.refiner.refine(stacks, start, reflector=reflector, exc_slm_rad=exc_shown,
-                                  det_slm_rad=det_shown, z_offsets_um=z)
+                                  det_slm_rad=det_shown, z_offsets_um=z_offsets_um)
         seen = np.zeros(n, dtype=bool)
         if fit.reduced_chi2 <= self.refine_max_chi2:  # else the fit did not explain the stacks
             seen[[j - 1 for j in fit.seen_modes(self.refine_max_sigma_rad)]] = True
