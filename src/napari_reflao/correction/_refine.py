@@ -76,8 +76,9 @@ class Refinement:
     elapsed_s
         Wall time of the fit (seconds).
     starts
-        Fits tried: 1, or 3 when the first ended far above the noise (``restart_chi2``) and
-        the fit started again (low orders first; from a flat guess) and kept the best.
+        Fits tried: 1, or 2–3 when the first ended far above the noise (``restart_chi2``) and
+        the fit started again (low orders first, where there are higher ones; from a flat
+        guess) and kept the best.
     """
 
     return_rad: np.ndarray
@@ -237,7 +238,7 @@ class Refiner:
         exc_slm_rad, det_slm_rad
             What the SLM halves displayed for these stacks (radians; ``None`` flat).
         z_offsets_um
-            The reflector's axial offset of each stack (micrometres; default 0 for one stack).
+            The reflector's axial offset of each stack (micrometres; default 0 for each).
 
         Returns
         -------
@@ -266,9 +267,7 @@ class Refiner:
         start[: st.size] = st
         start[0] = 0.0
         torch = m.torch
-        base = self.base_field(reflector, exc_slm_rad if exc_slm_rad is not None else
-                               np.zeros(1), det_slm_rad if det_slm_rad is not None else
-                               np.zeros(1), zs)
+        base = self.base_field(reflector, exc_slm_rad, det_slm_rad, zs)
         fit = _Fit(self, base, s)
         with torch.no_grad():
             out = fit.run(start, self.modes)
