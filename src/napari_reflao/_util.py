@@ -6,17 +6,22 @@ Imports nothing of ours (it sits on the lowest floor, beside ``optics``).
 from __future__ import annotations
 
 import hashlib
+import json
 import math
+import os
+import re
+import tempfile
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-__all__ = ["check_fields", "check_float", "check_int", "from_plain", "noll_ranges", "sha256_file",
-           "to_plain"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "check_fields", "check_float", "check_int",
+           "from_plain", "noll_ranges", "read_json", "sha256_file", "to_plain"]
 
 _NONFINITE = ("inf", "-inf", "nan")
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)  # a JSON string, escapes and all
 
 
 def noll_ranges(modes: Any) -> str:
@@ -146,3 +151,71 @@ def from_plain(obj: Any) -> Any:
     if isinstance(obj, str) and obj in _NONFINITE:
         return float(obj)
     return obj
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, mode: int = 0o666) -> Path:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the new one, never a torn one.
+
+    The bytes go to a temporary file in the same folder, are flushed to disk, get the
+    permissions ``mode`` masked by the process's umask (as ``open()`` would give; ``tempfile``
+    alone would give 0600), and replace ``path`` by one rename. On any error (a full disk, a
+    read-only folder) the temporary file is removed, the previous ``path`` is untouched, and an
+    ``OSError`` naming ``path`` is raised. Returns ``path``.
+    """
+    path = Path(path)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode & ~_umask())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        reason = e.strerror or str(e)
+        raise OSError(e.errno, f"could not write {path}: {reason}; the previous file (if any) "
+                               "is kept") from e
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str, *, mode: int = 0o666) -> Path:
+    """:func:`atomic_write_bytes` of ``text`` encoded as UTF-8."""
+    return atomic_write_bytes(path, text.encode("utf-8"), mode=mode)
+
+
+def read_json(path: str | Path, *, what: str = "JSON file", max_bytes: int = 64 << 20,
+              max_depth: int = 32) -> Any:
+    """The JSON data of a file, bounded in size and nesting; ``ValueError`` for any bad content.
+
+    A file over ``max_bytes`` bytes, one that is not UTF-8 JSON, or one nested deeper than
+    ``max_depth`` (lists and objects) raises ``ValueError("<what> <path>: <reason>")`` — never a
+    ``RecursionError``, ``UnicodeDecodeError`` or ``MemoryError``. A missing or unreadable file
+    raises ``OSError`` (``FileNotFoundError`` for a missing one), as ``open()`` does.
+    """
+    path = Path(path)
+    with path.open("rb") as f:
+        raw = f.read(max_bytes + 1)
+    if len(raw) > max_bytes:
+        raise ValueError(f"{what} {path}: larger than {max_bytes} bytes; is it the right file?")
+    # nesting depth before parsing: json's recursion has no bound of its own
+    bare = _JSON_STRING.sub(b'""', raw)
+    codes = np.frombuffer(bare, dtype=np.uint8)
+    step = np.isin(codes, (0x5B, 0x7B)).astype(np.int32) - np.isin(codes, (0x5D, 0x7D))
+    if step.size and int(np.cumsum(step).max()) > max_depth:
+        raise ValueError(f"{what} {path}: nested deeper than {max_depth} levels; "
+                         "is it the right file?")
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError, OverflowError) as e:
+        raise ValueError(f"{what} {path}: not valid JSON ({e})") from None
