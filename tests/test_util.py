@@ -43,7 +43,7 @@ def test_read_json_reads_plain_data_with_brackets_in_strings(tmp_path):
     f = tmp_path / "a.json"
     data = {"s": "[[[[{{{{\\\"]]", "v": [1, [2, [3]]]}
     f.write_text(json.dumps(data))
-    assert read_json(f, max_depth=3) == data
+    assert read_json(f, max_depth=4) == data  # {, [, [, [
 
 
 @pytest.mark.parametrize("content, match", [
