@@ -12,8 +12,9 @@ excitation path and a right half for the detection path (:data:`HALVES`).
 - :func:`coefficient_vector`, :func:`check_frame`, :func:`check_grey_level` -- the one check of
   a coefficient vector, of a frame (uint8, or integers 0..255) and of a uniform grey level,
   shared by every path to the SLM.
-- :func:`save_coefficients`, :func:`load_coefficients` -- both halves' coefficients as a
-  ``.json`` or ``.npy`` file (what the SLM and Correction widgets save and load).
+- :func:`save_coefficients`, :func:`load_coefficients`, :func:`read_coefficients` -- both
+  halves' coefficients as a ``.json`` or ``.npy`` file (what the SLM and Correction widgets
+  save and load), an SLM pattern or a prediction (:class:`CoefficientFile`).
 
 Import from here, not from the underscore modules.
 """
@@ -27,7 +28,12 @@ from napari_reflao.slm._checks import (
     pattern_bound_rad,
 )
 from napari_reflao.slm._fast import FastPatternRenderer
-from napari_reflao.slm._files import load_coefficients, save_coefficients
+from napari_reflao.slm._files import (
+    CoefficientFile,
+    load_coefficients,
+    read_coefficients,
+    save_coefficients,
+)
 from napari_reflao.slm._layout import HALVES, SLMGeometry, SLMLayout
 from napari_reflao.slm._readback import coefficients_from_frame, half_field_at, phase_from_frame
 from napari_reflao.slm._render import PatternRenderer, frame_from_coefficients, pattern_phase
@@ -35,6 +41,7 @@ from napari_reflao.slm._render import PatternRenderer, frame_from_coefficients, 
 __all__ = [
     "HALVES",
     "MAX_PATTERN_RAD",
+    "CoefficientFile",
     "FastPatternRenderer",
     "PatternRenderer",
     "SLMGeometry",
@@ -50,5 +57,6 @@ __all__ = [
     "pattern_bound_rad",
     "pattern_phase",
     "phase_from_frame",
+    "read_coefficients",
     "save_coefficients",
 ]
