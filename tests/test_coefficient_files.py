@@ -33,7 +33,7 @@ def _nested(depth: int) -> str:
 def test_bad_json_content_is_a_value_error(tmp_path, text):
     p = tmp_path / "c.json"
     p.write_bytes(text.encode("latin-1") if text.startswith("\xff") else text.encode())
-    with pytest.raises(ValueError, match="c.json"):
+    with pytest.raises(ValueError, match=r"c\.json"):
         load_coefficients(p)
 
 
@@ -57,7 +57,7 @@ def _npy_header(shape, dtype="<f8") -> bytes:
 def test_a_npy_header_claiming_a_huge_array_is_refused_before_allocating(tmp_path):
     p = tmp_path / "huge.npy"
     p.write_bytes(_npy_header((2, 8 << 30)) + b"\0" * 64)  # 128 GiB claimed, 200 bytes given
-    with pytest.raises(ValueError, match="huge.npy"):
+    with pytest.raises(ValueError, match=r"huge\.npy"):
         load_coefficients(p)
 
 
@@ -65,14 +65,14 @@ def test_a_npy_header_claiming_a_huge_array_is_refused_before_allocating(tmp_pat
 def test_a_zero_byte_or_truncated_npy_is_a_value_error(tmp_path, content):
     p = tmp_path / "c.npy"
     p.write_bytes(content)
-    with pytest.raises(ValueError, match="c.npy"):
+    with pytest.raises(ValueError, match=r"c\.npy"):
         load_coefficients(p)
 
 
 def test_a_npy_whose_data_is_shorter_than_its_header_is_a_value_error(tmp_path):
     p = tmp_path / "short.npy"
     p.write_bytes(_npy_header((2, 28)) + b"\0" * 100)
-    with pytest.raises(ValueError, match="short.npy"):
+    with pytest.raises(ValueError, match=r"short\.npy"):
         load_coefficients(p)
 
 
@@ -80,7 +80,7 @@ def test_a_npy_whose_data_is_shorter_than_its_header_is_a_value_error(tmp_path):
 def test_a_npy_of_objects_complex_bools_or_text_is_refused(tmp_path, dtype):
     p = tmp_path / "odd.npy"
     p.write_bytes(_npy_header((2, 2), dtype) + b"\0" * 64)
-    with pytest.raises(ValueError, match="odd.npy"):
+    with pytest.raises(ValueError, match=r"odd\.npy"):
         load_coefficients(p)
 
 

@@ -136,6 +136,8 @@ def save_coefficients(path: str | Path, exc_rad: Any, det_rad: Any, *,
         1-D finite coefficients (radians), 1 to :data:`MAX_FILE_MODES` values each.
     content
         ``"pattern"`` (default: what the SLM shows) or ``"prediction"`` (``.json`` only).
+    **extra
+        More entries of a ``.json`` file (plain JSON values; ignored for ``.npy``).
 
     Raises
     ------
