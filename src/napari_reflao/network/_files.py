@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from napari_reflao._util import sha256_file
+from napari_reflao._util import atomic_write_bytes, atomic_write_text, read_json, sha256_file
 from napari_reflao.network._architectures import (
     UncertaintyHead,
     _unwrap,
@@ -65,6 +65,51 @@ _MAX_METADATA_BYTES = 64 << 20  # a model.json is a few kB (its training history
 WEIGHTS_DTYPES = ("float32", "float16")
 """How a model file may store its floating-point weights (loaded as float32 either way)."""
 _FLOAT16_MAX = 65504.0  # largest finite float16
+_MIN_FEATURE_STD = 1e-6  # a head's feature standardisation; training writes >= 1e-3
+
+
+def _folder_mode() -> int:
+    """The permissions ``mkdir`` gives a folder under the process's umask (0o755 for 022)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o777 & ~mask
+
+
+def write_safetensors(
+    path: str | os.PathLike[str], tensors: Mapping[str, torch.Tensor],
+    metadata: Mapping[str, str] | None = None,
+) -> Path:
+    """Write a safetensors file atomically, with the permissions the umask gives.
+
+    The file is serialised in memory and written by :func:`napari_reflao._util.atomic_write_bytes`
+    (a temporary file in the same folder, flushed to disk, renamed over ``path``): a full disk or
+    a crash leaves the previous file as it was, and the error is an ``OSError`` naming ``path``
+    (safetensors' own writer reports neither the path nor, on some errors, anything at all).
+
+    Raises
+    ------
+    OSError
+        The file could not be written (``errno.ENOSPC`` for a full disk); ``path`` unchanged.
+    ValueError
+        Tensors safetensors cannot store (not contiguous, shared memory).
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import save
+
+    try:
+        data = save(dict(tensors), metadata=None if metadata is None else dict(metadata))
+    except SafetensorError as exc:
+        raise ValueError(f"cannot store the tensors of {path}: {exc}") from None
+    return atomic_write_bytes(path, data)
+
+
+def _parse_embedded(text: str, where: str) -> Any:
+    """JSON metadata embedded in a safetensors header (bounded: no RecursionError escapes)."""
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError, ValueError) as exc:
+        raise ModelFileError(f"the metadata embedded in {where} is corrupted: "
+                             f"{type(exc).__name__}") from None
 
 
 class ModelFileError(ValueError):
@@ -137,8 +182,6 @@ def save_model(
     ValueError
         An unknown ``weights_dtype``, or a weight beyond float16's range (+/-65504).
     """
-    from safetensors.torch import save_file
-
     model = _unwrap(model)
     tensors = _state_tensors(model, weights_dtype)
     _check_tensors(spec, {k: tuple(v.shape) for k, v in tensors.items()}, "the module")
@@ -148,11 +191,10 @@ def save_model(
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         weights = tmp / WEIGHTS_FILE
-        save_file(tensors, str(weights), metadata={_HEADER_KEY: json.dumps(meta)})
+        write_safetensors(weights, tensors, {_HEADER_KEY: json.dumps(meta)})
         meta["weights_sha256"] = sha256_file(weights)
-        (tmp / METADATA_FILE).write_text(
-            json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8"
-        )
+        atomic_write_text(tmp / METADATA_FILE, json.dumps(meta, indent=2, allow_nan=False) + "\n")
+        os.chmod(tmp, _folder_mode())  # mkdtemp's 0700 would lock a shared folder's users out
         if path.exists():
             if not (path / METADATA_FILE).is_file() and any(path.iterdir()):
                 raise ValueError(f"{path} exists and is not a model directory; not replacing it")
@@ -224,16 +266,19 @@ def _read_metadata(path: Path) -> dict[str, Any]:
     except OSError as exc:
         raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
     try:
-        text = data.decode("utf-8")  # JSON is UTF-8 (RFC 8259); napari-reflao writes ASCII
+        data.decode("utf-8")  # JSON is UTF-8 (RFC 8259); napari-reflao writes ASCII
     except UnicodeDecodeError as exc:
         raise ModelFileError(
             f"{path} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}): "
             "not the model.json napari-reflao wrote (edited in another encoding?)"
         ) from None
-    try:
-        meta = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ModelFileError(f"{path} is not valid JSON (truncated or edited?): {exc}") from None
+    try:  # bounded in nesting as in size (json's recursion has no bound of its own)
+        meta = read_json(path, what="model metadata", max_bytes=_MAX_METADATA_BYTES)
+    except OSError as exc:
+        raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise ModelFileError(f"{path} is not valid JSON (truncated or edited?): "
+                             f"{str(exc).removeprefix(f'model metadata {path}: ')}") from None
     if not isinstance(meta, dict):
         raise ModelFileError(f"{path} does not hold a JSON object")
     return meta
@@ -307,20 +352,17 @@ def load_model(
     if not meta:
         if embedded is None:
             raise ModelFileError(f"{weights} carries no napari-reflao metadata")
-        try:
-            meta = json.loads(embedded)
-        except json.JSONDecodeError as exc:
-            raise ModelFileError(
-                f"the metadata embedded in {weights} is corrupted: {exc}"
-            ) from None
+        meta = _parse_embedded(embedded, str(weights))
+        if not isinstance(meta, dict):
+            raise ModelFileError(f"the metadata embedded in {weights} is not a JSON object")
     try:
         spec = ModelSpec.from_dict(meta)
     except ValueError as exc:
         raise ModelFileError(f"invalid model metadata in {path}: {exc}") from None
     if embedded is not None:
         try:
-            inner = ModelSpec.from_dict(json.loads(embedded))
-        except (ValueError, json.JSONDecodeError):
+            inner = ModelSpec.from_dict(_parse_embedded(embedded, str(weights)))
+        except (ValueError, TypeError, AttributeError):
             inner = None
         if inner != spec:
             raise ModelFileError(
@@ -449,8 +491,6 @@ def save_uncertainty(
     pathlib.Path
         The directory.
     """
-    from safetensors.torch import save_file
-
     if not isinstance(meta.get("model_weights_sha256"), str):
         raise ValueError("meta must name the model_weights_sha256 of the network the head is for")
     path = Path(path)
@@ -463,16 +503,40 @@ def save_uncertainty(
     }
     record.pop("weights_sha256", None)
     tensors = _state_tensors(head, weights_dtype)
-    weights = path / UNCERTAINTY_WEIGHTS_FILE
-    tmp = weights.with_name(f".{weights.name}.tmp")
-    save_file(tensors, str(tmp), metadata={_UNCERTAINTY_HEADER_KEY: json.dumps(record)})
-    os.replace(tmp, weights)
-    record["weights_sha256"] = sha256_file(weights)
-    meta_path = path / UNCERTAINTY_METADATA_FILE
-    tmp = meta_path.with_name(f".{meta_path.name}.tmp")
-    tmp.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    os.replace(tmp, meta_path)
+    weights, meta_path = path / UNCERTAINTY_WEIGHTS_FILE, path / UNCERTAINTY_METADATA_FILE
+    # both new files complete under temporary names before either replaces its predecessor:
+    # a full disk leaves the previous head as it was
+    new_weights = weights.with_name(f".{weights.name}.new")
+    new_meta = meta_path.with_name(f".{meta_path.name}.new")
+    try:
+        write_safetensors(new_weights, tensors,
+                          {_UNCERTAINTY_HEADER_KEY: json.dumps(record, allow_nan=False)})
+        record["weights_sha256"] = sha256_file(new_weights)
+        atomic_write_text(new_meta, json.dumps(record, indent=2, allow_nan=False) + "\n")
+        os.replace(new_weights, weights)
+        os.replace(new_meta, meta_path)
+    finally:
+        new_weights.unlink(missing_ok=True)
+        new_meta.unlink(missing_ok=True)
     return path
+
+
+def _head_shapes(n_features: int, n_outputs: int, hidden: int) -> dict[str, tuple[int, ...]]:
+    """The tensor shapes of an :class:`UncertaintyHead` (built on the meta device: no memory)."""
+    with torch.device("meta"):
+        head = UncertaintyHead(n_features, n_outputs, hidden=hidden)
+    return {k: tuple(v.shape) for k, v in head.state_dict().items()}
+
+
+def _feature_width(spec: ModelSpec) -> int | None:
+    """Width of the features entering the network's output layer (``None``: not known)."""
+    try:
+        with torch.device("meta"):
+            module = build_from_spec(spec)
+    except ValueError:
+        return None
+    last = getattr(getattr(module, "head", None), "__getitem__", lambda _: None)(-1)
+    return int(last.in_features) if isinstance(last, nn.Linear) else None
 
 
 def load_uncertainty(
@@ -521,6 +585,24 @@ def load_uncertainty(
             f"{weights} does not match the SHA-256 recorded in {UNCERTAINTY_METADATA_FILE}: "
             "truncated, modified or another head's; refusing to load it"
         )
+    # every piece of metadata is covered by the hash: the weights file's header holds the same
+    # record (all but the hash itself), and only its header is read before the sizes are known
+    unreadable = (SafetensorError, OSError, ValueError, RuntimeError)
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            header = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except unreadable as exc:
+        raise ModelFileError(f"{weights} is not a readable safetensors file: {exc}") from None
+    embedded = header.get(_UNCERTAINTY_HEADER_KEY)
+    if embedded is None:
+        raise ModelFileError(f"{weights} carries no napari-reflao variance-head metadata")
+    inner = _parse_embedded(embedded, str(weights))
+    if inner != {k: v for k, v in meta.items() if k != "weights_sha256"}:
+        raise ModelFileError(
+            f"{meta_path} and the metadata embedded in {UNCERTAINTY_WEIGHTS_FILE} disagree "
+            "(edited by hand?): refusing to load the head"
+        )
     if model_weights_sha256 is not None and meta.get("model_weights_sha256") != (
         model_weights_sha256
     ):
@@ -530,11 +612,10 @@ def load_uncertainty(
             "one for it with `reflao train-uncertainty --attach`, or delete uncertainty.json "
             "and uncertainty.safetensors"
         )
-    try:
-        n_features, n_outputs, hidden = (int(meta[k]) for k in ("n_features", "n_outputs",
-                                                                  "hidden"))
-    except (KeyError, TypeError, ValueError):
-        raise ModelFileError(f"{meta_path} lacks n_features / n_outputs / hidden") from None
+    sizes = {k: meta.get(k) for k in ("n_features", "n_outputs", "hidden")}
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in sizes.values()):
+        raise ModelFileError(f"{meta_path} lacks n_features / n_outputs / hidden (integers >= 1)")
+    n_features, n_outputs, hidden = sizes.values()
     if max(n_features, hidden) > LIMITS["dense"] or n_outputs > 2 * LIMITS["n_modes"]:
         raise ModelFileError(f"{meta_path} describes a head beyond the size limits")
     if spec is not None and (n_outputs != spec.n_outputs or list(meta.get("outputs", [])) != list(
@@ -544,25 +625,59 @@ def load_uncertainty(
             f"the variance head in {path} has {n_outputs} outputs {meta.get('outputs')} but the "
             f"model predicts {spec.n_outputs} ({list(spec.outputs)}, J={spec.n_modes})"
         )
-    try:
-        head = UncertaintyHead(n_features, n_outputs, hidden=hidden)
-    except ValueError as exc:
-        raise ModelFileError(f"invalid variance head metadata in {meta_path}: {exc}") from None
-    expected = head.state_dict()
-    unreadable = (SafetensorError, OSError, ValueError, RuntimeError)
+    width = None if spec is None else _feature_width(spec)
+    if width is not None and n_features != width:
+        raise ModelFileError(
+            f"the variance head {weights} takes {n_features} features but the network's output "
+            f"layer sees {width} ({spec.architecture!r}, input {list(spec.input_shape)}): "  # type: ignore[union-attr]
+            "a head of another network; refusing to load it"
+        )
+    expected = _head_shapes(n_features, n_outputs, hidden)
+    if set(shapes) != set(expected):
+        raise ModelFileError(f"{weights} does not hold the tensors of a variance head")
+    for k, shape in shapes.items():
+        if shape != expected[k]:
+            raise ModelFileError(
+                f"tensor {k!r} in {weights} has shape {shape}, but {UNCERTAINTY_METADATA_FILE} "
+                f"declares a head that needs {expected[k]}"
+            )
+    n_weights = sum(math.prod(s) for s in expected.values())
+    if n_weights > LIMITS["parameters"]:
+        raise ModelFileError(f"{meta_path} describes a head of {n_weights:.3g} weights, beyond "
+                             f"the limit of {LIMITS['parameters']:.3g}")
     try:
         with safe_open(str(weights), framework="pt") as f:
-            if set(f.keys()) != set(expected):
-                raise ModelFileError(f"{weights} does not hold the tensors of a variance head")
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = {k: f.get_tensor(k) for k in shapes}
     except unreadable as exc:
         raise ModelFileError(f"{weights} is not a readable safetensors file: {exc}") from None
-    for k, t in tensors.items():
-        if tuple(t.shape) != tuple(expected[k].shape):
-            raise ModelFileError(
-                f"tensor {k!r} in {weights} has shape {tuple(t.shape)}, expected "
-                f"{tuple(expected[k].shape)}"
-            )
-    head.load_state_dict(_as_module_dtypes(tensors, expected, weights), strict=True)
+    head = UncertaintyHead(n_features, n_outputs, hidden=hidden)
+    head.load_state_dict(_as_module_dtypes(tensors, head.state_dict(), weights), strict=True)
+    _check_head_values(head, weights)
     head.eval()
     return head, meta
+
+
+def _check_head_values(head: UncertaintyHead, weights: Path) -> None:
+    """Refuse a head whose sigmas cannot be finite and positive (finiteness checked before).
+
+    ``feature_std`` divides the features: a zero (or denormal) one gives inf or NaN sigmas for
+    every stack; ``sigma_scale`` multiplies the sigmas: one <= 0 gives sigmas that say nothing.
+    """
+    std = head.feature_std
+    low = torch.nonzero(~(std >= _MIN_FEATURE_STD)).flatten()
+    if low.numel():
+        i = int(low[0])
+        raise ModelFileError(
+            f"the variance head {weights} has feature_std {float(std[i]):.3g} for feature {i} "
+            f"({low.numel()} of {std.numel()} below {_MIN_FEATURE_STD:g}; napari-reflao writes "
+            ">= 1e-3): its sigmas would be NaN or inf; retrain it with `reflao "
+            "train-uncertainty`"
+        )
+    scale = head.sigma_scale
+    bad = torch.nonzero(~(scale > 0)).flatten()
+    if bad.numel():
+        i = int(bad[0])
+        raise ModelFileError(
+            f"the variance head {weights} has sigma_scale {float(scale[i]):.3g} for output {i}: "
+            "a temperature must be > 0; retrain it with `reflao train-uncertainty`"
+        )

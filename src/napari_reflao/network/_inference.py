@@ -104,6 +104,12 @@ def predict(
         calibrated standard deviation of each coefficient (radians, piston 0), ``None`` for a
         path the model does not output or a model without a variance head. The predictions
         are the same with or without a head.
+
+    Raises
+    ------
+    ValueError
+        Stacks of another shape or dtype; a variance head that gives a sigma that is not finite
+        and > 0 (a broken head: refused rather than passed on to the uncertainty gate).
     """
     model = _unwrap(model)
     if device is None:
@@ -135,6 +141,14 @@ def predict(
     out["exc_sigma"] = out["det_sigma"] = None
     if head is not None:
         sig = np.concatenate(sigmas) if sigmas else np.zeros((0, spec.n_outputs), np.float32)
+        bad = ~(np.isfinite(sig) & (sig > 0))
+        if bad.any():  # a broken head (a zero feature std, a temperature <= 0): say so here
+            raise ValueError(
+                f"the model's variance head gave {int(bad.sum())} of {bad.size} sigmas that are "
+                "not finite and > 0 (NaN, inf or <= 0): the head is broken (a zero feature_std "
+                "or sigma_scale?); retrain it with `reflao train-uncertainty`, or remove it "
+                "(uncertainty.json and uncertainty.safetensors)"
+            )
         parts = split_outputs(sig, spec)  # piston: 0, as its prediction
         out["exc_sigma"], out["det_sigma"] = parts["exc"], parts["det"]
     return out
