@@ -652,6 +652,8 @@ class SimulatedBench:
         """Plain-data summary (optics, true imperfections, camera, sample, settle time)."""
         from dataclasses import asdict
 
+        from napari_reflao.optics.parameters import optical_params_plain
+
         def plain(v: Any) -> Any:
             if isinstance(v, np.ndarray):
                 return v.tolist()
@@ -662,8 +664,8 @@ class SimulatedBench:
             return v
 
         return {
-            "params": plain(asdict(self._params)),
-            "imperfections": plain(asdict(self._imperfections)),
+            "params": plain(optical_params_plain(self._params)),
+            "imperfections": plain(self._imperfections.to_plain()),
             "camera": plain(asdict(self._camera)),
             "sample": plain(asdict(self._sample)),
             "layout": plain(asdict(self._layout)),

@@ -39,13 +39,18 @@ class _Cameras(_Grids):
         """
         # Z4 = sqrt(3) (2 x^2 + 2 y^2 - 1) is separable: fold each camera plane's defocus into
         # its DFT matrices (exp(i d sqrt3 (2 r^2 - 1/2)) per axis).
-        d = _dft(self._ucam, self._r, -1, self._drho)
+        # A camera shifted by (sx, sy) pixels samples u + s * pitch: its own DFT per axis.
+        p = self.params
         lefts, rights = [], []
-        for delta in self.params.defocus_planes_rad:
+        for k, delta in enumerate(p.defocus_planes_rad):
             f = np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
-            dk = d * f[None, :]
-            lefts.append(dk)
-            rights.append(dk.T)
+            sx, sy = p.camera_shift_px(k)
+            dx = _dft(self._ucam + sx * p.camera_pitch, self._r, -1, self._drho) * f[None, :]
+            dy = _dft(self._ucam + sy * p.camera_pitch, self._r, -1, self._drho) * f[None, :]
+            # the GEMMs of _camera_planes contract y with the "right" factors first (the
+            # pupil transposed), then x with the "left" ones
+            rights.append(dy.T)
+            lefts.append(dx)
         cam_t = np.concatenate(rights, axis=1) / math.sqrt(e0)
         cam_l = np.stack(lefts) / math.sqrt(e0)
         return cam_t, cam_l
@@ -75,7 +80,7 @@ class _Cameras(_Grids):
         pupil = self._pinhole(pupil)
         return self.xp.stack(list(self._camera_planes(pupil)), axis=1)
 
-    def _fft_factors(self) -> tuple[int, list[np.ndarray], np.ndarray] | None:
+    def _fft_factors(self) -> tuple[int, list[tuple[Array, Array]], Array] | None:
         """Pre/post factors of the pruned-FFT camera transform, or None when it does not apply.
 
         With ``u_k r_i = (k - b)(i - a) / N_fft`` (``N_fft = N / (2 pitch)``, ``a = (N-1)/2``,
@@ -84,7 +89,7 @@ class _Cameras(_Grids):
         post-multiplication; only the first ``M`` outputs of each 1-D FFT are kept.
         """
 
-        def make() -> tuple[int, list[np.ndarray], np.ndarray] | None:
+        def make() -> tuple[int, list[tuple[Array, Array]], Array] | None:
             p, n = self.params, self._n
             nf = n / (2.0 * p.camera_pitch)
             m = p.camera_size_px
@@ -96,13 +101,17 @@ class _Cameras(_Grids):
             i = np.arange(n)
             base = np.exp(2j * np.pi * b * i / nf_i) * self._drho / math.sqrt(self._plan.e0)
             pres = []
-            for delta in p.defocus_planes_rad:
+            for k, delta in enumerate(p.defocus_planes_rad):
                 f = base * np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
-                pres.append(f)  # separable: the same factor per axis
+                sx, sy = p.camera_shift_px(k)  # a shifted camera: a linear phase per axis
+                fx = f * np.exp(-2j * np.pi * sx * p.camera_pitch * self._r)
+                fy = f * np.exp(-2j * np.pi * sy * p.camera_pitch * self._r)
+                pres.append((fx, fy))
             k = np.arange(m)
             post1 = np.exp(2j * np.pi * k * a / nf_i) * np.exp(-2j * np.pi * a * b / nf_i)
             xp = self.xp
-            return nf_i, [xp.complex(f) for f in pres], xp.complex(np.outer(post1, post1))
+            return (nf_i, [(xp.complex(fx), xp.complex(fy)) for fx, fy in pres],
+                    xp.complex(np.outer(post1, post1)))
 
         return self._const("fft_factors", make)
 
@@ -117,9 +126,9 @@ class _Cameras(_Grids):
             # the same pruned FFT on torch (differentiable): pad, transform, keep M outputs
             nf, pres, post = fft
             m = self.params.camera_size_px
-            for pre in pres:
-                x = xp.torch.fft.fft(pupil * pre, n=nf, dim=-1)[..., :m]
-                y = xp.torch.fft.fft(x * pre[:, None], n=nf, dim=-2)[..., :m, :]
+            for pre_x, pre_y in pres:
+                x = xp.torch.fft.fft(pupil * pre_x, n=nf, dim=-1)[..., :m]
+                y = xp.torch.fft.fft(x * pre_y[:, None], n=nf, dim=-2)[..., :m, :]
                 yield y * post if phase_exact else y
             return
         if fft is not None:
@@ -132,11 +141,11 @@ class _Cameras(_Grids):
             # zero-padded work buffers, reused: only their leading blocks are ever written
             buf_x = self._const(("fft_buf_x", b), lambda: np.zeros((b, n, nf), xp.cdtype))
             buf_y = self._const(("fft_buf_y", b), lambda: np.zeros((b, nf, m), xp.cdtype))
-            for pre in pres:
+            for pre_x, pre_y in pres:
                 # x factor on the way in, y factor fused with the copy into the second buffer
-                np.multiply(pupil, pre, out=buf_x[..., :n])
+                np.multiply(pupil, pre_x, out=buf_x[..., :n])
                 x = scipy.fft.fft(buf_x, axis=-1, workers=workers)
-                np.multiply(x[..., :m], pre[:, None], out=buf_y[:, :n, :])
+                np.multiply(x[..., :m], pre_y[:, None], out=buf_y[:, :n, :])
                 y = scipy.fft.fft(buf_y, axis=-2, workers=workers)[..., :m, :]
                 yield y * post if phase_exact else y
             return

@@ -87,6 +87,8 @@ class _Propagation(_Grids):
             prop = h @ (q[:, None] * k)  # (N, S)
             rho = np.hypot(*np.meshgrid(self._rs, self._rs))
             beam = (rho <= imp.beam_fill).astype(float)
+            if imp.beam_waist is not None:  # a Gaussian beam, cut off at beam_fill
+                beam = beam * np.exp(-(rho**2) / imp.beam_waist**2)
             xp = self.xp
             return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(beam)
 

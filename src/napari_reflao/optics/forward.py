@@ -372,13 +372,51 @@ class ForwardModel(_Propagation, _Cameras):
     def _exc_pupil(self, slm_field: Array, sample: Sample | None) -> Array:
         sample = sample if sample is not None else Sample()
         xp = self.xp
+        static = self._static_field("exc")
+        if static is not None:
+            slm_field = slm_field * static
         if self.imperfections.exc_slm_offset_mm != 0.0:
             prop, prop_t, beam = self._exc_propagator()
             pupil = _apply(slm_field * beam, prop, prop_t) * self._disk
         else:
-            pupil = slm_field * self._disk
+            pupil = slm_field * self._pupil_beam()
         pe, _ = self._pupil_phases(sample)
         return pupil * xp.exp_i(pe)
+
+    def _pupil_beam(self) -> Array:
+        """The excitation beam's amplitude on the pupil grid of a conjugate SLM, aperture included."""
+        waist = self.imperfections.beam_waist
+        if waist is None:
+            return self._disk
+
+        def make() -> Array:
+            rho = pupil_polar(self._n)[0]
+            return self.xp.real(np.exp(-(rho**2) / waist**2) * self._mask)
+
+        return self._const(("pupil_beam", waist), make)
+
+    def _static_field(self, half: str) -> Array | None:
+        """``exp(i phi)`` of a path's static aberration on the grid where it acts, or None.
+
+        The excitation beam's on the excitation SLM grid (:attr:`exc_slm_coords`), the camera
+        arm's on the pupil grid; both over the objective pupil (rim value held beyond it).
+        """
+        imp = self.imperfections
+        coeffs = imp.exc_static_rad if half == "exc" else imp.det_static_rad
+        if not coeffs:
+            return None
+        coords = self.exc_slm_coords if half == "exc" else self._r
+
+        def make() -> Array:
+            x, y = np.meshgrid(coords, coords)
+            rho, theta = np.minimum(np.hypot(x, y), 1.0), np.arctan2(y, x)
+            phi = np.zeros_like(rho)
+            for j, c in enumerate(coeffs, start=1):
+                if c != 0.0 and j > 1:
+                    phi += c * zernike(j, rho, theta)
+            return self.xp.exp_i(self.xp.real(phi))
+
+        return self._const(("static", half, coeffs), make)
 
     def excitation_field(
         self, exc_rad: Any, sample: Sample | None = None, coords: np.ndarray | None = None
@@ -516,7 +554,9 @@ class ForwardModel(_Propagation, _Cameras):
                 x, y = pupil_coordinates(n)
                 wave = xp.complex(np.exp(-2j * np.pi * (x * x0 + y * y0)))
                 ret = wave[None] * amp[:, None, None]
-        return ret * self._disk * xp.exp_i(pd) * det_field
+        ret = ret * self._disk * xp.exp_i(pd) * det_field
+        static = self._static_field("det")
+        return ret if static is None else ret * static
 
     def detection_psf(self, det_rad: Any, sample: Sample | None = None) -> Array:
         """Incoherent detection PSF at each camera plane (normalised), ``(B, P, M, M)``.
@@ -533,7 +573,9 @@ class ForwardModel(_Propagation, _Cameras):
         _, pd = self._pupil_phases(sample)
         if sample.has_finite_layer:
             pd = pd + self._layer_pupil_phase(sample)
-        return self._camera_intensity(self._disk * xp.exp_i(pd) * det_field)
+        pupil = self._disk * xp.exp_i(pd) * det_field
+        static = self._static_field("det")
+        return self._camera_intensity(pupil if static is None else pupil * static)
 
     def _layer_pupil_phase(self, sample: Sample) -> Array:
         """A finite-distance layer's phase on the pupil grid (the isoplanatic return of a bead)."""
@@ -601,11 +643,11 @@ class ForwardModel(_Propagation, _Cameras):
 
     def describe(self) -> dict[str, Any]:
         """Plain-data summary of the model (for metadata and reports)."""
-        from dataclasses import asdict
+        from napari_reflao.optics.parameters import optical_params_plain
 
         return {
-            "params": asdict(self.params),
-            "imperfections": asdict(self.imperfections),
+            "params": optical_params_plain(self.params),
+            "imperfections": self.imperfections.to_plain(),
             "n_modes": self.n_modes,
             "backend": self.xp.name,
             "precision": self.xp.precision,

@@ -12,7 +12,7 @@ Everything the forward model needs lives in four frozen dataclasses:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -26,6 +26,7 @@ __all__ = [
     "OpticalParams",
     "Registration",
     "Sample",
+    "optical_params_plain",
     "optics_from_plain",
 ]
 
@@ -58,6 +59,11 @@ class OpticalParams:
     pinhole_diameter
         Diameter of the pinhole in ``lambda / NA`` at the sample-conjugate plane (circ filter in
         the focal plane of the return path); ``None`` for an open pinhole.
+    camera_shifts_px
+        Lateral offset ``(x, y)`` of each camera's crop centre from the optical axis, in camera
+        pixels, one pair per plane (a real rig's cameras are not centred on the focus to the
+        pixel); ``()`` for all centred. A camera shifted by ``+s`` pixels sees the focus at
+        ``-s`` pixels from its centre.
     """
 
     wavelength_um: float = 0.92
@@ -68,6 +74,7 @@ class OpticalParams:
     camera_pitch: float = 0.25
     defocus_planes_rad: tuple[float, ...] = (-2.0, 0.0, 2.0)
     pinhole_diameter: float | None = None
+    camera_shifts_px: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         check_fields(self, "wavelength_um", "na", "n_immersion", "camera_pitch", gt=0)
@@ -93,6 +100,12 @@ class OpticalParams:
         object.__setattr__(self, "defocus_planes_rad", planes)
         if self.pinhole_diameter is not None:
             check_fields(self, "pinhole_diameter", gt=0)
+        object.__setattr__(self, "camera_shifts_px", _camera_shifts(self.camera_shifts_px,
+                                                                    len(planes)))
+
+    def camera_shift_px(self, plane: int) -> tuple[float, float]:
+        """Lateral offset ``(x, y)`` of camera ``plane``'s crop centre, camera pixels."""
+        return self.camera_shifts_px[plane] if self.camera_shifts_px else (0.0, 0.0)
 
     @property
     def focal_period(self) -> float:
@@ -119,6 +132,35 @@ class OpticalParams:
         return replace(self, **changes)  # type: ignore[arg-type]
 
 
+def _camera_shifts(value: Any, n_planes: int) -> tuple[tuple[float, float], ...]:
+    try:
+        shifts = tuple((float(x), float(y)) for x, y in value)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"camera_shifts_px must be one (x, y) pair of camera pixels per plane, got {value!r}"
+        ) from None
+    if shifts and len(shifts) != n_planes:
+        raise ValueError(f"camera_shifts_px has {len(shifts)} pairs for {n_planes} camera planes; "
+                         "give one (x, y) pair per plane, or none")
+    if not all(math.isfinite(v) for pair in shifts for v in pair):
+        raise ValueError(f"camera_shifts_px must be finite camera pixels, got {shifts}")
+    return shifts if any(v != 0.0 for pair in shifts for v in pair) else ()
+
+
+def _static(value: Any, name: str) -> tuple[float, ...]:
+    try:
+        c = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"Imperfections.{name} must be Zernike coefficients (radians, Noll from "
+                         f"1), got {value!r}") from None
+    if not all(math.isfinite(v) for v in c):
+        raise ValueError(f"Imperfections.{name} must be finite radians, got {c}")
+    c = c[:1] and (0.0, *c[1:])  # piston is invisible: held at zero
+    while c and c[-1] == 0.0:
+        c = c[:-1]
+    return c
+
+
 @dataclass(frozen=True)
 class Imperfections:
     """Effects that break the excitation/detection symmetry of an ideal reflection.
@@ -138,8 +180,20 @@ class Imperfections:
         Radius of the pupil image on the SLM (millimetres); sets the Fresnel scale of
         ``exc_slm_offset_mm``.
     beam_fill
-        Radius (pupil radii) of the flat-top excitation beam on the SLM; the objective aperture
-        truncates it at 1. Only matters when the SLM is off-conjugate.
+        Radius (pupil radii) of the excitation beam on the SLM (flat top, or where a Gaussian
+        beam is cut off); the objective aperture truncates it at 1. Only matters when the SLM
+        is off-conjugate.
+    beam_waist
+        ``None``: a flat-top excitation beam. Otherwise the ``1/e^2`` intensity radius of a
+        Gaussian beam on the SLM, in pupil radii: amplitude ``exp(-rho^2 / w^2)`` (a real
+        expanded laser beam; ``w = 1`` loses 1/e^2 of the intensity at the pupil edge).
+    exc_static_rad
+        Static aberration of the excitation beam arriving at the SLM (the laser and the relay
+        before it), Zernike coefficients in radians over the objective pupil (Noll from 1,
+        piston held at 0); it travels with the SLM field. ``()`` for none.
+    det_static_rad
+        Static aberration of the camera arm after the detection SLM half, Zernike coefficients
+        in radians over the objective pupil; ``()`` for none.
     """
 
     exc_registration: Registration = field(default_factory=Registration)
@@ -147,6 +201,9 @@ class Imperfections:
     exc_slm_offset_mm: float = 0.0
     slm_pupil_radius_mm: float = 4.0
     beam_fill: float = 1.25
+    beam_waist: float | None = None
+    exc_static_rad: tuple[float, ...] = ()
+    det_static_rad: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.exc_slm_offset_mm):
@@ -156,6 +213,14 @@ class Imperfections:
             raise ValueError(
                 f"Imperfections.beam_fill must be >= 1 pupil radius, got {self.beam_fill}"
             )
+        if self.beam_waist is not None:
+            check_fields(self, "beam_waist", gt=0)
+        for name in ("exc_registration", "det_registration"):
+            v = getattr(self, name)
+            if isinstance(v, dict):
+                object.__setattr__(self, name, Registration(**v))
+        for name in ("exc_static_rad", "det_static_rad"):
+            object.__setattr__(self, name, _static(getattr(self, name), name))
 
     @classmethod
     def none(cls) -> Imperfections:
@@ -188,6 +253,30 @@ class Imperfections:
             and self.det_registration.is_identity
             and self.exc_slm_offset_mm == 0.0
         )
+
+    def to_plain(self) -> dict[str, Any]:
+        """Plain data of these imperfections (for metadata and files).
+
+        The fields added for real rigs (``beam_waist``, ``exc_static_rad``, ``det_static_rad``)
+        appear only when set, so a rig without them describes itself as before (stores and
+        checkpoints made earlier still match).
+        """
+        d = asdict(self)
+        for name in _RIG_ONLY:
+            if not d[name]:
+                del d[name]
+        return d
+
+
+_RIG_ONLY = ("beam_waist", "exc_static_rad", "det_static_rad")
+
+
+def optical_params_plain(params: OpticalParams) -> dict[str, Any]:
+    """Plain data of ``params``; ``camera_shifts_px`` only when a camera is shifted."""
+    d = asdict(params)
+    if not d["camera_shifts_px"]:
+        del d["camera_shifts_px"]
+    return d
 
 
 @dataclass(frozen=True)
