@@ -155,3 +155,71 @@ def test_evaluate_simulate_renders_the_samples_the_validation_set_holds(capsys, 
     report = evaluate_model(model, spec, sim.val_batches(4), batch_size=4, seed=3)
     assert d["mae_exc"] == pytest.approx(report.to_dict()["mae_exc"], rel=1e-6)
     assert d["mae_det"] == pytest.approx(report.to_dict()["mae_det"], rel=1e-6)
+
+
+def _tiny_train(out, *extra):
+    return ["train", "--preset", "network3", "--on-the-fly", *TINY, "--epochs", "1",
+            "--steps-per-epoch", "1", "--val-size", "8", "--out", str(out), "--json", *extra]
+
+
+def test_train_leaves_a_shared_folder_readable_under_the_umask(capsys, tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        assert main(_tiny_train(tmp_path / "r")) == 0
+    finally:
+        os.umask(old)
+    capsys.readouterr()
+
+    def mode(p):
+        return stat.S_IMODE(os.stat(p).st_mode)
+
+    run = tmp_path / "r"
+    assert mode(run) == 0o755 and mode(run / "model") == 0o755
+    for f in ("checkpoint.safetensors", "history.json", "model/model.safetensors",
+              "model/model.json"):
+        assert mode(run / f) == 0o644, f
+
+
+def test_train_on_a_full_disk_is_one_line_exit_2_and_keeps_the_last_model(capsys, tmp_path,
+                                                                          monkeypatch):
+    import errno
+    import os
+
+    from napari_reflao.network import load_model
+    from napari_reflao.training import load_checkpoint
+
+    run = tmp_path / "r"
+    assert main(_tiny_train(run)) == 0
+    capsys.readouterr()
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+
+    def full(fd):  # where a full disk shows (a write, or the flush to disk)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    assert main([*_tiny_train(run, "--resume"), "--epochs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No space left on device" in err, err
+    assert "free disk space" in err and str(run) in err
+    monkeypatch.undo()
+    load_model(run / "model")
+    load_checkpoint(run)
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+
+def test_train_when_safetensors_reports_a_full_disk_is_exit_2(capsys, tmp_path, monkeypatch):
+    # what safetensors' own writer raises on a full disk (today: an internal error, exit 1)
+    import safetensors.torch
+    from safetensors import SafetensorError
+
+    def full(*a, **k):
+        raise SafetensorError("Error while serializing: No space left on device (os error 28)")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", full)
+    monkeypatch.setattr(safetensors.torch, "save", full)
+    assert main(_tiny_train(tmp_path / "r")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No space left on device" in err, err

@@ -80,8 +80,13 @@ def _save_checkpoint(
     path: Path, model: nn.Module, opt: torch.optim.Optimizer, meta: dict[str, Any],
     ema: nn.Module | None = None,
 ) -> None:
-    """Write ``model``, ``opt`` and the weight average ``ema`` with the run's JSON ``meta``."""
-    from safetensors.torch import save_file
+    """Write ``model``, ``opt`` and the weight average ``ema`` with the run's JSON ``meta``.
+
+    Atomically, with the permissions the umask gives
+    (:func:`~napari_reflao.network._files.write_safetensors`): a full disk raises an
+    ``OSError`` naming ``path`` and leaves the previous checkpoint intact.
+    """
+    from napari_reflao.network._files import write_safetensors
 
     tensors: dict[str, torch.Tensor] = {}
     for prefix, module in (("model", model), ("ema", ema)):
@@ -97,9 +102,7 @@ def _save_checkpoint(
     }
     tensors.update(optim_tensors)
     meta["tensors_sha256"] = _tensor_digest(tensors)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    save_file(tensors, str(tmp), metadata={_CKPT_KEY: json.dumps(meta, allow_nan=False)})
-    os.replace(tmp, path)  # atomic: a crash leaves the previous checkpoint intact
+    write_safetensors(path, tensors, {_CKPT_KEY: json.dumps(meta, allow_nan=False)})
 
 
 def load_checkpoint(
@@ -139,8 +142,10 @@ def load_checkpoint(
         raise CheckpointError(f"{p} is not a readable checkpoint (truncated?): {exc}") from None
     try:
         meta = json.loads(header[_CKPT_KEY])
-    except (KeyError, json.JSONDecodeError):
+    except (KeyError, ValueError, RecursionError):  # JSONDecodeError is a ValueError
         raise CheckpointError(f"{p} carries no napari-reflao checkpoint metadata") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{p} carries no napari-reflao checkpoint metadata")
     if meta.get("format") != _CKPT_FORMAT or meta.get("format_version", 99) > _CKPT_VERSION:
         raise CheckpointError(f"{p}: unsupported checkpoint format {meta.get('format')!r}")
     if _tensor_digest(tensors) != meta.get("tensors_sha256"):

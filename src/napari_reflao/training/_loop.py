@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from napari_reflao import __version__
+from napari_reflao._util import atomic_write_text
 from napari_reflao.network import (
     PRESETS,
     build_from_spec,
@@ -302,7 +303,8 @@ class _Run:
                 }
                 best_spec = self.spec.with_(training=self._provenance(), metrics=metrics)
                 save_model(self.evaluated, best_spec, self.out / MODEL_DIR)
-            (self.out / HISTORY_FILE).write_text(json.dumps(state["history"], indent=1) + "\n")
+            history = json.dumps(state["history"], indent=1) + "\n"
+            atomic_write_text(self.out / HISTORY_FILE, history)
             self._save_checkpoint()
         _barrier(d)
         return EpochProgress(
