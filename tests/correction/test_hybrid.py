@@ -128,7 +128,7 @@ def test_the_budget_is_a_promise(scope) -> None:
     corr = Corrector(scope, MirrorNetwork(scope), n_modes=J)
     res = hybrid_correct(corr, TwoPhotonSignal(scope), max_frames=24)
     assert res.counts.frames <= 24
-    with pytest.raises(ValueError, match="leaves"):
+    with pytest.raises(ValueError, match="at least 15"):  # 1 + 3 + 3 + 1 + (4 + 3)
         hybrid_correct(corr, TwoPhotonSignal(scope), max_frames=12)
 
 
@@ -209,7 +209,7 @@ def test_loop_and_search_keeps_to_its_budget_and_says_what_it_needs(scope) -> No
     res = loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=3, max_frames=40)
     assert res.counts.frames <= 40
     assert res.loop is not None and res.loop.iterations <= 2  # the search keeps its share
-    with pytest.raises(ValueError, match="at least 25"):
+    with pytest.raises(ValueError, match="at least 26"):  # 1 + 10 + (12 + 3)
         loop_and_search(corr, TwoPhotonSignal(scope), max_frames=20)
     with pytest.raises(ValueError, match="loop_iterations"):
         loop_and_search(corr, TwoPhotonSignal(scope), loop_iterations=0)

@@ -24,6 +24,14 @@ from napari_reflao.cli._common import (
 )
 from napari_reflao.network.spec import DEFAULT_MODELS
 
+LEAST_HYBRID_FRAMES = 20
+"""The least ``--max-frames`` of any ``--method hybrid`` on the simulated rig (3 camera planes):
+:func:`~napari_reflao.correction.hybrid_min_frames` of the mirror's hybrid with the model search
+(1 + 3 + 3 + 1 guard and stack frames, 12 for one cycle over the 10 blind modes); the curvature
+search needs 21, the modal 31, guide stars 32. A budget above it that a run still cannot hold is
+refused by the run itself, naming its least, before the first frame. (Not computed here: building
+the parser imports no optics; tests/correction/test_gate.py checks the number.)"""
+
 
 def _add_config_option(p: Any) -> None:
     p.add_argument("--config", default=None, metavar="CFG",
@@ -160,9 +168,12 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                    help="--method network / hybrid: refine every network estimate by fitting "
                         "the forward model to the stacks already taken (no extra frame; "
                         "default on; docs/correction.md)")
-    p.add_argument("--max-frames", type=int_at_least(10), default=None, metavar="F",
+    p.add_argument("--max-frames", type=int_at_least(LEAST_HYBRID_FRAMES), default=None,
+                   metavar="F",
                    help="--method hybrid: camera and two-photon frames in all (default 45; "
-                        "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon)")
+                        "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon; at "
+                        f"least {LEAST_HYBRID_FRAMES}, and what the run names: 21 on a mirror, "
+                        "32 for guide stars with the curvature search)")
     p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
                    help="--method hybrid: the search (default curvature: N+2 frames a round "
                         "with a calibrated curvature)")
@@ -189,7 +200,7 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                    help="--closed-loop: measure the two-photon signal (one frame) before the "
                         "loop and after every update, take back an update that lowers it and "
                         "stop there (needs a two-photon detector)")
-    p.add_argument("--rounds", type=int, default=None, metavar="R",
+    p.add_argument("--rounds", type=int_at_least(1), default=None, metavar="R",
                    help="--method sensorless: rounds of 2N+1 measurements (default 2); "
                         "--method hybrid: rounds of its search (default 3)")
     p.add_argument("--sample-seed", type=int, default=None, metavar="K",

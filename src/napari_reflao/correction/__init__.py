@@ -29,6 +29,11 @@
   can use (:func:`save_matrix`, :func:`load_matrix`; ``_parity``: :func:`deviation_from_parity`,
   its distance from an ideal mirror's ``diag((-1)^m)``).
 
+- **The gate before the SLM** (``_gate``): :func:`check_correction` checks every correction
+  about to be displayed against :class:`CorrectionBounds` (per mode, RMS, the phase step per
+  SLM pixel, finite sigmas) and raises :class:`ImplausibleCorrectionError` before anything is
+  displayed; :func:`check_correspondence_matrix` refuses a near-singular matrix.
+
 Each takes the microscope itself (:class:`napari_reflao.acquisition.Microscope`, or anything
 with its ``display`` / ``snap_stack``), so a script and the widgets call the same functions.
 Import from here, not from the underscore modules.
@@ -44,6 +49,15 @@ from napari_reflao.correction._calibration import (
     measure_correspondence,
     save_matrix,
 )
+from napari_reflao.correction._gate import (
+    DEFAULT_BOUNDS,
+    CorrectionBounds,
+    IllConditionedMatrixError,
+    ImplausibleCorrectionError,
+    check_correction,
+    check_correspondence_matrix,
+    max_phase_step_rad_per_px,
+)
 from napari_reflao.correction._hybrid import (
     BLIND_MODES,
     DEFAULT_CURVATURE,
@@ -54,8 +68,11 @@ from napari_reflao.correction._hybrid import (
     blind_modes,
     calibrate_blind_curvature,
     hybrid_correct,
+    hybrid_min_frames,
     loop_and_search,
+    loop_and_search_min_frames,
     mask_estimate,
+    search_min_frames,
     visible_modes,
 )
 from napari_reflao.correction._network import (
@@ -86,16 +103,20 @@ from napari_reflao.correction._twophoton import (
 
 __all__ = [
     "BLIND_MODES",
+    "DEFAULT_BOUNDS",
     "DEFAULT_CURVATURE",
     "GUIDE_STAR_MAPPINGS",
     "GUIDE_STAR_SEARCH_MODES",
     "SEARCHES",
     "CentringResult",
+    "CorrectionBounds",
     "Corrector",
     "CurvatureCalibration",
     "DarkFrameError",
     "Estimate",
     "HybridResult",
+    "IllConditionedMatrixError",
+    "ImplausibleCorrectionError",
     "LoopResult",
     "Predictor",
     "Refinement",
@@ -111,6 +132,8 @@ __all__ = [
     "calibrate_curvature",
     "centre_slm_half",
     "centre_symmetric_pattern",
+    "check_correction",
+    "check_correspondence_matrix",
     "check_stack",
     "correspondence_matrix",
     "curvature_sensorless",
@@ -118,13 +141,17 @@ __all__ = [
     "excitation_from_detection",
     "frame_metric",
     "hybrid_correct",
+    "hybrid_min_frames",
     "load_matrix",
     "loop_and_search",
+    "loop_and_search_min_frames",
     "mask_estimate",
+    "max_phase_step_rad_per_px",
     "measure_correspondence",
     "modal_sensorless",
     "model_sensorless",
     "refiner_for",
     "save_matrix",
+    "search_min_frames",
     "visible_modes",
 ]

@@ -295,30 +295,77 @@ def measure_correspondence(
     return correspondence_matrix(exc, det), exc, det
 
 
+MATRIX_KIND = "napari-reflao correspondence matrix"
+"""The ``kind`` entry of a matrix file written by :func:`save_matrix`."""
+
+_MAX_MATRIX_MODES = 1000  # a J x J matrix file holds at most this J
+
+
 def save_matrix(matrix: np.ndarray, path: str | Path, meta: dict[str, Any] | None = None) -> Path:
-    """Write a correspondence matrix as JSON (plain numbers, radians per radian)."""
+    """Write a correspondence matrix as JSON (plain numbers, radians per radian); return the path.
+
+    Refuses what :func:`load_matrix` would refuse (not square, not finite, near-singular:
+    :func:`~napari_reflao.correction.check_correspondence_matrix`), and writes atomically: a
+    temporary file renamed over ``path``, so a full disk keeps the previous matrix whole
+    (``OSError`` naming the path), with the mode the umask gives.
+    """
+    from napari_reflao._util import atomic_write_text
+    from napari_reflao.correction._gate import check_correspondence_matrix
+
     m = np.asarray(matrix, dtype=float)
     if m.ndim != 2 or m.shape[0] != m.shape[1]:
         raise ValueError(f"a correspondence matrix must be square, got {m.shape}")
     p = Path(path)
-    p.write_text(json.dumps({"kind": "napari-reflao correspondence matrix", "J": m.shape[0],
-                             "matrix": m.tolist(), "meta": meta or {}}, indent=1))
+    check_correspondence_matrix(m, where=f"{p} (not written)")
+    text = json.dumps({"kind": MATRIX_KIND, "J": m.shape[0], "matrix": m.tolist(),
+                       "meta": meta or {}}, indent=1, allow_nan=False)
+    atomic_write_text(p, text)
     return p
 
 
 def load_matrix(path: str | Path, n_modes: int | None = None) -> np.ndarray:
-    """Read a matrix written by :func:`save_matrix`; check its size against ``n_modes``."""
+    """Read a matrix written by :func:`save_matrix`; check its size against ``n_modes``.
+
+    Raises
+    ------
+    ValueError
+        Naming the file, for any bad content: not JSON, too large or too deeply nested, not a
+        matrix file (another ``kind``, e.g. SLM coefficients), not a square finite list of
+        lists of numbers, the wrong ``J``, or a near-singular matrix
+        (:class:`~napari_reflao.correction.IllConditionedMatrixError`: its condition number and
+        smallest singular value named).
+    OSError
+        A missing (``FileNotFoundError``) or unreadable file.
+    """
+    from napari_reflao._util import read_json
+    from napari_reflao.correction._gate import check_correspondence_matrix
+
     p = Path(path)
     try:
-        d = json.loads(p.read_text())
-        m = np.asarray(d["matrix"], dtype=float)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{p} is not a correspondence matrix file: {exc}") from None
-    if m.ndim != 2 or m.shape[0] != m.shape[1] or not np.all(np.isfinite(m)):
+        d = read_json(p, what="correspondence matrix file", max_bytes=64 << 20)
+    except ValueError as e:  # "correspondence matrix file <path>: <reason>"
+        reason = str(e).split(f"{p}: ", 1)[-1]
+        raise ValueError(f"{p} is not a correspondence matrix file: {reason}") from None
+    if not isinstance(d, dict) or "matrix" not in d:
+        raise ValueError(f"{p} is not a correspondence matrix file: a JSON object with a "
+                         "'matrix' entry is expected (reflao calibrate matrix writes one)")
+    kind = d.get("kind", MATRIX_KIND)
+    if kind != MATRIX_KIND:
+        raise ValueError(f"{p} is not a correspondence matrix file: it is a {kind!r} file")
+    rows = d["matrix"]
+    ok = (isinstance(rows, list) and 2 <= len(rows) <= _MAX_MATRIX_MODES
+          and all(isinstance(r, list) and len(r) == len(rows) for r in rows)
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                  and (not isinstance(v, int) or abs(v) <= 1e308) for r in rows for v in r))
+    if not ok:
+        raise ValueError(f"{p}: the matrix must be a square J x J list of lists of numbers "
+                         f"(2 <= J <= {_MAX_MATRIX_MODES})")
+    m = np.asarray(rows, dtype=float)
+    if not np.all(np.isfinite(m)):
         raise ValueError(f"{p}: the matrix must be square and finite, got shape {m.shape}")
     if n_modes is not None and m.shape[0] != n_modes:
         raise ValueError(
             f"{p} holds a {m.shape[0]} x {m.shape[0]} matrix but the network has J={n_modes} "
             "modes: calibrate again with this network"
         )
-    return m
+    return check_correspondence_matrix(m, where=str(p))

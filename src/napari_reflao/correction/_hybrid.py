@@ -57,8 +57,11 @@ __all__ = [
     "blind_modes",
     "calibrate_blind_curvature",
     "hybrid_correct",
+    "hybrid_min_frames",
     "loop_and_search",
+    "loop_and_search_min_frames",
     "mask_estimate",
+    "search_min_frames",
     "visible_modes",
 ]
 
@@ -238,6 +241,20 @@ class HybridResult:
         return d
 
 
+def _display_checked(corrector: Corrector, exc_rad: np.ndarray) -> None:
+    """Display a search's result on the excitation half, through the gate first."""
+    from napari_reflao.correction._gate import check_correction
+
+    mic: Any = corrector.microscope
+    check_correction(exc_rad, None, bounds=corrector.bounds,
+                     layout=getattr(mic, "layout", None), cause=_SEARCH_CAUSE)
+    mic.display(exc_rad, corrector.det_rad)
+
+
+_SEARCH_CAUSE = ("a search that ran away on a flat or noisy metric, from a start beyond the "
+                 "bounds: check the two-photon signal and the bias")
+
+
 def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None,
                       n_modes: int) -> np.ndarray:
     if curvature is None:
@@ -251,6 +268,66 @@ def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.nd
                 k[int(j) - 1] = float(v)
         return k
     return np.asarray(curvature, dtype=float)
+
+
+def search_min_frames(search: str, n_modes_searched: int) -> int:
+    """Least two-photon frames one round of a search of ``n_modes_searched`` modes takes.
+
+    ``"curvature"``: the first frame, one probe a mode, the curvature-scale probe and the
+    accept frame (``N + 3``; with fewer the search ends before its first round). ``"model"``:
+    the first frame, one probe a mode and the fitted optimum (``N + 2``). ``"modal"``: the first
+    frame, ``2N`` probes and up to two accept frames (``2N + 3``).
+    """
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    n = int(n_modes_searched)
+    return {"curvature": n + 3, "model": n + 2, "modal": 2 * n + 3}[search]
+
+
+def hybrid_min_frames(n_planes: int, n_stacks: int, n_modes_searched: int, *,
+                      search: str = "curvature", guard: bool = True,
+                      final_shot: bool = True) -> int:
+    """Least ``max_frames`` :func:`hybrid_correct` can run in (camera and two-photon frames).
+
+    The guard's first frame, the first network shot (``n_stacks`` stacks of ``n_planes``
+    camera frames), one round of the search (:func:`search_min_frames`), then the last shot and
+    the guard's frame after it. At the defaults of the simulated rig (3 planes, one stack, the
+    10 blind modes, the curvature search): 21.
+    """
+    stack = int(n_planes) * int(n_stacks)
+    later = (stack if final_shot else 0) + (1 if guard and final_shot else 0)
+    return (1 if guard else 0) + stack + later + search_min_frames(search, n_modes_searched)
+
+
+def loop_and_search_min_frames(n_planes: int, n_stacks: int, n_modes_searched: int, *,
+                               search: str = "curvature") -> int:
+    """Least ``max_frames`` :func:`loop_and_search` can run in (camera and two-photon frames).
+
+    The watched loop's first frame, one update (``n_stacks`` stacks of ``n_planes`` camera
+    frames and its two-photon check) and one round of the search (:func:`search_min_frames`).
+    At the defaults (3 planes, 3 stacks, Z4-Z21, the curvature search): 32.
+    """
+    per_update = int(n_planes) * int(n_stacks) + 1
+    return 1 + per_update + search_min_frames(search, n_modes_searched)
+
+
+def _check_search_args(search: str, modes: tuple[int, ...], n: int, *, rounds: Any,
+                       bias_rad: Any, curvature: Any, max_frames: Any) -> None:
+    """Every argument of a search, checked before the first frame is taken."""
+    from napari_reflao.correction._search import _bias_and_cap, _curvatures, _distinct_modes
+
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
+        raise ValueError(f"rounds must be an integer >= 1 (rounds of the search), got "
+                         f"{rounds!r}")
+    _bias_and_cap(bias_rad, None)
+    _distinct_modes(n, modes)
+    if search != "modal":
+        _curvatures(_curvature_vector(curvature, n), n, list(modes))
+    if max_frames is not None and (isinstance(max_frames, bool)
+                                   or not isinstance(max_frames, (int, np.integer))):
+        raise ValueError(f"max_frames must be an integer or None (no cap), got {max_frames!r}")
 
 
 def _search(
@@ -352,21 +429,38 @@ def hybrid_correct(
     -------
     HybridResult
     """
-    if search not in SEARCHES:
-        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    from napari_reflao.correction._network import _check_offsets
+
     mic: Any = corrector.microscope
     t0 = time.perf_counter()
-    before = mic.counts
     n = corrector.n_modes
     net_modes = tuple(visible_modes(corrector.mode, n) if network_modes is None
                       else (int(j) for j in network_modes))
+    bad = [j for j in net_modes if not 2 <= j <= n]
+    if bad:
+        raise ValueError(f"network_modes must be Noll indices in 2..{n}, got {bad}")
     if search_modes is None:
         s_modes = (tuple(j for j in BLIND_MODES if j <= n) if corrector.mode == "mirror"
                    else tuple(range(4, min(15, n) + 1)))
     else:
         s_modes = tuple(int(j) for j in search_modes)
-    z = None if z_offsets_um is None else list(z_offsets_um)
+    # every argument is checked before the first frame: a refusal leaves the SLM as it was
+    _check_search_args(search, s_modes, n, rounds=rounds, bias_rad=bias_rad,
+                       curvature=curvature, max_frames=max_frames)
+    z = _check_offsets(z_offsets_um)
     n_stack_frames = mic.n_planes * (1 if z is None else len(z))
+    if max_frames is not None:
+        least = hybrid_min_frames(mic.n_planes, 1 if z is None else len(z), len(s_modes),
+                                  search=search, guard=guard, final_shot=final_shot)
+        if int(max_frames) < least:
+            raise ValueError(
+                f"max_frames={max_frames} cannot hold the hybrid: {n_stack_frames} camera "
+                f"frames a network shot ({'two' if final_shot else 'one'}), "
+                f"{2 if guard and final_shot else 1 if guard else 0} guard frames and one "
+                f"round of the {search} search of {len(s_modes)} modes "
+                f"({search_min_frames(search, len(s_modes))}): give at least {least}, or None "
+                "for no cap")
+    before = mic.counts
 
     # the guard's reference: what the SLM shows now
     first = signal(corrector.exc_rad) if guard else None
@@ -385,12 +479,7 @@ def hybrid_correct(
     if max_frames is not None:
         used = (mic.counts - before).frames
         later = (n_stack_frames if final_shot else 0) + (1 if guard and final_shot else 0)
-        cap = int(max_frames) - used - later
-        if cap < len(s_modes) + 2:
-            raise ValueError(
-                f"max_frames={max_frames} leaves {cap} two-photon frames for the search of "
-                f"{len(s_modes)} modes; it needs at least {len(s_modes) + 2}"
-            )
+        cap = int(max_frames) - used - later  # >= one round: checked before the first frame
     res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
                   rounds=rounds, cap=cap)
     history = list(res.metric_history)
@@ -399,7 +488,7 @@ def hybrid_correct(
         corrector.revert()
         history.append(first)
     else:
-        mic.display(res.correction_rad, corrector.det_rad)  # the search may end on a probe
+        _display_checked(corrector, res.correction_rad)  # the search may end on a probe
     if final_shot:
         best = history[-1]
         est2 = corrector.estimate(corrector.acquire(z))
@@ -501,42 +590,49 @@ def loop_and_search(
         ``metric_history`` the measured signal after the loop's kept updates and the search's
         rounds.
     """
-    if search not in SEARCHES:
-        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
-    if int(loop_iterations) < 1:
-        raise ValueError(f"loop_iterations must be >= 1, got {loop_iterations}")
+    from napari_reflao.correction._network import _check_offsets
+
+    if isinstance(loop_iterations, bool) or not isinstance(
+            loop_iterations, (int, np.integer)) or loop_iterations < 1:
+        raise ValueError(f"loop_iterations must be an integer >= 1, got {loop_iterations!r}")
     if min_gain is not None and search != "curvature":  # refused before any frame is taken
         raise ValueError(f"min_gain stops the curvature search early; search={search!r} "
                          "runs its rounds or frames to the end: leave min_gain at None")
     check_min_gain(min_gain)
     mic: Any = corrector.microscope
     t0 = time.perf_counter()
-    before = mic.counts
     n = corrector.n_modes
     s_modes = (tuple(j for j in GUIDE_STAR_SEARCH_MODES if j <= n) if search_modes is None
                else tuple(int(j) for j in search_modes))
     if not s_modes:
         raise ValueError("search_modes is empty: name the Noll indices to search (e.g. 4..21)")
-    z = None if z_offsets_um is None else list(z_offsets_um)
+    # every argument is checked before the first frame: a refusal leaves the SLM as it was
+    _check_search_args(search, s_modes, n, rounds=rounds, bias_rad=bias_rad,
+                       curvature=curvature, max_frames=max_frames)
+    z = _check_offsets(z_offsets_um)
     if max_frames is not None:
         per_update = mic.n_planes * (1 if z is None else len(z)) + 1
-        least = 1 + per_update + len(s_modes) + 2
+        search_least = search_min_frames(search, len(s_modes))
+        least = loop_and_search_min_frames(mic.n_planes, 1 if z is None else len(z),
+                                           len(s_modes), search=search)
         if int(max_frames) < least:
             raise ValueError(
                 f"max_frames={max_frames} cannot hold one network update ({per_update} frames "
-                f"with its two-photon check, and one before) and a search of {len(s_modes)} "
-                f"modes ({len(s_modes) + 2}): give at least {least}, or None for no cap"
+                f"with its two-photon check, and one before) and one round of the {search} "
+                f"search of {len(s_modes)} modes ({search_least}): give at least {least}, or "
+                "None for no cap"
             )
         # each update costs per_update frames: do not let the loop eat the search's share
         loop_iterations = min(int(loop_iterations),
-                              (int(max_frames) - 1 - len(s_modes) - 2) // per_update)
+                              (int(max_frames) - 1 - search_least) // per_update)
+    before = mic.counts
     loop = corrector.closed_loop(int(loop_iterations), z_offsets_um=z, detection=detection,
                                  signal=signal.snap)
     start = corrector.exc_rad
     cap = None if max_frames is None else int(max_frames) - (mic.counts - before).frames
     res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
                   rounds=rounds, cap=cap, min_gain=min_gain)
-    mic.display(res.correction_rad, corrector.det_rad)  # the search may end on a probe
+    _display_checked(corrector, res.correction_rad)  # the search may end on a probe
     applied = corrector.modes if corrector.modes is not None else tuple(range(2, n + 1))
     return HybridResult(
         correction_rad=corrector.exc_rad,

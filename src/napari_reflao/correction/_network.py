@@ -45,6 +45,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from napari_reflao.correction._gate import (
+    DEFAULT_BOUNDS,
+    CorrectionBounds,
+    check_correction,
+    check_correspondence_matrix,
+)
 from napari_reflao.slm import coefficient_vector
 
 if TYPE_CHECKING:
@@ -286,6 +292,30 @@ def _mapped_sigma(
     return out
 
 
+def _check_gain(gain: Any) -> float:
+    """The step gain of an update: a number in (0, 1.5], else ``ValueError``."""
+    g = float(gain) if isinstance(gain, (int, float, np.number)) and not isinstance(
+        gain, bool) else math.nan
+    if not (math.isfinite(g) and 0 < g <= 1.5):
+        raise ValueError(f"gain must be in (0, 1.5], got {gain!r}")
+    return g
+
+
+def _check_offsets(z_offsets_um: Any) -> list[float] | None:
+    """Axial offsets (micrometres) as finite floats, at least one; ``None`` stays ``None``."""
+    if z_offsets_um is None:
+        return None
+    try:
+        z = [float(v) for v in z_offsets_um]
+    except (TypeError, ValueError):
+        raise ValueError(f"z_offsets_um must be a list of numbers (micrometres), got "
+                         f"{z_offsets_um!r}") from None
+    if not z or not all(math.isfinite(v) for v in z):
+        raise ValueError(f"z_offsets_um must be one or more finite offsets (micrometres), got "
+                         f"{z_offsets_um!r}")
+    return z
+
+
 def _rms(c: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.asarray(c)[1:] ** 2)))
 
@@ -339,6 +369,14 @@ class Corrector:
         A fit whose reduced chi-square stays above this (after its restarts) did not explain the
         stacks -- a wrong basin, or a sample the model cannot describe: the network's estimate
         is kept whole (the noise gives 1; :attr:`Estimate.refinement` still records the fit).
+    bounds
+        The gate before the SLM (:class:`~napari_reflao.correction.CorrectionBounds`: per mode,
+        RMS, phase step per SLM pixel; default
+        :data:`~napari_reflao.correction.DEFAULT_BOUNDS`): every correction :meth:`apply`
+        would display is checked against it first, and one beyond it is refused
+        (:class:`~napari_reflao.correction.ImplausibleCorrectionError`) with the SLM as it was.
+        A ``matrix`` is checked for conditioning
+        (:func:`~napari_reflao.correction.check_correspondence_matrix`).
 
     Attributes
     ----------
@@ -362,7 +400,10 @@ class Corrector:
         refine: bool | Refiner = False,
         refine_max_sigma_rad: float = 0.1,
         refine_max_chi2: float = 2.0,
+        bounds: CorrectionBounds = DEFAULT_BOUNDS,
     ) -> None:
+        if not isinstance(bounds, CorrectionBounds):
+            raise ValueError(f"bounds must be a CorrectionBounds, got {type(bounds).__name__}")
         if uncertainty_threshold is not None and not (
             math.isfinite(uncertainty_threshold) and uncertainty_threshold >= 0
         ):
@@ -381,8 +422,11 @@ class Corrector:
             if "det" not in outputs:
                 raise ValueError("guide-star mode needs a network with a detection output")
             excitation_from_detection(np.zeros(n_modes), mapping, matrix)  # validate early
+            if mapping == "matrix":
+                matrix = check_correspondence_matrix(matrix)
         self.microscope = microscope
         self.predictor = predictor
+        self.bounds = bounds
         self.mode = mode
         self.mapping = mapping
         self.matrix = matrix
@@ -485,6 +529,7 @@ class Corrector:
         The offsets (micrometres) are remembered with the stacks: :meth:`estimate` of the
         array returned here knows where each stack was taken (what refinement needs).
         """
+        z_offsets_um = _check_offsets(z_offsets_um)
         if z_offsets_um is None:
             out = np.asarray(self.microscope.snap_stack())[None]
             self._acquired = (out, None)
@@ -622,9 +667,14 @@ class Corrector:
         except those the uncertainty gate leaves alone (:meth:`gated_modes`); with
         ``detection=True`` the detection half is corrected likewise (gated by its own sigma).
         The previous state is kept for :meth:`revert`.
+
+        Before anything is displayed the new pattern of both halves goes through the gate
+        (:func:`~napari_reflao.correction.check_correction` with :attr:`bounds`, the SLM's
+        layout, and the sigmas the uncertainty gate uses): an implausible correction raises
+        :class:`~napari_reflao.correction.ImplausibleCorrectionError` and the SLM keeps what it
+        showed.
         """
-        if not (math.isfinite(gain) and 0 < gain <= 1.5):
-            raise ValueError(f"gain must be in (0, 1.5], got {gain}")
+        _check_gain(gain)
         exc, det = self.exc_rad, self.det_rad
         n = max(exc.size, det.size)
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
@@ -639,10 +689,27 @@ class Corrector:
             step_det = coefficient_vector(estimate.det_rad, n, "estimate.det_rad")
             step_det[[j - 1 for j in gated["det"] if j <= n]] = 0.0
             new_det = det - gain * step_det
+        gate_on = self.uncertainty_threshold is not None
+        check_correction(
+            new_exc, new_det if detection else None, bounds=self.bounds,
+            layout=getattr(self.microscope, "layout", None),
+            exc_sigma_rad=estimate.exc_sigma_rad if gate_on else None,
+            det_sigma_rad=estimate.det_sigma_rad if gate_on and detection else None,
+            cause=self._likely_cause())
         self.microscope.display(new_exc, new_det)  # raises before the record changes if refused
         self._undo.append((exc, det, self.last_applied))
         self.last_applied = estimate
         return new_exc
+
+    def _likely_cause(self) -> str:
+        """What most likely made an estimate implausible, for the gate's message."""
+        if self.mode == "guide_star" and self.mapping == "matrix":
+            return ("a near-singular correspondence matrix (its inverse maps the estimate) or a "
+                    "broken model output layer: check the matrix (reflao calibrate matrix) and "
+                    "the model")
+        return ("a broken model output layer (a model file that is not a trained network), or "
+                "a stack far outside the network's training data: check the model "
+                "(reflao evaluate) and the stacks")
 
     def gated_modes(self, estimate: Estimate) -> dict[str, tuple[int, ...]]:
         """Noll indices (Z2..ZJ) the uncertainty gate leaves alone, per half.
@@ -708,7 +775,12 @@ class Corrector:
     def correct(
         self, z_offsets_um: Sequence[float] | None = None, *, detection: bool = False
     ) -> Estimate:
-        """Acquire, estimate and apply once; return the estimate that was applied."""
+        """Acquire, estimate and apply once; return the estimate that was applied.
+
+        ``z_offsets_um``: reflector offsets (micrometres) of the stacks whose predictions are
+        averaged (default one stack at focus). The correction passes the gate before the SLM
+        (:meth:`apply`).
+        """
         est = self.estimate(self.acquire(z_offsets_um))
         self.apply(est, detection=detection)
         return est
@@ -756,8 +828,18 @@ class Corrector:
         ``progress(updates, max_iterations)`` is called after each update is displayed; an
         exception it raises stops the loop there (the SLM keeps that update).
         """
-        if max_iterations < 1:
-            raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
+        # every argument is checked before the first frame (the signal's included)
+        if isinstance(max_iterations, bool) or not isinstance(
+                max_iterations, (int, np.integer)) or max_iterations < 1:
+            raise ValueError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
+        _check_gain(gain)
+        if not (isinstance(min_improvement, (int, float)) and math.isfinite(min_improvement)
+                and 0 <= min_improvement < 1):
+            raise ValueError(f"min_improvement must be a fraction in [0, 1), got "
+                             f"{min_improvement!r}")
+        z_offsets_um = _check_offsets(z_offsets_um)
+        if signal is not None and not callable(signal):
+            raise ValueError(f"signal must be a callable returning a number, got {signal!r}")
         t0 = time.perf_counter()
         residuals: list[float] = []
         signals = [] if signal is None else [float(signal())]

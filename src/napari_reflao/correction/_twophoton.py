@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from napari_reflao.correction._gate import DEFAULT_BOUNDS, CorrectionBounds, check_correction
+
 if TYPE_CHECKING:
     from napari_reflao.acquisition import FrameCounts
 
@@ -97,6 +99,11 @@ class TwoPhotonSignal:
     saturation_fraction
         Largest tolerated fraction of pixels at the detector's full scale (an analog PMT that
         clips no longer reports the signal).
+    bounds
+        The gate before the SLM (:class:`~napari_reflao.correction.CorrectionBounds`): every
+        correction a call displays (a search's probes and centres) is checked first
+        (:func:`~napari_reflao.correction.check_correction`), and one beyond it raises
+        :class:`~napari_reflao.correction.ImplausibleCorrectionError` before the SLM changes.
 
     Attributes
     ----------
@@ -121,6 +128,7 @@ class TwoPhotonSignal:
         dark_counts_per_px: float | None = None,
         frames_per_measurement: int = 1,
         saturation_fraction: float = 0.01,
+        bounds: CorrectionBounds = DEFAULT_BOUNDS,
     ) -> None:
         if getattr(microscope, "two_photon", None) is None:
             raise ValueError(
@@ -131,6 +139,7 @@ class TwoPhotonSignal:
         if isinstance(frames_per_measurement, bool) or int(frames_per_measurement) < 1:
             raise ValueError(f"frames_per_measurement must be >= 1, got {frames_per_measurement}")
         self.microscope = microscope
+        self.bounds = bounds
         if dark_counts_per_px is None:
             dark_counts_per_px = 0.0
             core = getattr(microscope, "core", None)
@@ -169,8 +178,15 @@ class TwoPhotonSignal:
         return float(np.mean(values))
 
     def __call__(self, exc_rad: Any) -> float:
-        """Display ``exc_rad`` (radians) on the excitation half (detection kept); measure."""
+        """Display ``exc_rad`` (radians) on the excitation half (detection kept); measure.
+
+        ``exc_rad`` passes the gate before the SLM first (:attr:`bounds`, the SLM's layout).
+        """
         exc = np.asarray(exc_rad, dtype=float).copy()
+        check_correction(exc, None, bounds=self.bounds,
+                         layout=getattr(self.microscope, "layout", None),
+                         cause="a search probe from a start beyond the bounds, or a bias in the "
+                               "wrong units (radians)")
         self.microscope.display(exc, self.microscope.det_rad)
         value = self.snap()
         self.measurements += 1
