@@ -1,0 +1,354 @@
+"""The rig profile: every instrument parameter the simulator models, in one versioned file.
+
+A :class:`RigProfile` is what the forward model needs to be *this* rig rather than the
+simulator's typical one: the optics (:class:`OpticalParams`, camera planes and their offsets
+included), the imperfections (registrations of both SLM halves, the off-conjugate excitation
+SLM, the beam on the SLM, the static aberration of each path) and the camera's noise. It is
+plain data, written as JSON (``"format": "napari-reflao rig profile", "version": 1``), and is
+what ``reflao calibrate rig`` fits and writes, what ``--rig PROFILE`` gives the simulator,
+the refinement and the Corrector, and what a config's ``<config stem>.rig.json`` beside its
+``.cfg`` holds.
+
+Its scalar parameters have names (:func:`parameter_names`), e.g. ``exc_registration.shift_x``,
+``camera_shift_px[2].y`` or ``det_static_rad[Z5]``, so that a fit, an uncertainty and a range
+of rigs drawn at random (:func:`draw_rig`) all speak of the same numbers in the same units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from napari_reflao._util import atomic_write_text, from_plain, read_json, to_plain
+from napari_reflao.optics.parameters import (
+    CameraModel,
+    Imperfections,
+    OpticalParams,
+    optical_params_plain,
+)
+from napari_reflao.optics.pupil import Registration
+
+__all__ = [
+    "PROFILE_FORMAT",
+    "PROFILE_VERSION",
+    "RIG_RANGES",
+    "RigParameter",
+    "RigProfile",
+    "draw_rig",
+    "parameter_names",
+    "profile_beside",
+]
+
+PROFILE_FORMAT = "napari-reflao rig profile"
+PROFILE_VERSION = 1
+
+#: Static aberration modes a profile's paths hold by default: Z5..Z15. Tip, tilt and defocus of
+#: a path are not separate parameters: on a mirror they are the cameras' common offset and the
+#: reflector's axial position (the profile keeps them there).
+STATIC_MODES = tuple(range(5, 16))
+
+
+@dataclass(frozen=True)
+class RigParameter:
+    """One scalar of a rig profile: its name, unit, and how far real rigs scatter around typical.
+
+    Attributes
+    ----------
+    name
+        E.g. ``"exc_registration.shift_x"``, ``"defocus_planes_rad[0]"``,
+        ``"camera_shift_px[1].y"``, ``"exc_static_rad[Z7]"``, ``"beam_apodisation"``.
+    unit
+        ``"pupil radii"``, ``"degrees"``, ``"mm"``, ``"rad"``, ``"px"``, ``"1/pupil radius^2"``.
+    spread
+        One standard deviation of this parameter over rigs aligned in an afternoon (the prior a
+        calibration starts from, and the range :func:`draw_rig` draws from), in ``unit``.
+    step
+        Finite-difference step of a fit, in ``unit``.
+    """
+
+    name: str
+    unit: str
+    spread: float
+    step: float
+
+
+def _registration_parameters(half: str) -> list[RigParameter]:
+    p = f"{half}_registration"
+    return [
+        RigParameter(f"{p}.shift_x", "pupil radii", 0.04, 1e-3),
+        RigParameter(f"{p}.shift_y", "pupil radii", 0.04, 1e-3),
+        RigParameter(f"{p}.scale", "", 0.02, 1e-3),
+        RigParameter(f"{p}.rotation_deg", "degrees", 1.5, 0.05),
+    ]
+
+
+def parameter_names(profile: RigProfile | None = None,
+                    static_modes: tuple[int, ...] = STATIC_MODES) -> list[RigParameter]:
+    """The scalar parameters of a profile that a calibration fits, with units and spreads.
+
+    Registrations of both halves (8), the excitation SLM's distance from the conjugate plane,
+    the beam's apodisation (``1 / w^2``, 0 for a flat top), each camera plane's defocus and
+    lateral offset (3 per plane), and the static aberration of each path over
+    ``static_modes`` (radians). ``profile`` sets the number of camera planes (default 3).
+    """
+    planes = 3 if profile is None else profile.params.n_planes
+    out = _registration_parameters("exc") + _registration_parameters("det")
+    out += [
+        RigParameter("exc_slm_offset_mm", "mm", 20.0, 0.5),
+        RigParameter("beam_apodisation", "1/pupil radius^2", 0.4, 0.01),
+    ]
+    out += [RigParameter(f"defocus_planes_rad[{k}]", "rad", 0.15, 0.01) for k in range(planes)]
+    for k in range(planes):
+        out += [RigParameter(f"camera_shift_px[{k}].x", "px", 2.0, 0.02),
+                RigParameter(f"camera_shift_px[{k}].y", "px", 2.0, 0.02)]
+    for path in ("exc", "det"):
+        out += [RigParameter(f"{path}_static_rad[Z{j}]", "rad", 0.15, 0.01)
+                for j in static_modes]
+    return out
+
+
+#: The documented ranges of random rigs (name -> one standard deviation around typical).
+RIG_RANGES: dict[str, float] = {p.name: p.spread for p in parameter_names()}
+
+
+@dataclass(frozen=True)
+class RigProfile:
+    """Every instrument parameter of one rig (see the module notes).
+
+    Attributes
+    ----------
+    params
+        Optics, camera sampling, camera planes (defocus in radians of ``Z_4``) and their
+        lateral offsets (camera pixels).
+    imperfections
+        Registrations, the off-conjugate excitation SLM (mm), the beam, the static
+        aberrations (radians).
+    camera
+        Noise model of the cameras (photons per count, read noise).
+    name
+        Which rig (free text).
+    sigma
+        One standard deviation of each fitted parameter (:func:`parameter_names`' names, in
+        their units); empty for a profile nobody fitted.
+    unidentified
+        Parameters a calibration could not pin down (their value is the starting one).
+    fit
+        What the calibration that wrote the profile measured (plain data: frames, reduced
+        chi-square on fitted and held-out patterns, date); empty otherwise.
+    """
+
+    params: OpticalParams = field(default_factory=OpticalParams)
+    imperfections: Imperfections = field(default_factory=Imperfections.typical)
+    camera: CameraModel = field(default_factory=CameraModel)
+    name: str = ""
+    sigma: dict[str, float] = field(default_factory=dict)
+    unidentified: tuple[str, ...] = ()
+    fit: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def typical(cls, params: OpticalParams | None = None) -> RigProfile:
+        """The simulator's rig (what the shipped networks were trained on)."""
+        return cls(params=params if params is not None else OpticalParams(),
+                   imperfections=Imperfections.typical(), name="typical")
+
+    # ------------------------------------------------------------------ named scalars
+    def value(self, name: str) -> float:
+        """The value of one named scalar parameter (see :func:`parameter_names`)."""
+        imp, p = self.imperfections, self.params
+        half, _, attr = name.partition(".")
+        if half in ("exc_registration", "det_registration") and attr:
+            return float(getattr(getattr(imp, half), attr))
+        if name == "exc_slm_offset_mm":
+            return float(imp.exc_slm_offset_mm)
+        if name == "beam_apodisation":
+            return 0.0 if imp.beam_waist is None else 1.0 / imp.beam_waist**2
+        path, index = _indexed(name)
+        if path == "defocus_planes_rad":
+            return float(p.defocus_planes_rad[int(index)])
+        if path == "camera_shift_px":
+            k, axis = index
+            return float(p.camera_shift_px(int(k))["xy".index(axis)])
+        if path in ("exc_static_rad", "det_static_rad"):
+            c = getattr(imp, path)
+            j = int(index)
+            return float(c[j - 1]) if j <= len(c) else 0.0
+        raise ValueError(f"unknown rig parameter {name!r}; see napari_reflao.optics."
+                         "profile.parameter_names()")
+
+    def values(self, names: list[str]) -> np.ndarray:
+        """The values of named parameters, in order (each in its unit)."""
+        return np.array([self.value(n) for n in names], dtype=float)
+
+    def with_values(self, values: dict[str, float]) -> RigProfile:
+        """A copy with some named scalar parameters changed (validated again)."""
+        imp, p = self.imperfections, self.params
+        regs = {"exc_registration": imp.exc_registration, "det_registration": imp.det_registration}
+        changes: dict[str, Any] = {}
+        planes = list(p.defocus_planes_rad)
+        shifts = [list(p.camera_shift_px(k)) for k in range(p.n_planes)]
+        static = {"exc_static_rad": list(imp.exc_static_rad),
+                  "det_static_rad": list(imp.det_static_rad)}
+        for name, v in values.items():
+            v = float(v)
+            half, _, attr = name.partition(".")
+            if half in regs and attr:
+                regs[half] = replace(regs[half], **{attr: v})
+                continue
+            if name == "exc_slm_offset_mm":
+                changes["exc_slm_offset_mm"] = v
+                continue
+            if name == "beam_apodisation":
+                if v < 0:
+                    raise ValueError(f"beam_apodisation must be >= 0 (0: a flat beam), got {v}")
+                changes["beam_waist"] = None if v == 0 else 1.0 / math.sqrt(v)
+                continue
+            path, index = _indexed(name)
+            if path == "defocus_planes_rad":
+                planes[int(index)] = v
+            elif path == "camera_shift_px":
+                k, axis = index
+                shifts[int(k)]["xy".index(axis)] = v
+            elif path in static:
+                c = static[path]
+                j = int(index)
+                c.extend([0.0] * (j - len(c)))
+                c[j - 1] = v
+            else:
+                raise ValueError(f"unknown rig parameter {name!r}")
+        new_imp = replace(imp, **regs, **changes,
+                          exc_static_rad=tuple(static["exc_static_rad"]),
+                          det_static_rad=tuple(static["det_static_rad"]))
+        new_params = replace(p, defocus_planes_rad=tuple(planes),
+                             camera_shifts_px=tuple((x, y) for x, y in shifts))
+        return replace(self, params=new_params, imperfections=new_imp)
+
+    # ------------------------------------------------------------------ files
+    def to_plain(self) -> dict[str, Any]:
+        """The profile as plain JSON data (the file's content)."""
+        from dataclasses import asdict
+
+        return to_plain({
+            "format": PROFILE_FORMAT,
+            "version": PROFILE_VERSION,
+            "name": self.name,
+            "params": optical_params_plain(self.params),
+            "imperfections": self.imperfections.to_plain(),
+            "camera": asdict(self.camera),
+            "sigma": dict(self.sigma),
+            "unidentified": list(self.unidentified),
+            "fit": dict(self.fit),
+        })
+
+    @classmethod
+    def from_plain(cls, data: Any, *, source: str = "rig profile") -> RigProfile:
+        """A profile from plain data; ``ValueError`` naming ``source`` and the problem."""
+        if not isinstance(data, dict):
+            raise ValueError(f"{source}: a rig profile is a JSON object, got "
+                             f"{type(data).__name__}")
+        if data.get("format") != PROFILE_FORMAT:
+            raise ValueError(f"{source}: not a rig profile (format {data.get('format')!r}, "
+                             f"expected {PROFILE_FORMAT!r}); write one with `reflao calibrate "
+                             "rig` or `reflao rig typical`")
+        version = data.get("version")
+        if not isinstance(version, int) or isinstance(version, bool) or version > PROFILE_VERSION:
+            raise ValueError(f"{source}: rig profile version {version!r} is not one this "
+                             f"napari-reflao reads (<= {PROFILE_VERSION}); upgrade napari-reflao")
+        known = {"format", "version", "name", "params", "imperfections", "camera", "sigma",
+                 "unidentified", "fit"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown rig profile keys: {', '.join(unknown)}")
+        try:
+            d = from_plain(data)
+            params = dict(d.get("params") or {})
+            if "defocus_planes_rad" in params:
+                params["defocus_planes_rad"] = tuple(params["defocus_planes_rad"])
+            imp = dict(d.get("imperfections") or {})
+            for k in ("exc_registration", "det_registration"):
+                if k in imp:
+                    imp[k] = Registration(**imp[k])
+            sigma = {str(k): float(v) for k, v in dict(d.get("sigma") or {}).items()}
+            name = d.get("name", "")
+            if not isinstance(name, str):
+                raise TypeError(f"name must be text, got {type(name).__name__}")
+            return cls(
+                params=OpticalParams(**params),
+                imperfections=Imperfections(**imp),
+                camera=CameraModel(**dict(d.get("camera") or {})),
+                name=name,
+                sigma=sigma,
+                unidentified=tuple(str(n) for n in d.get("unidentified") or ()),
+                fit=dict(d.get("fit") or {}),
+            )
+        except (TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"{source}: {e}") from None
+
+    def save(self, path: str | Path) -> Path:
+        """Write the profile as JSON, atomically (the old file kept until the new one is whole)."""
+        import json
+
+        return atomic_write_text(path, json.dumps(self.to_plain(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> RigProfile:
+        """Read a profile file; ``ValueError`` for any bad content, ``OSError`` for no file."""
+        path = Path(path)
+        return cls.from_plain(read_json(path, what="rig profile", max_bytes=4 << 20),
+                              source=f"rig profile {path}")
+
+    def describe(self) -> dict[str, Any]:
+        """Plain data of the instrument (``params``, ``imperfections``, ``camera``)."""
+        d = self.to_plain()
+        return {k: d[k] for k in ("name", "params", "imperfections", "camera")}
+
+
+def _indexed(name: str) -> tuple[str, Any]:
+    """``"a[3]"`` -> ``("a", "3")``; ``"a[Z5]"`` -> ``("a", "5")``; ``"a[1].x"`` -> ``("a", ("1", "x"))``."""
+    if "[" not in name or "]" not in name:
+        return name, None
+    path, _, rest = name.partition("[")
+    index, _, attr = rest.partition("]")
+    index = index.lstrip("Z")
+    if not index.isdigit():
+        return name, None
+    if attr.startswith("."):
+        if attr[1:] not in ("x", "y"):
+            return name, None
+        return path, (index, attr[1:])
+    return path, index
+
+
+def draw_rig(rng: np.random.Generator | int, base: RigProfile | None = None, *,
+             scale: float = 1.0, static_modes: tuple[int, ...] = STATIC_MODES) -> RigProfile:
+    """A rig drawn at random around ``base`` (default typical), within the documented ranges.
+
+    Each parameter of :func:`parameter_names` is ``base + scale * spread * N(0, 1)``, clipped
+    to +/-2 spreads; the beam apodisation is ``|N|`` (a beam is never more than flat) and the
+    excitation SLM's offset stays >= 0 mm. A rig "aligned in an afternoon" is ``scale=1``.
+    """
+    gen = np.random.default_rng(rng)
+    base = base if base is not None else RigProfile.typical()
+    values: dict[str, float] = {}
+    for p in parameter_names(base, static_modes):
+        z = float(np.clip(gen.standard_normal(), -2.0, 2.0))
+        v = base.value(p.name) + scale * p.spread * z
+        if p.name == "beam_apodisation":
+            v = base.value(p.name) + abs(scale * p.spread * z)
+        if p.name == "exc_slm_offset_mm":
+            v = max(v, 0.0)
+        values[p.name] = v
+    return replace(base.with_values(values), name=f"drawn rig (seed {rng})"
+                   if isinstance(rng, int) else "drawn rig", sigma={}, unidentified=(), fit={})
+
+
+def profile_beside(config: str | Path) -> Path:
+    """Where the profile of the rig that ``config`` (a ``.cfg``) describes is kept: beside it.
+
+    ``mm_config/reflao_rig.cfg`` -> ``mm_config/reflao_rig.rig.json``.
+    """
+    config = Path(config)
+    return config.with_name(f"{config.stem}.rig.json")

@@ -1,0 +1,93 @@
+"""The rig profile: one versioned file of every instrument parameter, read back exactly."""
+
+import json
+
+import numpy as np
+import pytest
+
+from napari_reflao.optics import (
+    ForwardModel,
+    Imperfections,
+    OpticalParams,
+    RigProfile,
+    draw_rig,
+    parameter_names,
+    profile_beside,
+)
+
+
+def test_every_named_parameter_reads_back_what_was_set():
+    prof = RigProfile.typical()
+    names = [p.name for p in parameter_names(prof)]
+    assert len(names) == len(set(names)) == 8 + 2 + 3 + 6 + 2 * 11
+    values = {n: 0.01 * (i + 1) for i, n in enumerate(names)}
+    values["exc_registration.scale"] = 1.02
+    values["det_registration.scale"] = 0.99
+    changed = prof.with_values(values)
+    np.testing.assert_allclose(changed.values(names), [values[n] for n in names], atol=1e-12)
+    assert changed.imperfections.beam_waist == pytest.approx(1 / np.sqrt(values["beam_apodisation"]))
+    assert changed.params.camera_shifts_px[1] == (values["camera_shift_px[1].x"],
+                                                  values["camera_shift_px[1].y"])
+    assert changed.imperfections.det_static_rad[6] == values["det_static_rad[Z7]"]
+
+
+def test_a_profile_survives_its_file_exactly(tmp_path):
+    rig = draw_rig(7)
+    rig = RigProfile(rig.params, rig.imperfections, rig.camera, name="bench 2",
+                     sigma={"exc_slm_offset_mm": 1.5, "beam_apodisation": float("inf")},
+                     unidentified=("beam_apodisation",), fit={"frames": 108})
+    path = rig.save(tmp_path / "rig.rig.json")
+    back = RigProfile.load(path)
+    assert back == rig
+    data = json.loads(path.read_text())
+    assert data["format"] == "napari-reflao rig profile" and data["version"] == 1
+    # the same rig renders the same stacks
+    m1 = ForwardModel(rig.params.with_(pupil_size_px=64, camera_size_px=64), rig.imperfections, 11)
+    m2 = ForwardModel(back.params.with_(pupil_size_px=64, camera_size_px=64), back.imperfections,
+                      11)
+    c = np.linspace(-0.3, 0.3, 11)
+    np.testing.assert_array_equal(m1.intensity_stack(c, c), m2.intensity_stack(c, c))
+
+
+@pytest.mark.parametrize("content, match", [
+    ("[]", "a rig profile is a JSON object"),
+    ('{"format": "x"}', "not a rig profile"),
+    ('{"format": "napari-reflao rig profile", "version": 99}', "version 99"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "extra": 1}', "unknown rig profile keys: extra"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "params": {"na": 2}}',
+     "na \\(2\\) must be smaller than n_immersion"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "imperfections": '
+     '{"beam_waist": -1}}', "beam_waist must be a finite number > 0"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "params": {"camera_shifts_px": [[1, 2]]}}',
+     "camera_shifts_px has 1 pairs for 3 camera planes"),
+    ("[" * 5000 + "]" * 5000, "nested deeper"),
+    ("{", "not valid JSON"),
+])
+def test_a_bad_profile_file_is_refused_in_one_line_naming_it(tmp_path, content, match):
+    f = tmp_path / "bad.rig.json"
+    f.write_text(content)
+    with pytest.raises(ValueError, match=match) as info:
+        RigProfile.load(f)
+    assert "bad.rig.json" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_drawn_rigs_are_reproducible_and_stay_in_their_documented_ranges():
+    assert draw_rig(3) == draw_rig(3)
+    assert draw_rig(3) != draw_rig(4)
+    base = RigProfile.typical()
+    for seed in range(20):
+        rig = draw_rig(seed)
+        for p in parameter_names(rig):
+            assert abs(rig.value(p.name) - base.value(p.name)) <= 2 * p.spread + 1e-12, p.name
+        assert rig.imperfections.exc_slm_offset_mm >= 0
+        assert rig.value("beam_apodisation") >= 0
+
+
+def test_typical_profile_is_the_simulators_rig():
+    prof = RigProfile.typical()
+    assert prof.imperfections == Imperfections.typical()
+    assert prof.params == OpticalParams()
+
+
+def test_a_configs_profile_lies_beside_it(tmp_path):
+    assert profile_beside(tmp_path / "reflao_rig.cfg") == tmp_path / "reflao_rig.rig.json"
