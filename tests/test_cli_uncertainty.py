@@ -81,3 +81,77 @@ def test_train_uncertainty_has_help_and_names_its_bounds(capsys):
     assert "--rms-range" in capsys.readouterr().out
     assert main(["train-uncertainty", "--model", "m", "--out", "o", "--samples", "3"]) == 2
     assert "--samples: must be >= 64" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_network3(tmp_path_factory):
+    """A tiny untrained network3 on a 32 px pupil and camera (its optics recorded)."""
+    from napari_reflao.optics import OpticalParams
+    from napari_reflao.training import SimulatorSource
+
+    src = SimulatorSource("detection", 5, scale=0.1,
+                          params=OpticalParams(pupil_size_px=32, camera_size_px=32))
+    spec = spec_for_preset("network3", n_modes=5, input_shape=src.input_shape,
+                           arch_options={"padding": "same", "dense": 16},
+                           optical_params=src.optical_params())
+    torch.manual_seed(0)
+    return save_model(build_from_spec(spec).eval(), spec, tmp_path_factory.mktemp("t") / "m")
+
+
+def _tiny_uncertainty(model, out):
+    return ["train-uncertainty", "--model", str(model), "--out", str(out), "--samples", "64",
+            "--calib-samples", "32", "--test-samples", "32", "--steps", "3", "--keep-cache",
+            "--rms-range", "0.05", "0.6", "--json"]
+
+
+def test_train_uncertainty_rerun_on_a_truncated_cache_makes_it_again(tiny_network3, tmp_path,
+                                                                     capsys):
+    out = tmp_path / "u"
+    assert main(_tiny_uncertainty(tiny_network3, out)) == 0
+    first = json.loads(capsys.readouterr().out)
+    chunk = next((out / "cache").glob("calib-*.npz"))
+    chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])  # a copy cut short
+    assert main(_tiny_uncertainty(tiny_network3, out)) == 0
+    captured = capsys.readouterr()
+    again = json.loads(captured.out)
+    said = [line for line in captured.err.splitlines() if chunk.name in line]
+    assert len(said) == 1 and "making them again" in said[0], captured.err
+    assert again["sigma_scale"] == pytest.approx(first["sigma_scale"])  # the same samples
+    # a cache chunk of the wrong shapes (another run's file copied in) is made again too
+    other = next((out / "cache").glob("test-*.npz"))
+    import numpy as np
+
+    np.savez(other, features=np.zeros((3, 2), np.float16), outputs=np.zeros((3, 5)),
+             coeffs=np.zeros((3, 2, 5)))
+    assert main(_tiny_uncertainty(tiny_network3, out)) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["sigma_scale"] == pytest.approx(first["sigma_scale"])
+    assert other.name in captured.err
+
+
+def test_train_uncertainty_rerun_on_a_corrupt_cache_identity_starts_the_cache_again(
+        tiny_network3, tmp_path, capsys):
+    out = tmp_path / "u"
+    assert main(_tiny_uncertainty(tiny_network3, out)) == 0
+    first = json.loads(capsys.readouterr().out)
+    (out / "cache" / "identity.json").write_text("[" * 100000)
+    assert main(_tiny_uncertainty(tiny_network3, out)) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["sigma_scale"] == pytest.approx(first["sigma_scale"])
+    assert captured.err.count("identity.json") == 1, captured.err
+
+
+def test_train_uncertainty_files_get_the_umasks_permissions(tiny_network3, tmp_path, capsys):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        assert main(_tiny_uncertainty(tiny_network3, tmp_path / "u")) == 0
+    finally:
+        os.umask(old)
+    capsys.readouterr()
+    for f in ("uncertainty.safetensors", "uncertainty.json", "uncertainty-report.json",
+              "cache/identity.json", *(p.relative_to(tmp_path / "u")
+                                       for p in (tmp_path / "u" / "cache").glob("*.npz"))):
+        assert stat.S_IMODE(os.stat(tmp_path / "u" / f).st_mode) == 0o644, f

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from typing import TYPE_CHECKING
 
 from napari_reflao.cli._common import (
@@ -63,7 +64,8 @@ def _cmd_train_uncertainty(args: argparse.Namespace) -> int:
     overall and per strength bin. Writes OUT/uncertainty.safetensors + uncertainty.json,
     OUT/uncertainty-report.json and, with --attach, the head into the model directory (load_model
     then attaches it; `reflao correct` uses it to leave alone what it cannot trust). Samples are
-    cached under OUT/cache: an interrupted run continues where it stopped.
+    cached under OUT/cache: an interrupted run continues where it stopped (a chunk cut short or of another
+    run is made again, saying so on one line).
     """
     from napari_reflao.training._uncertainty import UncertaintyConfig, train_uncertainty
 
@@ -88,10 +90,13 @@ def _cmd_train_uncertainty(args: argparse.Namespace) -> int:
             current[stage] = Progress(show, desc=desc, unit=unit)
         current[stage](done, total)
 
+    def notice(line: str) -> None:  # one line on stderr: stdout keeps the results
+        print(f"reflao train-uncertainty: {line}", file=sys.stderr, flush=True)
+
     try:
         res = train_uncertainty(args.model, args.out, cfg, attach=args.attach,
                                 keep_cache=args.keep_cache, figure=args.figure,
-                                progress=progress)
+                                progress=progress, notice=notice)
     finally:
         for bar in current.values():
             bar.close()

@@ -28,19 +28,23 @@ cannot change a prediction or cost accuracy, and it can be attached to any train
 
 from __future__ import annotations
 
+import io
 import itertools
 import json
 import math
 import os
 import shutil
 import time
+import warnings
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
-from napari_reflao._util import check_int
+from napari_reflao._util import atomic_write_bytes, atomic_write_text, check_int, read_json
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -207,6 +211,40 @@ def _features(model: nn.Module, spec: ModelSpec, images: Any) -> tuple[np.ndarra
     return f.float().numpy(), y.float().numpy()
 
 
+_CHUNK_KEYS = ("features", "outputs", "coeffs")
+
+
+def _read_chunk(path: Path, count: int, spec: ModelSpec, width: int | None) -> dict[str, Any]:
+    """A cached chunk of ``count`` samples; ``ValueError`` for anything but what was written.
+
+    A file cut short (a copy, a disk error), of other shapes (another run's chunk) or holding
+    NaN is not this run's: the caller makes it again. Never unpickles.
+    """
+    try:
+        with path.open("rb") as fh, np.load(fh, allow_pickle=False) as z:
+            if sorted(z.files) != sorted(_CHUNK_KEYS):
+                raise ValueError(f"holds {sorted(z.files)}, not {list(_CHUNK_KEYS)}")
+            part = {k: z[k] for k in _CHUNK_KEYS}
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise ValueError(f"cut short or damaged: {type(exc).__name__}: {exc}") from None
+    want = {"features": (count, width if width is not None else part["features"].shape[-1]),
+            "outputs": (count, spec.n_outputs), "coeffs": (count, 2, spec.n_modes)}
+    for k, shape in want.items():
+        a = part[k]
+        if a.shape != shape or a.dtype.kind != "f":
+            raise ValueError(f"{k} is {a.dtype} {a.shape}, expected float {shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{k} holds NaN or inf")
+    return part
+
+
+def _write_chunk(path: Path, part: dict[str, np.ndarray]) -> None:
+    """Write a chunk atomically (never a torn file), with the permissions the umask gives."""
+    buf = io.BytesIO()
+    np.savez(buf, **part)  # type: ignore[arg-type]  # stub: **kwds vs allow_pickle: bool
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def _collect(
     model: nn.Module,
     spec: ModelSpec,
@@ -216,26 +254,36 @@ def _collect(
     n: int,
     cache: Path,
     progress: Callable[[str, int, int], None] | None,
+    notice: Callable[[str], None],
 ) -> dict[str, np.ndarray]:
-    """Features, predictions, truth of ``n`` samples of ``split``, cached in chunks."""
+    """Features, predictions, truth of ``n`` samples of ``split``, cached in chunks.
+
+    A cached chunk that cannot be read back as written (:func:`_read_chunk`) is made again,
+    and ``notice`` says so in one line.
+    """
+    from napari_reflao.network._files import _feature_width
+
+    width = _feature_width(spec)
     renderer: _Renderer | None = None
     parts: list[dict[str, np.ndarray]] = []
     for start in range(0, n, cfg.chunk):
         count = min(cfg.chunk, n - start)
         path = cache / f"{split}-{start:07d}-{count}.npz"
+        part = None
         if path.is_file():
-            with np.load(path) as z:
-                parts.append({k: z[k] for k in z.files})
-        else:
+            try:
+                part = _read_chunk(path, count, spec, width)
+            except ValueError as exc:
+                notice(f"the cached samples {path} cannot be used ({exc}): making them "
+                       "again")
+        if part is None:
             if renderer is None:
                 renderer = _Renderer(spec, cfg, seed)
             images, coeffs = renderer.render(start, count)
             f, y = _features(model, spec, images)
             part = {"features": f.astype(np.float16), "outputs": y, "coeffs": coeffs}
-            tmp = path.with_name(f".{path.stem}.tmp.npz")
-            np.savez(tmp, **part)  # type: ignore[arg-type]  # stub: **kwds vs allow_pickle: bool
-            os.replace(tmp, path)
-            parts.append(part)
+            _write_chunk(path, part)
+        parts.append(part)
         if progress is not None:
             progress(split, start + count, n)
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -419,6 +467,10 @@ def coverage_report(
 
 
 # ------------------------------------------------------------------------------ the run
+def _warn(line: str) -> None:
+    warnings.warn(line, UserWarning, stacklevel=3)
+
+
 @dataclass
 class UncertaintyResult:
     """Outcome of :func:`train_uncertainty`."""
@@ -439,6 +491,7 @@ def train_uncertainty(
     keep_cache: bool = False,
     figure: str | os.PathLike[str] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    notice: Callable[[str], None] | None = None,
 ) -> UncertaintyResult:
     """Train, calibrate and measure a variance head for a trained model.
 
@@ -462,6 +515,12 @@ def train_uncertainty(
     progress
         ``progress(stage, done, total)`` with stage ``"train"``, ``"calib"``, ``"test"``
         (samples) or ``"head"`` (steps).
+    notice
+        ``notice(line)`` for what the run does of its own accord (a damaged cache chunk made
+        again); default: a ``UserWarning``.
+
+    Every file is written atomically with the permissions the umask gives; a cached chunk or
+    ``cache/identity.json`` that cannot be read back (cut short, another run's) is made again.
     """
     import torch
 
@@ -482,7 +541,8 @@ def train_uncertainty(
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    model_sha = json.loads((path / METADATA_FILE).read_text(encoding="utf-8"))["weights_sha256"]
+    say = notice if notice is not None else _warn
+    model_sha = read_json(path / METADATA_FILE, what="model metadata")["weights_sha256"]
     out = Path(out)
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
@@ -491,19 +551,29 @@ def train_uncertainty(
                 "samples": {k: getattr(cfg, k) for k in samples}}
     ident_path = cache / "identity.json"
     if ident_path.is_file():
-        if json.loads(ident_path.read_text(encoding="utf-8")) != json.loads(json.dumps(identity)):
+        try:
+            recorded = read_json(ident_path, what="cache identity", max_bytes=1 << 20)
+        except ValueError as exc:  # cut short or garbled: its chunks cannot be vouched for
+            say(f"{exc}: making the cache again")
+            for chunk in cache.glob("*.npz"):
+                chunk.unlink()
+            recorded = None
+        if recorded is not None and recorded != json.loads(json.dumps(identity)):
             raise ValueError(
                 f"{cache} holds samples of another model or configuration: use another --out "
                 "or delete that folder"
             )
+        if recorded is None:
+            atomic_write_text(ident_path, json.dumps(identity, indent=2) + "\n")
     else:
-        ident_path.write_text(json.dumps(identity, indent=2) + "\n", encoding="utf-8")
+        atomic_write_text(ident_path, json.dumps(identity, indent=2) + "\n")
     threads = torch.get_num_threads()
     t_data = time.perf_counter()
     splits = {}
     for split, k, n in (("train", 0, cfg.n_train), ("calib", 1, cfg.n_calib),
                         ("test", 2, cfg.n_test)):
-        splits[split] = _collect(model, spec, cfg, split, cfg.seed + k, n, cache, progress)
+        splits[split] = _collect(model, spec, cfg, split, cfg.seed + k, n, cache, progress,
+                                 say)
     t_head = time.perf_counter()
     head, history = _fit_head(splits["train"], splits["calib"], spec, cfg, progress)
     mask = _mode_mask(spec)
@@ -561,9 +631,8 @@ def train_uncertainty(
         save_uncertainty(head, meta, path)
     full = {"model": str(path), "preset": spec.preset, **report, "history": history,
             "wall_time_s": meta["training"]["wall_time_s"], "config": asdict(cfg)}
-    (out / "uncertainty-report.json").write_text(
-        json.dumps(full, indent=2, allow_nan=False) + "\n", encoding="utf-8"
-    )
+    atomic_write_text(out / "uncertainty-report.json",
+                      json.dumps(full, indent=2, allow_nan=False) + "\n")
     if figure is not None:
         uncertainty_figure(err_te, scale * raw_te, strength, spec, report, figure,
                            title=f"{path.name}: variance head, {cfg.n_test} held-out samples")
@@ -646,4 +715,6 @@ def uncertainty_figure(
     ax3.legend(fontsize=8, loc="upper left")
     if title:
         fig.suptitle(title)
-    fig.savefig(os.fspath(path), dpi=110)
+    buf = io.BytesIO()  # written at once: never a half-drawn figure in place of the last one
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
