@@ -155,3 +155,36 @@ def test_train_uncertainty_files_get_the_umasks_permissions(tiny_network3, tmp_p
               "cache/identity.json", *(p.relative_to(tmp_path / "u")
                                        for p in (tmp_path / "u" / "cache").glob("*.npz"))):
         assert stat.S_IMODE(os.stat(tmp_path / "u" / f).st_mode) == 0o644, f
+
+
+def _network3_with_head(path, n_features=None, edit=None):
+    spec = spec_for_preset("network3")
+    torch.manual_seed(0)
+    model = build_from_spec(spec).eval()
+    save_model(model, spec, path)
+    f, _ = penultimate_features(model, torch.zeros((1, *spec.input_shape)))
+    head = UncertaintyHead(n_features or f.shape[1], spec.n_outputs, hidden=4)
+    if edit is not None:
+        with torch.no_grad():
+            edit(head)
+    sha = json.loads((path / "model.json").read_text())["weights_sha256"]
+    save_uncertainty(head, {"model_weights_sha256": sha, "outputs": ["det"], "n_modes": 28},
+                     path)
+    return path
+
+
+def test_correct_refuses_a_forged_head_of_another_width_in_one_line(tmp_path, capsys):
+    path = _network3_with_head(tmp_path / "m", n_features=3077)  # the network's is 3072
+    assert main(["correct", "--no-refine", "--guide-star", "--model", str(path),
+                 "--sample-seed", "1", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "uncertainty.safetensors" in err
+    assert "takes 3077 features" in err and "3072" in err and "internal error" not in err
+
+
+def test_correct_refuses_a_head_whose_sigmas_would_be_nan(tmp_path, capsys):
+    path = _network3_with_head(tmp_path / "m", edit=lambda h: h.feature_std.zero_())
+    assert main(["correct", "--no-refine", "--guide-star", "--model", str(path),
+                 "--sample-seed", "1", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "feature_std" in err and "NaN" in err
