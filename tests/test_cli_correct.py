@@ -48,8 +48,9 @@ def test_calibrate_matrix_needs_a_detection_network(tmp_path, capsys):
     assert "detection-only network" in capsys.readouterr().err
 
 
-def test_calibrate_matrix_writes_the_matrix_and_its_figure(untrained_network3, tmp_path, capsys):
-    argv = ["calibrate", "matrix", "--model", str(untrained_network3), "-k", "30",
+def test_calibrate_matrix_writes_the_matrix_and_its_figure(tmp_path, capsys):
+    # the shipped network3: an untrained one reads a near-singular matrix, refused (issue 30)
+    argv = ["calibrate", "matrix", "--model", "network3", "-k", "30",
             "--out", str(tmp_path), "--json"]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
@@ -217,12 +218,12 @@ def test_calibrate_centre_prints_pixels_to_a_tenth_with_units():
 
 
 def test_calibrate_matrix_rounds_the_diagonal_and_shows_progress_on_a_terminal(
-    untrained_network3, tmp_path, capsys, monkeypatch
+    tmp_path, capsys, monkeypatch
 ):
     from napari_reflao.cli import _common
 
     monkeypatch.setattr(_common, "_on_terminal", lambda: True)
-    argv = ["calibrate", "matrix", "--model", str(untrained_network3), "-k", "30",
+    argv = ["calibrate", "matrix", "--model", "network3", "-k", "30",
             "--out", str(tmp_path)]
     assert main(argv) == 0
     captured = capsys.readouterr()

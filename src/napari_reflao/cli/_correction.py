@@ -6,6 +6,7 @@ Each drives the microscope of a Micro-Manager config (the simulated rig by defau
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import Any
 
@@ -228,7 +229,8 @@ def _threshold(text: str) -> float | None:
 def _uncertainty_record(corr: Any) -> dict[str, Any]:
     """The sigmas of the estimate the correction applied, and the modes the gate left alone."""
     est = corr.last_applied
-    sig = {k: None if v is None else [float(x) for x in v]
+    # a sigma that is not finite (a broken head; the gate off, or it would have refused) is null
+    sig = {k: None if v is None else [float(x) if math.isfinite(x) else None for x in v]
            for k, v in (("exc_sigma_rad", getattr(est, "exc_sigma_rad", None)),
                         ("det_sigma_rad", getattr(est, "det_sigma_rad", None)))}
     gated = corr.gated_modes(est) if est is not None else {"exc": (), "det": ()}
@@ -370,10 +372,21 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         raise ValueError("--uncertainty-threshold and --no-uncertainty-gate gate a network's "
                          "modes; --method sensorless uses no network: leave them out")
     gate = None if args.no_uncertainty_gate else args.uncertainty_threshold
+    if args.matrix is not None and not (args.guide_star and args.mapping == "matrix"):
+        raise ValueError("--matrix is the correspondence matrix of --guide-star --mapping "
+                         "matrix: use it with those, or leave it out")
+    if args.guide_star and args.mapping == "matrix" and args.matrix is None:
+        raise ValueError("--mapping matrix needs the calibrated correspondence matrix: "
+                         "--matrix FILE (reflao calibrate matrix writes one)")
     if args.method == "sensorless" and args.refine is not None:
         raise ValueError("--refine / --no-refine refine a network's estimate; --method "
                          "sensorless uses no network: leave them out")
     refine = args.refine is not False
+    matrix = None
+    if args.matrix is not None:  # read and checked (conditioning too) before the rig opens
+        from napari_reflao.correction import load_matrix
+
+        matrix = load_matrix(args.matrix)
     mic = _open_microscope(args.config)
     try:
         bench = _bench_or_none(mic)
@@ -404,10 +417,11 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             signal = TwoPhotonSignal(mic)
             out["two_photon_detector"] = mic.two_photon
         if args.method == "sensorless":
-            from napari_reflao.correction import modal_sensorless
+            from napari_reflao.correction import check_correction, modal_sensorless
 
             res = modal_sensorless(signal, 28, bias_rad=0.5,
                                    rounds=2 if args.rounds is None else args.rounds)
+            check_correction(res.correction_rad, None, layout=mic.layout)  # the gate, as always
             mic.display(res.correction_rad, mic.det_rad)  # it may end on a rejected probe
             correction = res.correction_rad
             out.update(measurements=res.measurements, stacks_used=0)
@@ -417,7 +431,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
-                uncertainty_threshold=gate, refine=refine,
+                matrix=matrix, uncertainty_threshold=gate, refine=refine,
             )
             rounds = 3 if args.rounds is None else args.rounds
             if args.guide_star:  # every mode is seen: the watched loop, then a short search
@@ -445,9 +459,8 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             out.update(_uncertainty_record(corr))
             out.update(_refinement_record(corr))
         else:
-            from napari_reflao.correction import Corrector, load_matrix, visible_modes
+            from napari_reflao.correction import Corrector, visible_modes
 
-            matrix = load_matrix(args.matrix) if args.matrix else None
             mode = "guide_star" if args.guide_star else "mirror"
             # mirror mode: one stack cannot see the odd modes, and applying the network's guess
             # of them adds error (docs/correction.md): leave them, and say so
