@@ -549,7 +549,9 @@ def test_repair_store_needs_the_microscope_for_a_devices_store(store):
 
 # ----------------------------------------------------------------------------- overwrite
 def _siblings(path: Path) -> list[str]:
-    return sorted(p.name for p in path.parent.iterdir() if p.name != path.name)
+    """What lies beside the store, but the store and its lock file (which stays, by design)."""
+    own = (path.name, f".{path.name}.lock")
+    return sorted(p.name for p in path.parent.iterdir() if p.name not in own)
 
 
 def _render_fails(*args: Any, **kwargs: Any) -> Any:

@@ -73,6 +73,11 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
                         "damaged metadata of the store at --out (reflao check lists them); "
                         "without --kind and -n, repair only, with the store's own parameters "
                         "(a devices store needs --config)")
+    p.add_argument("--scheduler", default=None, metavar="S",
+                   help="direct backend: render the chunks on Dask workers (pip install "
+                        "\"napari-reflao[dask]\"): local (one worker process per core), "
+                        "local:N (N worker processes) or a scheduler address tcp://HOST:PORT; "
+                        "this process writes the store (byte-identical to a run without)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (path, counts, timings) and no progress bar")
 
@@ -143,7 +148,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 draw=draw_from_args(args), batch_size=args.batch_size,
                 chunk_size=args.chunk_size, backend=args.backend,
                 resume=args.resume or args.repair, overwrite=args.overwrite,
-                repair=args.repair, progress=progress, **options,
+                repair=args.repair, scheduler=args.scheduler, progress=progress, **options,
             )
     except KeyboardInterrupt:
         print(f"reflao simulate: completed chunks are kept in {args.out}; "
@@ -182,7 +187,7 @@ def _repair_only(args: argparse.Namespace) -> int:
     try:
         with Progress(progress_wanted(args), desc="repair", unit="sample") as progress:
             report = repair_store(args.out, acquisition=acquisition, config=config,
-                                  progress=progress)
+                                  scheduler=args.scheduler, progress=progress)
     finally:
         if acquisition is not None:
             acquisition.close()

@@ -15,6 +15,7 @@ from napari_reflao.datasets._errors import (
     StoreExistsError,
 )
 from napari_reflao.datasets._format import DEFAULT_CHUNK_SIZE
+from napari_reflao.datasets._lock import StoreLockedError
 from napari_reflao.datasets._generate import (
     BACKENDS,
     Acquisition,
@@ -50,6 +51,7 @@ __all__ = [
     "GenerationReport",
     "NotADatasetStoreError",
     "StoreExistsError",
+    "StoreLockedError",
     "StoreProblem",
     "StoreReport",
     "create_store",

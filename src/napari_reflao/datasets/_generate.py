@@ -139,6 +139,15 @@ def generate_dataset(
     background_writes
         Compress and write each chunk on a background thread while the next one renders
         (chunks are still written and counted strictly in order).
+    scheduler
+        Direct backend: render the chunks on Dask workers instead of in this process
+        (``pip install "napari-reflao[dask]"``): ``"local"`` or ``"local:N"`` (a
+        ``distributed.LocalCluster`` of one worker process per core, or of ``N``), a scheduler
+        address (``"tcp://HOST:8786"``), or a ``distributed.Client``. Default ``None``: here.
+        The workers render, this process writes every chunk, in order: the store is
+        byte-identical to one rendered here, a worker that dies costs only the chunk it was
+        rendering (Dask runs it again elsewhere), and the workers never open the store (no
+        shared file system needed). See docs/datasets.md, "Several machines".
     progress
         Called as ``progress(n_done, n_total)`` at the start and after every chunk (samples).
 
@@ -151,6 +160,9 @@ def generate_dataset(
     ------
     StoreExistsError
         ``path`` exists and neither ``resume`` nor ``overwrite`` is set.
+    StoreLockedError
+        Another run is writing the store (every run holds the lock file ``.<name>.lock``
+        beside it while it writes); the message names that run's pid, host and start time.
     CorruptStoreError
         Resuming a damaged store without ``repair`` (the error names the damaged chunk and the
         repair), or damaged root attributes (nothing to repair from).
@@ -201,6 +213,7 @@ def repair_store(
     acquisition: Acquisition | None = None,
     config: str | Path | None = None,
     background_writes: bool = True,
+    scheduler: Any = None,
     progress: Callable[[int, int], Any] | None = None,
 ) -> GenerationReport:
     """Repair a damaged store from its own attributes, without finishing it.
@@ -220,6 +233,9 @@ def repair_store(
         images have the same coefficients but new camera noise.
     background_writes
         As in :func:`generate_dataset` (unused by the repair itself, which writes inline).
+    scheduler
+        Direct backend: re-render the damaged chunks on Dask workers, as in
+        :func:`generate_dataset`.
     progress
         Called as ``progress(n_done, n_total)`` (samples counted, as a resume reports).
 
@@ -268,7 +284,7 @@ def repair_store(
             "generate_dataset(..., resume=True, repair=True) and the original arguments"
         )
     request = _Request(**kwargs, backend=backend, resume=True, repair=True,
-                       background_writes=background_writes)
+                       background_writes=background_writes, scheduler=scheduler)
     return _drive(run(path, request, repair_only=True), progress)
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import MISSING, dataclass, fields, replace
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -70,6 +70,7 @@ class _Request:
     overwrite: bool = False
     repair: bool = False
     background_writes: bool = True
+    scheduler: Any = None
 
     def checked(self) -> _Request:
         """The request with its backend chosen and its sizes checked (``ValueError`` if bad)."""
@@ -105,6 +106,15 @@ class _Request:
                 "repair=True re-renders the damaged chunks of an existing store: use it with "
                 "resume=True (reflao simulate --resume --repair)"
             )
+        if self.scheduler is not None:
+            from napari_reflao.datasets._dask import parse_scheduler
+
+            parse_scheduler(self.scheduler)  # the form only: nothing is imported or started
+            if backend != "direct":
+                raise ValueError(
+                    "scheduler= renders on Dask workers with the forward model (backend "
+                    "'direct'); a microscope (backend 'devices') is one machine"
+                )
         chunk_size = self.chunk_size
         checked = replace(
             self,

@@ -7,6 +7,7 @@ stops the run (an exception, a consumer that closes the generator) keeps every c
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from napari_reflao._util import to_plain
 from napari_reflao.datasets._format import DEFAULT_CHUNK_SIZE
+from napari_reflao.datasets._lock import store_lock
 from napari_reflao.datasets._render import _Source
 from napari_reflao.datasets._resume import (
     _beside,
@@ -28,9 +30,11 @@ from napari_reflao.datasets._resume import (
 from napari_reflao.datasets._store import _open, check_target, create_store
 
 if TYPE_CHECKING:
-    from collections.abc import Generator
+    from collections.abc import Generator, Iterator
 
     import numpy as np
+
+    from napari_reflao.datasets._dask import DaskRenderer
 
     from napari_reflao.datasets._request import _Request
     from napari_reflao.datasets._store import DatasetStore
@@ -172,7 +176,24 @@ def run(
     req = request.checked()
     path = Path(path)
     source = _Source(req)
+    with contextlib.ExitStack() as hold:
+        # one writer at a time, whatever the interleaving: held from before the store is
+        # looked at until the last chunk is counted (or the run stops)
+        hold.enter_context(store_lock(path))
+        renderer = None
+        if req.scheduler is not None:  # workers render, this process writes (docs/datasets.md)
+            from napari_reflao.datasets._dask import DaskRenderer, dask_client
 
+            renderer = DaskRenderer(hold.enter_context(dask_client(req.scheduler)), req)
+        report = yield from _locked_run(path, req, source, renderer, repair_only)
+    return report
+
+
+def _locked_run(
+    path: Path, req: _Request, source: _Source, renderer: DaskRenderer | None,
+    repair_only: bool,
+) -> Generator[tuple[int, int], None, GenerationReport]:
+    """:func:`run` once the store's lock is held (and the Dask client, if any, connected)."""
     t_start = time.perf_counter()
     resumed = req.resume and path.exists() and not _is_empty_dir(path)
     replacing = False  # an existing store is being replaced: the new one grows beside it
@@ -238,16 +259,15 @@ def run(
     try:
         if req.repair:
             t0 = time.perf_counter()
-            repair_chunks(store, source.render, req, report)
+            render = source.render if renderer is None else renderer.render
+            repair_chunks(store, render, req, report)
             report.render_s += time.perf_counter() - t0
         yield len(store), total
         stop = start if repair_only else total
-        for lo in range(start, stop, store.chunk_size):
-            hi = min(lo + store.chunk_size, total)
-            coeffs = req.coefficients(lo, hi - lo)  # what is stored is exactly what is shown
-            t0 = time.perf_counter()
-            images = source.render(lo, coeffs, store.image_shape)
-            report.render_s += time.perf_counter() - t0
+        starts = range(start, stop, store.chunk_size)
+        for _lo, coeffs, images, render_s in _chunks(starts, req, source, renderer, total,
+                                                      store.image_shape):
+            report.render_s += render_s
             # the previous chunk was written while this one rendered; report it, then hand
             # this one over (a consumer that stops us at the yield keeps exactly what it saw)
             if writer.wait():
@@ -272,3 +292,22 @@ def run(
     writer.close()
     counted()
     return report
+
+
+def _chunks(
+    starts: range, req: _Request, source: _Source, renderer: DaskRenderer | None, total: int,
+    shape: tuple[int, ...],
+) -> Iterator[tuple[int, np.ndarray, np.ndarray, float]]:
+    """``(lo, coefficients, images, render seconds)`` of each chunk, in order.
+
+    Rendered here, or on Dask workers (seconds then are those spent waiting for them). The
+    coefficients are drawn here either way: what is stored is exactly what was shown.
+    """
+    if renderer is not None:
+        yield from renderer.chunks(starts, req.coefficients, total, shape)
+        return
+    for lo in starts:
+        coeffs = req.coefficients(lo, min(lo + starts.step, total) - lo)
+        t0 = time.perf_counter()
+        images = source.render(lo, coeffs, shape)
+        yield lo, coeffs, images, time.perf_counter() - t0
