@@ -195,3 +195,44 @@ def test_every_widget_remembers_its_forms(core, qtbot, remembered, widget_classe
     qtbot.wait(100)  # the plots' first drawing happens before the widgets go
     names = sorted(f.name for f in remembered.iterdir())
     assert all(n.endswith(".json") for n in names) and len(names) >= 8, names
+
+
+BAD_SETTINGS = [
+    b"[" * 100_000,  # nested without end: json's recursion (RecursionError today)
+    b'{"epochs": 7',  # cut short
+    b"\xff\xfe{}",  # not UTF-8
+    b"[1, 2, 3]",  # JSON, but not the object the forms write
+]
+
+
+@pytest.mark.parametrize("content", BAD_SETTINGS, ids=["nested", "cut", "binary", "list"])
+def test_every_widget_starts_with_defaults_beside_a_bad_settings_file(
+        core, qtbot, remembered, widget_classes, monkeypatch, content):
+    import napari.utils.notifications
+
+    for cls in widget_classes:  # the files a first session leaves
+        w = cls(mmcore=core)
+        qtbot.addWidget(w)
+        for form in w.forms:
+            form._on_change()
+    qtbot.wait(100)
+    files = sorted(remembered.glob("*.json"))
+    assert len(files) >= 8
+    for f in files:
+        f.write_bytes(content)
+    said: list[str] = []
+    monkeypatch.setattr(napari.utils.notifications, "show_warning", said.append)
+    for cls in widget_classes:  # the next session: every widget is built, with its defaults
+        w = cls(mmcore=core)
+        qtbot.addWidget(w)
+        assert w.forms, cls.__name__
+    qtbot.wait(100)
+    for f in files:  # each bad file named once, kept aside as it was
+        assert sum(f.name in line for line in said) == 1, (f.name, said)
+        assert f.with_name(f.name + ".bad").read_bytes() == content
+        assert not f.exists() or f.read_bytes() != content
+    assert all("\n" not in line and "defaults" in line for line in said)
+    training = TrainingWidget(mmcore=core)  # the third session: nothing more to say
+    qtbot.addWidget(training)
+    assert training.params.epochs.value == 10
+    assert len(said) == len(files)

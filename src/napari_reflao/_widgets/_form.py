@@ -2,8 +2,10 @@
 
 A :class:`Form` is a magicgui ``FunctionGui`` of the parameters' signature, without a call
 button (the widget's buttons read :meth:`Form.values`). ``persist=True`` (napari's convention)
-remembers the values in magicgui's user cache folder -- as JSON, written at once, rather than
-magicgui's pickle written from a timer thread; :meth:`Form.reset` goes back to the defaults.
+remembers the values in magicgui's user cache folder -- as JSON, written at once and atomically,
+rather than magicgui's pickle written from a timer thread; :meth:`Form.reset` goes back to the
+defaults. A remembered file that cannot be read is set aside as ``<name>.bad`` (the form starts
+with its defaults and a warning names the file).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +29,7 @@ from magicgui.widgets import (
 )
 
 from napari_reflao._forms import SET_AFTER
+from napari_reflao._util import atomic_write_text, read_json
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable
@@ -33,6 +37,8 @@ if TYPE_CHECKING:
     from magicgui.widgets.bases import ValueWidget, Widget
 
     from napari_reflao._forms import Param
+
+_MAX_SETTINGS_BYTES = 1 << 20  # a form's remembered values are a few hundred bytes
 
 __all__ = [
     "Form", "align_labels", "busy_progress", "button", "from_property", "progress_bar",
@@ -124,20 +130,48 @@ class Form(FunctionGui[..., dict[str, Any]]):
         target = Path(path) if path is not None else self._json_path
         with contextlib.suppress(OSError):  # a read-only cache folder: nothing remembered
             target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(json.dumps(data))
+            atomic_write_text(target, json.dumps(data))  # never a torn file for the next session
 
     def _load(self, path: str | Path | None = None, quiet: bool = False) -> None:
+        """Show the remembered values (``quiet``: as the form is built, never raising).
+
+        A file that is not the JSON object :meth:`_dump` writes (cut short, edited, nested
+        without end) is ignored: the form keeps its defaults, the file is kept aside as
+        ``<name>.bad`` (nothing is lost) and a warning names it, once.
+        """
+        source = Path(path) if path is not None else self._json_path
         try:
-            data = json.loads((Path(path) if path is not None else self._json_path).read_text())
-        except (OSError, ValueError):
+            data = read_json(source, what="remembered settings", max_bytes=_MAX_SETTINGS_BYTES)
+            if not isinstance(data, dict):
+                raise ValueError(f"remembered settings {source}: not a JSON object")
+        except FileNotFoundError:
             if not quiet:
                 raise
             return
-        for name, value in (data.items() if isinstance(data, dict) else ()):
+        except (OSError, ValueError) as exc:
+            if not quiet:
+                raise
+            self._set_aside(source, exc)
+            return
+        for name, value in data.items():
             p = self.params.get(name)  # a parameter, or a choice, may no longer be there
             if p is not None and (p.values is None or value in p.values):
-                with contextlib.suppress(ValueError, TypeError):
+                with contextlib.suppress(ValueError, TypeError, OverflowError):
                     self.set(name, value)
+
+    @staticmethod
+    def _set_aside(source: Path, exc: Exception) -> None:
+        """Keep a bad settings file as ``<name>.bad`` and say once that it was ignored."""
+        from napari.utils.notifications import show_warning
+
+        kept = source.with_name(source.name + ".bad")
+        try:
+            os.replace(source, kept)
+            where = f"the file is kept as {kept}"
+        except OSError:  # a read-only cache folder: it stays where it is
+            where = "the file is left as it is"
+        reason = str(exc) if isinstance(exc, ValueError) else f"{source}: {exc}"
+        show_warning(f"{reason}; the form starts with its defaults ({where})")
 
 
 def align_labels(container: Container[Any]) -> None:
