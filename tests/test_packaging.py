@@ -65,7 +65,8 @@ def test_mm_test_adapters_is_a_dependency_only_where_it_has_wheels(platform, mac
 
 def test_the_extras_follow_napari_all_brings_a_qt_binding():
     extras = PROJECT["optional-dependencies"]
-    assert extras["all"] == ["napari[all]"]
+    assert extras["all"] == ["napari[all]", "napari-reflao[dask]"]  # and Dask generation
+    assert extras["dask"] == ["dask>=2024.8", "distributed>=2024.8"]
     for binding in ("pyqt6", "pyside6", "qt"):
         assert extras[binding] == [f"napari[{binding}]"]
     assert {"test", "dev"} <= set(extras)
