@@ -30,7 +30,7 @@ from napari_reflao._widgets._plots import BarCanvas
 from napari_reflao._widgets._slm import COEFFICIENT_FILTER, show_phase_pair
 from napari_reflao._widgets._tasks import show_failure
 from napari_reflao.optics import rms_wavefront
-from napari_reflao.slm import load_coefficients, save_coefficients
+from napari_reflao.slm import read_coefficients, save_coefficients
 
 if TYPE_CHECKING:
     from napari_reflao._widgets._tasks import Task
@@ -64,8 +64,9 @@ SNAP = "snap"
 """The stack source that snaps a fresh stack (the other sources are image layers)."""
 PREDICTION_FILE = Param(
     "file", Path, "", label="File", widget={"mode": "w", "filter": COEFFICIENT_FILTER},
-    help="Save: the prediction (.json with its uncertainty, or .npy (2, J)). Load: a prediction, "
-         "or an SLM widget file (a correction: the SLM pattern, whose negation is loaded)")
+    help="Save: the prediction as .json (with its uncertainty), or its correction (the negated "
+         "prediction, an SLM pattern) as .npy. Load: a prediction, or an SLM pattern (an SLM "
+         "widget file, any .npy: a correction, whose negation is loaded)")
 METRIC_ROWS = ("Strehl (exc.)", "two-photon signal", "predicted RMS (rad)", "camera frames",
                "two-photon frames", "rig time (s)")
 PREDICTION_LAYERS = ("prediction: excitation phase", "prediction: detection phase")
@@ -414,35 +415,50 @@ class CorrectionWidget(ReflaoWidget):
         self._on_busy(self.runner.is_busy)
 
     def save(self, path: str | Path) -> Path:
-        """Save the prediction: ``.json`` (with its uncertainty, when it has one) or ``.npy``."""
+        """Save the prediction: ``.json`` (with its uncertainty, when it has one) or ``.npy``.
+
+        A ``.npy`` file is an SLM pattern whatever writes it (it has no room to say what it
+        holds): the prediction's correction, its negation, goes there, so that *Load* of either
+        file gives this prediction back and the SLM widget's *Load* displays the correction.
+        """
         est = self.estimate
         if est is None:
             raise ValueError("no prediction to save: predict or load one first")
         from napari_reflao._util import to_plain
 
-        exc_sigma, det_sigma = _sigmas(est)
         det = est.det_rad if est.det_rad is not None else np.zeros_like(est.exc_rad)
+        if Path(path).suffix.lower() == ".npy":
+            p = save_coefficients(path, -np.asarray(est.exc_rad), -np.asarray(det),
+                                  content="pattern")
+            self.status.setText(f"correction (the negated prediction) saved to {wrap_path(p)}")
+            return p
+        exc_sigma, det_sigma = _sigmas(est)
         p = save_coefficients(path, est.exc_rad, det, content="prediction",
                               exc_sigma_rad=to_plain(exc_sigma), det_sigma_rad=to_plain(det_sigma))
         self.status.setText(f"prediction saved to {wrap_path(p)}")
         return p
 
     def load(self, path: str | Path) -> None:
-        """Load a prediction, or an SLM widget file (a correction: its negation is loaded)."""
+        """Load a prediction, or an SLM pattern (a correction: its negation is loaded).
+
+        What a file holds is the file's to say (``content``; a ``.npy`` is always an SLM
+        pattern), never its suffix's: the same pattern saved as ``.json`` and ``.npy`` loads as
+        the same estimate.
+        """
         from napari_reflao.correction import Estimate
 
         p = Path(path)
-        exc, det = load_coefficients(p)
-        json_file = p.suffix.lower() == ".json"
-        content = json.loads(p.read_text()).get("content", "correction") if json_file else \
-            "prediction"
-        if content != "prediction":  # an SLM pattern: a correction is the negated aberration
+        f = read_coefficients(p)
+        exc, det = f.exc_rad, f.det_rad
+        prediction = f.content == "prediction"
+        if not prediction:  # an SLM pattern: a correction is the negated aberration
             exc, det = -exc, -det
         est = Estimate(exc, det if np.any(det) else None)
         self.before = self.after = None
         self.show_estimate(est, title=f"loaded from {p.name}" + (
-            "" if content == "prediction" else " (the negated correction)"))
-        self.status.setText(f"loaded {content} {wrap_path(p)}: <b>Apply</b> displays "
+            "" if prediction else " (the negated correction)"))
+        what = "prediction" if prediction else "SLM pattern (its negation, the prediction)"
+        self.status.setText(f"loaded {what} {wrap_path(p)}: <b>Apply</b> displays "
                             "its correction")
 
     def apply(self) -> None:

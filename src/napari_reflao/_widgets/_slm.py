@@ -13,7 +13,7 @@ from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import gui_slot, phase_image, place, show_image, status_label
 from napari_reflao._widgets._form import row
 from napari_reflao.optics import noll_to_nm
-from napari_reflao.slm import coefficient_vector, load_coefficients, save_coefficients
+from napari_reflao.slm import coefficient_vector, read_coefficients, save_coefficients
 
 if TYPE_CHECKING:
     import napari
@@ -25,13 +25,16 @@ PHASE_COLORMAP = "twilight"
 PHASE_SIZE_PX = 128
 HALF_NAMES = ("exc_rad", "det_rad")
 COEFFICIENT_RANGE_RAD = 50.0
-"""The editor's limit of each coefficient (radians)."""
+"""The editor's limit of each coefficient (radians). A file beyond it is refused, not clipped;
+what *Apply* displays passes the gate before the SLM (:attr:`SLMWidget.bounds`, 8 rad a mode by
+default)."""
 COEFFICIENT_FILTER = "Coefficients (*.json *.npy)"
 SLM_PARAMS = [
     Param("apply_on_edit", bool, False, label="apply on edit",
           help="display every change at once (else: Apply)"),
     Param("file", Path, "", label="File", widget={"mode": "w", "filter": COEFFICIENT_FILTER},
-          help='.json ({"exc_rad": [...], "det_rad": [...]}) or .npy ((2, J); (J,): excitation)'),
+          help='an SLM pattern: .json ({"exc_rad": [...], "det_rad": [...]}) or .npy ((2, J); '
+               "(J,): excitation). A prediction (the Correction widget's .json) is loaded there"),
 ]
 """The SLM widget's form (the coefficients are the SLM's state, not remembered)."""
 _NAMES = {
@@ -93,6 +96,10 @@ class SLMWidget(ReflaoWidget):
     """
 
     layer_names = ("SLM: excitation phase", "SLM: detection phase")
+    bounds = None
+    """The gate before the SLM (:class:`~napari_reflao.correction.CorrectionBounds`; ``None``:
+    :data:`~napari_reflao.correction.DEFAULT_BOUNDS`): *Apply* refuses what is beyond it, with
+    the SLM as it was. Set another on the widget for a rig that needs it."""
 
     def _build(self) -> None:
         n = self.rig.n_modes
@@ -182,6 +189,8 @@ class SLMWidget(ReflaoWidget):
         self._pending = False
         exc, det = self.coefficients()
         rig = self.rig
+        if not self._passes_gate(exc, det, step):
+            return
 
         def done(_: Any) -> None:
             self.status.setText(f"displayed ({step.removeprefix('SLM: ')})")
@@ -190,6 +199,30 @@ class SLMWidget(ReflaoWidget):
         self.run_task("Displaying the SLM pattern", lambda task: rig.display(exc, det, step=step),
                       status=self.status, slm_step=True, on_done=done,
                       after_failure=self._display_failed)
+
+    def _passes_gate(self, exc: np.ndarray, det: np.ndarray, step: str) -> bool:
+        """Check ``(exc, det)`` against the gate before the SLM; say why not (and show the SLM).
+
+        Returns ``False`` (nothing displayed, the editor back to what the SLM shows) when the
+        pattern is beyond :attr:`bounds`.
+        """
+        from napari_reflao.correction import DEFAULT_BOUNDS, check_correction
+        from napari_reflao.correction._gate import ImplausibleCorrectionError
+
+        scope = self.rig.microscope
+        try:
+            check_correction(exc, det, bounds=self.bounds or DEFAULT_BOUNDS,
+                             layout=None if scope is None else scope.layout,
+                             cause="the editor or the loaded file holds it (coefficients are "
+                                   "radians of phase)")
+        except ImplausibleCorrectionError as e:
+            from napari_reflao._widgets._tasks import show_failure
+
+            show_failure(step, e)
+            self.status.setText("<b>not displayed</b>: beyond the gate before the SLM")
+            self._display_failed()
+            return False
+        return True
 
     def _display_failed(self) -> None:
         """The editor shows what the SLM shows again (the record), dropping queued edits."""
@@ -218,24 +251,45 @@ class SLMWidget(ReflaoWidget):
                       on_done=lambda _: self.status.setText("read back from the SLM frame"))
 
     def save(self, path: str | Path) -> Path:
-        """Save the editor's coefficients (``.npy`` or ``.json``)."""
-        p = save_coefficients(path, *self.coefficients())
+        """Save the editor's coefficients as an SLM pattern (``.npy`` or ``.json``, radians)."""
+        p = save_coefficients(path, *self.coefficients(), content="pattern")
         self.status.setText(f"saved {p.name}")
         return p
 
     def load(self, path: str | Path, *, apply: bool = True) -> None:
-        """Load coefficients into the editor and (by default) display them."""
-        exc, det = load_coefficients(path)
+        """Load an SLM pattern into the editor and (by default) display it.
+
+        Refused, with the editor and the SLM as they were (``ValueError``): a prediction (an
+        estimated aberration, whose correction is its negation: the Correction widget loads it
+        and *Apply* displays that), and a coefficient beyond the editor's
+        :data:`COEFFICIENT_RANGE_RAD` (it would be clipped). Displaying goes through the gate
+        before the SLM (:meth:`apply`).
+        """
+        f = read_coefficients(path)
+        name = Path(path).name
+        if f.content != "pattern":
+            raise ValueError(f"{name} holds a prediction (an estimated aberration), not an SLM "
+                             "pattern: load it in the Correction widget, whose Apply displays "
+                             "its correction")
+        exc, det = f.exc_rad, f.det_rad
         n = self.rig.n_modes
+        for half, c in (("excitation", exc), ("detection", det)):
+            big = np.flatnonzero(np.abs(c[1:n]) > COEFFICIENT_RANGE_RAD)
+            if big.size:
+                j = int(big[0]) + 2
+                raise ValueError(
+                    f"{name}: the {half} Z{j} is {c[j - 1]:g} rad, beyond the editor's "
+                    f"+/-{COEFFICIENT_RANGE_RAD:g} rad: not loaded (nothing clipped); "
+                    "coefficients are radians of phase, check the file's units")
         if max(exc.size, det.size) > n:
             from napari.utils.notifications import show_warning
 
-            show_warning(f"{Path(path).name}: modes beyond Z{n} were dropped")
+            show_warning(f"{name}: modes beyond Z{n} were dropped")
         self.set_coefficients(exc, det)
-        self.status.setText(f"loaded {Path(path).name}" + (
+        self.status.setText(f"loaded {name}" + (
             "" if self.rig.microscope is not None else " (editing only: no microscope)"))
         if apply and self.rig.microscope is not None:
-            self.apply(f"SLM: Load {Path(path).name}")
+            self.apply(f"SLM: Load {name}")
 
     # ------------------------------------------------------------------ state
     @gui_slot
