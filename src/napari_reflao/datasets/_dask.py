@@ -110,8 +110,10 @@ def dask_client(scheduler: Any) -> Iterator[Any]:
         import os
 
         n = value if value is not None else max(1, os.cpu_count() or 1)
+        # dashboard on a free port: the scheduler's HTTP server takes 8787 otherwise, and a
+        # second cluster on the machine would warn
         cluster = distributed.LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
             silence_logs=50,
         )
         try:
@@ -143,19 +145,22 @@ def _versions() -> tuple[str, str]:
 
 
 # ----------------------------------------------------------------------------- worker side
-_cache_lock = threading.Lock()
-_cache: dict[str, Any] = {}  # request digest -> _Source: one renderer per worker and run
+_local = threading.local()  # per worker thread: its run's renderer (a model is one thread's)
 
 
 def _worker_source(digest: str, request: _Request) -> Any:
+    """The renderer of run ``digest`` for this worker thread, made on its first chunk.
+
+    One per thread, not per process: a :class:`~napari_reflao.optics.ForwardModel`'s work
+    buffers are its own, so two threads of one worker (``dask worker --nthreads 2``, or
+    in-process workers) must not share one.
+    """
     from napari_reflao.datasets._render import _Source
 
-    with _cache_lock:
-        source = _cache.get(digest)
-        if source is None:
-            _cache.clear()  # the previous run's models (a worker serves one run at a time)
-            source = _cache[digest] = _Source(request)
-        return source
+    cached = getattr(_local, "source", None)
+    if cached is None or cached[0] != digest:
+        _local.source = cached = (digest, _Source(request))  # the previous run's models go
+    return cached[1]
 
 
 def _render_task(
