@@ -17,6 +17,7 @@ from torch import nn
 from napari_reflao.network import (
     ModelFileError,
     UncertaintyHead,
+    _files,
     attach_uncertainty,
     build_from_spec,
     load_model,
@@ -26,7 +27,6 @@ from napari_reflao.network import (
     save_uncertainty,
     spec_for_preset,
 )
-from napari_reflao.network import _files
 from napari_reflao.network._files import (
     UNCERTAINTY_METADATA_FILE,
     UNCERTAINTY_WEIGHTS_FILE,

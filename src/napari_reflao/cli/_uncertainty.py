@@ -64,8 +64,8 @@ def _cmd_train_uncertainty(args: argparse.Namespace) -> int:
     overall and per strength bin. Writes OUT/uncertainty.safetensors + uncertainty.json,
     OUT/uncertainty-report.json and, with --attach, the head into the model directory (load_model
     then attaches it; `reflao correct` uses it to leave alone what it cannot trust). Samples are
-    cached under OUT/cache: an interrupted run continues where it stopped (a chunk cut short or of another
-    run is made again, saying so on one line).
+    cached under OUT/cache: an interrupted run continues where it stopped (a chunk cut short or
+    of another run is made again, saying so on one line).
     """
     from napari_reflao.training._uncertainty import UncertaintyConfig, train_uncertainty
 

@@ -100,7 +100,7 @@ def write_safetensors(
         data = save(dict(tensors), metadata=None if metadata is None else dict(metadata))
     except SafetensorError as exc:
         raise ValueError(f"cannot store the tensors of {path}: {exc}") from None
-    return atomic_write_bytes(path, data)
+    return atomic_write_bytes(Path(path), data)
 
 
 def _parse_embedded(text: str, where: str) -> Any:
@@ -615,7 +615,7 @@ def load_uncertainty(
     sizes = {k: meta.get(k) for k in ("n_features", "n_outputs", "hidden")}
     if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in sizes.values()):
         raise ModelFileError(f"{meta_path} lacks n_features / n_outputs / hidden (integers >= 1)")
-    n_features, n_outputs, hidden = sizes.values()
+    n_features, n_outputs, hidden = (int(v) for v in sizes.values())  # type: ignore[arg-type]
     if max(n_features, hidden) > LIMITS["dense"] or n_outputs > 2 * LIMITS["n_modes"]:
         raise ModelFileError(f"{meta_path} describes a head beyond the size limits")
     if spec is not None and (n_outputs != spec.n_outputs or list(meta.get("outputs", [])) != list(
@@ -626,10 +626,10 @@ def load_uncertainty(
             f"model predicts {spec.n_outputs} ({list(spec.outputs)}, J={spec.n_modes})"
         )
     width = None if spec is None else _feature_width(spec)
-    if width is not None and n_features != width:
+    if spec is not None and width is not None and n_features != width:
         raise ModelFileError(
             f"the variance head {weights} takes {n_features} features but the network's output "
-            f"layer sees {width} ({spec.architecture!r}, input {list(spec.input_shape)}): "  # type: ignore[union-attr]
+            f"layer sees {width} ({spec.architecture!r}, input {list(spec.input_shape)}): "
             "a head of another network; refusing to load it"
         )
     expected = _head_shapes(n_features, n_outputs, hidden)

@@ -32,7 +32,6 @@ import io
 import itertools
 import json
 import math
-import os
 import shutil
 import time
 import warnings
@@ -47,6 +46,7 @@ import numpy as np
 from napari_reflao._util import atomic_write_bytes, atomic_write_text, check_int, read_json
 
 if TYPE_CHECKING:
+    import os
     from collections.abc import Callable
 
     import torch
@@ -242,7 +242,7 @@ def _write_chunk(path: Path, part: dict[str, np.ndarray]) -> None:
     """Write a chunk atomically (never a torn file), with the permissions the umask gives."""
     buf = io.BytesIO()
     np.savez(buf, **part)  # type: ignore[arg-type]  # stub: **kwds vs allow_pickle: bool
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(Path(path), buf.getvalue())
 
 
 def _collect(
@@ -717,4 +717,4 @@ def uncertainty_figure(
         fig.suptitle(title)
     buf = io.BytesIO()  # written at once: never a half-drawn figure in place of the last one
     fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=110)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(Path(path), buf.getvalue())
