@@ -195,3 +195,17 @@ def test_a_failed_save_keeps_the_previous_model_and_head(tmp_path, monkeypatch):
     assert {p.name: p.read_bytes() for p in path.iterdir()} == before  # nothing left behind
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
     load_model(path)
+
+
+def test_a_model_json_nested_without_end_is_a_model_file_error(tmp_path):
+    path = save_model(_model(_spec()), _spec(), tmp_path / "m")
+    (path / "model.json").write_text("[" * 100_000)
+    with pytest.raises(ModelFileError, match=r"model\.json"):
+        load_model(path)
+
+
+def test_an_uncertainty_json_nested_without_end_is_a_model_file_error(tmp_path):
+    path, _, _ = _with_head(tmp_path)
+    (path / UNCERTAINTY_METADATA_FILE).write_text('{"a": ' + "[" * 100_000)
+    with pytest.raises(ModelFileError, match=UNCERTAINTY_METADATA_FILE):
+        load_model(path)
