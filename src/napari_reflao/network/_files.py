@@ -181,6 +181,12 @@ def save_model(
     ------
     ValueError
         An unknown ``weights_dtype``, or a weight beyond float16's range (+/-65504).
+    OSError
+        A file could not be written (a full disk: ``errno.ENOSPC``), naming it; the previous
+        model directory is left as it was.
+
+    Every file is written whole (temporary file, ``fsync``, rename) with the permissions the
+    umask gives (``0o666 & ~umask``, the folder ``0o777 & ~umask``).
     """
     model = _unwrap(model)
     tensors = _state_tensors(model, weights_dtype)
@@ -561,6 +567,16 @@ def load_uncertainty(
     -------
     (head, meta)
         The head in evaluation mode (CPU) and its metadata (calibration and coverage records).
+
+    Raises
+    ------
+    ModelFileError
+        Missing, truncated or tampered files; an ``uncertainty.json`` that differs from the copy
+        in the (hashed) weights header; tensor shapes other than the declared sizes (checked on
+        the header, before anything is allocated); a head whose feature width is not the
+        network's (``spec``); a ``feature_std`` below 1e-6 or a ``sigma_scale`` <= 0 (its sigmas
+        would be NaN, inf or meaningless). ``_StaleHeadError`` (a ``ModelFileError``): a head
+        of another network's weights.
     """
     from safetensors import SafetensorError, safe_open
 
