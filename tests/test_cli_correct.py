@@ -313,7 +313,7 @@ def test_the_guide_star_hybrid_keeps_to_a_frame_budget_and_says_so_in_text(capsy
     assert "searched on the two-photon signal: Z4-Z21" in text
     assert "two-photon signal over the search: " in text
     assert main([*argv[:-1], "20"]) == 2
-    assert "give at least 31" in capsys.readouterr().err
+    assert "give at least 32" in capsys.readouterr().err
 
 
 def test_min_gain_is_refused_where_it_would_do_nothing(capsys):
