@@ -28,14 +28,22 @@ def test_the_correspondence_matrix_is_measured_shown_and_saved(sim_core, tiny_mo
                                                                wait_idle, tmp_path, errors):
     w = CalibrationWidget(mmcore=sim_core)
     qtbot.addWidget(w)
+    # a one-epoch network reads a near-singular matrix: refused, the rig keeps none (issue 30)
     w.matrix_form.model.value = str(tiny_models["network3"])
     w.matrix_form.n_modulations.value = 28
+    w.measure()
+    wait_idle(w, 60_000)
+    assert errors and "near-singular" in errors[-1] and "measured matrix" in errors[-1]
+    assert w.matrix is None and w.rig.correspondence is None
+    errors.clear()
+    w.matrix_form.model.value = "network3"  # the shipped one: a mirror's matrix
+    w.matrix_form.n_modulations.value = 40
     with qtbot.waitSignal(w.rig.correspondence_ready, timeout=60_000):
         w.measure()
     wait_idle(w)
     assert not errors
     assert w.matrix.shape == (28, 28) and w.rig.correspondence is w.matrix
-    assert w.progress.value == 28
+    assert w.progress.value == 40
     assert "diag((-1)^m)" in w.matrix_status.text()
     p = w.save(tmp_path / "m.json")
     np.testing.assert_allclose(load_matrix(p, 28), w.matrix)

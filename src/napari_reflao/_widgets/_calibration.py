@@ -193,8 +193,13 @@ class CalibrationWidget(ReflaoWidget):
 
     # ------------------------------------------------------------------ correspondence
     def measure(self) -> None:
-        """Measure the correspondence matrix with a detection network (worker thread)."""
-        from napari_reflao.correction import measure_correspondence
+        """Measure the correspondence matrix with a detection network (worker thread).
+
+        A near-singular measurement (``check_correspondence_matrix``: the smallest singular
+        value below 0.1, or a condition number above 100) is refused, with the rig's matrix
+        kept: measure again with more modulations.
+        """
+        from napari_reflao.correction import check_correspondence_matrix, measure_correspondence
 
         form = self.matrix_form.values()
         name = form["model"].strip() or "network3"
@@ -219,7 +224,8 @@ class CalibrationWidget(ReflaoWidget):
                     scope, predict_det, k, n_modes=spec.n_modes, scale=scale,
                     seed=seed, progress=_reporter(task),
                 )
-            return m
+            # a near-singular measurement would blow estimates up: the rig keeps its matrix
+            return check_correspondence_matrix(m, where=f"the measured matrix ({k} modulations)")
 
         if self.run_task("Correspondence matrix", body, status=self.matrix_status,
                          working=f"displaying {k} excitation modulations …", bar=self.progress,
