@@ -411,7 +411,8 @@ def hybrid_correct(
     max_frames
         Frames in all (camera frames of both shots, the guard's and the search's two-photon
         frames); the search gets what the rest leaves (``"model"`` uses all of it). ``None``:
-        no cap.
+        no cap. Below :func:`hybrid_min_frames` (what one round of the search takes besides
+        the shots and the guard: 21 at the defaults) it is refused before the first frame.
     warm_start
         Start the search from the network's (weak) estimate of the searched modes instead of
         from what the SLM shows (measured: it does not help on a mirror, docs/correction.md).
@@ -428,6 +429,14 @@ def hybrid_correct(
     Returns
     -------
     HybridResult
+
+    Raises
+    ------
+    ValueError
+        For any bad argument (rounds, bias, modes without a calibrated curvature, axial
+        offsets, a budget below :func:`hybrid_min_frames`), before the first frame: the SLM is
+        as it was. :class:`~napari_reflao.correction.ImplausibleCorrectionError` (a
+        ``ValueError``) for a correction beyond the corrector's gate, before it is displayed.
     """
     from napari_reflao.correction._network import _check_offsets
 
@@ -577,7 +586,9 @@ def loop_and_search(
     max_frames
         Frames in all (camera and two-photon); the search gets what the loop leaves.
         ``None`` (default): no cap (a guide star at the defaults: 27 camera frames at most, and
-        4 + 61 two-photon frames, one more for each round whose step was halved).
+        4 + 61 two-photon frames, one more for each round whose step was halved). Below
+        :func:`loop_and_search_min_frames` (one update and one round of the search: 32 at the
+        defaults) it is refused before the first frame, as is any other bad argument.
     min_gain
         ``search="curvature"``: stop the search after a round that raised the measured signal
         by less than this fraction (e.g. ``0.02``: where the loop left little, one round
