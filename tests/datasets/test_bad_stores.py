@@ -400,7 +400,7 @@ def test_an_all_black_chunk_is_written_and_verifies(tmp_path):
     assert (path / "images/c/0/0/0/0").is_file() and (path / "coefficients/c/0/0/0").is_file()
     images, coefficients = open_store(path).read()
     assert not images[:4].any() and not coefficients[:4].any()
-    assert verify_store(path).ok
+    assert verify_store(path, labels=False).ok  # (hand-made labels: not what (seed, i) gives)
 
 
 # ----------------------------------------------------------------------------- verify_store
@@ -460,7 +460,7 @@ def test_verify_store_finds_samples_never_written_inside_a_shard(tmp_path):
     zarr.open_group(path, mode="r+")["images"][0:4] = images  # zarr's default: zeros unwritten
     st._coefficients[0:4] = np.ones((4, 2, J), np.float32)
     st._set_attrs(n_completed=4)
-    report = verify_store(path)
+    report = verify_store(path, labels=False)  # hand-made labels: not what (seed, i) gives
     assert [p.key for p in report.problems] == ["images/c/0/0/0/0"]
     assert "lacks 1 of its samples (sample 2 first" in report.problems[0].problem
 

@@ -228,7 +228,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     Walk a whole dataset store (reading and decoding all its data once, about as long as an epoch):
     the attributes, each array's metadata, every counted chunk of images and coefficients present,
-    decoding to the right shape and type, every sample written, coefficients finite. Prints one
+    decoding to the right shape and type, every sample written, coefficients finite and equal to
+    the labels (seed, index) gives (a chunk of labels from another store is found). Prints one
     line, 'all present and decoding' or the damage and the command that repairs it (reflao simulate
     --resume --repair), then every damaged file. Exit code 0 for a sound store, 2 for a damaged one.
     """

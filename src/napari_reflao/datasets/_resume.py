@@ -27,6 +27,7 @@ from napari_reflao.datasets._format import (
 )
 from napari_reflao.datasets._store import _open, open_store
 from napari_reflao.datasets._verify import (
+    LABELS_DIFFER,
     damaged_array_metadata,
     rewrite_array_metadata,
     verify_store,
@@ -196,6 +197,16 @@ def repair_chunks(
     meta = [p for p in check.problems if p.chunk is None]
     if meta:  # rebuilt before opening; one left means it cannot be rebuilt
         check.raise_if_damaged()
+    relabel = {p.chunk for p in check.problems if p.problem.startswith(LABELS_DIFFER)}
+    if len(relabel) > 1 and len(relabel) == check.n_chunks:
+        # one chunk from another store is damage; every chunk at odds with (seed, index) is a
+        # store drawn by another version: its images show its own labels, so rewriting them
+        # would make every sample wrong
+        raise ValueError(
+            f"cannot repair {store.path}: the labels of every chunk differ from what (seed, "
+            f"index) gives in this napari-reflao ({__version__}); it was drawn by a version that "
+            "draws differently, so its images match its own labels: nothing was changed"
+        )
     c = store.chunk_size
     for k in check.bad_chunks():
         lo = k * c

@@ -96,6 +96,8 @@ class StoreReport:
         Every damaged file, metadata first, then chunks in order.
     elapsed_s
         Seconds the check took.
+    labels_checked
+        Whether every counted coefficient was compared with what ``(seed, index)`` gives.
     """
 
     path: Path
@@ -105,6 +107,7 @@ class StoreReport:
     n_chunks: int
     problems: list[StoreProblem] = field(default_factory=list)
     elapsed_s: float = 0.0
+    labels_checked: bool = False
 
     @property
     def ok(self) -> bool:
@@ -127,9 +130,10 @@ class StoreReport:
     def summary(self) -> str:
         """One line: the count of samples and chunks when all is well, else the damage."""
         if self.ok:
+            labels = ", labels as (seed, index) gives" if self.labels_checked else ""
             return (
                 f"{self.path}: {self.n_completed} samples in {self.n_chunks} chunks, all present "
-                f"and decoding ({self.elapsed_s:.2f} s)"
+                f"and decoding{labels} ({self.elapsed_s:.2f} s)"
             )
         files = len(self.problems)
         return (
@@ -165,6 +169,7 @@ class StoreReport:
                 for p in self.problems
             ],
             "elapsed_s": self.elapsed_s,
+            "labels_checked": self.labels_checked,
             "repair": repair_command(self.path),
         })
         return plain
@@ -173,6 +178,7 @@ class StoreReport:
 def verify_store(
     store: DatasetStore | str | Path,
     *,
+    labels: bool = True,
     progress: Callable[[int, int], Any] | None = None,
 ) -> StoreReport:
     """Check a whole dataset store: every counted chunk present, decoding, well-formed.
@@ -181,6 +187,12 @@ def verify_store(
     ----------
     store
         The store (its path, or an open store: it is re-read from disk).
+    labels
+        Also check every counted coefficient against the one ``(seed, index)`` gives
+        (:func:`~napari_reflao.datasets.draw_modulations` with the store's kind, seed, scale,
+        coupling, modes and draw): a chunk of labels from another store, or edited, is found.
+        About 0.15 ms a sample on the shared 2-core machine (recipe draws; 0.25-0.45 ms for
+        range draws), against about 0.5 ms a sample to decode the images.
     progress
         Called as ``progress(n_chunks_done, n_chunks)`` after each chunk.
 
@@ -190,7 +202,8 @@ def verify_store(
         Every problem found: an array ``zarr.json`` missing, unreadable or contradicting the
         attributes (that array's chunks are then not checked); a chunk file missing or
         truncated; a chunk that does not decode, or decodes to the wrong shape or data type;
-        an image shard with samples never written; coefficients that are not finite.
+        an image shard with samples never written; coefficients that are not finite, or
+        (``labels``) not those ``(seed, index)`` gives.
 
     Raises
     ------
@@ -213,7 +226,8 @@ def verify_store(
     group = _zarr().open_group(path, mode="r", zarr_format=3)
     n, c = int(attrs["n_completed"]), int(attrs["chunk_size"])
     n_chunks = -(-n // c)
-    report = StoreReport(path, n, int(attrs["n_target"]), c, n_chunks)
+    report = StoreReport(path, n, int(attrs["n_target"]), c, n_chunks, labels_checked=labels)
+    drawn = _label_drawer(attrs) if labels else None
     arrays: dict[str, Any] = {}
     for name in ARRAYS:
         array, problem = _open_array(path, group, name, attrs)
@@ -227,7 +241,7 @@ def verify_store(
             key = _chunk_key(name, array, k)
             problem = _chunk_file_problem(path / key, name, c)
             if problem is None:
-                problem = _decode_problem(name, array, path / key, lo, hi, attrs)
+                problem = _decode_problem(name, array, path / key, lo, hi, attrs, drawn)
             if problem is not None:
                 report.problems.append(StoreProblem(key, problem, k, (lo, hi)))
         if progress is not None:
@@ -236,10 +250,33 @@ def verify_store(
     return report
 
 
+def _label_drawer(attrs: Mapping[str, Any]) -> Callable[[int, int], np.ndarray]:
+    """``drawn(lo, n)``: the float32 coefficients ``(n, 2, J)`` (radians) (seed, index) gives."""
+    from napari_reflao.datasets._recipes import Draw, draw_modulations
+
+    draw = Draw.from_plain(attrs.get("draw"))
+    kind, seed, j = attrs["kind"], int(attrs["seed"]), int(attrs["n_modes"])
+    scale, coupling = float(attrs["scale"]), float(attrs["coupling"])
+
+    def drawn(lo: int, n: int) -> np.ndarray:
+        c = draw_modulations(kind, seed, lo, n, j, scale, coupling, draw)
+        return c.astype(np.float32)
+
+    return drawn
+
+
+LABELS_DIFFER = "holds labels that are not what (seed, index) gives"
+"""The start of a coefficient chunk's problem when its labels were swapped or edited."""
+
+
 def _decode_problem(
-    name: str, array: Any, file: Path, lo: int, hi: int, attrs: Mapping[str, Any]
+    name: str, array: Any, file: Path, lo: int, hi: int, attrs: Mapping[str, Any],
+    drawn: Callable[[int, int], np.ndarray] | None = None,
 ) -> str | None:
-    """Decode one chunk's counted samples; what is wrong with them (``None``: nothing)."""
+    """Decode one chunk's counted samples; what is wrong with them (``None``: nothing).
+
+    ``drawn``: check the coefficients against it (see :func:`_label_drawer`).
+    """
     try:
         data = np.asarray(array[lo:hi])
     except (MemoryError, OSError):  # not the data's fault (e.g. a permission): as it is
@@ -256,6 +293,15 @@ def _decode_problem(
         bad = np.flatnonzero(~np.isfinite(data).all(axis=(1, 2)))
         if bad.size:
             return f"holds NaN or inf coefficients (sample {lo + int(bad[0])} first)"
+        if drawn is not None:
+            want = drawn(lo, hi - lo)
+            differ = np.flatnonzero((data != want).any(axis=(1, 2)))
+            if differ.size:
+                worst = float(np.abs(data.astype(np.float64) - want).max())
+                return (
+                    f"{LABELS_DIFFER} ({differ.size} of {hi - lo} samples, {lo + int(differ[0])} "
+                    f"first, by up to {worst:.3g} rad): labels from another store, or edited"
+                )
         return None
     # the shard's index decoded (its crc32c matched): an entry left empty is a sample never
     # written, which zarr would read back as zeros
