@@ -318,3 +318,24 @@ def test_the_minimum_frames_of_each_search_are_what_one_round_takes():
 
     assert LEAST_HYBRID_FRAMES == min(hybrid_min_frames(3, 1, 10, search=s)
                                       for s in ("curvature", "modal", "model"))
+
+
+# ------------------------------------------------------------------ matrix files (class C)
+@pytest.mark.parametrize("text", [
+    '{"matrix": ' + "[" * 50_000 + "]" * 50_000 + "}",  # RecursionError today
+    '{"matrix": [[1, 0], [0, ' + "9" * 400 + "]]}",  # an integer too large for a float
+    '{"matrix": [[1, 0], [0, true]]}',
+    '{"matrix": [[1, 0, 0], [0, 1]]}',
+    '{"kind": "napari-reflao SLM coefficients", "exc_rad": [0, 1], "matrix": [[1]]}',
+    "[[1, 0], [0, 1]]",
+], ids=["deep", "huge-int", "bool", "ragged", "coefficients", "bare-list"])
+def test_bad_matrix_files_are_a_value_error_naming_the_file(tmp_path, text):
+    p = tmp_path / "m.json"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=r"m\.json"):
+        load_matrix(p)
+
+
+def test_a_missing_matrix_file_is_a_file_not_found_error(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_matrix(tmp_path / "missing.json")
