@@ -155,6 +155,9 @@ def save_coefficients(path: str | Path, exc_rad: Any, det_rad: Any, *,
     if content not in CONTENTS:
         raise ValueError(f"{p}: content must be one of {CONTENTS}, got {content!r}")
     exc, det = _checked_pair(exc_rad, det_rad, str(p))
+    reserved = sorted(set(extra) & {"kind", "convention", "exc_rad", "det_rad"})
+    if reserved:
+        raise ValueError(f"{p}: {', '.join(reserved)} cannot be extra entries (the file's own)")
     if suffix == ".npy":
         if content != "pattern":
             raise ValueError(
