@@ -339,3 +339,20 @@ def test_bad_matrix_files_are_a_value_error_naming_the_file(tmp_path, text):
 def test_a_missing_matrix_file_is_a_file_not_found_error(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_matrix(tmp_path / "missing.json")
+
+
+def test_the_hybrids_search_probes_follow_the_correctors_bounds(rig):
+    from napari_reflao.correction import ImplausibleCorrectionError
+
+    start = np.zeros(15)
+    start[6] = 7.6  # Z7 within 8 rad: the search's probes (+/- 0.7 rad) go beyond it
+    rig.display(start, None)
+    corr = Corrector(rig, TruthNetwork(rig), n_modes=15)
+    signal = TwoPhotonSignal(rig)
+    with pytest.raises(ImplausibleCorrectionError, match=r"Z7 is 8\.3 rad"):
+        hybrid_correct(corr, signal, final_shot=False, guard=False)
+    corr.bounds = CorrectionBounds(max_mode_rad=12.0)  # a rig that allows more: its probes too
+    rig.display(start, None)
+    res = hybrid_correct(corr, signal, final_shot=False, guard=False)
+    assert res.search.measurements > 0
+    assert signal.bounds is DEFAULT_BOUNDS  # the signal's own bounds again afterwards

@@ -24,6 +24,7 @@ real rig needs for them at its stated frame times.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -41,7 +42,7 @@ from napari_reflao.correction._sensorless import SensorlessResult, modal_sensorl
 from napari_reflao.optics.zernike import parity_vector
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Iterator, Sequence
 
     from napari_reflao.acquisition import FrameCounts, RigTiming
     from napari_reflao.correction._network import Corrector, Estimate, LoopResult
@@ -239,6 +240,20 @@ class HybridResult:
                          "stopped_by": self.loop.stopped_by,
                          "signal_history": [float(v) for v in self.loop.signal_history]}
         return d
+
+
+@contextlib.contextmanager
+def _corrector_bounds(signal: Any, corrector: Corrector) -> Iterator[None]:
+    """The search's probes (``signal(c)``) checked against the corrector's gate meanwhile."""
+    kept = getattr(signal, "bounds", None)
+    if kept is None:
+        yield
+        return
+    signal.bounds = corrector.bounds
+    try:
+        yield
+    finally:
+        signal.bounds = kept
 
 
 def _display_checked(corrector: Corrector, exc_rad: np.ndarray) -> None:
@@ -489,8 +504,9 @@ def hybrid_correct(
         used = (mic.counts - before).frames
         later = (n_stack_frames if final_shot else 0) + (1 if guard and final_shot else 0)
         cap = int(max_frames) - used - later  # >= one round: checked before the first frame
-    res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
-                  rounds=rounds, cap=cap)
+    with _corrector_bounds(signal, corrector):
+        res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
+                      rounds=rounds, cap=cap)
     history = list(res.metric_history)
     if first is not None and res.metric < first:
         # the first shot lowered the signal and the search did not recover it: undo both
@@ -641,8 +657,9 @@ def loop_and_search(
                                  signal=signal.snap)
     start = corrector.exc_rad
     cap = None if max_frames is None else int(max_frames) - (mic.counts - before).frames
-    res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
-                  rounds=rounds, cap=cap, min_gain=min_gain)
+    with _corrector_bounds(signal, corrector):
+        res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
+                      rounds=rounds, cap=cap, min_gain=min_gain)
     _display_checked(corrector, res.correction_rad)  # the search may end on a probe
     applied = corrector.modes if corrector.modes is not None else tuple(range(2, n + 1))
     return HybridResult(
