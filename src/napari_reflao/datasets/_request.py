@@ -129,9 +129,20 @@ class _Request:
             # a range draw mixes strengths: check every sample's phase steps before rendering
             # the first, and name the grid that samples them (the recipe's one norm is
             # refused, as before, by the forward model itself)
-            from napari_reflao.datasets._sampling import check_pupil_sampling
+            from napari_reflao.datasets._sampling import (
+                check_pupil_sampling,
+                check_strength_bound,
+            )
             from napari_reflao.optics import Imperfections, OpticalParams
 
+            # a bound no sample could have is refused at once, before any is drawn (checking
+            # them one by one took minutes: issue 30, class F)
+            check_strength_bound(
+                checked.kind, checked.draw,
+                self.params if self.params is not None else OpticalParams(),
+                self.imperfections if self.imperfections is not None else Imperfections.typical(),
+                checked.n_modes, checked.coupling,
+            )
             check_pupil_sampling(
                 checked.coefficients(0, checked.n_samples),
                 self.params if self.params is not None else OpticalParams(),

@@ -22,7 +22,7 @@ import numpy as np
 if TYPE_CHECKING:
     from napari_reflao.optics import Imperfections, OpticalParams
 
-__all__ = ["check_pupil_sampling"]
+__all__ = ["check_pupil_sampling", "check_strength_bound", "strength_limits_rad"]
 
 _HALVES = ((0, "exc"), (1, "det"))
 
@@ -55,6 +55,146 @@ def _unsampled(model: Any, coefficients: np.ndarray) -> list[tuple[int, str]]:
             except PhaseStepError:
                 bad.append((int(i), half))
     return bad
+
+
+def _gentlest_steps(model: Any) -> dict[str, float]:
+    """Per half, the smallest step of a mode at 1 rad: tilt's (radians between pupil pixels).
+
+    The steps over the pupil the forward model checks (its plan's per-mode bound, ``Z2..ZJ``).
+    """
+    plan = model._plan  # the per-mode steps the model's own phase-step check uses
+    return {"exc": float(np.min(plan.step_exc[1:])), "det": float(np.min(plan.step_det[1:]))}
+
+
+_NO_PHASE_ABOVE = 2.0
+"""How far beyond tilt's bound no phase is sampled: any phase of RMS ``R`` over the unit disk
+has a gradient of at least ``j'_11 R = 1.84 R`` somewhere (the disk's Poincare inequality) and so,
+along the better of the two pixel axes, at least ``1.84 / sqrt(2) = 1.30 R`` against tilt's
+``2 R``: at most 1.54 times tilt's RMS; 2 leaves room for the pixel grid."""
+
+
+def strength_limits_rad(
+    params: OpticalParams | None = None,
+    imperfections: Imperfections | None = None,
+    n_modes: int = 28,
+) -> dict[str, tuple[float, float]]:
+    """The RMS wavefronts (radians) a pupil grid can sample, per SLM half.
+
+    Returns
+    -------
+    dict
+        ``{"exc": (tilt_rad, none_above_rad), "det": (...)}``: ``tilt_rad`` is the RMS at
+        which a tilt (the gentlest mode) changes by pi between neighbouring pupil pixels;
+        no phase of any spectrum is sampled above ``none_above_rad`` (twice that, see
+        :data:`_NO_PHASE_ABOVE`). Both grow in proportion to ``params.pupil_size_px``.
+    """
+    from napari_reflao.optics import ForwardModel
+
+    model = ForwardModel(params, imperfections, n_modes)
+    return {half: (math.pi / s, _NO_PHASE_ABOVE * math.pi / s)
+            for half, s in _gentlest_steps(model).items()}
+
+
+def check_strength_bound(
+    kind: str,
+    draw: Any,
+    params: OpticalParams | None = None,
+    imperfections: Imperfections | None = None,
+    n_modes: int = 28,
+    coupling: float = 0.3,
+    *,
+    option: str = "--strength",
+    max_pupil_px: int = 1024,
+) -> None:
+    """Refuse, before anything is drawn or rendered, a strength no sample could have.
+
+    A range draw's upper bound (``log-uniform:LOW:HIGH``) or fixed RMS above what the pupil grid
+    samples at all (:func:`strength_limits_rad`) would make every strong sample fail the
+    phase-step rule; checking them one by one takes minutes (issue 30, class F).
+
+    Parameters
+    ----------
+    kind
+        Dataset kind: which paths are drawn (``detection``: detection only; ``coupled``:
+        detection within ``1 +/- coupling`` of the excitation).
+    draw
+        The :class:`~napari_reflao.datasets.Draw` (a recipe draw is not checked here).
+    params, imperfections, n_modes
+        The simulated optics and modes per path.
+    option
+        How the message names the strength.
+    max_pupil_px
+        The largest grid the message may recommend (pixels).
+
+    Raises
+    ------
+    napari_reflao.optics.PhaseStepError
+        One line naming the bound (radians RMS), the largest RMS the grid allows and a grid
+        that would allow the bound (or that none up to ``max_pupil_px`` does).
+    """
+    from napari_reflao.optics import OpticalParams, PhaseStepError
+
+    if draw is None or draw.is_recipe:
+        return
+    top = draw.low_rad if draw.strength == "fixed" else draw.high_rad
+    least = {"independent": {"exc": top, "det": top},
+             "coupled": {"exc": top, "det": top * max(0.0, 1.0 - coupling)},
+             "detection": {"det": top}}.get(kind, {})
+    params = params if params is not None else OpticalParams()
+    limits = strength_limits_rad(params, imperfections, n_modes)
+    for half, rms in least.items():
+        tilt, none_above = limits[half]
+        if rms <= none_above:
+            continue
+        grid = params.pupil_size_px
+        need = 32 * math.ceil(grid * rms / none_above / 32)
+        fix = (f"or use a pupil grid of at least {need} px (--pupil-size {need})"
+               if need <= max_pupil_px else f"no pupil grid up to {max_pupil_px} px samples it")
+        path = "excitation" if half == "exc" else "detection"
+        raise PhaseStepError(
+            f"{option} bound {top:g} rad RMS is beyond what the {grid} px pupil grid can sample: "
+            f"no {path} phase above {none_above:.3g} rad RMS is sampled there (a tilt of "
+            f"{tilt:.3g} rad already changes by pi between neighbouring pupil pixels): lower "
+            f"the bound below {none_above:.3g} rad, {fix}"
+        )
+
+
+def _smallest_grid(
+    params: OpticalParams, imperfections: Any, n_modes: int, rows: np.ndarray, grid: int,
+    max_pupil_px: int,
+) -> int | None:
+    """The smallest grid (a multiple of 32 px above ``grid``) that samples every row.
+
+    Rows stronger than anything ``max_pupil_px`` samples (:func:`strength_limits_rad`, which
+    grows as the grid) give ``None`` at once. Otherwise a galloping search: grids ``32, 64,
+    128, ...`` px above the first candidate until one samples them all, then bisection down to
+    the smallest; about ``2 log2(need / 32)`` models instead of one per size (assuming that a
+    finer grid samples whatever a coarser one does: steps shrink as 1 / N).
+    """
+    from napari_reflao.optics import ForwardModel
+
+    def samples(size: int) -> bool:
+        finer = ForwardModel(replace(params, pupil_size_px=size), imperfections, n_modes)
+        return not _unsampled(finer, rows)
+
+    first = 32 * (grid // 32 + 1)  # the smallest candidate
+    limits = strength_limits_rad(params, imperfections, n_modes)
+    for row, half in _HALVES:
+        rms = np.sqrt(np.sum(rows[:, row, 1:] ** 2, axis=-1))
+        if rms.max(initial=0.0) > limits[half][1] * max_pupil_px / grid:
+            return None  # not even the largest grid: no model of it is needed to say so
+    failed, size, gap = first - 32, first, 32
+    while not samples(size):
+        if size >= max_pupil_px:
+            return None
+        failed, size, gap = size, min(size + gap, max_pupil_px), 2 * gap
+    while size - failed > 32:  # the smallest passing multiple of 32 in (failed, size]
+        mid = failed + 32 * ((size - failed) // 64)
+        if samples(mid):
+            size = mid
+        else:
+            failed = mid
+    return size
 
 
 def check_pupil_sampling(
@@ -106,12 +246,7 @@ def check_pupil_sampling(
     indices = sorted({i for i, _ in bad})
     rows = c[indices]
     grid = params.pupil_size_px
-    need = None
-    for size in range(32 * (grid // 32 + 1), max_pupil_px + 1, 32):
-        finer = ForwardModel(replace(params, pupil_size_px=size), imperfections, n_modes)
-        if not _unsampled(finer, rows):
-            need = size
-            break
+    need = _smallest_grid(params, imperfections, n_modes, rows, grid, max_pupil_px)
     first, half = bad[0]
     rms = float(np.sqrt(np.sum(c[first, 0 if half == "exc" else 1, 1:] ** 2)))
     fix = (f"use a pupil grid of {need} px (pupil_size_px={need}, --pupil-size {need})"
