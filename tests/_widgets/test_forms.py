@@ -236,3 +236,4 @@ def test_every_widget_starts_with_defaults_beside_a_bad_settings_file(
     qtbot.addWidget(training)
     assert training.params.epochs.value == 10
     assert len(said) == len(files)
+    qtbot.wait(100)  # the plots' first drawing happens before the widgets go
