@@ -157,6 +157,7 @@ def test_calibrate_matrix_keeps_the_previous_matrix_on_a_full_disk(tmp_path, mon
     assert main([*argv, "-k", "40"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "matrix.json" in err and "free disk space" in err, err
+    assert "::" not in err  # issue 30: "No space left on device::", no path named
     monkeypatch.setattr(os, "fsync", real_fsync)
     assert path.read_bytes() == before  # the previous, valid matrix, whole
     assert sorted(q.name for q in tmp_path.iterdir()) == ["matrix.json", "matrix.png"]

@@ -201,7 +201,8 @@ def _describe_os_error(exc: OSError) -> str:
     )
     if not exc.strerror:  # an OSError raised with a message of its own
         return _one_line(f"{exc}") + (f": {hint}" if hint else "")
-    return _one_line(f"{what}:{where}") + (f": {hint}" if hint else "")
+    # an OSError that names its path in its message has no filename: no empty "path:" then
+    return _one_line(f"{what}:{where}" if where else what) + (f": {hint}" if hint else "")
 
 
 def _one_line(text: str) -> str:
