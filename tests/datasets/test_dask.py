@@ -34,7 +34,6 @@ from napari_reflao.datasets import _render as render_module
 from napari_reflao.datasets._lock import store_lock
 from napari_reflao.optics import OpticalParams
 
-
 if TYPE_CHECKING:
     from pathlib import Path
 
@@ -238,7 +237,7 @@ def test_a_bad_scheduler_is_one_line_and_exit_2_with_nothing_written(
 
 
 def test_devices_cannot_go_to_dask(tmp_path):
-    with pytest.raises(ValueError, match="a microscope .* is one machine"):
+    with pytest.raises(ValueError, match=r"a microscope .* is one machine"):
         generate_dataset(tmp_path / "d.zarr", kind="independent", n_samples=4,
                          acquisition=object(), scheduler="local:2")
 

@@ -107,8 +107,8 @@ def test_labels_of_every_chunk_at_odds_are_not_rewritten(tmp_path, stores):
             shutil.copyfile(f, path / f.relative_to(other))
     before = _data_files(path)
     assert verify_store(path).bad_chunks() == [0, 1, 2, 3]
-    with pytest.raises(ValueError, match="the labels of every chunk differ .* nothing was "
-                                         "changed"):
+    with pytest.raises(ValueError, match=r"the labels of every chunk differ .* nothing was "
+                                         r"changed"):
         repair_store(path)
     assert _data_files(path) == before
 

@@ -15,7 +15,6 @@ from napari_reflao.datasets._errors import (
     StoreExistsError,
 )
 from napari_reflao.datasets._format import DEFAULT_CHUNK_SIZE
-from napari_reflao.datasets._lock import StoreLockedError
 from napari_reflao.datasets._generate import (
     BACKENDS,
     Acquisition,
@@ -25,6 +24,7 @@ from napari_reflao.datasets._generate import (
     noise_rng,
     repair_store,
 )
+from napari_reflao.datasets._lock import StoreLockedError
 from napari_reflao.datasets._recipes import (
     DATASET_KINDS,
     STRENGTHS,

@@ -1,4 +1,4 @@
-"""Rendering a generation's chunks on Dask workers (``scheduler=``, ``reflao simulate --scheduler``).
+"""A generation's chunks rendered on Dask workers (``scheduler=``, ``simulate --scheduler``).
 
 Workers render, the client writes. Each chunk is one task, ``_render_task(request, lo,
 coefficients)``: the worker rebuilds the run's renderer from the request (once per worker and
@@ -42,8 +42,10 @@ SCHEDULER_HELP = 'pip install "napari-reflao[dask]"'
 
 
 class DaskMissingError(ImportError, ValueError):
-    """``scheduler=`` was asked but dask.distributed is not installed (a ``ValueError`` too:
-    bad input, one line and exit 2 in the CLI)."""
+    """``scheduler=`` was asked but dask.distributed is not installed.
+
+    A ``ValueError`` too: bad input, one line and exit 2 in the CLI.
+    """
 
 _LOCAL = re.compile(r"local(?::(\d+))?")
 
@@ -60,7 +62,7 @@ def _distributed() -> Any:
 
 
 def parse_scheduler(scheduler: Any) -> tuple[str, Any]:
-    """What ``scheduler`` names: ``("local", n_workers)``, ``("address", str)`` or ``("client", c)``.
+    """What ``scheduler`` names: ``("local", n)``, ``("address", str)`` or ``("client", c)``.
 
     Parameters
     ----------

@@ -22,7 +22,7 @@ import os
 import socket
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -130,7 +130,7 @@ def store_lock(path: str | Path, *, what: str = "") -> Iterator[Path]:
         info = {
             "pid": os.getpid(),
             "host": socket.gethostname(),
-            "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "started": datetime.now(UTC).isoformat(timespec="seconds"),
             "command": what or " ".join(os.path.basename(a) if i == 0 else a
                                         for i, a in enumerate(sys.argv))[:300],
         }

@@ -35,7 +35,6 @@ if TYPE_CHECKING:
     import numpy as np
 
     from napari_reflao.datasets._dask import DaskRenderer
-
     from napari_reflao.datasets._request import _Request
     from napari_reflao.datasets._store import DatasetStore
 

@@ -121,6 +121,8 @@ def check_strength_bound(
         The :class:`~napari_reflao.datasets.Draw` (a recipe draw is not checked here).
     params, imperfections, n_modes
         The simulated optics and modes per path.
+    coupling
+        ``kind="coupled"``: relative excitation/detection variation (0.3 = +/-30 %).
     option
         How the message names the strength.
     max_pupil_px
