@@ -107,7 +107,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     mirror, camera noise on); --backend devices drives the microscope of a Micro-Manager config. An
     interrupted run keeps every completed chunk; run again with --resume to finish it. A damaged
     store (see `reflao check`): --resume --repair re-renders exactly its damaged chunks from (seed,
-    index); without --kind and -n it reads everything from the store and only repairs.
+    index); without --kind and -n it reads everything from the store and only repairs. --scheduler
+    renders the chunks on Dask workers (local:N, or tcp://HOST:PORT of a running cluster) while
+    this process writes the store, byte-identical to a run without. One run writes a store at a
+    time: a second is refused, naming the first.
     """
     from napari_reflao.datasets import generate_dataset
 
