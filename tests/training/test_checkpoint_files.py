@@ -65,3 +65,39 @@ def test_a_checkpoint_header_nested_without_end_is_a_checkpoint_error(tmp_path):
     save_file({"model.w": torch.zeros(2)}, str(path), metadata={_CKPT_KEY: json.dumps([1])})
     with pytest.raises(CheckpointError, match="metadata"):
         load_checkpoint(path)
+
+
+def test_a_checkpoint_whose_metadata_was_edited_is_refused(tmp_path):
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    model, opt = _parts()
+    path = tmp_path / "c.safetensors"
+    _save_checkpoint(path, model, opt, {"state": {"epoch": 1, "global_step": 10}})
+    with safe_open(str(path), framework="pt") as f:
+        header = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    meta = json.loads(header[_CKPT_KEY])
+    meta["state"]["global_step"] = 10**9  # the tensors untouched, their digest still right
+    save_file(tensors, str(path), metadata={_CKPT_KEY: json.dumps(meta)})
+    with pytest.raises(CheckpointError, match="metadata"):
+        load_checkpoint(path)
+
+
+def test_resume_from_a_checkpoint_of_other_tensors_is_one_line_exit_2(tmp_path, capsys):
+    from napari_reflao.cli import main
+
+    tiny = ["train", "--preset", "network3", "--on-the-fly", "--camera-size", "32",
+            "--pupil-size", "32", "--modes", "5", "--scale", "0.1", "--padding", "same",
+            "--batch-size", "8", "--device", "cpu", "--steps-per-epoch", "1", "--val-size", "8",
+            "--out", str(tmp_path / "r"), "--json"]
+    assert main([*tiny, "--epochs", "1"]) == 0
+    capsys.readouterr()
+    meta, _, _ = load_checkpoint(tmp_path / "r")
+    meta = {k: v for k, v in meta.items() if k not in ("ema_state", "format", "format_version",
+                                                       "tensors_sha256", "meta_sha256")}
+    model, opt = _parts()  # another network's tensors, with this run's metadata
+    _save_checkpoint(tmp_path / "r" / "checkpoint.safetensors", model, opt, meta)
+    assert main([*tiny, "--epochs", "2", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "checkpoint" in err and "internal error" not in err, err

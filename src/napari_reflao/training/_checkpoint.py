@@ -25,7 +25,7 @@ CHECKPOINT_FILE = "checkpoint.safetensors"
 """File name of the latest state in a run directory."""
 
 _CKPT_FORMAT = "napari-reflao-checkpoint"
-_CKPT_VERSION = 1
+_CKPT_VERSION = 2  # 2: the metadata has a digest of its own (``meta_sha256``)
 _CKPT_KEY = "napari_reflao.checkpoint"
 
 
@@ -76,6 +76,13 @@ def _tensor_digest(tensors: Mapping[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
+def _meta_digest(meta: Mapping[str, Any]) -> str:
+    """SHA-256 of the metadata (all but this digest), in a canonical JSON form."""
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 def _save_checkpoint(
     path: Path, model: nn.Module, opt: torch.optim.Optimizer, meta: dict[str, Any],
     ema: nn.Module | None = None,
@@ -102,6 +109,7 @@ def _save_checkpoint(
     }
     tensors.update(optim_tensors)
     meta["tensors_sha256"] = _tensor_digest(tensors)
+    meta["meta_sha256"] = _meta_digest(meta)
     write_safetensors(path, tensors, {_CKPT_KEY: json.dumps(meta, allow_nan=False)})
 
 
@@ -146,12 +154,24 @@ def load_checkpoint(
         raise CheckpointError(f"{p} carries no napari-reflao checkpoint metadata") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{p} carries no napari-reflao checkpoint metadata")
-    if meta.get("format") != _CKPT_FORMAT or meta.get("format_version", 99) > _CKPT_VERSION:
+    version = meta.get("format_version")
+    if meta.get("format") != _CKPT_FORMAT or not (
+        isinstance(version, int) and 1 <= version <= _CKPT_VERSION
+    ):
         raise CheckpointError(f"{p}: unsupported checkpoint format {meta.get('format')!r}")
     if _tensor_digest(tensors) != meta.get("tensors_sha256"):
         raise CheckpointError(f"{p}: the tensors do not match their recorded digest (corrupted)")
+    if (version != 1 or "meta_sha256" in meta) and meta.get("meta_sha256") != _meta_digest(meta):
+        raise CheckpointError(  # version 1 (before the digest) is read as it was
+            f"{p}: the metadata does not match its recorded digest (edited or corrupted)"
+        )
+    if not isinstance(meta.get("optimizer"), dict):
+        raise CheckpointError(f"{p} carries no optimizer state")
     model_state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
-    optim_state = _unflatten(meta.pop("optimizer"), tensors)
+    try:
+        optim_state = _unflatten(meta.pop("optimizer"), tensors)
+    except (KeyError, TypeError, ValueError, RecursionError):
+        raise CheckpointError(f"{p}: the optimizer state is not one this version wrote") from None
     meta["ema_state"] = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")} or None
     return meta, model_state, optim_state
 

@@ -88,6 +88,11 @@ def _resume(
 ) -> tuple[dict[str, Any], dict[str, Any] | None, dict[str, torch.Tensor] | None]:
     """Load the checkpoint in ``out`` after checking that this run may continue it."""
     meta, model_state, optim_state = load_checkpoint(out / CHECKPOINT_FILE)
+    where = out / CHECKPOINT_FILE
+    if not all(isinstance(meta.get(k), t) for k, t in (("config", dict), ("data", dict),
+                                                          ("state", dict),
+                                                          ("world_size", int))):
+        raise CheckpointError(f"{where} lacks the config, data, state or world size of its run")
     old = meta["config"]
     new = config.to_dict()
     diff = [k for k in _RESUME_KEYS if old.get(k) != new.get(k)]
@@ -103,8 +108,15 @@ def _resume(
             f"the checkpoint in {out} was written by {meta['world_size']} processes; resume "
             f"with the same number (got {d.world_size}) to continue the same sample order"
         )
-    model.load_state_dict(model_state)
-    opt.load_state_dict(optim_state)
+    try:  # tensors of another network (a checkpoint copied in from another run)
+        model.load_state_dict(model_state)
+        opt.load_state_dict(optim_state)
+    except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[:2]
+        raise CheckpointError(
+            f"the tensors of {where} do not fit this run's network ({' '.join(first)[:200]}); "
+            "choose another output directory or train without --resume"
+        ) from None
     state = _new_state()
     state.update(meta["state"])
     # patience may change on resume: a stopped run goes on when it is raised
