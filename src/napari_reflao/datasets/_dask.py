@@ -165,6 +165,39 @@ def _worker_source(digest: str, request: _Request) -> Any:
     return cached[1]
 
 
+_malloc_tuned = False
+
+
+def _undo_dask_malloc_trim() -> None:
+    """Give glibc's malloc back its own thresholds where Dask's nanny set a trim threshold.
+
+    A nanny starts each worker with ``MALLOC_TRIM_THRESHOLD_=65536`` (so that freed memory goes
+    back to the system). Setting it also fixes glibc's mmap threshold at 128 KiB, so every
+    large numpy temporary of the forward model is mapped and unmapped afresh, page faults and
+    all: a chunk rendered twice as slowly (0.6-0.7 s -> 1.3-1.8 s for 64 stacks at the default
+    optics, measured 2026-12-23). ``mallopt`` sets the thresholds glibc's own rule grows to (32
+    MiB for mmap, twice that for trimming); memory is still given back, in larger pieces.
+    Once per process; nothing where the variable is unset or the C library is not glibc.
+    """
+    global _malloc_tuned
+    if _malloc_tuned:
+        return
+    _malloc_tuned = True
+    import os
+
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+        libc.mallopt(m_mmap_threshold, 32 * 2**20)
+        libc.mallopt(m_trim_threshold, 64 * 2**20)
+    except (OSError, AttributeError):  # not glibc: its malloc is its own business
+        pass
+
+
 def _render_task(
     digest: str,
     request: _Request,
@@ -183,6 +216,7 @@ def _render_task(
             f"{mine[1]}, the client napari-reflao {versions[0]} with numpy {versions[1]}: "
             "install the same versions on every worker (samples must be byte-identical)"
         )
+    _undo_dask_malloc_trim()
     source = _worker_source(digest, request)
     images: np.ndarray = source.render(lo, coefficients, shape)
     return images
