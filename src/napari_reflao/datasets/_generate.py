@@ -60,7 +60,8 @@ def iter_generate(
 
     Same arguments as :func:`generate_dataset` (without ``progress``). The generator's return
     value (``StopIteration.value``) is the :class:`GenerationReport`. Closing it early (or an
-    exception in the consumer) stops between chunks: everything yielded is on disk.
+    exception in the consumer) stops between chunks: everything yielded is on disk. The store's
+    write lock is held from the first ``next`` until the generator ends or is closed.
     """
     report: GenerationReport = yield from run(path, _Request(**arguments))
     return report

@@ -174,11 +174,11 @@ def run(
     """
     req = request.checked()
     path = Path(path)
-    source = _Source(req)
     with contextlib.ExitStack() as hold:
         # one writer at a time, whatever the interleaving: held from before the store is
         # looked at until the last chunk is counted (or the run stops)
         hold.enter_context(store_lock(path))
+        source = _Source(req)
         renderer = None
         if req.scheduler is not None:  # workers render, this process writes (docs/datasets.md)
             from napari_reflao.datasets._dask import DaskRenderer, dask_client
