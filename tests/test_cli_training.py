@@ -204,6 +204,7 @@ def test_train_on_a_full_disk_is_one_line_exit_2_and_keeps_the_last_model(capsys
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "No space left on device" in err, err
     assert "free disk space" in err and str(run) in err
+    assert "/." not in err  # the file or model it could not write, not a temporary name
     monkeypatch.undo()
     load_model(run / "model")
     load_checkpoint(run)

@@ -103,6 +103,12 @@ def write_safetensors(
     return atomic_write_bytes(Path(path), data)
 
 
+def _reason(exc: OSError) -> str:
+    """The system's words for an ``OSError`` ("No space left on device"), else its message."""
+    cause = exc.__cause__ if isinstance(exc.__cause__, OSError) else exc
+    return cause.strerror or str(cause)
+
+
 def _parse_embedded(text: str, where: str) -> Any:
     """JSON metadata embedded in a safetensors header (bounded: no RecursionError escapes)."""
     try:
@@ -197,9 +203,14 @@ def save_model(
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         weights = tmp / WEIGHTS_FILE
-        write_safetensors(weights, tensors, {_HEADER_KEY: json.dumps(meta)})
-        meta["weights_sha256"] = sha256_file(weights)
-        atomic_write_text(tmp / METADATA_FILE, json.dumps(meta, indent=2, allow_nan=False) + "\n")
+        try:
+            write_safetensors(weights, tensors, {_HEADER_KEY: json.dumps(meta)})
+            meta["weights_sha256"] = sha256_file(weights)
+            atomic_write_text(tmp / METADATA_FILE,
+                              json.dumps(meta, indent=2, allow_nan=False) + "\n")
+        except OSError as exc:  # name the model, not the temporary folder it was written in
+            raise OSError(exc.errno, f"could not write the model {path}: "
+                          f"{_reason(exc)}; the previous model (if any) is kept") from exc
         os.chmod(tmp, _folder_mode())  # mkdtemp's 0700 would lock a shared folder's users out
         if path.exists():
             if not (path / METADATA_FILE).is_file() and any(path.iterdir()):
