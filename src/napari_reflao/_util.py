@@ -160,7 +160,7 @@ def _umask() -> int:
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, *, mode: int = 0o666) -> Path:
-    """Write ``data`` to ``path`` so that a reader sees the old file or the new one, never a torn one.
+    """Write ``data`` to ``path``: a reader sees the old file or the new one, never a torn one.
 
     The bytes go to a temporary file in the same folder, are flushed to disk, get the
     permissions ``mode`` masked by the process's umask (as ``open()`` would give; ``tempfile``

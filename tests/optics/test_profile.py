@@ -25,7 +25,8 @@ def test_every_named_parameter_reads_back_what_was_set():
     values["det_registration.scale"] = 0.99
     changed = prof.with_values(values)
     np.testing.assert_allclose(changed.values(names), [values[n] for n in names], atol=1e-12)
-    assert changed.imperfections.beam_waist == pytest.approx(1 / np.sqrt(values["beam_apodisation"]))
+    waist = 1 / np.sqrt(values["beam_apodisation"])
+    assert changed.imperfections.beam_waist == pytest.approx(waist)
     assert changed.params.camera_shifts_px[1] == (values["camera_shift_px[1].x"],
                                                   values["camera_shift_px[1].y"])
     assert changed.imperfections.det_static_rad[6] == values["det_static_rad[Z7]"]
@@ -53,12 +54,14 @@ def test_a_profile_survives_its_file_exactly(tmp_path):
     ("[]", "a rig profile is a JSON object"),
     ('{"format": "x"}', "not a rig profile"),
     ('{"format": "napari-reflao rig profile", "version": 99}', "version 99"),
-    ('{"format": "napari-reflao rig profile", "version": 1, "extra": 1}', "unknown rig profile keys: extra"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "extra": 1}',
+     "unknown rig profile keys: extra"),
     ('{"format": "napari-reflao rig profile", "version": 1, "params": {"na": 2}}',
      "na \\(2\\) must be smaller than n_immersion"),
     ('{"format": "napari-reflao rig profile", "version": 1, "imperfections": '
      '{"beam_waist": -1}}', "beam_waist must be a finite number > 0"),
-    ('{"format": "napari-reflao rig profile", "version": 1, "params": {"camera_shifts_px": [[1, 2]]}}',
+    ('{"format": "napari-reflao rig profile", "version": 1, '
+     '"params": {"camera_shifts_px": [[1, 2]]}}',
      "camera_shifts_px has 1 pairs for 3 camera planes"),
     ("[" * 5000 + "]" * 5000, "nested deeper"),
     ("{", "not valid JSON"),
@@ -91,3 +94,15 @@ def test_typical_profile_is_the_simulators_rig():
 
 def test_a_configs_profile_lies_beside_it(tmp_path):
     assert profile_beside(tmp_path / "reflao_rig.cfg") == tmp_path / "reflao_rig.rig.json"
+
+
+def test_the_return_static_aberration_is_what_a_mirror_sees_and_moves_only_the_camera_arm():
+    rig = RigProfile.typical().with_values({"exc_static_rad[Z7]": 0.2, "exc_static_rad[Z5]": 0.1,
+                                            "det_static_rad[Z7]": 0.05})
+    assert rig.value("return_static_rad[Z7]") == pytest.approx(-0.2 + 0.05)  # odd: (-1)^m = -1
+    assert rig.value("return_static_rad[Z5]") == pytest.approx(0.1)
+    moved = rig.with_values({"return_static_rad[Z7]": 0.3})
+    assert moved.value("exc_static_rad[Z7]") == pytest.approx(0.2)
+    assert moved.value("det_static_rad[Z7]") == pytest.approx(0.5)
+    names = [p.name for p in parameter_names(rig, static="return")]
+    assert "return_static_rad[Z5]" in names and "exc_static_rad[Z5]" not in names

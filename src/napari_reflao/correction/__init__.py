@@ -28,6 +28,10 @@
   :func:`measure_correspondence` measures the excitation<->detection matrix the guide-star mode
   can use (:func:`save_matrix`, :func:`load_matrix`; ``_parity``: :func:`deviation_from_parity`,
   its distance from an ideal mirror's ``diag((-1)^m)``).
+- **Rig calibration** (``_rig_calibration``): :func:`calibrate_rig` displays a designed set of
+  known patterns on a mirror and :func:`fit_rig_profile` fits the rig's
+  :class:`~napari_reflao.optics.RigProfile` to the stacks (registrations, SLM distance, beam,
+  camera planes, static aberrations), with uncertainties and a held-out check.
 
 - **The gate before the SLM** (``_gate``): :func:`check_correction` checks every correction
   about to be displayed against :class:`CorrectionBounds` (per mode, RMS, the phase step per
@@ -87,6 +91,14 @@ from napari_reflao.correction._network import (
 )
 from napari_reflao.correction._parity import deviation_from_parity
 from napari_reflao.correction._refine import Refinement, Refiner, refiner_for
+from napari_reflao.correction._rig_calibration import (
+    RigCalibration,
+    RigCalibrationError,
+    calibrate_rig,
+    calibration_patterns,
+    fit_rig_profile,
+    heldout_patterns,
+)
 from napari_reflao.correction._search import (
     CurvatureCalibration,
     calibrate_curvature,
@@ -121,6 +133,8 @@ __all__ = [
     "Predictor",
     "Refinement",
     "Refiner",
+    "RigCalibration",
+    "RigCalibrationError",
     "SensorlessResult",
     "StackMicroscope",
     "TwoPhotonMicroscope",
@@ -130,6 +144,8 @@ __all__ = [
     "blind_modes",
     "calibrate_blind_curvature",
     "calibrate_curvature",
+    "calibrate_rig",
+    "calibration_patterns",
     "centre_slm_half",
     "centre_symmetric_pattern",
     "check_correction",
@@ -139,7 +155,9 @@ __all__ = [
     "curvature_sensorless",
     "deviation_from_parity",
     "excitation_from_detection",
+    "fit_rig_profile",
     "frame_metric",
+    "heldout_patterns",
     "hybrid_correct",
     "hybrid_min_frames",
     "load_matrix",

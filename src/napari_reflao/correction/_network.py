@@ -482,7 +482,12 @@ class Corrector:
     def from_model(
         cls, microscope: StackMicroscope, model: str = "network2", **kwargs: Any
     ) -> Corrector:
-        """A corrector with a model file or shipped model name (``network2``, ``network3``)."""
+        """A corrector with a model file or shipped model name (``network2``, ``network3``).
+
+        ``rig=`` a calibrated :class:`~napari_reflao.optics.RigProfile` makes the refinement
+        model that rig (:func:`~napari_reflao.correction.refiner_for`); the other keywords go
+        to :class:`Corrector`.
+        """
         from napari_reflao.network import load_model, predict, resolve_model_path
 
         net, spec = load_model(resolve_model_path(model))
@@ -492,14 +497,16 @@ class Corrector:
             return predict(net, spec, stacks)
 
         kwargs.setdefault("n_modes", spec.n_modes)
+        rig = kwargs.pop("rig", None)  # a calibrated RigProfile: what the refinement models
         if kwargs.get("refine") is True:
             from napari_reflao.correction._refine import refiner_for
 
-            kwargs["refine"] = refiner_for(spec.optical_params, int(kwargs["n_modes"]))
+            kwargs["refine"] = refiner_for(spec.optical_params, int(kwargs["n_modes"]), rig=rig)
         if "mode" not in kwargs:
             kwargs["mode"] = "mirror" if "exc" in outputs else "guide_star"
         corr = cls(microscope, predictor, outputs=outputs, **kwargs)
         corr.spec = spec  # type: ignore[attr-defined]
+        corr.rig = rig  # type: ignore[attr-defined]
         return corr
 
     def use_refinement(self, on: bool = True) -> None:
@@ -519,7 +526,8 @@ class Corrector:
 
             spec = getattr(self, "spec", None)
             self._kept_refiner = (Refiner(n_modes=self.n_modes) if spec is None
-                                  else refiner_for(spec.optical_params, self.n_modes))
+                                  else refiner_for(spec.optical_params, self.n_modes,
+                                                   rig=getattr(self, "rig", None)))
         self.refiner = self._kept_refiner
 
     # ------------------------------------------------------------------ estimate

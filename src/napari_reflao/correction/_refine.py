@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from napari_reflao.optics import CameraModel, Imperfections, OpticalParams, Sample
+from napari_reflao.optics import CameraModel, Imperfections, OpticalParams, RigProfile, Sample
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -453,12 +453,15 @@ class _Fit:
 
 
 def refiner_for(optical_params: Any, n_modes: int, *, pupil_size_px: int = 128,
-                **kwargs: Any) -> Refiner:
+                rig: RigProfile | None = None, **kwargs: Any) -> Refiner:
     """A :class:`Refiner` with the instrument a model was trained for (its ``optical_params``).
 
     The optics, imperfections and camera noise recorded in the model (what the network assumes
     of the rig); the pupil grid is ``pupil_size_px`` (128 samples aberrations up to ~2.5 rad RMS
-    and keeps a fit fast). ``kwargs`` go to :class:`Refiner`.
+    and keeps a fit fast). With ``rig`` (a calibrated :class:`~napari_reflao.optics.RigProfile`)
+    the fit models *that* rig instead: its registrations, SLM distance, beam, static
+    aberrations, camera planes and noise; the camera crop and pitch stay the model's (the
+    stacks are the network's input). ``kwargs`` go to :class:`Refiner`.
     """
     from dataclasses import replace
 
@@ -466,5 +469,12 @@ def refiner_for(optical_params: Any, n_modes: int, *, pupil_size_px: int = 128,
 
     built = optics_from_plain(optical_params)
     params = replace(built.get("params", OpticalParams()), pupil_size_px=int(pupil_size_px))
-    return Refiner(params, built.get("imperfections"), n_modes, camera=built.get("camera"),
-                   **kwargs)
+    if rig is None:
+        return Refiner(params, built.get("imperfections"), n_modes, camera=built.get("camera"),
+                       **kwargs)
+    if rig.params.n_planes != params.n_planes:
+        raise ValueError(f"the rig profile has {rig.params.n_planes} camera planes but the "
+                         f"model {params.n_planes}: is it this rig's profile?")
+    rig_params = replace(rig.params, pupil_size_px=params.pupil_size_px,
+                         camera_size_px=params.camera_size_px, camera_pitch=params.camera_pitch)
+    return Refiner(rig_params, rig.imperfections, n_modes, camera=rig.camera, **kwargs)

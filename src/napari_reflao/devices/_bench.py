@@ -197,6 +197,7 @@ class SimulatedBench:
         self._beads: BeadField | None = None
         self._bead_map: np.ndarray | None = None
         self._tp_cache: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()
+        self._camera_planes: tuple[tuple[float, float, float, float], ...] = ()
 
     # ------------------------------------------------------------------ configuration
     params: _Setting[OpticalParams] = _Setting("Optics and camera sampling.", model=True)
@@ -207,6 +208,12 @@ class SimulatedBench:
     camera: _Setting[CameraModel] = _Setting("Camera noise / exposure / digitisation model.",
                                             dark=True)
     sample: _Setting[Sample] = _Setting("The sample below the objective.")
+    camera_planes: _Setting[tuple[tuple[float, float, float, float], ...]] = _Setting(
+        "Where each camera truly is: ``(nominal_rad, true_rad, shift_x_px, shift_y_px)`` per "
+        "plane; a camera asked for its nominal defocus sees the true one, shifted (a rig "
+        "profile's planes). ``()``: every camera at its nominal plane, centred.",
+        model=True,
+    )
 
     @property
     def beads(self) -> BeadField | None:
@@ -289,9 +296,22 @@ class SimulatedBench:
                     exc_registration=Registration(),
                     det_registration=Registration(),
                 )
-                self._model = ForwardModel(self._params, imp, n_modes=1, precision=self._precision)
+                self._model = ForwardModel(self._true_params(), imp, n_modes=1,
+                                           precision=self._precision)
                 self._samplers = None
             return self._model
+
+    def _true_params(self) -> OpticalParams:
+        """The optics with each camera at its true plane (:attr:`camera_planes`)."""
+        if not self._camera_planes:
+            return self._params
+        truth = {round(n, 9): (t, (sx, sy)) for n, t, sx, sy in self._camera_planes}
+        planes, shifts = [], []
+        for d in self._params.defocus_planes_rad:
+            t, sh = truth.get(round(d, 9), (d, (0.0, 0.0)))
+            planes.append(t)
+            shifts.append(sh)
+        return self._params.with_(defocus_planes_rad=tuple(planes), camera_shifts_px=tuple(shifts))
 
     def reference_model(self, n_modes: int = 28, precision: str = "double") -> ForwardModel:
         """A coefficient-driven :class:`ForwardModel` of the same bench (true imperfections).
@@ -299,7 +319,8 @@ class SimulatedBench:
         What direct simulation of this bench uses; its ``intensity_stack(c_exc, c_det,
         bench.sample)`` matches the bench's rendering of the corresponding SLM frame.
         """
-        return ForwardModel(self._params, self._imperfections, n_modes, precision=precision)
+        return ForwardModel(self._true_params(), self._imperfections, n_modes,
+                            precision=precision)
 
     def _get_samplers(self) -> tuple[_HalfSampler, _HalfSampler]:
         if self._samplers is None:

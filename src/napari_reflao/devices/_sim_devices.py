@@ -180,6 +180,12 @@ class SimulatedBenchDevice(HubDevice):
     SymmetryBreaking
         The bench's true imperfections: ``Typical``, ``None``, ``Registration only``,
         ``Off-conjugate only``.
+    RigProfile
+        Path of a rig profile (:class:`~napari_reflao.optics.RigProfile` JSON) whose
+        instrument the bench *is*: its imperfections (registrations, SLM distance, beam,
+        static aberrations) and camera planes (defocus, lateral offsets) replace
+        ``SymmetryBreaking``'s and the default planes; ``""`` (default) for none. A bench that
+        differs from what the networks assume, to calibrate and correct.
     Noise
         ``On`` / ``Off`` (photon and read noise; Off also drops the dark background).
     NoiseSeed
@@ -212,6 +218,7 @@ class SimulatedBenchDevice(HubDevice):
         self._aberration_spectrum = "Recipe"
         self._aberration_rms_rad = 0.0
         self._symmetry = "Typical"
+        self._rig_profile = ""
         self._noise = "On"
         self._noise_seed = 0
         self._exposure_mode = "Auto"
@@ -239,6 +246,7 @@ class SimulatedBenchDevice(HubDevice):
                    allowed=[s.capitalize() for s in SPECTRA])
         self._prop("AberrationRMS_rad", float, "_aberration_rms_rad", limits=(0.0, 20.0))
         self._prop("SymmetryBreaking", str, "_symmetry", allowed=list(self._symmetries))
+        self._prop("RigProfile", str, "_rig_profile")
         self._prop("Noise", str, "_noise", allowed=["On", "Off"])
         self._prop("NoiseSeed", int, "_noise_seed", limits=(0, 2**31 - 1))
         self._prop("ExposureMode", str, "_exposure_mode", allowed=["Auto", "Manual"])
@@ -331,8 +339,19 @@ class SimulatedBenchDevice(HubDevice):
         if not _same_sample(sample, b.sample):
             b.sample = sample
         imp = symmetry_breaking(self._symmetries[self._symmetry])
+        planes: tuple[tuple[float, float, float, float], ...] = ()
+        if self._rig_profile:
+            from napari_reflao.optics import OpticalParams, RigProfile
+
+            rig = RigProfile.load(self._rig_profile)  # ValueError / OSError: the setter refuses
+            imp = rig.imperfections
+            nominal = OpticalParams().defocus_planes_rad  # the cameras' planes, in stack order
+            planes = tuple((n, t, *rig.params.camera_shift_px(k)) for k, (n, t) in
+                           enumerate(zip(nominal, rig.params.defocus_planes_rad, strict=False)))
         if imp != b.imperfections:
             b.imperfections = imp
+        if planes != b.camera_planes:
+            b.camera_planes = planes
         noise = _flag(self._noise, "Noise")
         camera = CameraModel() if noise else CameraModel.noiseless()
         if camera != b.camera:

@@ -384,7 +384,7 @@ class ForwardModel(_Propagation, _Cameras):
         return pupil * xp.exp_i(pe)
 
     def _pupil_beam(self) -> Array:
-        """The excitation beam's amplitude on the pupil grid of a conjugate SLM, aperture included."""
+        """The excitation beam's amplitude on the pupil grid (a conjugate SLM), aperture in."""
         waist = self.imperfections.beam_waist
         if waist is None:
             return self._disk

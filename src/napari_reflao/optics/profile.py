@@ -31,6 +31,7 @@ from napari_reflao.optics.parameters import (
     optical_params_plain,
 )
 from napari_reflao.optics.pupil import Registration
+from napari_reflao.optics.zernike import parity
 
 __all__ = [
     "PROFILE_FORMAT",
@@ -87,14 +88,21 @@ def _registration_parameters(half: str) -> list[RigParameter]:
 
 
 def parameter_names(profile: RigProfile | None = None,
-                    static_modes: tuple[int, ...] = STATIC_MODES) -> list[RigParameter]:
-    """The scalar parameters of a profile that a calibration fits, with units and spreads.
+                    static_modes: tuple[int, ...] = STATIC_MODES, *,
+                    static: str = "paths") -> list[RigParameter]:
+    """The scalar parameters of a profile, with units and spreads.
 
     Registrations of both halves (8), the excitation SLM's distance from the conjugate plane,
     the beam's apodisation (``1 / w^2``, 0 for a flat top), each camera plane's defocus and
-    lateral offset (3 per plane), and the static aberration of each path over
-    ``static_modes`` (radians). ``profile`` sets the number of camera planes (default 3).
+    lateral offset (3 per plane), and static aberrations over ``static_modes`` (radians):
+    with ``static="paths"`` each path's own (``exc_static_rad[Zj]``, ``det_static_rad[Zj]``);
+    with ``static="return"`` only what a mirror's return light carries,
+    ``return_static_rad[Zj] = (-1)^m exc + det`` (the excitation's part alone is invisible on
+    a mirror at a conjugate SLM: a calibration fits this one). ``profile`` sets the number of
+    camera planes (default 3).
     """
+    if static not in ("paths", "return"):
+        raise ValueError(f"static must be 'paths' or 'return', got {static!r}")
     planes = 3 if profile is None else profile.params.n_planes
     out = _registration_parameters("exc") + _registration_parameters("det")
     out += [
@@ -105,8 +113,9 @@ def parameter_names(profile: RigProfile | None = None,
     for k in range(planes):
         out += [RigParameter(f"camera_shift_px[{k}].x", "px", 2.0, 0.02),
                 RigParameter(f"camera_shift_px[{k}].y", "px", 2.0, 0.02)]
-    for path in ("exc", "det"):
-        out += [RigParameter(f"{path}_static_rad[Z{j}]", "rad", 0.15, 0.01)
+    for path in ("exc", "det") if static == "paths" else ("return",):
+        spread = 0.15 if static == "paths" else 0.2
+        out += [RigParameter(f"{path}_static_rad[Z{j}]", "rad", spread, 0.01)
                 for j in static_modes]
     return out
 
@@ -176,6 +185,10 @@ class RigProfile:
             c = getattr(imp, path)
             j = int(index)
             return float(c[j - 1]) if j <= len(c) else 0.0
+        if path == "return_static_rad":
+            j = int(index)
+            return (parity(j) * self.value(f"exc_static_rad[Z{j}]")
+                    + self.value(f"det_static_rad[Z{j}]"))
         raise ValueError(f"unknown rig parameter {name!r}; see napari_reflao.optics."
                          "profile.parameter_names()")
 
@@ -212,9 +225,13 @@ class RigProfile:
             elif path == "camera_shift_px":
                 k, axis = index
                 shifts[int(k)]["xy".index(axis)] = v
-            elif path in static:
-                c = static[path]
+            elif path in static or path == "return_static_rad":
                 j = int(index)
+                if path == "return_static_rad":  # the camera arm takes what exc does not
+                    e = static["exc_static_rad"]
+                    v = v - parity(j) * (e[j - 1] if j <= len(e) else 0.0)
+                    path = "det_static_rad"
+                c = static[path]
                 c.extend([0.0] * (j - len(c)))
                 c[j - 1] = v
             else:
@@ -307,7 +324,11 @@ class RigProfile:
 
 
 def _indexed(name: str) -> tuple[str, Any]:
-    """``"a[3]"`` -> ``("a", "3")``; ``"a[Z5]"`` -> ``("a", "5")``; ``"a[1].x"`` -> ``("a", ("1", "x"))``."""
+    """Split a parameter name into its path and index.
+
+    ``"a[3]"`` -> ``("a", "3")``, ``"a[Z5]"`` -> ``("a", "5")``, ``"a[1].x"`` ->
+    ``("a", ("1", "x"))``.
+    """
     if "[" not in name or "]" not in name:
         return name, None
     path, _, rest = name.partition("[")

@@ -1,0 +1,168 @@
+"""Calibrating the rig: the profile fitted to stacks of known patterns on a mirror (issue 26).
+
+The rigs here are drawn around typical with their own seeds and held out of any tuning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from napari_reflao.correction import (
+    RigCalibrationError,
+    calibrate_rig,
+    calibration_patterns,
+    fit_rig_profile,
+    heldout_patterns,
+)
+from napari_reflao.optics import (
+    CameraModel,
+    ForwardModel,
+    OpticalParams,
+    RigProfile,
+    Sample,
+)
+
+J = 15
+SMALL = OpticalParams(pupil_size_px=64, camera_size_px=64)
+SUBSET = ["det_registration.shift_x", "exc_registration.rotation_deg", "defocus_planes_rad[2]",
+          "camera_shift_px[1].x", "camera_shift_px[1].y", "return_static_rad[Z5]",
+          "return_static_rad[Z11]"]
+
+
+def _rig(seed: int) -> RigProfile:
+    gen = np.random.default_rng(seed)
+    start = RigProfile.typical(SMALL)
+    return start.with_values({
+        "det_registration.shift_x": start.value("det_registration.shift_x") + gen.normal(0, 0.03),
+        "exc_registration.rotation_deg": gen.normal(0.5, 1.5),
+        "defocus_planes_rad[2]": 2.0 + gen.normal(0, 0.15),
+        "camera_shift_px[1].x": gen.normal(0, 2.0),
+        "camera_shift_px[1].y": gen.normal(0, 2.0),
+        "return_static_rad[Z5]": gen.normal(0, 0.2),
+        "return_static_rad[Z11]": gen.normal(0, 0.2),
+    })
+
+
+def _stacks(rig: RigProfile, exc, det, seed: int, sample: Sample | None = None) -> np.ndarray:
+    model = ForwardModel(rig.params, rig.imperfections, J)
+    i = model.intensity_stack(exc, det, sample)
+    return np.asarray(model.render(i, CameraModel(), np.random.default_rng(seed)))
+
+
+MODES = (4, 5, 6, 7)  # a shorter designed set than the default eight modes: a faster test
+
+
+@pytest.fixture(scope="module")
+def patterns():
+    return calibration_patterns(J, modes=MODES), heldout_patterns(J, 4)
+
+
+@pytest.fixture(scope="module")
+def fits(patterns):
+    """Four rigs drawn with their own seeds, each calibrated from the typical rig."""
+    (exc, det), (he, hd) = patterns
+    out = {}
+    for seed in (261, 262, 263, 264):
+        truth = _rig(seed)
+        s, hs = _stacks(truth, exc, det, seed), _stacks(truth, he, hd, seed + 1000)
+        out[seed] = truth, fit_rig_profile(s, exc, det, RigProfile.typical(SMALL),
+                                           heldout=(hs, he, hd), n_modes=J, fit=SUBSET)
+    return out
+
+
+@pytest.mark.parametrize("seed", [261, 262, 263, 264])
+def test_calibration_recovers_a_rig_within_its_stated_uncertainty(fits, seed):
+    truth, out = fits[seed]
+    z = (out.values - truth.values(out.names)) / out.sigma
+    assert np.all(out.identified)
+    assert np.all(np.abs(z) < 4), dict(zip(out.names, np.round(z, 1), strict=False))
+    assert 0.9 < out.reduced_chi2 < 1.1  # at the noise floor
+    assert out.heldout_reduced_chi2 < 1.1 < out.start_heldout_reduced_chi2
+    assert out.improved
+    # what was fitted is in the profile, with its sigma; the rest is the start's
+    for name, v in zip(out.names, out.values, strict=False):
+        assert out.profile.value(name) == pytest.approx(v)
+        assert out.profile.sigma[name] > 0
+    assert out.profile.value("exc_slm_offset_mm") == 25.0
+
+
+def test_the_stated_uncertainty_covers_about_68_percent_of_the_errors(fits):
+    zs = np.concatenate([(out.values - truth.values(out.names)) / out.sigma
+                         for truth, out in fits.values()])
+    inside = float(np.mean(np.abs(zs) < 1.0))
+    assert 0.45 <= inside <= 0.9, inside  # 28 errors: 68 % +/- 2 binomial sigma
+
+
+def test_stacks_the_rig_model_cannot_explain_are_refused(patterns):
+    (exc, det), _ = patterns
+    truth = _rig(281)
+    # not a clean mirror: a strong coma-and-trefoil layer the profile has no place for
+    layer = np.zeros(J)
+    layer[[6, 7, 8]] = (0.9, -0.7, 0.6)
+    s = _stacks(truth, exc, det, 281, Sample(exc_rad=layer, det_rad=-layer[::1] * 0.3))
+    with pytest.raises(RigCalibrationError, match="does not explain the calibration stacks"):
+        fit_rig_profile(s, exc, det, RigProfile.typical(SMALL), n_modes=J, fit=SUBSET,
+                        max_iterations=4)
+
+
+def test_bad_shapes_and_names_are_refused_before_fitting(patterns):
+    (exc, det), _ = patterns
+    s = np.zeros((exc.shape[0] - 1, 3, 64, 64), np.uint8)
+    with pytest.raises(RigCalibrationError, match="must match"):
+        fit_rig_profile(s, exc, det)
+    s = np.zeros((exc.shape[0], 3, 64, 64), np.uint8)
+    with pytest.raises(RigCalibrationError, match="fit must name parameters"):
+        fit_rig_profile(s, exc, det, RigProfile.typical(SMALL), fit=["no_such"])
+
+
+def test_calibrate_rig_on_the_simulated_microscope_counts_frames_and_restores_the_slm(tmp_path):
+    from napari_reflao.acquisition import from_config
+
+    truth = replace(_rig(291), params=OpticalParams())
+    path = truth.save(tmp_path / "truth.rig.json")
+    mic = from_config("mm_config/reflao_sim.cfg")
+    try:
+        mic.core.setProperty(mic.bench, "RigProfile", str(path))
+        before = np.zeros(len(mic.exc_rad))
+        before[4] = 0.3
+        mic.display(before, None)
+        counts = mic.counts
+        lines: list[str] = []
+        out = calibrate_rig(mic, RigProfile.typical(), n_heldout=4, progress=lines.append,
+                            modes=MODES, n_modes=J, fit=SUBSET)
+        assert out.frames == calibration_patterns(J, modes=MODES)[0].shape[0] + 4
+        taken = mic.counts - counts
+        assert taken.stacks == out.frames
+        assert out.rig_time_s > 0
+        np.testing.assert_allclose(mic.exc_rad[:J], before[:J])
+        assert any(line.startswith("pattern") for line in lines)
+        z = (out.values - truth.values(out.names)) / out.sigma
+        assert np.all(np.abs(z) < 4), dict(zip(out.names, np.round(z, 1), strict=False))
+        assert out.improved and out.heldout_reduced_chi2 < 1.2
+    finally:
+        mic.close()
+
+
+def test_the_simulated_bench_is_the_rig_a_profile_describes(tmp_path):
+    from napari_reflao.acquisition import from_config
+
+    truth = replace(_rig(301), params=OpticalParams())
+    path = truth.save(tmp_path / "truth.rig.json")
+    mic = from_config("mm_config/reflao_sim.cfg")
+    try:
+        mic.core.setProperty(mic.bench, "Noise", "Off")
+        mic.core.setProperty(mic.bench, "RigProfile", str(path))
+        got = mic.snap_stack().astype(float)
+        model = ForwardModel(truth.params, truth.imperfections, J)
+        want = np.asarray(model.render(model.intensity_stack(np.zeros(J), np.zeros(J)),
+                                       CameraModel.noiseless()), float)
+        assert np.abs(got - want).max() <= 1.0  # the 8-bit rounding of the same intensity
+        with pytest.raises(Exception, match=r"not a rig profile"):
+            bad = tmp_path / "bad.rig.json"
+            bad.write_text("{}")
+            mic.core.setProperty(mic.bench, "RigProfile", str(bad))
+    finally:
+        mic.close()
