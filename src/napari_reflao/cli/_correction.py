@@ -211,6 +211,10 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-scale", type=float_at_least(0), default=None, metavar="S",
                    help="simulated rig: strength of that layer (recipe x S, default 0.25; "
                         "0: no aberration)")
+    p.add_argument("--rig", default=None, metavar="PROFILE",
+                   help="the rig profile the refinement models (reflao calibrate rig writes "
+                        "one; default: <config stem>.rig.json beside the config when there is "
+                        "one; none: the typical rig the networks assume)")
     p.add_argument("--revert-if-worse", action="store_true",
                    help="--method network: if the stacks acquired after the correction predict "
                         "a larger residual than before it, display what the SLM showed before "
@@ -382,6 +386,14 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         raise ValueError("--refine / --no-refine refine a network's estimate; --method "
                          "sensorless uses no network: leave them out")
     refine = args.refine is not False
+    from napari_reflao.cli._rig import load_rig_option
+
+    rig_profile, rig_path = load_rig_option(args.rig, args.config)
+    if rig_profile is not None and (args.method == "sensorless" or not refine):
+        if args.rig is not None:
+            raise ValueError("--rig is the profile the refinement models: use it with "
+                             "--method network / hybrid and refinement on")
+        rig_profile = rig_path = None  # the config's profile has nothing to refine here
     matrix = None
     if args.matrix is not None:  # read and checked (conditioning too) before the rig opens
         from napari_reflao.correction import load_matrix
@@ -398,7 +410,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
 
             truth = BenchTruth(bench)
 
-        out: dict[str, Any] = {"method": args.method}
+        out: dict[str, Any] = {"method": args.method, "rig_profile": rig_path}
         if sample is not None:
             out["sample"] = sample
         counted = mic.counts  # every frame from here on is the correction's
@@ -431,7 +443,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode="guide_star" if args.guide_star else "mirror", mapping=args.mapping,
-                matrix=matrix, uncertainty_threshold=gate, refine=refine,
+                matrix=matrix, uncertainty_threshold=gate, refine=refine, rig=rig_profile,
             )
             rounds = 3 if args.rounds is None else args.rounds
             if args.guide_star:  # every mode is seen: the watched loop, then a short search
@@ -468,7 +480,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             corr = Corrector.from_model(
                 mic, args.model or DEFAULT_MODELS["guide_star" if args.guide_star else "mirror"],
                 mode=mode, mapping=args.mapping, matrix=matrix, modes=modes,
-                uncertainty_threshold=gate, refine=refine,
+                uncertainty_threshold=gate, refine=refine, rig=rig_profile,
             )
             if modes is not None:
                 out["left_alone"] = [j for j in range(2, corr.n_modes + 1) if j not in modes]
@@ -590,8 +602,21 @@ def _cmd_correct(args: argparse.Namespace) -> int:
 
 
 def _calibrate_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("what", choices=("centre", "matrix"))
+    p.add_argument("what", choices=("centre", "matrix", "rig"))
     _add_config_option(p)
+    p.add_argument("--start", default=None, metavar="PROFILE",
+                   help="rig: the profile to start from and the centre of the fit's prior "
+                        "(default the typical rig)")
+    p.add_argument("--profile", dest="out_file", default=None, metavar="FILE",
+                   help="rig: where to write the profile (default <config stem>.rig.json "
+                        "beside the config, where `reflao correct` finds it; "
+                        "out/calibration/ for a shipped config)")
+    p.add_argument("--fit", nargs="+", default=None, metavar="NAME",
+                   help="rig: fit only these parameters (`reflao rig show` lists the names), "
+                        "e.g. after moving only the cameras; the others keep the start's")
+    p.add_argument("--pattern-modes", nargs="+", type=int, default=None, metavar="J",
+                   help="rig: the Zernike modes of the designed patterns (default 4-11; fewer: "
+                        "fewer stacks, a faster and less precise fit)")
     p.add_argument("--half", choices=("exc", "det"), default="exc", help="centre: which half")
     p.add_argument("--model", default="network3", metavar="M",
                    help="matrix: detection network (default network3)")
@@ -604,12 +629,15 @@ def _calibrate_options(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    """SLM-half centring, or the excitation<->detection correspondence matrix.
+    """SLM-half centring, the excitation<->detection correspondence matrix, or the rig profile.
 
     centre: move a centre-symmetric pattern on one SLM half until the reflected focus is
     point-symmetric (sets the SLM device's centre properties). matrix: display K random excitation
     modulations on a mirror, read them with a detection network (network3), fit the J x J matrix,
-    save it (JSON) and its figure.
+    save it (JSON) and its figure. rig: display 43 known patterns on a mirror at the focus (37
+    fitted, 6 held out), fit the rig profile (registrations, SLM distance, beam, camera planes,
+    static aberrations) with its uncertainties, check it on the held-out patterns and write it
+    beside the config, where `reflao correct` finds it (docs/hardware.md).
     """
     import time
     from dataclasses import asdict
@@ -619,9 +647,18 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from napari_reflao.figures import matrix_figure
 
     t0 = time.perf_counter()
+    if args.what != "rig" and (args.start is not None or args.out_file is not None
+                               or args.fit is not None or args.pattern_modes is not None):
+        raise ValueError("--start, --profile, --fit and --pattern-modes are options of "
+                         "`reflao calibrate rig`")
     mic = _open_microscope(args.config)
     try:
-        if args.what == "centre":
+        if args.what == "rig":
+            from napari_reflao.cli._rig import calibrate_rig_command
+
+            args.progress = progress_wanted(args)
+            out = calibrate_rig_command(args, mic)
+        elif args.what == "centre":
             with Progress(progress_wanted(args), desc=f"centre {args.half}",
                           unit="stack") as progress:
                 out: dict[str, Any] = asdict(centre_slm_half(mic, args.half, progress=progress))
@@ -660,6 +697,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _calibration_text(args: argparse.Namespace, out: dict[str, Any]) -> str:
     """The table of ``calibrate``: pixels to 0.1 px, ratios to 0.01, with their units."""
+    if args.what == "rig":
+        from napari_reflao.cli._rig import calibration_text
+
+        return calibration_text(out)
     if args.what == "centre":
         half = "excitation" if out["half"] == "exc" else "detection"
         (x, y), (dx, dy) = out["centre_px"], out["moved_px"]

@@ -19,7 +19,15 @@ import sys
 from typing import TYPE_CHECKING, NoReturn
 
 from napari_reflao import __version__
-from napari_reflao.cli import _config, _correction, _data, _optics, _training, _uncertainty
+from napari_reflao.cli import (
+    _config,
+    _correction,
+    _data,
+    _optics,
+    _rig,
+    _training,
+    _uncertainty,
+)
 from napari_reflao.cli._common import EXIT_BUG, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 if TYPE_CHECKING:
@@ -27,7 +35,7 @@ if TYPE_CHECKING:
 
 # the groups of subcommands, in the order `reflao --help` lists them: a user's path from the
 # optics alone to data, networks and a corrected microscope, then the configs it loads
-_GROUPS = (_optics, _data, _training, _uncertainty, _correction, _config)
+_GROUPS = (_optics, _data, _training, _uncertainty, _correction, _rig, _config)
 
 DEBUG_ENV = "REFLAO_DEBUG"
 """Environment variable: ``1`` (or ``true``, ``yes``) prints the traceback of any error."""

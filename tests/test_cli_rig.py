@@ -1,0 +1,89 @@
+"""``reflao calibrate rig``, ``reflao rig`` and ``reflao correct --rig`` (issue 26)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from napari_reflao.cli import main
+from napari_reflao.optics import OpticalParams, RigProfile
+
+SIM = Path(__file__).parents[1] / "mm_config" / "reflao_sim.cfg"
+FIT = ["det_registration.shift_x", "camera_shift_px[1].x", "camera_shift_px[1].y",
+       "return_static_rad[Z5]", "defocus_planes_rad[2]"]
+
+
+def _drawn_rig_config(tmp_path: Path) -> tuple[Path, RigProfile]:
+    """A copy of the simulated rig's config whose bench is a rig unlike typical."""
+    truth = replace(RigProfile.typical().with_values({
+        "det_registration.shift_x": 0.035, "camera_shift_px[1].x": 1.6,
+        "camera_shift_px[1].y": -0.9, "return_static_rad[Z5]": 0.25,
+        "defocus_planes_rad[2]": 2.15}), params=OpticalParams().with_(
+        camera_shifts_px=((0.0, 0.0), (1.6, -0.9), (0.0, 0.0)),
+        defocus_planes_rad=(-2.0, 0.0, 2.15)))
+    truth_path = truth.save(tmp_path / "truth.json")
+    cfg = tmp_path / "my_rig.cfg"
+    cfg.write_text(SIM.read_text() + f"\n#py Property,Bench,RigProfile,{truth_path}\n")
+    return cfg, truth
+
+
+def test_calibrate_rig_writes_the_profile_beside_the_config_and_correct_finds_it(
+        tmp_path, capsys):
+    cfg, truth = _drawn_rig_config(tmp_path)
+    argv = ["calibrate", "rig", "--config", str(cfg), "--pattern-modes", "4", "5", "6", "7",
+            "--fit", *FIT, "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    profile = tmp_path / "my_rig.rig.json"
+    assert out["profile"] == str(profile) and profile.is_file()
+    assert out["frames"] == 1 + 4 * 4 + 4 + 6  # 21 designed, 6 held out
+    assert out["heldout_reduced_chi2"] < 1.2 < out["start_heldout_reduced_chi2"]
+    fitted = RigProfile.load(profile)
+    for row in out["parameters"]:
+        err = fitted.value(row["name"]) - truth.value(row["name"])
+        assert abs(err) < 4 * row["sigma"], (row, err)
+    # correct models the rig the profile describes, found beside the config
+    assert main(["correct", "--config", str(cfg), "--sample-scale", "0.1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rig_profile"] == str(profile)
+    assert main(["correct", "--config", str(cfg), "--rig", "none", "--sample-scale", "0.1",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rig_profile"] is None
+
+
+def test_calibrate_rig_prints_its_table_with_units(tmp_path, capsys):
+    cfg, _ = _drawn_rig_config(tmp_path)
+    target = tmp_path / "elsewhere.rig.json"
+    assert main(["calibrate", "rig", "--config", str(cfg), "--pattern-modes", "4", "5",
+                 "--fit", "camera_shift_px[1].x", "camera_shift_px[1].y",
+                 "--profile", str(target)]) == 0
+    text = capsys.readouterr().out
+    assert f"written       {target}" in text
+    assert "camera_shift_px[1].x" in text and " px" in text
+    assert "reduced chi-square" in text and "held-out" in text
+
+
+def test_rig_options_are_refused_where_they_mean_nothing(tmp_path, capsys):
+    assert main(["calibrate", "centre", "--fit", "camera_shift_px[1].x"]) == 2
+    assert "options of `reflao calibrate rig`" in capsys.readouterr().err
+    bad = tmp_path / "bad.rig.json"
+    bad.write_text(json.dumps({"format": "napari-reflao rig profile", "version": 7}))
+    assert main(["correct", "--rig", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "version 7" in err and len(err.strip().splitlines()) == 1
+    assert main(["correct", "--method", "sensorless", "--rig", str(bad)]) == 2
+
+
+def test_rig_typical_and_show_round_trip(tmp_path, capsys):
+    path = tmp_path / "t.rig.json"
+    assert main(["rig", "typical", "--out", str(path)]) == 0
+    capsys.readouterr()
+    assert RigProfile.load(path) == RigProfile.typical()
+    assert main(["rig", "show", str(path), "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["format"] == "napari-reflao rig profile" and shown["version"] == 1
+    assert main(["rig", "show", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "exc_slm_offset_mm" in text and "25.0000" in text
+    assert main(["rig", "typical"]) == 2
+    assert "needs --out FILE" in capsys.readouterr().err
