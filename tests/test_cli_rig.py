@@ -87,3 +87,25 @@ def test_rig_typical_and_show_round_trip(tmp_path, capsys):
     assert "exc_slm_offset_mm" in text and "25.0000" in text
     assert main(["rig", "typical"]) == 2
     assert "needs --out FILE" in capsys.readouterr().err
+
+
+def test_a_profile_no_better_than_the_start_is_never_written(tmp_path, capsys):
+    cfg, truth = _drawn_rig_config(tmp_path)
+    start = truth.save(tmp_path / "start.rig.json")  # the bench itself: nothing to improve
+    target = tmp_path / "my_rig.rig.json"
+    assert main(["calibrate", "rig", "--config", str(cfg), "--start", str(start),
+                 "--pattern-modes", "4", "5", "--fit", "camera_shift_px[1].x", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    if out["profile"] is None:  # the start already at the noise floor: said, nothing written
+        assert "nothing written" in out["note"] and not target.exists()
+    else:  # or, by the noise of the held-out stacks, better: then it is written
+        assert out["heldout_reduced_chi2"] < out["start_heldout_reduced_chi2"]
+    # a start far from the bench, with a fit that cannot reach it, is refused, not written
+    wrong = tmp_path / "wrong.rig.json"
+    RigProfile.typical().with_values({"det_registration.shift_x": 0.3}).save(wrong)
+    code = main(["calibrate", "rig", "--config", str(cfg), "--start", str(wrong),
+                 "--pattern-modes", "4", "5", "--fit", "camera_shift_px[1].x",
+                 "--profile", str(tmp_path / "never.rig.json")])
+    assert code == 2 and not (tmp_path / "never.rig.json").exists()
+    err = capsys.readouterr().err
+    assert "No profile was written" in err or "nothing was written" in err
