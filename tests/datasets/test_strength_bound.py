@@ -122,3 +122,24 @@ def test_the_grid_search_bisects_to_the_smallest_grid(models_made):
     for size in range(64, need + 1, 32):
         finer = ForwardModel(replace(TINY, pupil_size_px=size), Imperfections.typical(), 6)
         assert bool(sampling._unsampled(finer, c[bad])) == (size < need), size
+
+
+def test_samples_beyond_any_phase_the_grid_samples_get_no_exact_check(monkeypatch):
+    # reflao train --on-the-fly checks every sample of a run (tens of thousands): those far
+    # beyond the grid's limit are refused on their RMS alone, without a forward-model check
+    checked: list[int] = []
+    real = ForwardModel.slm_phase
+
+    def counting(self, coefficients, half="exc"):
+        c = np.atleast_2d(coefficients)
+        if not (c.shape[0] == c.shape[1] and np.array_equal(c, np.eye(c.shape[0]))):
+            checked.append(c.shape[0])  # a check of samples (not the per-mode steps)
+        return real(self, coefficients, half)
+
+    monkeypatch.setattr(ForwardModel, "slm_phase", counting)
+    c = draw_modulations("detection", 5, 0, 200, 6, draw=Draw.parse("fixed:1000"))
+    with pytest.raises(PhaseStepError, match="200 of 200 samples .* no grid up to 1024 px"):
+        sampling.check_pupil_sampling(c, TINY, Imperfections.typical())
+    # none on the 32 px grid (all beyond its limit), and on the larger grids tried one batch
+    # each, the strongest first: the first fails (was: every sample on every grid up to 1024)
+    assert len(checked) <= 6 and sum(checked) <= 48, checked

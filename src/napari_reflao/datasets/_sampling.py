@@ -44,12 +44,19 @@ def _unsampled(model: Any, coefficients: np.ndarray) -> list[tuple[int, str]]:
     from napari_reflao.optics import PhaseStepError
 
     bad: list[tuple[int, str]] = []
+    gentlest = _gentlest_steps(model)
     for row, half in _HALVES:
         c = coefficients[:, row]
         if not np.any(c):
             continue
         bound = np.abs(c) @ _unit_steps(model, half)
+        # beyond what any phase may have on this grid: refused without the exact check
+        too_strong = np.sqrt(np.sum(c[:, 1:] ** 2, axis=-1)) > (
+            _NO_PHASE_ABOVE * math.pi / gentlest[half])
         for i in np.flatnonzero(bound >= math.pi):
+            if too_strong[i]:
+                bad.append((int(i), half))
+                continue
             try:
                 model.slm_phase(c[i], half)
             except PhaseStepError:
@@ -161,6 +168,33 @@ def check_strength_bound(
         )
 
 
+def _all_sampled(model: Any, coefficients: np.ndarray, batch: int = 8) -> bool:
+    """Whether ``model`` samples every vector; stops at the first that it does not.
+
+    The strongest first (by the per-mode step bound), checked ``batch`` at a time: on a large
+    grid a failing set is then found by the first call, not after one exact check per vector.
+    """
+    from napari_reflao.optics import PhaseStepError
+
+    gentlest = _gentlest_steps(model)
+    for row, half in _HALVES:
+        c = coefficients[:, row]
+        if not np.any(c):
+            continue
+        if np.sqrt(np.sum(c[:, 1:] ** 2, axis=-1)).max() > _NO_PHASE_ABOVE * math.pi / gentlest[
+                half]:
+            return False
+        bound = np.abs(c) @ _unit_steps(model, half)
+        suspects = np.flatnonzero(bound >= math.pi)
+        suspects = suspects[np.argsort(-bound[suspects], kind="stable")]
+        for k in range(0, suspects.size, batch):
+            try:
+                model.slm_phase(c[suspects[k : k + batch]], half)
+            except PhaseStepError:
+                return False
+    return True
+
+
 def _smallest_grid(
     params: OpticalParams, imperfections: Any, n_modes: int, rows: np.ndarray, grid: int,
     max_pupil_px: int,
@@ -177,7 +211,7 @@ def _smallest_grid(
 
     def samples(size: int) -> bool:
         finer = ForwardModel(replace(params, pupil_size_px=size), imperfections, n_modes)
-        return not _unsampled(finer, rows)
+        return _all_sampled(finer, rows)
 
     first = 32 * (grid // 32 + 1)  # the smallest candidate
     limits = strength_limits_rad(params, imperfections, n_modes)
@@ -185,6 +219,10 @@ def _smallest_grid(
         rms = np.sqrt(np.sum(rows[:, row, 1:] ** 2, axis=-1))
         if rms.max(initial=0.0) > limits[half][1] * max_pupil_px / grid:
             return None  # not even the largest grid: no model of it is needed to say so
+    # no grid below where the strongest row is within the limit (it grows as the grid)
+    least = max(float(np.sqrt(np.sum(rows[:, row, 1:] ** 2, axis=-1)).max(initial=0.0))
+                * grid / limits[half][1] for row, half in _HALVES)
+    first = max(first, 32 * math.ceil(least / 32))
     failed, size, gap = first - 32, first, 32
     while not samples(size):
         if size >= max_pupil_px:
