@@ -138,7 +138,7 @@ def test_samples_beyond_any_phase_the_grid_samples_get_no_exact_check(monkeypatc
 
     monkeypatch.setattr(ForwardModel, "slm_phase", counting)
     c = draw_modulations("detection", 5, 0, 200, 6, draw=Draw.parse("fixed:1000"))
-    with pytest.raises(PhaseStepError, match="200 of 200 samples .* no grid up to 1024 px"):
+    with pytest.raises(PhaseStepError, match=r"200 of 200 samples .* no grid up to 1024 px"):
         sampling.check_pupil_sampling(c, TINY, Imperfections.typical())
     # none on the 32 px grid (all beyond its limit), and on the larger grids tried one batch
     # each, the strongest first: the first fails (was: every sample on every grid up to 1024)
