@@ -75,13 +75,19 @@ def test_reflao_check_says_so_and_the_repair_rewrites_only_those_labels(
     out = capsys.readouterr().out
     assert f"{CHUNK1} (samples 8-15) holds labels that are not what (seed, index) gives" in out
     images_before = {k: v for k, v in _data_files(swapped).items() if k.startswith("images/")}
-    report = repair_store(swapped)
-    assert report.repaired_chunks == [1]
+    assert main(["simulate", "--resume", "--repair", "--out", str(swapped)]) == 0
+    assert "repaired: rewrote the labels of chunk 1 (8 samples)" in capsys.readouterr().out
     assert _data_files(swapped) == _data_files(ours)  # byte for byte
     assert {k: v for k, v in _data_files(swapped).items() if k.startswith("images/")} \
         == images_before  # no image was re-rendered
     assert main(["check", str(swapped)]) == 0
     assert "all present and decoding, labels as (seed, index) gives" in capsys.readouterr().out
+
+
+def test_the_repair_report_names_the_relabelled_chunks(swapped):
+    report = repair_store(swapped)
+    assert report.repaired_chunks == [1] and report.relabelled_chunks == [1]
+    assert report.to_dict()["relabelled_chunks"] == [1]
 
 
 def test_one_edited_label_is_found(tmp_path, stores):

@@ -207,10 +207,14 @@ def _repair_only(args: argparse.Namespace) -> int:
 def _repaired_text(report: Any) -> str:
     """What a repair redid, in words: chunks and their samples, rebuilt metadata."""
     parts = []
-    if report.repaired_chunks:
-        chunks = ", ".join(str(k) for k in report.repaired_chunks)
-        plural = "s" if len(report.repaired_chunks) > 1 else ""
-        parts.append(f"re-rendered chunk{plural} {chunks} ({report.n_repaired} samples)")
+    relabelled = set(report.relabelled_chunks)
+    rendered = [k for k in report.repaired_chunks if k not in relabelled]
+    for what, ks in (("re-rendered", rendered), ("rewrote the labels of", sorted(relabelled))):
+        if ks:
+            plural = "s" if len(ks) > 1 else ""
+            parts.append(f"{what} chunk{plural} {', '.join(str(k) for k in ks)}")
+    if parts:
+        parts[-1] += f" ({report.n_repaired} samples)"
     if report.repaired_metadata:
         parts.append("rebuilt " + ", ".join(f"{name}/zarr.json"
                                             for name in report.repaired_metadata))

@@ -227,6 +227,8 @@ def repair_chunks(
         bad_coefficients = k in check.bad_chunks("coefficients")
         store._rewrite_chunk(k, images, coeffs if bad_coefficients else None)
         report.repaired_chunks.append(k)
+        if images is None:
+            report.relabelled_chunks.append(k)
         report.n_repaired += counted_hi - lo
     for k in report.repaired_chunks:  # each decodes now, or the error names it
         store.read(*store.chunk_samples(k))

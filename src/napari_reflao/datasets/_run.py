@@ -68,7 +68,10 @@ class GenerationReport:
     resumed
         Whether an existing store was continued.
     repaired_chunks
-        Chunks re-rendered by a repair (``repair=True``), in order.
+        Chunks a repair (``repair=True``) rewrote, in order.
+    relabelled_chunks
+        Those of them of which only the labels were rewritten (drawn again from
+        ``(seed, index)``; their images were sound and are not re-rendered).
     n_repaired
         Counted samples in those chunks.
     repaired_metadata
@@ -88,6 +91,7 @@ class GenerationReport:
     write_wait_s: float = 0.0
     resumed: bool = False
     repaired_chunks: list[int] = field(default_factory=list)
+    relabelled_chunks: list[int] = field(default_factory=list)
     n_repaired: int = 0
     repaired_metadata: list[str] = field(default_factory=list)
 
