@@ -75,7 +75,7 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
                         "(a devices store needs --config)")
     p.add_argument("--scheduler", default=None, metavar="S",
                    help="direct backend: render the chunks on Dask workers (pip install "
-                        "\"napari-reflao[dask]\"): local (one worker process per core), "
+                        "\"napari-reflao[dask]\"): local (one worker process per two cores), "
                         "local:N (N worker processes) or a scheduler address tcp://HOST:PORT; "
                         "this process writes the store (byte-identical to a run without)")
     p.add_argument("--json", action="store_true",

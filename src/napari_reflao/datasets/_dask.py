@@ -67,10 +67,10 @@ def parse_scheduler(scheduler: Any) -> tuple[str, Any]:
     Parameters
     ----------
     scheduler
-        ``"local"`` (a local cluster, one worker per core), ``"local:N"`` (``N >= 1`` worker
-        processes), a scheduler address (``"tcp://HOST:PORT"``, any protocol Dask knows:
-        ``tls://``, ``ws://``, ``inproc://``...), or a ``distributed.Client`` (used as it is, not
-        closed).
+        ``"local"`` (a local cluster of one worker process per two cores: each renders on
+        two threads), ``"local:N"`` (``N >= 1`` worker processes), a scheduler address
+        (``"tcp://HOST:PORT"``, any protocol Dask knows: ``tls://``, ``ws://``,
+        ``inproc://``...), or a ``distributed.Client`` (used as it is, not closed).
 
     Raises
     ------
@@ -111,7 +111,8 @@ def dask_client(scheduler: Any) -> Iterator[Any]:
     if form == "local":
         import os
 
-        n = value if value is not None else max(1, os.cpu_count() or 1)
+        # each task renders on two threads: one worker process per two cores fills them
+        n = value if value is not None else max(1, (os.cpu_count() or 1) // 2)
         # dashboard on a free port: the scheduler's HTTP server takes 8787 otherwise, and a
         # second cluster on the machine would warn
         cluster = distributed.LocalCluster(

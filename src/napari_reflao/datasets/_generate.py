@@ -143,8 +143,9 @@ def generate_dataset(
     scheduler
         Direct backend: render the chunks on Dask workers instead of in this process
         (``pip install "napari-reflao[dask]"``): ``"local"`` or ``"local:N"`` (a
-        ``distributed.LocalCluster`` of one worker process per core, or of ``N``), a scheduler
-        address (``"tcp://HOST:8786"``), or a ``distributed.Client``. Default ``None``: here.
+        ``distributed.LocalCluster`` of one worker process per two cores, each rendering on
+        two threads, or of ``N``), a scheduler address (``"tcp://HOST:8786"``), or a
+        ``distributed.Client``. Default ``None``: here.
         The workers render, this process writes every chunk, in order: the store is
         byte-identical to one rendered here, a worker that dies costs only the chunk it was
         rendering (Dask runs it again elsewhere), and the workers never open the store (no
