@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import logging
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
@@ -24,8 +24,9 @@ from napari_reflao._widgets._common import (
     table,
     wrap_path,
 )
-from napari_reflao._widgets._focus_stack import show_stack
+from napari_reflao._widgets._focus_stack import show_stack, show_stack_steps
 from napari_reflao._widgets._form import progress_bar, set_progress
+from napari_reflao._widgets._models import MODE_NAMES, ModelChooser, model_preset, preset_mode
 from napari_reflao._widgets._plots import BarCanvas
 from napari_reflao._widgets._slm import COEFFICIENT_FILTER, show_phase_pair
 from napari_reflao._widgets._tasks import show_failure
@@ -33,6 +34,8 @@ from napari_reflao.optics import rms_wavefront
 from napari_reflao.slm import read_coefficients, save_coefficients
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from napari_reflao._widgets._tasks import Task
     from napari_reflao.correction import Corrector, Estimate, HybridResult
     from napari_reflao.truth import BenchTruth, FocusTruth
@@ -79,25 +82,6 @@ _FOCUS_ZOOM = 4  # shown 128 px wide
 _LAYER_GAP_PX = 8
 
 
-MODE_NAMES = {"mirror": "mirror", "guide_star": "guide-star"}
-
-
-def model_preset(path: str | Path) -> str | None:
-    """The preset (``network1`` ...) a model folder records in its ``model.json``, if any."""
-    meta = Path(path) / "model.json"
-    try:
-        preset = json.loads(meta.read_text()).get("preset")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return preset if isinstance(preset, str) else None
-
-
-def preset_mode(preset: str | None) -> str | None:
-    """The mode a preset is trained for: network 1/2 mirror, network 3 guide star, else None."""
-    return {"network1": "mirror", "network2": "mirror", "network3": "guide_star"}.get(
-        preset or "")
-
-
 def is_focus_stack(layer: Any) -> bool:
     """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
     shape: tuple[int, ...] = getattr(getattr(layer, "data", None), "shape", ())
@@ -125,6 +109,35 @@ def focus_stack_of(layer: Any, point: Any = None) -> np.ndarray:
     return stack
 
 
+_preloading: list[threading.Thread] = []
+
+
+def preload() -> threading.Thread:
+    """Import the network stack (torch) and napari's unit registry on a thread of their own.
+
+    Once per process, when the Correction widget is built, so that the first *Predict* finds
+    them loaded. Loading torch's compiled libraries holds the GIL (0.2-0.7 s of stalled event
+    loop measured on 2 busy cores): better while the widget docks than after a click.
+    """
+    if not _preloading:
+        def run() -> None:
+            try:
+                from napari.utils._units import get_unit_registry
+
+                import napari_reflao.correction
+                import napari_reflao.network
+                import napari_reflao.truth  # noqa: F401
+
+                get_unit_registry()
+            except Exception as e:  # pragma: no cover - the first Predict says it again
+                logger.debug("preloading the network stack failed: %s", e)
+
+        _preloading.append(threading.Thread(target=run, name="napari-reflao preload",
+                                            daemon=True))
+        _preloading[0].start()
+    return _preloading[0]
+
+
 class CorrectionWidget(ReflaoWidget):
     """Estimate aberrations with a trained network and correct the excitation focus.
 
@@ -141,6 +154,7 @@ class CorrectionWidget(ReflaoWidget):
     """
 
     def _build(self) -> None:
+        preload()
         self.params = self.form([*correction_params(), PREDICTION_FILE], "correction")
         if self.rig.last_model:  # trained in this session: newer than the remembered one
             self.params.model.value = self.rig.last_model
@@ -150,6 +164,11 @@ class CorrectionWidget(ReflaoWidget):
         """The layer picker: where Predict takes its stack (not remembered: layers come and
         go)."""
         self.params.insert(0, self.source)
+        self.model_choice = ModelChooser(self.params.model, self, self._say,
+                                         lambda: self.params.mode.value)
+        """The model: a shipped one, or a folder (*Other folder…*); writes ``params.model``."""
+        self.params.insert(self.params.index(self.params.model), self.model_choice)
+        self.params.model.visible = False  # the value; the combo shows and sets it
         self.add(self.params)
         self.predict_button, self.apply_button, self.revert_button = self.buttons(
             ("Predict", self.predict), ("Apply", self.apply), ("Revert", self.revert))
@@ -196,6 +215,10 @@ class CorrectionWidget(ReflaoWidget):
         self._on_busy(False)
 
     # ------------------------------------------------------------------ fields
+    def _say(self, text: str) -> None:
+        if hasattr(self, "status"):
+            self.status.setText(text)
+
     def _sources(self, _widget: Any = None) -> list[tuple[str, Any]]:
         layers = [] if self.viewer is None else [
             (f"layer: {layer.name}", layer) for layer in self.viewer.layers
@@ -372,20 +395,27 @@ class CorrectionWidget(ReflaoWidget):
                       on_done=self._predicted)
 
     def _predicted(self, result: tuple[Any, np.ndarray | None, FocusTruth | None, Any],
-                   layer: Any = None) -> None:
+                   layer: Any = None) -> Iterator[None]:
+        """Show a prediction, a few layers per event-loop turn (the runner's steps)."""
         estimate, stack, before, frames = result
         self._set_frames(*frames)
-        if stack is not None:
-            show_stack(self.viewer, stack)
-        self.before, self.after = before, None
-        self.show_estimate(estimate, beside=layer)
+        self.estimate, self.before, self.after = estimate, before, None
         exc_rms = float(rms_wavefront(estimate.exc_rad))
         self._set_metrics(0, before, exc_rms)
         self._set_metrics(1, None, None)
+        self.status.setText(self._prediction_text(estimate, exc_rms, layer))
+        self._on_busy(self.runner.is_busy)
+        yield
+        if stack is not None:
+            for _ in show_stack_steps(self.viewer, stack):  # a layer a turn
+                yield
+        yield from self._show_estimate_steps(estimate, beside=layer)
         if before is not None:
             self._show_focus()
+
+    def _prediction_text(self, estimate: Any, exc_rms: float, layer: Any) -> str:
         det = estimate.det_rad
-        self.status.setText(
+        return (
             ("" if layer is None else f"from {layer.name} (taken as acquired through a flat "
              "SLM): ")
             + f"predicted excitation RMS {exc_rms:.3f} rad"
@@ -399,6 +429,12 @@ class CorrectionWidget(ReflaoWidget):
 
     def show_estimate(self, estimate: Any, beside: Any = None, title: str = "") -> None:
         """Show an estimate: phase layers (beside a layer, or in their place), bars (± σ)."""
+        for _ in self._show_estimate_steps(estimate, beside, title):
+            pass
+
+    def _show_estimate_steps(self, estimate: Any, beside: Any = None, title: str = ""
+                             ) -> Iterator[None]:
+        """:meth:`show_estimate` in steps: the phase layers, then the bars."""
         self.estimate = estimate
         origin = None
         if beside is not None:  # right of the stack it came from, top-aligned
@@ -406,6 +442,7 @@ class CorrectionWidget(ReflaoWidget):
             origin = (first[0], last[1] + _LAYER_GAP_PX)
         show_phase_pair(self.viewer, PREDICTION_LAYERS, estimate.exc_rad, estimate.det_rad,
                         "prediction", origin=origin)
+        yield
         exc_sigma, det_sigma = _sigmas(estimate)
         self.bars.show_coefficients(
             {"excitation": estimate.exc_rad, "detection": estimate.det_rad},
@@ -413,6 +450,7 @@ class CorrectionWidget(ReflaoWidget):
             errors={"excitation": exc_sigma, "detection": det_sigma},
         )
         self._on_busy(self.runner.is_busy)
+        yield
 
     def save(self, path: str | Path) -> Path:
         """Save the prediction: ``.json`` (with its uncertainty, when it has one) or ``.npy``.
@@ -646,12 +684,15 @@ class CorrectionWidget(ReflaoWidget):
             self.progress.native.setFormat(f"%v frames (about {expected})")
 
     def _corrected(self, result: tuple[Any, FocusTruth | None, Any, str, dict[str, Any]]
-                   ) -> None:
+                   ) -> Iterator[None]:
+        """Show a correction's outcome, a few layers per event-loop turn (the runner's steps)."""
         res, metrics, frames, note, views = result
         self.correction_result = res
         if views["stack_after"] is not None:  # the cameras with the correction on
             show_stack(self.viewer, views["stack_after"])
+            yield
         self._show_two_photon(views["two_photon_before"], views["two_photon_after"])
+        yield
         self.bars.show_coefficients({"excitation correction": self.rig.exc_rad},
                                     title="excitation correction displayed")
         self._set_frames(*frames)

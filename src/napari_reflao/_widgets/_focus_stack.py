@@ -13,6 +13,8 @@ from napari_reflao._widgets._base import ReflaoWidget
 from napari_reflao._widgets._common import gui_slot, place, show_image, status_label
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     import napari
 
 __all__ = ["FocusStackWidget", "plane_names"]
@@ -32,15 +34,18 @@ def plane_names(n_planes: int) -> list[str]:
 
 def show_stack(viewer: napari.viewer.Viewer | None, stack: np.ndarray) -> list[Any]:
     """Put a ``(P, M, M)`` stack into one image layer per plane, side by side, in place."""
+    return list(show_stack_steps(viewer, stack))
+
+
+def show_stack_steps(viewer: napari.viewer.Viewer | None, stack: np.ndarray) -> Iterator[Any]:
+    """:func:`show_stack` a plane at a time: yields each plane's layer once it is shown."""
     m = stack.shape[-1]
     # gamma 0.5 on display only: the defocused planes are ~10x dimmer than the in-focus peak
-    return [
-        show_image(
+    for k, (name, plane) in enumerate(zip(plane_names(len(stack)), stack, strict=True)):
+        yield show_image(
             viewer, name, plane, colormap="gray", contrast_limits=(0, 255), gamma=0.5,
             translate=place("stack", 0, k * (m + _GAP_PX)),
         )
-        for k, (name, plane) in enumerate(zip(plane_names(len(stack)), stack, strict=True))
-    ]
 
 
 def saturation_note(stack: np.ndarray) -> str:

@@ -11,6 +11,10 @@ napari :class:`~napari.qt.threading.GeneratorWorker`. ``body`` is either
   may stop (used to wrap blocking library calls through a callback).
 
 The outcome comes back through ``on_done(result)``, ``on_cancelled()`` or ``on_error(exc)``
+(``on_done`` may be a generator function: each of its steps runs in an event-loop turn of its
+own, so that showing a result of many layers -- each new napari layer costs the GUI thread
+0.1-0.5 s, the first one more -- never holds the event loop for the whole of it; the task
+counts as busy until the last step)
 (default: a napari error notification ``"<name> failed: <cause>"``). An expected error (bad
 input, a device or file problem: :func:`is_expected`) is one line, on the terminal too; any
 other exception is a bug, logged with its traceback and a request to report it. The worker
@@ -33,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 from napari.qt.threading import GeneratorWorker, create_worker
 from napari.utils.notifications import show_error
-from qtpy.QtCore import QObject, Signal  # type: ignore[attr-defined]
+from qtpy.QtCore import QObject, QTimer, Signal  # type: ignore[attr-defined]
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator
@@ -203,6 +207,11 @@ class TaskRunner(QObject):  # type: ignore[misc]
         self._task: Task | None = None
         self._worker: _TaskWorker | None = None
         self._handlers: dict[str, Any] = {}
+        self._steps: tuple[str, Generator[Any, None, None]] | None = None
+        self._step_timer = QTimer(self)  # a child: it dies with the runner, steps and all
+        self._step_timer.setSingleShot(True)
+        self._step_timer.setInterval(0)
+        self._step_timer.timeout.connect(self._next_step)
         if busy_changed is not None:
             self.busy.connect(busy_changed)
         # a free function holding no reference to the widget: runs while it is destroyed
@@ -261,8 +270,9 @@ class TaskRunner(QObject):  # type: ignore[misc]
 
     def _on_returned(self, outcome: _Outcome) -> None:
         task, handlers = self._task, self._handlers
-        self._task, self._worker, self._handlers = None, None, {}
+        self._worker = None
         name = task.name if task is not None else "task"
+        steps: Any = None
         try:
             if outcome.error is not None:
                 if handlers.get("error") is not None:
@@ -273,13 +283,42 @@ class TaskRunner(QObject):  # type: ignore[misc]
                 if handlers.get("cancelled") is not None:
                     handlers["cancelled"]()
             elif handlers.get("done") is not None:
-                handlers["done"](outcome.result)
+                steps = handlers["done"](outcome.result)
         except Exception as e:  # a GUI update failed: say so rather than lose it
-            logger.exception("updating the widget after %s failed", name)
-            show_error(f"{name}: updating the display failed: {describe_error(e)}")
-        finally:
+            self._update_failed(name, e)
+        if inspect.isgenerator(steps):  # the rest in event-loop turns of their own
+            self._steps = (name, steps)
+            self._step_timer.start()
+        else:
+            self._finish()
+
+    def _next_step(self) -> None:
+        if self._steps is None:  # pragma: no cover - finished meanwhile
+            return
+        name, steps = self._steps
+        try:
+            next(steps)
+        except StopIteration:
+            self._finish()
+            return
+        except Exception as e:
+            self._update_failed(name, e)
+            self._finish()
+            return
+        self._step_timer.start()
+
+    @staticmethod
+    def _update_failed(name: str, e: BaseException) -> None:
+        logger.exception("updating the widget after %s failed", name, exc_info=e)
+        show_error(f"{name}: updating the display failed: {describe_error(e)}")
+
+    def _finish(self) -> None:
+        handlers = self._handlers
+        self._task, self._handlers, self._steps = None, {}, None
+        try:
             if handlers.get("finally") is not None:
                 handlers["finally"]()
+        finally:
             self.busy.emit(False)
 
 
