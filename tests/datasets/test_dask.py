@@ -259,3 +259,13 @@ def test_a_worker_with_other_versions_is_refused():
                        r"0\.0-other .* install the same versions"):
         dask_module._render_task("x", None, 0, np.zeros((1, 2, J), np.float32), (3, 32, 32),
                                  ("0.0-other", np.__version__))
+
+
+@pytest.mark.parametrize(
+    ("given", "form"),
+    [("local", ("local", None)), ("local:3", ("local", 3)), (" local:1 ", ("local", 1)),
+     ("tcp://10.0.0.5:8786", ("address", "tcp://10.0.0.5:8786")),
+     ("tls://head:8786", ("address", "tls://head:8786"))],
+)
+def test_the_scheduler_forms(given, form):
+    assert dask_module.parse_scheduler(given) == form

@@ -133,7 +133,7 @@ def dask_client(scheduler: Any) -> Iterator[Any]:
     except (OSError, TimeoutError) as exc:
         raise ValueError(
             f"cannot reach the Dask scheduler at {value} ({type(exc).__name__}: {exc}); start "
-            "one with `dask scheduler` (docs/datasets.md, Several machines)"
+            "one with `dask scheduler` (docs/datasets.md, 'Several processes or machines')"
         ) from None
     try:
         yield client

@@ -149,7 +149,7 @@ def generate_dataset(
         The workers render, this process writes every chunk, in order: the store is
         byte-identical to one rendered here, a worker that dies costs only the chunk it was
         rendering (Dask runs it again elsewhere), and the workers never open the store (no
-        shared file system needed). See docs/datasets.md, "Several machines".
+        shared file system needed). See docs/datasets.md, "Several processes or machines".
     progress
         Called as ``progress(n_done, n_total)`` at the start and after every chunk (samples).
 
