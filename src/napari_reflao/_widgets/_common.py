@@ -148,10 +148,29 @@ def show_image(
             return layer
         viewer.layers.remove(layer)
     keeper = keeper_for(viewer)
+    selection = viewer.layers.selection
+    chosen, active = set(selection), selection.active
     with keeper.ours():  # napari fits the view to the first layer of an empty viewer itself
         layer = viewer.add_image(data, name=name, **kwargs)
+    layer.metadata[PLUGIN_LAYER] = True
+    users = [i for i, other in enumerate(viewer.layers) if not is_plugin_layer(other)]
+    if users:  # below the user's own layers, which stay on top as they were
+        viewer.layers.move(viewer.layers.index(layer), min(users))
+        if any(not is_plugin_layer(x) for x in chosen):  # the user's selection stays
+            selection.clear()
+            selection.update(chosen)
+            selection.active = active
     keeper.reveal(layer)  # a layer out of sight: fit the view to every layer
     return layer
+
+
+PLUGIN_LAYER = "napari_reflao.layer"
+"""The metadata key that marks a layer napari-reflao made (:func:`show_image`)."""
+
+
+def is_plugin_layer(layer: Any) -> bool:
+    """Whether napari-reflao made ``layer`` (its results); every other layer is the user's."""
+    return bool(getattr(layer, "metadata", {}).get(PLUGIN_LAYER))
 
 
 def phase_image(coefficients: Any, size: int = 128) -> np.ndarray:
