@@ -109,3 +109,26 @@ def test_a_profile_no_better_than_the_start_is_never_written(tmp_path, capsys):
     assert code == 2 and not (tmp_path / "never.rig.json").exists()
     err = capsys.readouterr().err
     assert "No profile was written" in err or "nothing was written" in err
+
+
+def test_simulate_with_a_rig_records_it_and_resumes_on_it(tmp_path, capsys):
+    from napari_reflao.datasets import open_store
+    from napari_reflao.optics import draw_rig
+
+    rig = draw_rig(2611)
+    path = rig.save(tmp_path / "lab.rig.json")
+    out = tmp_path / "d.zarr"
+    args = ["simulate", "--kind", "independent", "--modes", "6", "--pupil-size", "32",
+            "--camera-size", "32", "--chunk-size", "4", "--out", str(out), "--rig", str(path)]
+    assert main([*args, "-n", "4", "--json"]) == 0
+    capsys.readouterr()
+    imp = open_store(out).attrs["optics"]["imperfections"]
+    assert imp["beam_waist"] == rig.imperfections.beam_waist
+    assert imp["exc_slm_offset_mm"] == rig.imperfections.exc_slm_offset_mm
+    assert open_store(out).attrs["optics"]["params"]["camera_shifts_px"] == [
+        list(p) for p in rig.params.camera_shifts_px]
+    assert main([*args, "-n", "8", "--resume", "--json"]) == 0  # rebuilt exactly from the store
+    assert json.loads(capsys.readouterr().out)["n_completed"] == 8
+    assert main(["simulate", "--kind", "independent", "-n", "4", "--out", str(tmp_path / "x"),
+                 "--rig", str(path), "--ideal"]) == 2
+    assert "--ideal and --rig" in capsys.readouterr().err

@@ -367,7 +367,7 @@ def torch_device(text: str | None, option: str = "--device") -> Any:
 
 # ----------------------------------------------------------------------------- the simulator
 def add_simulator_options(p: Any, when: str, camera_default: str = "192") -> None:
-    """Add ``--pupil-size --camera-size --ideal --noiseless``, what :func:`simulator_parts` reads.
+    """Add ``--pupil-size --camera-size --ideal --noiseless --rig`` (see :func:`simulator_parts`).
 
     Parameters
     ----------
@@ -386,6 +386,10 @@ def add_simulator_options(p: Any, when: str, camera_default: str = "192") -> Non
                    help=f"{when}no imperfections (default: a real rig's, typical)")
     p.add_argument("--noiseless", action="store_true",
                    help=f"{when}no camera noise (default: photon and read noise)")
+    p.add_argument("--rig", default=None, metavar="PROFILE",
+                   help=f"{when}simulate this rig (a profile from `reflao calibrate rig`: its "
+                        "optics, imperfections, camera planes and noise) instead of the "
+                        "typical one")
 
 
 def add_layer_options(p: Any, scale_help: str, reflector: str) -> None:
@@ -411,7 +415,7 @@ def add_layer_options(p: Any, scale_help: str, reflector: str) -> None:
 
 
 def simulator_parts(args: argparse.Namespace) -> dict[str, Any]:
-    """The forward model's parts from ``--pupil-size --camera-size --ideal --noiseless``.
+    """The forward model's parts from ``--pupil-size --camera-size --ideal --noiseless --rig``.
 
     Parameters
     ----------
@@ -424,10 +428,22 @@ def simulator_parts(args: argparse.Namespace) -> dict[str, Any]:
         ``params`` (:class:`~napari_reflao.optics.OpticalParams`), ``imperfections`` (none or
         typical) and ``camera`` (with or without noise), as keywords of the simulators.
     """
-    from napari_reflao.optics import CameraModel, Imperfections, OpticalParams
+    from dataclasses import replace
+
+    from napari_reflao.optics import CameraModel, Imperfections, OpticalParams, RigProfile
 
     sizes = {k: v for k, v in (("pupil_size_px", args.pupil_size),
                                ("camera_size_px", args.camera_size)) if v is not None}
+    rig = getattr(args, "rig", None)
+    if rig is not None:
+        if args.ideal:
+            raise ValueError("--ideal and --rig both say what the simulated rig is: give one")
+        profile = RigProfile.load(rig)
+        return {
+            "params": profile.params.with_(**sizes),
+            "imperfections": profile.imperfections,
+            "camera": replace(profile.camera, noise=False) if args.noiseless else profile.camera,
+        }
     return {
         "params": OpticalParams(**sizes),
         "imperfections": Imperfections.none() if args.ideal else Imperfections.typical(),

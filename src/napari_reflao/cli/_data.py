@@ -129,7 +129,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     acquisition = None
     if args.backend == "devices":
         direct_only = given_options(args, "--pupil-size", "--camera-size", "--ideal",
-                                    "--noiseless")
+                                    "--noiseless", "--rig")
         if direct_only:
             raise ValueError(f"{', '.join(direct_only)}: direct backend only; the config "
                              "defines the devices' optics")
@@ -180,7 +180,7 @@ def _repair_only(args: argparse.Namespace) -> int:
     from napari_reflao.datasets import repair_store
 
     not_here = given_options(args, "--pupil-size", "--camera-size", "--ideal", "--noiseless",
-                             "--chunk-size", "--strength", "--spectra", "--near-zero")
+                             "--rig", "--chunk-size", "--strength", "--spectra", "--near-zero")
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: a repair reads the optics and the layout from "
                          "the store; give --kind and -n to repair and then continue a store")

@@ -157,7 +157,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             data.check_sampling(args.val_size + args.epochs * steps * args.batch_size * world)
     else:
         given = given_options(args, "--modes", "--scale", "--pupil-size", "--camera-size",
-                              "--ideal", "--noiseless", "--strength", "--spectra", "--near-zero")
+                              "--ideal", "--noiseless", "--rig", "--strength", "--spectra",
+                              "--near-zero")
         if given:
             raise ValueError(
                 f"{', '.join(given)}: only with --on-the-fly (the store fixes the optics)"
