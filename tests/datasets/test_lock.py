@@ -150,7 +150,9 @@ _RACER = textwrap.dedent("""
             out = "locked: " + str(e)
         except ValueError as e:
             out = "refused: " + str(e)
-        (root / f"result-{r}-{me}").write_text(out)
+        tmp = root / f".result-{r}-{me}"
+        tmp.write_text(out)
+        tmp.rename(root / f"result-{r}-{me}")  # whole when it appears
 """)
 
 
