@@ -168,3 +168,14 @@ def test_a_rig_without_the_new_fields_describes_itself_as_before():
     rig = dataclasses.replace(Imperfections.typical(), beam_waist=1.1, det_static_rad=(0, 0.2))
     d2 = ForwardModel(SMALL, rig, n_modes=J).describe()["imperfections"]
     assert d2["beam_waist"] == 1.1 and d2["det_static_rad"] == (0.0, 0.2)
+
+
+@pytest.mark.parametrize("waist", [0.8, 1.5])
+def test_a_flat_wavefront_is_diffraction_limited_for_the_rigs_own_beam(waist):
+    from napari_reflao.optics import excitation_strehl, two_photon_signal
+
+    model = ForwardModel(SMALL, Imperfections(beam_waist=waist), n_modes=J)
+    assert float(two_photon_signal(model, np.zeros(J))) == pytest.approx(1.0, abs=1e-9)
+    assert float(excitation_strehl(model, np.zeros(J))) == pytest.approx(1.0, abs=1e-9)
+    # and an aberration still lowers it
+    assert float(two_photon_signal(model, mode(5, 0.5))) < 0.9

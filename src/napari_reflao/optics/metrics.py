@@ -155,17 +155,34 @@ def excitation_strehl(
     -------
     ndarray, shape ([B,])
         Intensity at the nominal focus (the optical axis) relative to the diffraction-limited
-        peak. Tip and tilt lower it (they move the focus away from the axis).
+        peak of the same beam. Tip and tilt lower it (they move the focus away from the axis).
     """
     e = _numpy(model.to_numpy(model.excitation_on_axis(exc_rad, sample)))
     e = np.atleast_1d(e)
-    return _unbatch(e.real**2 + e.imag**2, exc_rad)
+    return _unbatch((e.real**2 + e.imag**2) / _ideal_peak(model.params,
+                                                            model.imperfections.beam_waist),
+                    exc_rad)
 
 
 @lru_cache(maxsize=8)
-def _ideal_two_photon_sum(params: OpticalParams) -> float:
-    """``sum I_0^2`` over the full-period focal grid of the diffraction-limited focus."""
-    ideal = ForwardModel(params, Imperfections.none(), n_modes=1)
+def _ideal_peak(params: OpticalParams, beam_waist: float | None) -> float:
+    """``|E_0(0)|^2`` of the diffraction-limited focus of the beam (1 for a flat top)."""
+    if beam_waist is None:
+        return 1.0
+    ideal = ForwardModel(params, Imperfections(beam_waist=beam_waist), n_modes=1)
+    e = complex(np.asarray(ideal.to_numpy(ideal.excitation_on_axis(np.zeros(1))))[0])
+    return abs(e) ** 2
+
+
+@lru_cache(maxsize=8)
+def _ideal_two_photon_sum(params: OpticalParams, beam_waist: float | None = None) -> float:
+    """``sum I_0^2`` over the full-period focal grid of the diffraction-limited focus.
+
+    The diffraction limit of the rig's beam: a flat wavefront over the pupil with the beam's
+    amplitude (a Gaussian beam's focus is wider and dimmer than a flat top's, whatever the SLM
+    shows).
+    """
+    ideal = ForwardModel(params, Imperfections(beam_waist=beam_waist), n_modes=1)
     i0 = np.abs(_field(ideal, None, None, None)[0]) ** 2
     return float(np.sum(i0**2))
 
@@ -176,7 +193,8 @@ def two_photon_signal(
     """Two-photon signal of a thin uniform fluorescent plane, relative to diffraction limited.
 
     ``T = int I^2 dA / int I_0^2 dA`` over the reflector plane, ``I_0`` the diffraction-limited
-    focus. The integral runs over one period of the focal field on the model's full-period
+    focus of the same beam (a flat wavefront; a Gaussian beam's, ``beam_waist``, when the rig
+    has one). The integral runs over one period of the focal field on the model's full-period
     grid (pitch 1/4 ``lambda / NA``). That pitch meets the sampling rule for ``I^2``: on the
     discrete pupil grid ``I^2`` contains spatial frequencies strictly below ``4 NA / lambda``,
     so the sum over one period at pitch ``<= 1/4`` equals the integral exactly (no aliasing onto
@@ -191,7 +209,8 @@ def two_photon_signal(
         ``T``; ``1`` for the diffraction-limited focus, ``< 1`` when aberrated.
     """
     i = np.abs(_field(model, exc_rad, sample, None)) ** 2
-    t = np.sum(i**2, axis=(-2, -1)) / _ideal_two_photon_sum(model.params)
+    t = np.sum(i**2, axis=(-2, -1)) / _ideal_two_photon_sum(model.params,
+                                                            model.imperfections.beam_waist)
     return _unbatch(t, exc_rad)
 
 
