@@ -305,14 +305,14 @@ def test_the_widget_is_narrow(viewer, aberrated, tiny_models, qtbot, wait_idle, 
     w = CorrectionWidget(viewer, mmcore=aberrated)
     dock = viewer.window.add_dock_widget(w)
     viewer.window._qt_window.show()
-    assert w.minimumSizeHint().width() <= 380
+    assert w.minimumSizeHint().width() <= 340  # docs/gui.md: 330 px measured
     w.params.model.value = str(tiny_models["network2"])
     w.predict()
     wait_idle(w)
     w.status.setText(w.status.text() + " " + "x" * 300)  # long lines wrap
     qtbot.wait(50)
     assert not errors
-    assert w.minimumSizeHint().width() <= 380
+    assert w.minimumSizeHint().width() <= 340  # docs/gui.md: 330 px measured
     assert dock.minimumSizeHint().width() <= 400
 
 
@@ -367,3 +367,39 @@ def test_the_uncertainty_gate_field_sets_the_corrector_and_zero_turns_it_off(
     w.params.uncertainty_threshold.value = 0.0
     w._corrector_for(w.params.values())
     assert corr.uncertainty_threshold is None  # 0: off, as --uncertainty-threshold 0
+
+
+def test_a_prediction_far_beyond_the_training_data_is_warned_about(viewer, core, tiny_models,
+                                                                   qtbot, wait_idle, errors,
+                                                                   monkeypatch):
+    """Guide-star mode once predicted 23 rad RMS without a word (issue 27): network2 was
+    trained on the recipe at scale 0.25, 1.50 rad RMS per path."""
+    from napari_reflao._widgets._correction import plausibility_note, trained_rms
+    from napari_reflao.correction import Corrector, Estimate
+    from napari_reflao.network import load_model, resolve_model_path
+
+    _, spec = load_model(resolve_model_path("network2"))
+    top, what = trained_rms(spec)
+    assert abs(top - 1.495) < 0.01 and "scale 0.25" in what
+    calm, wild = np.zeros(28), np.zeros(28)
+    calm[4], wild[4] = 1.0, 23.0
+    assert plausibility_note(Estimate(calm, calm), spec) == ""
+    assert "23 rad" in plausibility_note(Estimate(calm, wild), spec)  # either path counts
+    _, ranged = load_model(resolve_model_path("network2-range"))
+    assert trained_rms(ranged)[0] == 2.5  # the upper bound of its draw of strengths
+
+    data, kwargs, _ = aberrated_focus_stack()[0]
+    layer = viewer.add_image(data, **kwargs)
+    w = CorrectionWidget(viewer, mmcore=core)
+    w.params.model.value = str(tiny_models["network2"])
+    w.source.value = layer
+    w.predict_button.clicked.emit(True)
+    wait_idle(w)
+    assert "Warning" not in w.status.text() or "trained on" not in w.status.text()
+    monkeypatch.setattr(Corrector, "estimate", lambda self, stack: Estimate(wild, calm))
+    w.predict_button.clicked.emit(True)
+    wait_idle(w)
+    assert not errors
+    text = w.status.text()
+    assert "<b>Warning</b>" in text and "23 rad" in text and "trained on" in text, text
+    assert "before <b>Apply</b>" in text

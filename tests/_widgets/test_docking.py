@@ -117,3 +117,39 @@ def test_new_layers_are_in_view_without_a_reset(make_viewer, core, plugin, qtbot
     qtbot.wait(50)
     assert camera.zoom == zoom and tuple(camera.center) == centre
     assert not errors
+
+
+DOCK_MIN_WIDTH_PX = 340
+"""docs/gui.md: the dock of the seven narrows to the widest widget's minimum, 330 px measured
+(Correction's, under the test's Xvfb at 1600 x 1000)."""
+DOCK_OPEN_WIDTH_PX = 500
+"""docs/gui.md: the seven open at 488 px measured, the width of their whole tab labels."""
+
+
+def test_the_dock_opens_as_wide_as_its_tabs_and_narrows_to_its_widest_widget(
+        make_viewer, core, plugin, qtbot):
+    from qtpy.QtCore import Qt
+
+    viewer = make_viewer(show=True)
+    window = viewer.window._qt_window
+    window.resize(1560, 960)
+    for name in MENU:
+        open_widget(viewer, name, "menu")
+        qtbot.wait(10)
+    qtbot.wait(100)
+    docks = our_docks(window)
+    widest = max(d.widget().minimumSizeHint().width() for d in docks)
+    dock = next(d for d in docks if not d.visibleRegion().isEmpty())  # the current tab
+    bar = next(b for b in window.findChildren(QTabBar)
+               if b.isVisible() and {b.tabText(i) for i in range(b.count())} & set(MENU))
+    opened = dock.width()
+    window.resizeDocks([dock], [1], Qt.Orientation.Horizontal)  # the user narrows it
+    qtbot.wait(50)
+    print(f"widest widget {widest} px, tab labels {bar.sizeHint().width()} px, opened at "
+          f"{opened} px, narrowed to {dock.width()} px")
+    # opened as wide as the seven whole tab labels (the canvas has room) ...
+    assert bar.sizeHint().width() <= opened <= DOCK_OPEN_WIDTH_PX
+    # ... and narrowed down to the widest widget's minimum, the tab bar then scrolls
+    assert widest <= dock.width() <= DOCK_MIN_WIDTH_PX
+    for d in docks:  # every widget fits the narrowed dock: nothing is cut
+        assert d.widget().minimumSizeHint().width() <= dock.width()

@@ -82,6 +82,58 @@ _FOCUS_ZOOM = 4  # shown 128 px wide
 _LAYER_GAP_PX = 8
 
 
+FAR_BEYOND_TRAINING = 2.0
+"""A prediction whose RMS (either path) exceeds this many times the strongest aberration the
+network was trained on gets a warning: the network has never seen such a stack, and its
+reading of one is not to be trusted (the gate refuses only what the SLM cannot show)."""
+
+
+def trained_rms(spec: Any) -> tuple[float, str] | None:
+    """The strongest RMS aberration per path (rad) a model was trained on, and what it was.
+
+    From the model's recorded optics (``spec.optical_params``): its draw of strengths
+    (``draw``: the upper bound of the range) or the paper's recipe at its ``scale``
+    (``napari_reflao.datasets.recipe_rms``). ``None`` when the model records neither.
+    """
+    from napari_reflao.datasets import Draw
+
+    optics = getattr(spec, "optical_params", None) or {}
+    n_modes = int(getattr(spec, "n_modes", 0) or 0)
+    if "scale" not in optics or n_modes < 2:
+        return None
+    try:
+        draw = Draw.from_plain(optics.get("draw"))
+        scale = float(optics["scale"])
+        top = float(draw.max_rms_rad(n_modes, scale))
+    except (TypeError, ValueError):
+        return None
+    what = (f"the paper's recipe at scale {scale:g}" if draw.is_recipe
+            else f"strengths up to {top:.3g} rad RMS")
+    return top, what
+
+
+def plausibility_note(estimate: Any, spec: Any, name: str = "the network") -> str:
+    """``" <b>Warning</b>: …"`` when a prediction lies far beyond the model's training data.
+
+    Far beyond: an RMS (excitation or detection) above :data:`FAR_BEYOND_TRAINING` times
+    :func:`trained_rms`; ``""`` otherwise, or when the model records no training strength.
+    """
+    trained = trained_rms(spec)
+    if trained is None:
+        return ""
+    top, what = trained
+    worst = [(path, float(rms_wavefront(c))) for path, c in
+             (("excitation", estimate.exc_rad), ("detection", estimate.det_rad))
+             if c is not None]
+    path, rms = max(worst, key=lambda x: x[1])
+    if rms <= FAR_BEYOND_TRAINING * top:
+        return ""
+    return (f" <b>Warning</b>: the predicted {path} RMS, {rms:.3g} rad, is {rms / top:.0f}x "
+            f"the strongest aberration {name} was trained on ({top:.3g} rad RMS, {what}): "
+            "this stack is unlike its training data and the prediction is not to be trusted; "
+            "check the stack (exposure, focus, sample) before <b>Apply</b>.")
+
+
 def is_focus_stack(layer: Any) -> bool:
     """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
     shape: tuple[int, ...] = getattr(getattr(layer, "data", None), "shape", ())
@@ -199,6 +251,7 @@ class CorrectionWidget(ReflaoWidget):
         self.after: FocusTruth | None = None
         self._cache: dict[bool, tuple[Corrector, Any]] = {}  # still? -> (Corrector, its key)
         self._mismatch = ""  # the model was trained for the other mode (a warning)
+        self._spec: tuple[Any, str] = (None, "")  # the last model's spec and name
         self._truth: BenchTruth | None = None
         # what a stack from a layer went through, as far as anyone knows: a flat SLM
         self._still = SimpleNamespace(exc_rad=np.zeros(1), det_rad=np.zeros(1))
@@ -328,6 +381,7 @@ class CorrectionWidget(ReflaoWidget):
                               f"is {MODE_NAMES[mode]}")
         else:
             self._mismatch = ""
+        self._spec = (getattr(cached, "spec", None), path.name)
         # the gate is the corrector's setting, not its state: changed in place, undo kept
         cached.uncertainty_threshold = form["uncertainty_threshold"]
         # a stack from a layer came from an SLM state and axial position nobody recorded: the
@@ -425,6 +479,7 @@ class CorrectionWidget(ReflaoWidget):
             + (". <b>Apply</b> displays the correction." if self.rig.microscope is not None
                else ". Load a config (Microscope widget) to apply it.")
             + (f" <b>Warning</b>: {self._mismatch}." if self._mismatch else "")
+            + plausibility_note(estimate, self._spec[0], self._spec[1] or "the network")
         )
 
     def show_estimate(self, estimate: Any, beside: Any = None, title: str = "") -> None:

@@ -97,6 +97,11 @@ class ModelChooser(ComboBox):  # type: ignore[misc]
         super().__init__(choices=self._choices, label="Model", gui_only=True,
                          tooltip="a shipped model (the mode it was trained for in brackets), "
                                  "or a model folder: Other folder… opens a folder dialog")
+        from qtpy.QtWidgets import QComboBox
+
+        box = self.native  # as narrow as the other fields: the dock is narrow
+        box.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+        box.setMinimumContentsLength(14)
         self._follow()
         field.changed.connect(lambda *_: self._follow())
         self.changed.connect(self._picked)
