@@ -148,7 +148,7 @@ def test_every_subcommand_lists_its_help_line_and_describes_itself(
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     listed = {a.dest: a.help for a in sub._choices_actions}
     assert list(listed) == ["sensing", "stack", "simulate", "check", "train", "evaluate",
-                            "train-uncertainty", "demo", "correct", "calibrate", "config"]
+                            "train-uncertainty", "demo", "correct", "calibrate", "rig", "config"]
     for name, command in sub.choices.items():
         assert listed[name] and not listed[name].endswith("."), name
         assert len(command.description or "") > 80, name

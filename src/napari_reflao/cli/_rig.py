@@ -140,7 +140,13 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_rig(args: argparse.Namespace) -> int:
-    """Print a rig profile, or write the simulator's typical one to start from."""
+    """Print a rig profile, or write the simulator's typical one to start from.
+
+    show FILE: every parameter of a rig profile (`reflao calibrate rig` writes one) with its
+    fitted sigma and unit, and what its calibration measured; --json the whole file. typical
+    --out FILE: the simulator's rig (what the shipped networks assume), to start a calibration
+    from (--start) or to edit by hand.
+    """
     import json
 
     from napari_reflao.optics import RigProfile
