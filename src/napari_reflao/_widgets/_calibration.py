@@ -1,8 +1,13 @@
-"""Calibration: SLM-half centring and the excitation<->detection correspondence matrix."""
+"""Calibration: SLM-half centring, the correspondence matrix, the rig profile.
+
+The rig profile is the simulator fitted to this rig from stacks of known SLM patterns.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import html
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
@@ -11,7 +16,7 @@ from magicgui.widgets import FloatSpinBox, Label
 
 from napari_reflao._forms import Param, calibration_params, centring_params
 from napari_reflao._widgets._base import ReflaoWidget
-from napari_reflao._widgets._common import gui_slot, status_label
+from napari_reflao._widgets._common import gui_slot, status_label, table, wrap_path
 from napari_reflao._widgets._form import busy_progress, button, progress_bar, set_progress
 from napari_reflao._widgets._plots import HeatmapCanvas
 
@@ -25,6 +30,8 @@ __all__ = ["CalibrationWidget"]
 MATRIX_FILE = Param("file", Path, "", label="Matrix file",
                     widget={"mode": "w", "filter": "JSON (*.json)"},
                     help="the correspondence matrix as JSON (save_matrix / load_matrix)")
+RIG_COLUMNS = ["parameter", "start", "fitted", "± sigma", "unit"]
+"""The rig profile table's columns; a parameter the fit could not identify is marked."""
 HALVES = {"exc": "excitation (left)", "det": "detection (right)"}
 _CENTRE = {"exc": ("ExcCentreX_px", "ExcCentreY_px"), "det": ("DetCentreX_px", "DetCentreY_px")}
 
@@ -74,7 +81,21 @@ class CalibrationWidget(ReflaoWidget):
         self.matrix_status.setMinimumHeight(2 * self.matrix_status.fontMetrics().lineSpacing() + 4)
         self.progress = progress_bar("%p%")
         self.add(self.heatmap, stretch=1)
-        self.add(self.matrix_status, self.progress)
+        self.add(self.matrix_status)
+
+        # ---- rig profile (issue 26)
+        self.rig_button = button(
+            "Calibrate rig", self.calibrate_rig,
+            "on a clean mirror at the focus: display known SLM patterns (a stack each), fit "
+            "the rig profile to them, check it on held-out patterns; written beside the "
+            "config only if it explains them better than the profile it started from")
+        self.rig_table = table(RIG_COLUMNS, None, stretch=0)
+        self.rig_table.setMinimumHeight(120)
+        self.rig_status = status_label()
+        self.add(Label(value="<b>Rig profile</b>"), self.rig_button, self.rig_table,
+                 self.rig_status, self.progress)
+        self.rig_result: Any = None
+        self.rig_written: Path | None = None
 
         self.centring: Any = None
         self.matrix: np.ndarray | None = self.rig.correspondence
@@ -106,7 +127,8 @@ class CalibrationWidget(ReflaoWidget):
 
     def _on_busy(self, busy: bool) -> None:
         ok = self.rig.microscope is not None
-        for w in (self.centre_button, self.measure_button, self.centre_x, self.centre_y):
+        for w in (self.centre_button, self.measure_button, self.rig_button, self.centre_x,
+                  self.centre_y):
             w.enabled = ok and not busy
             w.tooltip = None if ok else "load a config in the Microscope widget first"
         self.cancel_button.enabled = busy
@@ -263,6 +285,100 @@ class CalibrationWidget(ReflaoWidget):
         from napari_reflao.correction import load_matrix
 
         self.set_matrix(load_matrix(path), f"from {Path(path).name}")
+
+
+    # ------------------------------------------------------------------ rig profile
+    def profile_path(self) -> Path:
+        """Where the rig profile of the loaded config is written (and read as the start).
+
+        ``napari_reflao.cli._rig.default_profile_path``: beside a user's config, or
+        ``out/calibration/<stem>.rig.json`` for a shipped one -- where ``reflao calibrate rig``
+        writes and ``reflao correct`` looks.
+        """
+        from napari_reflao.cli._rig import default_profile_path
+
+        return default_profile_path(self.rig.config_path)
+
+    def calibrate_rig(self, **options: Any) -> None:
+        """Fit the rig profile on a mirror (``napari_reflao.correction.calibrate_rig``; worker).
+
+        Starts from the config's profile where one was written, else the simulator's typical
+        rig. ``options`` go to ``calibrate_rig`` (``modes``, ``n_heldout``, ``fit``,
+        ``n_modes`` ...: a shorter calibration). One step: a cancel or a failure shows again
+        what the SLM showed before. The profile is written only when it explains the held-out
+        patterns better than the start (``result.improved``).
+        """
+        from napari_reflao.correction import calibrate_rig, calibration_patterns
+        from napari_reflao.optics import RigProfile
+
+        rig, target = self.rig, self.profile_path()
+        n_heldout = int(options.get("n_heldout", 6))
+        j = int(np.asarray(rig.exc_rad).size) if rig.microscope is not None else 28
+        kw = {"modes": options["modes"]} if "modes" in options else {}
+        total = calibration_patterns(j, **kw)[0].shape[0] + n_heldout
+
+        def body(task: Task) -> Any:
+            if target.is_file():
+                start, origin = RigProfile.load(target), f"the profile in {target.name}"
+            else:
+                start, origin = RigProfile.typical(), "the typical rig"
+
+            def progress(line: str) -> None:
+                task.check()  # a cancel stops at the next pattern or fit step
+                task.report(line)
+
+            task.report(f"starting from {origin}")
+            with rig.step("Calibrate the rig") as scope:
+                out = calibrate_rig(scope, start, progress=progress, **options)
+            written = None
+            if out.improved:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                written = out.profile.save(target)
+            return out, origin, written
+
+        if self.run_task("Rig calibration", body, status=self.rig_status,
+                         working=f"calibrating the rig: {total} patterns, a stack each …",
+                         bar=self.progress, slm_step=True, on_progress=self._rig_progress,
+                         on_done=self._rig_calibrated):
+            set_progress(self.progress, 0, total)
+            self.rig_table.setRowCount(0)
+
+    def _rig_progress(self, line: str) -> None:
+        found = re.match(r"pattern (\d+)/(\d+)", line)
+        if found:
+            set_progress(self.progress, int(found[1]), int(found[2]))
+        self.rig_status.setText(f"calibrating the rig: {html.escape(line)} …")
+
+    def _rig_calibrated(self, result: tuple[Any, str, Path | None]) -> None:
+        from qtpy.QtWidgets import QTableWidgetItem
+
+        out, origin, written = result
+        self.rig_result, self.rig_written = out, written
+        rows = out.table()
+        self.rig_table.setRowCount(len(rows))
+        for i, r in enumerate(rows):
+            name = r["name"] + ("" if r["identified"] else " (not identified)")
+            for k, text in enumerate((name, f"{r['start']:.4g}", f"{r['value']:.4g}",
+                                      f"{r['sigma']:.2g}", r["unit"])):
+                item = QTableWidgetItem(text)
+                if not r["identified"]:
+                    item.setToolTip("not identified by these patterns: kept near the start")
+                self.rig_table.setItem(i, k, item)
+        unidentified = [r["name"] for r in rows if not r["identified"]]
+        fit = (f"{out.frames} stacks ({out.rig_time_s:.1f} s on the rig), fitted in "
+               f"{out.elapsed_s:.0f} s from {origin}; held-out reduced chi-square "
+               f"<b>{out.heldout_reduced_chi2:.3f}</b> (the start's "
+               f"{out.start_heldout_reduced_chi2:.3f}; the noise floor is 1)"
+               + ("; not identified: " + ", ".join(unidentified) if unidentified else ""))
+        if written is not None:
+            self.rig_status.setText(f"rig profile written to {wrap_path(written)}: {fit}")
+        else:
+            self.rig_status.setText(
+                "<b>nothing was written</b>: the fitted profile explains the held-out patterns "
+                f"no better than the start ({out.heldout_reduced_chi2:.3f} vs "
+                f"{out.start_heldout_reduced_chi2:.3f}); check that the mirror is clean and in "
+                f"focus, then calibrate again. {fit}")
+        set_progress(self.progress, self.progress.max, self.progress.max)
 
 
 def _reporter(task: Task) -> Callable[[int, int], None]:
