@@ -72,28 +72,31 @@ class CalibrationWidget(ReflaoWidget):
         # ---- correspondence
         self.matrix_form = self.form([*calibration_params(), MATRIX_FILE], "correspondence")
         self.add(Label(value="<b>Correspondence matrix</b>"), self.matrix_form)
-        self.measure_button, self.cancel_button = self.buttons(
-            ("Measure", self.measure), ("Cancel", self.runner.cancel))
+        # Calibrate rig (the rig profile, below) shares the row: the dock must fit 1000 px
+        self.rig_button = button(
+            "Calibrate rig", self.calibrate_rig,
+            "the rig profile: on a clean mirror at the focus, display known SLM patterns (a "
+            "stack each), fit the rig profile to them, check it on held-out patterns; written "
+            "beside the config only if it explains them better than the profile it started "
+            "from")
+        self.measure_button, _, self.cancel_button = self.buttons(
+            ("Measure", self.measure), self.rig_button, ("Cancel", self.runner.cancel))
         self.save_button, self.load_button, _ = self.file_buttons(
             self.matrix_form, "the matrix", self.save, self.load)
-        self.heatmap = HeatmapCanvas(self)
+        self.heatmap = HeatmapCanvas(self, height_in=2.6)
         self.matrix_status = status_label()
         self.matrix_status.setMinimumHeight(2 * self.matrix_status.fontMetrics().lineSpacing() + 4)
         self.progress = progress_bar("%p%")
         self.add(self.heatmap, stretch=1)
         self.add(self.matrix_status)
 
-        # ---- rig profile (issue 26)
-        self.rig_button = button(
-            "Calibrate rig", self.calibrate_rig,
-            "on a clean mirror at the focus: display known SLM patterns (a stack each), fit "
-            "the rig profile to them, check it on held-out patterns; written beside the "
-            "config only if it explains them better than the profile it started from")
+        # ---- rig profile (issue 26): the result of Calibrate rig
         self.rig_table = table(RIG_COLUMNS, None, stretch=0)
-        self.rig_table.setMinimumHeight(120)
+        self.rig_table.verticalHeader().setDefaultSectionSize(20)  # compact
+        self.rig_table.setMinimumHeight(20 * 3 + 26)  # three rows, the rest scrolls
+        self.rig_table.setToolTip("Calibrate rig: each fitted parameter of the rig profile")
         self.rig_status = status_label()
-        self.add(Label(value="<b>Rig profile</b>"), self.rig_button, self.rig_table,
-                 self.rig_status, self.progress)
+        self.add(self.rig_table, self.rig_status, self.progress)
         self.rig_result: Any = None
         self.rig_written: Path | None = None
 

@@ -154,8 +154,8 @@ class BarCanvas(PlotCanvas):
 class HeatmapCanvas(PlotCanvas):
     """A square matrix (modes Z2..ZJ on both axes), diverging colours."""
 
-    def __init__(self, parent: QWidget | None = None) -> None:
-        super().__init__(parent, height_in=3.4)
+    def __init__(self, parent: QWidget | None = None, height_in: float = 3.4) -> None:
+        super().__init__(parent, height_in=height_in)
         self._colorbar: Any = None
         self.show_matrix(None)
 
