@@ -206,7 +206,6 @@ class CorrectionWidget(ReflaoWidget):
     """
 
     def _build(self) -> None:
-        preload()
         self.params = self.form([*correction_params(), PREDICTION_FILE], "correction")
         if self.rig.last_model:  # trained in this session: newer than the remembered one
             self.params.model.value = self.rig.last_model
@@ -266,6 +265,7 @@ class CorrectionWidget(ReflaoWidget):
                 connect_core(self, signal, self._layers_changed)
         self._mode_changed()
         self._on_busy(False)
+        preload()  # last: the form's own imports (the correction API) are done by now
 
     # ------------------------------------------------------------------ fields
     def _say(self, text: str) -> None:

@@ -68,6 +68,22 @@ def choose_folder(parent: Any, start: str) -> str:
     return str(QFileDialog.getExistingDirectory(parent, "Choose a model folder", start) or "")
 
 
+def _model_folder(value: str) -> Path:
+    """The folder of a shipped name or a path, found without importing torch (GUI thread).
+
+    ``napari_reflao.network.resolve_model_path`` does the same, but its module loads torch:
+    seconds of a frozen GUI the first time.
+    """
+    from importlib import resources
+
+    from napari_reflao.network.spec import SHIPPED_MODELS
+
+    p = Path(value)
+    if p.exists() or value not in SHIPPED_MODELS:
+        return p
+    return Path(str(resources.files("napari_reflao"))) / "models" / value
+
+
 def _label(path: str) -> str:
     p = Path(path)
     return f"{p.parent.name}/{p.name}" if p.parent.name else p.name
@@ -146,13 +162,7 @@ class ModelChooser(ComboBox):  # type: ignore[misc]
 
     def _check(self, value: str) -> None:
         """The mode the chosen model was trained for, against the form's mode."""
-        from napari_reflao.network import resolve_model_path
-
-        try:
-            preset = model_preset(resolve_model_path(value))
-        except ValueError as e:  # a shipped model not installed
-            self._said(str(e))
-            return
+        preset = model_preset(_model_folder(value))
         fits, mode = preset_mode(preset), self._mode()
         if fits is not None and fits != mode:
             self._said(f"<b>Warning</b>: {_label(value)} is a {preset} network, trained for "
