@@ -72,3 +72,15 @@ def test_a_model_set_by_a_script_shows_in_the_list(core, tiny_models, qtbot, tmp
     w.params.model.value = str(copy)  # a script, or the Training widget
     assert w.model_choice.value == str(copy)
     assert str(copy) in w.model_choice.choices
+
+
+def test_a_shipped_models_folder_shows_as_its_name(core, qtbot):
+    from importlib import resources
+    from pathlib import Path
+
+    w = CorrectionWidget(mmcore=core)
+    qtbot.addWidget(w)
+    folder = Path(str(resources.files("napari_reflao"))) / "models" / "network3"
+    w.params.model.value = str(folder)
+    assert w.model_choice.value == "network3"
+    assert str(folder) not in w.model_choice.choices  # not listed twice

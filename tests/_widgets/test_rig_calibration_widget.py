@@ -56,7 +56,8 @@ def test_the_rig_is_calibrated_shown_and_written_beside_the_config(
     assert written.value("exc_registration.rotation_deg") == \
         out.profile.value("exc_registration.rotation_deg")
     text = w.rig_status.text()
-    assert "written to" in text and "held-out reduced chi-square" in text, text
+    assert "<b>written</b>" in text and "held-out reduced chi-square" in text, text
+    assert "stacks" in w.rig_status.toolTip() and "not identified" in w.rig_status.toolTip()
     np.testing.assert_allclose(w.rig.exc_rad, before)  # the SLM shows what it showed before
 
 

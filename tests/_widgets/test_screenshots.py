@@ -75,7 +75,8 @@ def _model(name: str, tiny: Path) -> Path:
 
 @pytest.mark.slow
 def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_models,
-                                     qtbot, wait_idle, shots, tmp_path, errors):
+                                     qtbot, wait_idle, shots, tmp_path, errors, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the rig profile of the shipped config: out/calibration/
     viewer = make_viewer(show=True)
     viewer.window._qt_window.resize(1560, 960)
     widgets = {
@@ -163,6 +164,10 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
     corr.params.model.value = str(_model("network2", tiny_models["network2"]))
     slm.zero()
     wait_idle(slm)
+    # a layer of the user's own: the plugin's layers go below it, its selection stays
+    mine = viewer.add_points([[96, 96], [96, 296], [96, 496]], name="my notes", size=12,
+                             face_color="transparent", border_color="lime")
+    viewer.layers.selection.active = mine
     corr.predict()
     wait_idle(corr)
     corr.apply()
@@ -172,6 +177,8 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
     qtbot.wait(300)
     viewer.screenshot(str(shots / "napari-reflao.png"), canvas_only=False)
     assert_not_blank(shots / "napari-reflao.png", min_colours=200)
+    names = [layer.name for layer in viewer.layers]
+    assert names[-1] == "my notes" and viewer.layers.selection.active is mine, names
 
     # prediction from a layer: the sample data, no snap (the phase maps land beside it)
     for layer in list(viewer.layers):
@@ -189,9 +196,28 @@ def test_screenshots_of_every_widget(make_viewer, sim_core, tiny_stores, tiny_mo
 
     show("calibration")
     cal = widgets["calibration"]
+    slm.zero()
+    wait_idle(slm)
+    # both calibrations want a clean mirror at the focus: the aberrating layer taken away
+    sim_core.setProperty("Bench", "AberrationScale", 0.0)
+    from dataclasses import replace
+
+    from napari_reflao.optics import OpticalParams, RigProfile
+
+    typical = RigProfile.typical()  # the bench made a rig that differs from typical
+    drawn = typical.with_values({"exc_registration.rotation_deg": 2.0,
+                                 "defocus_planes_rad[2]": 2.2, "return_static_rad[Z5]": 0.25})
+    truth = replace(drawn, params=OpticalParams()).save(tmp_path / "drawn.rig.json")
+    sim_core.setProperty("Bench", "RigProfile", str(truth))
     cal.matrix_form.model.value = str(_model("network3", tiny_models["network3"]))
-    cal.matrix_form.n_modulations.value = 28
+    cal.matrix_form.n_modulations.value = 60
     cal.measure()
     wait_idle(cal, 60_000)
+    # the rig profile, a short calibration (the default takes more patterns and parameters)
+    cal.calibrate_rig(modes=(4, 5, 6, 7), n_modes=15, n_heldout=4,
+                      fit=["det_registration.shift_x", "exc_registration.rotation_deg",
+                           "defocus_planes_rad[2]", "return_static_rad[Z5]"])
+    wait_idle(cal, 600_000)
+    assert cal.rig_table.rowCount() == 4
     _grab(cal, shots / "widget-calibration.png")
     assert not errors

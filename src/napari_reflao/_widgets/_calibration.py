@@ -93,10 +93,12 @@ class CalibrationWidget(ReflaoWidget):
         # ---- rig profile (issue 26): the result of Calibrate rig
         self.rig_table = table(RIG_COLUMNS, None, stretch=0)
         self.rig_table.verticalHeader().setDefaultSectionSize(20)  # compact
-        self.rig_table.setMinimumHeight(20 * 3 + 26)  # three rows, the rest scrolls
+        self.rig_table.setMinimumHeight(20 * 2 + 26)  # two rows, the rest scrolls
         self.rig_table.setToolTip("Calibrate rig: each fitted parameter of the rig profile")
         self.rig_status = status_label()
-        self.add(self.rig_table, self.rig_status, self.progress)
+        self.rig_status.setMinimumHeight(2 * self.rig_status.fontMetrics().lineSpacing() + 4)
+        self.add(self.rig_table, stretch=1)
+        self.add(self.rig_status, self.progress)
         self.rig_result: Any = None
         self.rig_written: Path | None = None
 
@@ -368,19 +370,18 @@ class CalibrationWidget(ReflaoWidget):
                     item.setToolTip("not identified by these patterns: kept near the start")
                 self.rig_table.setItem(i, k, item)
         unidentified = [r["name"] for r in rows if not r["identified"]]
-        fit = (f"{out.frames} stacks ({out.rig_time_s:.1f} s on the rig), fitted in "
-               f"{out.elapsed_s:.0f} s from {origin}; held-out reduced chi-square "
-               f"<b>{out.heldout_reduced_chi2:.3f}</b> (the start's "
-               f"{out.start_heldout_reduced_chi2:.3f}; the noise floor is 1)"
-               + ("; not identified: " + ", ".join(unidentified) if unidentified else ""))
+        chi2 = (f"held-out reduced chi-square <b>{out.heldout_reduced_chi2:.3f}</b> (the start's "
+                f"{out.start_heldout_reduced_chi2:.3f}; the noise floor is 1)")
         if written is not None:
-            self.rig_status.setText(f"rig profile written to {wrap_path(written)}: {fit}")
+            self.rig_status.setText(f"<b>written</b> {wrap_path(written)}: {chi2}")
         else:
             self.rig_status.setText(
-                "<b>nothing was written</b>: the fitted profile explains the held-out patterns "
-                f"no better than the start ({out.heldout_reduced_chi2:.3f} vs "
-                f"{out.start_heldout_reduced_chi2:.3f}); check that the mirror is clean and in "
-                f"focus, then calibrate again. {fit}")
+                "<b>nothing was written</b>: the fit explains the held-out patterns no better "
+                f"than the start: {chi2}; check that the mirror is clean and in focus")
+        self.rig_status.setToolTip(
+            f"{out.frames} stacks ({out.rig_time_s:.1f} s on the rig), fitted in "
+            f"{out.elapsed_s:.0f} s from {origin}; not identified: "
+            + (", ".join(unidentified) if unidentified else "none"))
         set_progress(self.progress, self.progress.max, self.progress.max)
 
 

@@ -9,6 +9,7 @@ actions, set by a script or the Training widget); the combo shows it and writes 
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -130,6 +131,9 @@ class ModelChooser(ComboBox):  # type: ignore[misc]
         """Show the field's value (a folder not yet listed joins the list)."""
         value = str(self._field.value).strip()
         names = [v for _, v in shipped_choices()]
+        with contextlib.suppress(OSError):  # a shipped model's folder shows as its name
+            here = Path(value).resolve() if value and value not in names else None
+            value = next((n for n in names if here == _model_folder(n).resolve()), value)
         if value and value not in names and value not in self._folders:
             self._folders.append(value)
         self._syncing = True
