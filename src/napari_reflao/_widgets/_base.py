@@ -243,7 +243,7 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         working: str = "",
         bar: ProgressBar | None = None,
         slm_step: bool = False,
-        on_done: Callable[[Any], None] | None = None,
+        on_done: Callable[[Any], Any] | None = None,
         on_progress: Callable[[Any], None] | None = None,
         after_failure: Callable[[], None] | None = None,
     ) -> bool:
@@ -254,8 +254,9 @@ class ReflaoWidget(QWidget):  # type: ignore[misc]
         was one :meth:`Rig.step <napari_reflao.rig.Rig.step>`, so both add that the SLM shows
         again what it showed before); ``bar`` then goes back to idle (after a success it keeps
         what it reached).
-        ``on_done(result)`` writes the status of a success; ``after_failure()`` runs after a
-        failure or a cancel. False when another task runs.
+        ``on_done(result)`` writes the status of a success (a generator function: in steps,
+        one per event-loop turn, :class:`~napari_reflao._widgets._tasks.TaskRunner`);
+        ``after_failure()`` runs after a failure or a cancel. False when another task runs.
         """
         import html
 

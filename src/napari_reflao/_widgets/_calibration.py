@@ -382,7 +382,8 @@ class CalibrationWidget(ReflaoWidget):
             f"{out.frames} stacks ({out.rig_time_s:.1f} s on the rig), fitted in "
             f"{out.elapsed_s:.0f} s from {origin}; not identified: "
             + (", ".join(unidentified) if unidentified else "none"))
-        set_progress(self.progress, self.progress.max, self.progress.max)
+        top = int(self.progress.max)
+        set_progress(self.progress, top, top)
 
 
 def _reporter(task: Task) -> Callable[[int, int], None]:

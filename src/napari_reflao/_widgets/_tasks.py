@@ -207,7 +207,7 @@ class TaskRunner(QObject):  # type: ignore[misc]
         self._task: Task | None = None
         self._worker: _TaskWorker | None = None
         self._handlers: dict[str, Any] = {}
-        self._steps: tuple[str, Generator[Any, None, None]] | None = None
+        self._steps: tuple[str, Generator[Any, Any, Any]] | None = None
         self._step_timer = QTimer(self)  # a child: it dies with the runner, steps and all
         self._step_timer.setSingleShot(True)
         self._step_timer.setInterval(0)
@@ -234,7 +234,7 @@ class TaskRunner(QObject):  # type: ignore[misc]
         body: Callable[[Task], Any],
         *,
         on_progress: Callable[[Any], None] | None = None,
-        on_done: Callable[[Any], None] | None = None,
+        on_done: Callable[[Any], Any] | None = None,
         on_cancelled: Callable[[], None] | None = None,
         on_error: Callable[[BaseException], None] | None = None,
         on_finally: Callable[[], None] | None = None,
