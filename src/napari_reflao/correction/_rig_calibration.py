@@ -272,7 +272,8 @@ def fit_rig_profile(
     n_modes: int = 15,
     pupil_size_px: int = 64,
     window_px: int = 64,
-    max_iterations: int = 12,
+    max_iterations: int = 30,
+    tolerance_chi2: float = 0.1,
     max_reduced_chi2: float = 3.0,
     fit: Sequence[str] | None = None,
     progress: Callable[[int, float], None] | None = None,
@@ -299,6 +300,9 @@ def fit_rig_profile(
         ``lambda/NA`` camera.
     max_iterations
         Levenberg–Marquardt steps at most.
+    tolerance_chi2
+        Converged when a step lowers the cost by less than this, in chi-square units (one unit
+        is one sigma of a parameter).
     max_reduced_chi2
         A fit that ends above this does not explain the stacks: :class:`RigCalibrationError`.
     fit
@@ -421,7 +425,10 @@ def fit_rig_profile(
             lam = max(lam / 10.0, 1e-6)
             if progress is not None:
                 progress(iterations, chi / dof)
-            if drop < 1e-5:
+            # converged when a step gains less than a tenth of a chi-square unit: one unit is
+            # one sigma of a parameter, and a valley (the beam against the halves' scales)
+            # is crawled along in steps far larger than the relative drop says
+            if drop * cost < tolerance_chi2:
                 break
     # posterior covariance at the optimum (the last Jacobian is close enough for sigmas)
     jac = jacobian(theta, inten, a, np.ones(len(names), bool))

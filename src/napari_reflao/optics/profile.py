@@ -68,7 +68,8 @@ class RigParameter:
         One standard deviation of this parameter over rigs aligned in an afternoon (the prior a
         calibration starts from, and the range :func:`draw_rig` draws from), in ``unit``.
     step
-        Finite-difference step of a fit, in ``unit``.
+        Finite-difference step of a fit, in ``unit``: about a tenth of what a calibration
+        resolves (a forward difference's error moves the optimum a fit converges to).
     """
 
     name: str
@@ -80,10 +81,10 @@ class RigParameter:
 def _registration_parameters(half: str) -> list[RigParameter]:
     p = f"{half}_registration"
     return [
-        RigParameter(f"{p}.shift_x", "pupil radii", 0.04, 1e-3),
-        RigParameter(f"{p}.shift_y", "pupil radii", 0.04, 1e-3),
-        RigParameter(f"{p}.scale", "", 0.02, 1e-3),
-        RigParameter(f"{p}.rotation_deg", "degrees", 1.5, 0.05),
+        RigParameter(f"{p}.shift_x", "pupil radii", 0.04, 1e-4),
+        RigParameter(f"{p}.shift_y", "pupil radii", 0.04, 1e-4),
+        RigParameter(f"{p}.scale", "", 0.02, 1e-4),
+        RigParameter(f"{p}.rotation_deg", "degrees", 1.5, 5e-3),
     ]
 
 
@@ -107,15 +108,15 @@ def parameter_names(profile: RigProfile | None = None,
     out = _registration_parameters("exc") + _registration_parameters("det")
     out += [
         RigParameter("exc_slm_offset_mm", "mm", 20.0, 0.5),
-        RigParameter("beam_apodisation", "1/pupil radius^2", 0.4, 0.01),
+        RigParameter("beam_apodisation", "1/pupil radius^2", 0.4, 1e-4),
     ]
-    out += [RigParameter(f"defocus_planes_rad[{k}]", "rad", 0.15, 0.01) for k in range(planes)]
+    out += [RigParameter(f"defocus_planes_rad[{k}]", "rad", 0.15, 1e-4) for k in range(planes)]
     for k in range(planes):
-        out += [RigParameter(f"camera_shift_px[{k}].x", "px", 2.0, 0.02),
-                RigParameter(f"camera_shift_px[{k}].y", "px", 2.0, 0.02)]
+        out += [RigParameter(f"camera_shift_px[{k}].x", "px", 2.0, 1e-3),
+                RigParameter(f"camera_shift_px[{k}].y", "px", 2.0, 1e-3)]
     for path in ("exc", "det") if static == "paths" else ("return",):
         spread = 0.15 if static == "paths" else 0.2
-        out += [RigParameter(f"{path}_static_rad[Z{j}]", "rad", spread, 0.01)
+        out += [RigParameter(f"{path}_static_rad[Z{j}]", "rad", spread, 1e-4)
                 for j in static_modes]
     return out
 
