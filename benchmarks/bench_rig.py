@@ -1,0 +1,199 @@
+"""Rigs drawn at random: the default correction before and after `calibrate rig` (issue 26).
+
+Usage::
+
+    python benchmarks/bench_rig.py [--rigs 10] [--n 10] [--cases layer guide]
+        [--spectra recipe concentrated] [--rms 1.0 1.5] [--first-rig-seed 2600]
+        [--first-seed 9400] [--json benchmarks/results/rig.json]
+
+Each rig is :func:`napari_reflao.optics.draw_rig` of its own seed (``2600 ..``: the documented
+ranges around ``Imperfections.typical()``, static aberrations and camera planes included) and
+becomes the simulated bench through its ``RigProfile`` property. It is calibrated once
+(:func:`napari_reflao.correction.calibrate_rig` from the typical profile: frames, rig time,
+fit time, held-out chi-square, and the errors of the fitted parameters against the truth in
+units of their stated sigmas), then every held-out sample (seeds ``9400 ..``, never used for
+tuning) is corrected by the default path -- mirror under a layer: ``hybrid+refine``; guide
+stars: ``loop_search_45+refine`` -- three ways:
+
+``typical``
+    the same sample on the typical rig (what the networks were trained for);
+``uncalibrated``
+    on the drawn rig, the correction assuming the typical rig;
+``calibrated``
+    on the drawn rig, the refinement modelling the calibrated profile.
+
+Rows are saved after every sample (the run resumes). ``--summary-only`` re-prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_robustness import Rig, run_sample  # noqa: E402
+
+METHOD = {"layer": "hybrid+refine", "guide": "loop_search_45+refine"}
+CONDITIONS = ("typical", "uncalibrated", "calibrated")
+
+
+def _load(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text()) if path.exists() else {"rows": {}, "rigs": {}}
+
+
+def _save(path: Path, result: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(path)
+
+
+def calibrate(rig: Rig, seed: int, folder: Path) -> tuple[dict[str, Any], Any]:
+    """Make the bench the drawn rig ``seed``, calibrate it; the record and the fitted profile."""
+    from napari_reflao.correction import calibrate_rig
+    from napari_reflao.optics import RigProfile, draw_rig
+
+    truth = draw_rig(seed)
+    path = truth.save(folder / f"rig-{seed}.rig.json")
+    rig.core.setProperty(rig.label, "AberrationRMS_rad", 0.0)  # a clean mirror at the focus
+    rig.core.setProperty(rig.label, "AberrationScale", 0.0)
+    rig.core.setProperty(rig.label, "MirrorZ_um", 0.0)
+    rig.core.setProperty(rig.label, "Reflector", "Mirror")
+    rig.core.setProperty(rig.label, "LayerDistance_um", 0.0)
+    rig.core.setProperty(rig.label, "RigProfile", str(path))
+    rig.mic.display(None, None)
+    out = calibrate_rig(rig.mic, RigProfile.typical())
+    z = (out.values - truth.values(out.names)) / out.sigma
+    rec = {"seed": seed, "frames": out.frames, "rig_time_s": out.rig_time_s,
+           "fit_s": out.elapsed_s, "reduced_chi2": out.reduced_chi2,
+           "heldout_reduced_chi2": out.heldout_reduced_chi2,
+           "start_heldout_reduced_chi2": out.start_heldout_reduced_chi2,
+           "within_1_sigma": float(np.mean(np.abs(z) < 1)),
+           "within_2_sigma": float(np.mean(np.abs(z) < 2)),
+           "z": dict(zip(out.names, np.round(z, 2).tolist(), strict=True)),
+           "profile": out.profile.to_plain()}
+    return rec, out.profile
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(ROOT / "mm_config" / "reflao_sim.cfg"))
+    p.add_argument("--rigs", type=int, default=10)
+    p.add_argument("--n", type=int, default=10, help="held-out samples per rig and cell")
+    p.add_argument("--first-rig-seed", type=int, default=2600)
+    p.add_argument("--first-seed", type=int, default=9400)
+    p.add_argument("--cases", nargs="+", default=["layer", "guide"], choices=list(METHOD))
+    p.add_argument("--spectra", nargs="+", default=["recipe", "concentrated"])
+    p.add_argument("--rms", type=float, nargs="+", default=[1.0, 1.5])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "rig.json"))
+    p.add_argument("--summary-only", action="store_true")
+    args = p.parse_args()
+    path = Path(args.json)
+    result = _load(path)
+    if not args.summary_only:
+        import torch
+
+        from napari_reflao.correction import Corrector
+        from napari_reflao.optics import RigProfile
+
+        torch.set_num_threads(args.threads)
+        rig = Rig(args.config)
+        result["machine"] = (f"{platform.node()} {platform.processor() or platform.machine()}, "
+                             f"{os.cpu_count()} CPUs")
+        result["date"] = time.strftime("%Y-%m-%d")
+        folder = Path(tempfile.mkdtemp(prefix="bench-rig-"))
+        models = {"layer": ("network2", "mirror", {}),
+                  "guide": ("network3", "guide_star", {"mapping": "point"})}
+        try:
+            for rs in range(args.first_rig_seed, args.first_rig_seed + args.rigs):
+                key_rig = str(rs)
+                if key_rig not in result["rigs"]:
+                    rec, _ = calibrate(rig, rs, folder)
+                    result["rigs"][key_rig] = rec
+                    _save(path, result)
+                    print(f"rig {rs}: calibrated from {rec['frames']} stacks in "
+                          f"{rec['fit_s']:.0f} s, held-out chi2 {rec['heldout_reduced_chi2']:.3f}"
+                          f" (start {rec['start_heldout_reduced_chi2']:.2f})", flush=True)
+                fitted = RigProfile.from_plain(result["rigs"][key_rig]["profile"])
+                truth_path = folder / f"rig-{rs}.rig.json"
+                if not truth_path.exists():
+                    from napari_reflao.optics import draw_rig
+
+                    draw_rig(rs).save(truth_path)
+                for case in args.cases:
+                    model, mode, extra = models[case]
+                    correctors = {
+                        "typical": Corrector.from_model(rig.mic, model, mode=mode, **extra),
+                        "calibrated": Corrector.from_model(rig.mic, model, mode=mode,
+                                                           rig=fitted, **extra),
+                    }
+                    correctors["uncalibrated"] = correctors["typical"]
+                    for spectrum in args.spectra:
+                        for rms in args.rms:
+                            for seed in range(args.first_seed, args.first_seed + args.n):
+                                for cond in CONDITIONS:
+                                    key = f"{rs}|{case}|{spectrum}|{rms:g}|{seed}|{cond}"
+                                    if key in result["rows"]:
+                                        continue
+                                    rig.core.setProperty(
+                                        rig.label, "RigProfile",
+                                        "" if cond == "typical" else str(truth_path))
+                                    row = run_sample(rig, correctors[cond], None, [METHOD[case]],
+                                                     (case, spectrum, rms, seed))
+                                    m = row[METHOD[case]]
+                                    result["rows"][key] = {
+                                        "rig": rs, "case": case, "spectrum": spectrum,
+                                        "rms_rad": rms, "seed": seed, "condition": cond,
+                                        "two_photon_before": row["two_photon_before"],
+                                        "two_photon_after": m["two_photon_after"],
+                                        "frames": m["frames"]}
+                                    _save(path, result)
+                            print(f"rig {rs} {case} {spectrum} {rms:g} rad: done", flush=True)
+        finally:
+            rig.mic.close()
+    print(table(result))
+
+
+def table(result: dict[str, Any]) -> str:
+    """Median two-photon signal after (and fraction made worse, frames) per cell and condition."""
+    rows = list(result["rows"].values())
+    lines = [f"rigs calibrated: {len(result.get('rigs', {}))}"]
+    for rec in result.get("rigs", {}).values():
+        lines.append(f"  rig {rec['seed']}: {rec['frames']} stacks, {rec['rig_time_s']:.1f} s rig,"
+                     f" fit {rec['fit_s']:.0f} s, chi2 {rec['reduced_chi2']:.3f}, held-out "
+                     f"{rec['heldout_reduced_chi2']:.3f} (start "
+                     f"{rec['start_heldout_reduced_chi2']:.2f}), within 1 / 2 sigma "
+                     f"{rec['within_1_sigma']:.2f} / {rec['within_2_sigma']:.2f}")
+    cells = sorted({(r["case"], r["spectrum"], r["rms_rad"]) for r in rows})
+    lines.append("case spectrum rms | " + " | ".join(f"{c}: median after (worse, frames)"
+                                                      for c in CONDITIONS))
+    for case, spectrum, rms in cells:
+        parts = []
+        for cond in CONDITIONS:
+            sel = [r for r in rows if (r["case"], r["spectrum"], r["rms_rad"], r["condition"])
+                   == (case, spectrum, rms, cond)]
+            if not sel:
+                parts.append("-")
+                continue
+            after = np.array([r["two_photon_after"] for r in sel])
+            worse = np.mean([r["two_photon_after"] < r["two_photon_before"] for r in sel])
+            frames = np.median([r["frames"] for r in sel])
+            parts.append(f"{np.median(after):.2f} ({worse:.2f}, {frames:.0f}) n={len(sel)}")
+        lines.append(f"{case} {spectrum} {rms:g} | " + " | ".join(parts))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
