@@ -159,3 +159,30 @@ def test_the_predictions_step_is_redone_when_a_network_joins(driver, tmp_path):
     assert json.loads(timings.read_text())["last_run"]["skipped"] == []
     drawn = json.loads((tmp_path / "r" / "predictions.json").read_text())["drawn"]
     assert set(drawn) == {"network2", "network3"} and set(drawn["network3"]) == {"det"}
+
+
+def test_a_figure_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    import errno
+    import os
+    import stat
+
+    from napari_reflao.figures import matrix_figure
+
+    path = tmp_path / "matrix.png"
+    old = os.umask(0o022)
+    try:
+        matrix_figure(np.eye(6), path)
+    finally:
+        os.umask(old)
+    assert matplotlib.image.imread(path).shape[-1] in (3, 4)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+    before = path.read_bytes()
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        matrix_figure(-np.eye(6), path)
+    assert path.read_bytes() == before  # the previous figure kept, no torn file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["matrix.png"]

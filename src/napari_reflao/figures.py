@@ -48,6 +48,21 @@ __all__ = [
 ]
 
 
+
+def _save(fig: Any, path: Any, *, dpi: int) -> None:
+    """Write a figure atomically: a reader sees the old image or the new one, never a torn one.
+
+    The format is the suffix's (PNG by default); the file gets the umask's permissions.
+    """
+    import io
+
+    from napari_reflao._util import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format=os.fspath(path).rsplit(".", 1)[-1].lower()
+                if "." in os.path.basename(os.fspath(path)) else "png", dpi=dpi)
+    atomic_write_bytes(os.fspath(path), buf.getvalue())
+
 def _pyplot() -> Any:
     """Matplotlib's pyplot on the Agg backend, unless a backend was chosen before."""
     import matplotlib
@@ -114,7 +129,7 @@ def focus_stack_figure(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    _save(fig, path, dpi=90)
     plt.close(fig)
 
 
@@ -171,7 +186,7 @@ def histogram_figure(
     fig.suptitle(title or (f"{name + ': ' if name else ''}{report.n_samples} held-out samples"
                            f"{seed}\nMAE over Z2..Z{report.n_modes}"))
     if path is not None:
-        fig.savefig(os.fspath(path), dpi=120)
+        _save(fig, path, dpi=120)
     return fig
 
 
@@ -198,7 +213,7 @@ def matrix_figure(matrix: np.ndarray, path: str | Path, title: str = "") -> None
     ax.set_title(title or "excitation -> detection correspondence")
     fig.colorbar(im, ax=ax, label="d_i / e_j")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    _save(fig, path, dpi=90)
     plt.close(fig)
 
 
@@ -288,7 +303,7 @@ def demo_figure(
     if summary:
         fig.suptitle(summary, fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    _save(fig, path, dpi=90)
     plt.close(fig)
 
 
@@ -480,7 +495,7 @@ def reflected_focus_figure(
         "against the unaberrated stack;\neven modes double on reflection, odd modes cancel, a "
         "strong odd mode in a layer near the mirror cancels incompletely", fontsize=10,
     )
-    fig.savefig(os.fspath(path), dpi=100)
+    _save(fig, path, dpi=100)
     plt.close(fig)
     return found
 
@@ -604,6 +619,6 @@ def predictions_figure(
         f"path's MAE over Z2..Z{rows[0][2].shape[-1]} (of {sizes} samples)\nphase not "
         "wrapped; colour scale per row, clipped at its 99th percentile of |phase|", fontsize=10,
     )
-    fig.savefig(os.fspath(path), dpi=100)
+    _save(fig, path, dpi=100)
     plt.close(fig)
     return drawn
