@@ -403,3 +403,23 @@ def test_a_prediction_far_beyond_the_training_data_is_warned_about(viewer, core,
     text = w.status.text()
     assert "<b>Warning</b>" in text and "23 rad" in text and "trained on" in text, text
     assert "before <b>Apply</b>" in text
+
+
+def test_the_refinement_models_the_rig_profile_beside_the_config(sim_core, qtbot, tmp_path,
+                                                                  monkeypatch):
+    # a shipped config: `calibrate rig` (CLI or Calibration widget) writes out/calibration/
+    from napari_reflao.optics import RigProfile, draw_rig
+
+    monkeypatch.chdir(tmp_path)
+    w = CorrectionWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    form = {"model": "network2", "mode": "mirror", "mapping": "point",
+            "uncertainty_threshold": None, "refine": True}
+    assert getattr(w._corrector_for(form), "rig", None) is None  # no profile: the typical rig
+    profile = draw_rig(5)
+    (tmp_path / "out" / "calibration").mkdir(parents=True)
+    profile.save(tmp_path / "out" / "calibration" / "reflao_sim.rig.json")
+    corr = w._corrector_for(form)  # a new calibration: a new corrector
+    assert corr.rig == RigProfile.load(tmp_path / "out" / "calibration" / "reflao_sim.rig.json")
+    assert corr.refiner.model.imperfections == profile.imperfections
+    assert w._corrector_for(form, still=True).rig is None  # stacks from layers: no rig

@@ -64,6 +64,15 @@ def uncertain_note(corrector: Any, among: Any = None) -> str:
 
 
 SNAP = "snap"
+
+
+def _profile_beside(config: str | None) -> Path | None:
+    """The rig profile ``reflao calibrate rig`` wrote for ``config``, if there is one."""
+    from napari_reflao.cli._rig import default_profile_path
+
+    path = default_profile_path(config)
+    return path if path.is_file() else None
+
 """The stack source that snaps a fresh stack (the other sources are image layers)."""
 PREDICTION_FILE = Param(
     "file", Path, "", label="File", widget={"mode": "w", "filter": COEFFICIENT_FILTER},
@@ -369,11 +378,19 @@ class CorrectionWidget(ReflaoWidget):
             )
         files = list(path.glob("*")) if path.is_dir() else [path] if path.exists() else []
         stamp = max((f.stat().st_mtime_ns for f in files), default=0)  # retrained: reload
-        key = (id(scope), str(path.resolve()), stamp, mode, mapping, id(matrix))
+        # the rig profile beside the config (Calibration widget / reflao calibrate rig): what
+        # the refinement models; a new calibration makes a new corrector
+        profile_path = None if still else _profile_beside(rig.config_path)
+        profile_stamp = profile_path.stat().st_mtime_ns if profile_path is not None else 0
+        key = (id(scope), str(path.resolve()), stamp, mode, mapping, id(matrix),
+               str(profile_path), profile_stamp)
         cached, cached_key = self._cache.get(still, (None, None))
         if cached is None or cached_key != key:
+            from napari_reflao.optics import RigProfile
+
+            profile = RigProfile.load(profile_path) if profile_path is not None else None
             cached = Corrector.from_model(scope, str(path), mode=mode, mapping=mapping,
-                                          matrix=matrix)
+                                          matrix=matrix, rig=profile)
             self._cache[still] = (cached, key)
         fits = preset_mode(getattr(getattr(cached, "spec", None), "preset", None))
         if fits is not None and fits != mode:  # refused above for network 3 in mirror mode
