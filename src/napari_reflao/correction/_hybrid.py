@@ -453,7 +453,7 @@ def hybrid_correct(
         as it was. :class:`~napari_reflao.correction.ImplausibleCorrectionError` (a
         ``ValueError``) for a correction beyond the corrector's gate, before it is displayed.
     """
-    from napari_reflao.correction._network import _check_offsets
+    from napari_reflao.correction._estimate import _check_offsets
 
     mic: Any = corrector.microscope
     t0 = time.perf_counter()
@@ -617,7 +617,7 @@ def loop_and_search(
         ``metric_history`` the measured signal after the loop's kept updates and the search's
         rounds.
     """
-    from napari_reflao.correction._network import _check_offsets
+    from napari_reflao.correction._estimate import _check_offsets
 
     if isinstance(loop_iterations, bool) or not isinstance(
             loop_iterations, (int, np.integer)) or loop_iterations < 1:
