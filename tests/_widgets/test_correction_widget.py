@@ -331,7 +331,7 @@ class _FlatScope:
 
 
 def test_the_status_names_the_modes_the_uncertainty_gate_kept_off():
-    from napari_reflao._widgets._correction import uncertain_note
+    from napari_reflao._widgets._notes import uncertain_note
     from napari_reflao.correction import Corrector
 
     exc = np.array([0, 0.5, -0.4, 0.3, 0.05, -0.02, 0.6, 0.1])
@@ -374,7 +374,7 @@ def test_a_prediction_far_beyond_the_training_data_is_warned_about(viewer, core,
                                                                    monkeypatch):
     """Guide-star mode once predicted 23 rad RMS without a word (issue 27): network2 was
     trained on the recipe at scale 0.25, 1.50 rad RMS per path."""
-    from napari_reflao._widgets._correction import plausibility_note, trained_rms
+    from napari_reflao._widgets._notes import plausibility_note, trained_rms
     from napari_reflao.correction import Corrector, Estimate
     from napari_reflao.network import load_model, resolve_model_path
 

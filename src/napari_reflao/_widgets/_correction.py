@@ -27,6 +27,12 @@ from napari_reflao._widgets._common import (
 from napari_reflao._widgets._focus_stack import show_stack, show_stack_steps
 from napari_reflao._widgets._form import progress_bar, set_progress
 from napari_reflao._widgets._models import MODE_NAMES, ModelChooser, model_preset, preset_mode
+from napari_reflao._widgets._notes import (
+    modes_text,
+    plausibility_note,
+    profile_beside_config,
+    uncertain_note,
+)
 from napari_reflao._widgets._plots import BarCanvas
 from napari_reflao._widgets._slm import COEFFICIENT_FILTER, show_phase_pair
 from napari_reflao._widgets._tasks import show_failure
@@ -45,34 +51,7 @@ __all__ = ["SNAP", "CorrectionWidget", "focus_stack_of", "is_focus_stack"]
 logger = logging.getLogger(__name__)
 
 
-def _modes(modes: Any) -> str:
-    return " ".join(f"Z{j}" for j in modes) or "none"
-
-
-def uncertain_note(corrector: Any, among: Any = None) -> str:
-    """``"; uncertain, left alone: Z…"``: the excitation modes the uncertainty gate kept off.
-
-    Of the update the SLM shows (``corrector.last_applied``), those of ``among`` (Noll
-    indices; ``None``: all) whose sigma exceeded the gate; ``""`` when there are none, the gate
-    is off, the network has no variance head or nothing was applied.
-    """
-    est = getattr(corrector, "last_applied", None)
-    if est is None:
-        return ""
-    gated = [j for j in corrector.gated_modes(est)["exc"] if among is None or j in among]
-    return "; uncertain, left alone: " + noll_ranges(gated) if gated else ""
-
-
 SNAP = "snap"
-
-
-def _profile_beside(config: str | None) -> Path | None:
-    """The rig profile ``reflao calibrate rig`` wrote for ``config``, if there is one."""
-    from napari_reflao.cli._rig import default_profile_path
-
-    path = default_profile_path(config)
-    return path if path.is_file() else None
-
 """The stack source that snaps a fresh stack (the other sources are image layers)."""
 PREDICTION_FILE = Param(
     "file", Path, "", label="File", widget={"mode": "w", "filter": COEFFICIENT_FILTER},
@@ -89,58 +68,6 @@ TWO_PHOTON_WIDTH_PX = 128
 _FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 lambda / NA wide
 _FOCUS_ZOOM = 4  # shown 128 px wide
 _LAYER_GAP_PX = 8
-
-
-FAR_BEYOND_TRAINING = 2.0
-"""A prediction whose RMS (either path) exceeds this many times the strongest aberration the
-network was trained on gets a warning: the network has never seen such a stack, and its
-reading of one is not to be trusted (the gate refuses only what the SLM cannot show)."""
-
-
-def trained_rms(spec: Any) -> tuple[float, str] | None:
-    """The strongest RMS aberration per path (rad) a model was trained on, and what it was.
-
-    From the model's recorded optics (``spec.optical_params``): its draw of strengths
-    (``draw``: the upper bound of the range) or the paper's recipe at its ``scale``
-    (``napari_reflao.datasets.recipe_rms``). ``None`` when the model records neither.
-    """
-    from napari_reflao.datasets import Draw
-
-    optics = getattr(spec, "optical_params", None) or {}
-    n_modes = int(getattr(spec, "n_modes", 0) or 0)
-    if "scale" not in optics or n_modes < 2:
-        return None
-    try:
-        draw = Draw.from_plain(optics.get("draw"))
-        scale = float(optics["scale"])
-        top = float(draw.max_rms_rad(n_modes, scale))
-    except (TypeError, ValueError):
-        return None
-    what = (f"the paper's recipe at scale {scale:g}" if draw.is_recipe
-            else f"strengths up to {top:.3g} rad RMS")
-    return top, what
-
-
-def plausibility_note(estimate: Any, spec: Any, name: str = "the network") -> str:
-    """``" <b>Warning</b>: …"`` when a prediction lies far beyond the model's training data.
-
-    Far beyond: an RMS (excitation or detection) above :data:`FAR_BEYOND_TRAINING` times
-    :func:`trained_rms`; ``""`` otherwise, or when the model records no training strength.
-    """
-    trained = trained_rms(spec)
-    if trained is None:
-        return ""
-    top, what = trained
-    worst = [(path, float(rms_wavefront(c))) for path, c in
-             (("excitation", estimate.exc_rad), ("detection", estimate.det_rad))
-             if c is not None]
-    path, rms = max(worst, key=lambda x: x[1])
-    if rms <= FAR_BEYOND_TRAINING * top:
-        return ""
-    return (f" <b>Warning</b>: the predicted {path} RMS, {rms:.3g} rad, is {rms / top:.0f}x "
-            f"the strongest aberration {name} was trained on ({top:.3g} rad RMS, {what}): "
-            "this stack is unlike its training data and the prediction is not to be trusted; "
-            "check the stack (exposure, focus, sample) before <b>Apply</b>.")
 
 
 def is_focus_stack(layer: Any) -> bool:
@@ -380,7 +307,7 @@ class CorrectionWidget(ReflaoWidget):
         stamp = max((f.stat().st_mtime_ns for f in files), default=0)  # retrained: reload
         # the rig profile beside the config (Calibration widget / reflao calibrate rig): what
         # the refinement models; a new calibration makes a new corrector
-        profile_path = None if still else _profile_beside(rig.config_path)
+        profile_path = None if still else profile_beside_config(rig.config_path)
         profile_stamp = profile_path.stat().st_mtime_ns if profile_path is not None else 0
         key = (id(scope), str(path.resolve()), stamp, mode, mapping, id(matrix),
                str(profile_path), profile_stamp)
@@ -711,15 +638,15 @@ class CorrectionWidget(ReflaoWidget):
                             + "); two-photon search of " + noll_ranges(result.search_modes))
                 elif method == "hybrid":
                     result = hybrid_correct(corr, TwoPhotonSignal(scope))
-                    note = ("hybrid: the network for " + _modes(result.network_modes)
+                    note = ("hybrid: the network for " + modes_text(result.network_modes)
                             + uncertain_note(corr)
-                            + "; two-photon search of " + _modes(result.search_modes))
+                            + "; two-photon search of " + modes_text(result.search_modes))
                 else:
                     est = corr.estimate(corr.acquire())
                     if form["mode"] == "mirror":
                         _, left = apply_visible(corr, est, detection=form["detection"])
                         note = ("network alone; left alone (a reflected stack cannot see them): "
-                                + _modes(left) + uncertain_note(corr))
+                                + modes_text(left) + uncertain_note(corr))
                     else:
                         corr.apply(est, detection=form["detection"])
                         note = "network alone" + uncertain_note(corr)
