@@ -426,8 +426,7 @@ def optics_from_plain(optical_params: Any) -> dict[str, Any]:
     built: dict[str, Any] = {}
     if optics.get("params"):
         params = from_plain(dict(optics["params"]))
-        if "defocus_planes_rad" in params:
-            params["defocus_planes_rad"] = tuple(params["defocus_planes_rad"])
+        params["defocus_planes_rad"] = tuple(params["defocus_planes_rad"])
         built["params"] = OpticalParams(**params)
     if optics.get("imperfections"):
         imp = from_plain(dict(optics["imperfections"]))

@@ -29,8 +29,8 @@ from napari_reflao.optics.parameters import (
     Imperfections,
     OpticalParams,
     optical_params_plain,
-    optics_from_plain,
 )
+from napari_reflao.optics.pupil import Registration
 from napari_reflao.optics.zernike import parity
 
 __all__ = [
@@ -282,18 +282,21 @@ class RigProfile:
             raise ValueError(f"{source}: unknown rig profile keys: {', '.join(unknown)}")
         try:
             d = from_plain(data)
-            # the instrument as models and stores record it: one reader for all three
-            built = optics_from_plain({"optics": {"params": d.get("params"),
-                                                  "imperfections": d.get("imperfections")},
-                                       "camera": d.get("camera")})
+            params = dict(d.get("params") or {})
+            if "defocus_planes_rad" in params:
+                params["defocus_planes_rad"] = tuple(params["defocus_planes_rad"])
+            imp = dict(d.get("imperfections") or {})
+            for k in ("exc_registration", "det_registration"):
+                if k in imp:
+                    imp[k] = Registration(**imp[k])
             sigma = {str(k): float(v) for k, v in dict(d.get("sigma") or {}).items()}
             name = d.get("name", "")
             if not isinstance(name, str):
                 raise TypeError(f"name must be text, got {type(name).__name__}")
             return cls(
-                params=built.get("params", OpticalParams()),
-                imperfections=built.get("imperfections", Imperfections()),
-                camera=built.get("camera", CameraModel()),
+                params=OpticalParams(**params),
+                imperfections=Imperfections(**imp),
+                camera=CameraModel(**dict(d.get("camera") or {})),
                 name=name,
                 sigma=sigma,
                 unidentified=tuple(str(n) for n in d.get("unidentified") or ()),
