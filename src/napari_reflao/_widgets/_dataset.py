@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 from napari_reflao._forms import dataset_params
 from napari_reflao._widgets._base import ResumableWidget
 from napari_reflao._widgets._common import status_label, wrap_path
-from napari_reflao._widgets._form import progress_bar, set_progress
+from napari_reflao._widgets._form import progress_bar, reset_progress, set_progress
 from napari_reflao._widgets._tasks import show_failure
 from napari_reflao.rig import LockedAcquisition
 
@@ -94,7 +94,10 @@ class DatasetWidget(ResumableWidget):
         )
 
     def _failed(self, exc: BaseException) -> None:
-        """A failure, in the widget's words where the API's would name a keyword."""
+        """A failure, in the widget's words where the API's would name a keyword.
+
+        The status line says nothing was generated and the bar goes back to blank.
+        """
         from napari_reflao.datasets import StoreExistsError
 
         if isinstance(exc, StoreExistsError) and "already exists" in str(exc):
@@ -104,6 +107,7 @@ class DatasetWidget(ResumableWidget):
                 "continue it")
         show_failure("Dataset", exc)
         self.status.setText(f"<b>not generated</b>: {wrap_path(exc)}")
+        reset_progress(self.progress)  # idle again: blank, not "0 / 4 samples"
 
     def _grow_count_to_store(self, path: Path) -> str:
         """A store only grows: resuming with fewer samples than it holds means "finish it".

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 from napari_reflao._forms import training_params
 from napari_reflao._widgets._base import ResumableWidget
 from napari_reflao._widgets._common import gui_slot, status_label, wrap_path
-from napari_reflao._widgets._form import progress_bar, set_progress
+from napari_reflao._widgets._form import progress_bar, reset_progress, set_progress
 from napari_reflao._widgets._plots import LossCanvas
 from napari_reflao._widgets._tasks import show_failure
 from napari_reflao.network.spec import PRESET_KINDS
@@ -126,7 +126,24 @@ class TrainingWidget(ResumableWidget):
         self.runner.start(
             f"Training {config.preset}", body, on_progress=self._on_event,
             on_cancelled=lambda: self._cancelled(out),
+            on_error=lambda exc: self._failed(f"Training {config.preset}", out, exc),
         )
+
+    def _failed(self, what: str, out: Path, exc: BaseException) -> None:
+        """A failure, in the widget's words where the API's would name a keyword.
+
+        The status line says the run failed (not "training …") and both bars go back to
+        blank.
+        """
+        from napari_reflao.training import CheckpointError
+
+        if isinstance(exc, CheckpointError) and "already holds a training run" in str(exc):
+            exc = CheckpointError(f"{out} already holds a training run: press Resume to "
+                                  "continue it, or choose another run folder")
+        show_failure(what, exc)
+        self.status.setText(f"<b>not trained</b>: {wrap_path(exc)}")
+        reset_progress(self.progress)
+        reset_progress(self.step_progress)
 
     def _cancelled(self, out: Path) -> None:
         from napari_reflao.training import CHECKPOINT_FILE
