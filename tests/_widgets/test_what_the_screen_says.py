@@ -205,3 +205,42 @@ def test_a_refused_dataset_or_training_run_says_so_in_the_widgets_words(
     text = train.status.text()
     assert "not trained" in text and "training network2" not in text, text
     assert progress_texts(train) == ["", ""]  # not "epoch 0 / 1", "step 0 / 1"
+
+
+def test_a_prediction_from_a_small_stack_layer_fails_and_says_so(viewer, core, tiny_models,
+                                                                 qtbot, wait_idle, errors):
+    stack = np.random.default_rng(0).integers(5, 200, (3, 64, 64)).astype(np.uint8)
+    layer = viewer.add_image(stack, name="small stack")
+    w = CorrectionWidget(viewer, mmcore=core)
+    viewer.window.add_dock_widget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.source.value = layer  # a focus stack, not of the network's 192 x 192
+    w.predict_button.clicked.emit(True)
+    wait_idle(w)
+    assert len(errors) == 1 and w.estimate is None
+    text = w.status.text()
+    assert "Prediction failed" in text and "predicting" not in text, text
+    assert "192, 192" in errors[0]  # the shape the network reads
+
+
+def test_the_hybrid_on_a_rig_without_a_detector_fails_and_says_so(core, sim_cfg, tiny_models,
+                                                                  qtbot, wait_idle, errors,
+                                                                  tmp_path):
+    from napari_reflao.rig import rig_for
+
+    cfg = tmp_path / "no_detector.cfg"  # the simulated rig without its two-photon detector
+    cfg.write_text("".join(line for line in sim_cfg.read_text().splitlines(keepends=True)
+                           if "TwoPhoton" not in line))
+    rig_for(core).load_config(cfg)
+    w = CorrectionWidget(mmcore=core)
+    qtbot.addWidget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.method.value = "hybrid"
+    frame = np.array(core.getSLMImage(core.getSLMDevice()), copy=True)
+    w.correct_button.clicked.emit(True)
+    wait_idle(w)
+    assert len(errors) == 1
+    text = w.status.text()
+    assert "Correction failed" in text and "correcting" not in text, text
+    assert w.rig.history == ()  # the failed action is no step
+    np.testing.assert_array_equal(core.getSLMImage(core.getSLMDevice()), frame)
