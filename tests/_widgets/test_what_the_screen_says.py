@@ -244,3 +244,21 @@ def test_the_hybrid_on_a_rig_without_a_detector_fails_and_says_so(core, sim_cfg,
     assert "Correction failed" in text and "correcting" not in text, text
     assert w.rig.history == ()  # the failed action is no step
     np.testing.assert_array_equal(core.getSLMImage(core.getSLMDevice()), frame)
+
+
+def test_first_correct_in_guide_star_mode_on_the_default_sample_works(sim_core, tiny_models,
+                                                                      qtbot, wait_idle, errors):
+    # the default sample is a mirror: no fluorescence, a dark two-photon frame
+    assert sim_core.getProperty("Bench", "Reflector") == "Mirror"
+    w = CorrectionWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    w.params.mode.value = "guide_star"
+    w.params.model.value = str(tiny_models["network3"])
+    w.params.max_iterations.value = 1
+    assert w.params.method.value == "auto"
+    w.correct_button.clicked.emit(True)
+    wait_idle(w, 120_000)
+    assert not errors
+    text = w.status.text()
+    assert "two-photon frame is dark" in text and "network alone" in text, text
+    assert w.rig.history == ("Correct (auto)",)
