@@ -262,3 +262,31 @@ def test_first_correct_in_guide_star_mode_on_the_default_sample_works(sim_core, 
     text = w.status.text()
     assert "two-photon frame is dark" in text and "network alone" in text, text
     assert w.rig.history == ("Correct (auto)",)
+
+
+def test_a_correspondence_matrix_comes_back_with_its_config_after_a_restart(sim_cfg, qtbot,
+                                                                           errors):
+    from pymmcore_plus.experimental.unicore import UniMMCore
+
+    from napari_reflao._widgets import CalibrationWidget
+    from napari_reflao.rig import rig_for
+
+    matrix = np.diag([(-1.0) ** (j % 2) for j in range(28)])  # any matrix; +/-1 on the diagonal
+    first = UniMMCore()
+    w = CalibrationWidget(mmcore=first)
+    qtbot.addWidget(w)
+    w.rig.load_config(sim_cfg)
+    w.set_matrix(matrix)  # what Measure or Load leave: saved with the config's calibration
+    w.close()
+    first.unloadAllDevices()
+
+    again = UniMMCore()  # napari started anew
+    w2 = CalibrationWidget(mmcore=again)
+    qtbot.addWidget(w2)
+    rig_for(again).load_config(sim_cfg)
+    qtbot.waitUntil(lambda: w2.matrix is not None)
+    np.testing.assert_array_equal(w2.matrix, matrix)
+    assert w2.rig.correspondence is w2.matrix  # the Correction widget's, without a Load
+    assert "restored" in w2.matrix_status.text(), w2.matrix_status.text()
+    assert not errors
+    again.unloadAllDevices()
