@@ -290,3 +290,23 @@ def test_a_correspondence_matrix_comes_back_with_its_config_after_a_restart(sim_
     assert "restored" in w2.matrix_status.text(), w2.matrix_status.text()
     assert not errors
     again.unloadAllDevices()
+
+
+def test_the_focus_stack_layers_are_refreshed_after_correct(viewer, sim_core, tiny_models,
+                                                            qtbot, wait_idle, errors):
+    sim_core.setProperty("Bench", "AberrationScale", 0.15)
+    stack = FocusStackWidget(viewer, mmcore=sim_core)
+    w = CorrectionWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(stack)
+    viewer.window.add_dock_widget(w)
+    stack.snap()
+    wait_idle(stack)
+    layer = viewer.layers["focus stack: at focus"]
+    snapped = np.array(layer.data, copy=True)
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.method.value = "network"
+    w.correct_button.clicked.emit(True)
+    wait_idle(w, 120_000)
+    assert not errors
+    assert viewer.layers["focus stack: at focus"] is layer  # updated in place
+    assert not np.array_equal(layer.data, snapped)  # the cameras with the correction on
