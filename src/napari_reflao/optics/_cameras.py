@@ -1,8 +1,10 @@
 """The detection side of a forward model: pinhole, camera planes, 8-bit camera images.
 
 Each camera plane ``k`` is ``|F{P_ret exp(i delta_k Z_4)}|^2`` on the camera grid; ``Z_4`` is
-separable, so each plane's defocus is folded into its DFT matrices. Where the camera grid allows
-(numpy, a pitch that makes the DFT an ordinary FFT) a pruned FFT replaces the matrices.
+separable, so each plane's defocus is folded into its DFT matrices. numpy (even grids) splits
+each DFT into real cosine and sine matrices on the mirrored pixel sums and differences; with
+``fast_transforms`` off, or on torch where the grid allows (a pitch that makes the DFT an
+ordinary FFT), a pruned FFT replaces the matrices.
 """
 
 from __future__ import annotations
@@ -115,12 +117,115 @@ class _Cameras(_Grids):
 
         return self._const("fft_factors", make)
 
+    def _real_dft_factors(self) -> tuple[Any, ...]:
+        """Constants of :meth:`_camera_planes_real` (both grids are even: ``OpticalParams``).
+
+        With pixel-centred grids ``r_{N/2+b} = -r_{N/2-1-b}`` and ``u_{M/2+a} = -u_{M/2-1-a}``,
+        so ``exp(-2 pi i u r) = cos(2 pi u r) - i sin(2 pi u r)`` splits a DFT into two real
+        ``(M/2, N/2)`` matrices acting on the sum (cosine) and the difference (sine) of each
+        pixel and its mirror image: a quarter of the complex matrix's multiplications.
+        Returns ``(cos, sin, cos.T, sin.T, even, factors, norm)``: ``factors`` is each plane's
+        pupil-plane factor (defocus, camera shift; ``None`` when it is 1), on the upper half
+        of the rows when ``even`` (no camera shifted: every factor symmetric in y).
+        """
+
+        def make() -> tuple[Any, ...]:
+            p, n, m = self.params, self._n, self.params.camera_size_px
+            h, mh = n // 2, m // 2
+            arg = 2.0 * np.pi * np.outer(self._ucam[mh:], self._r[h:])
+            xp = self.xp
+            cos, sin = xp.real(np.cos(arg)), xp.real(np.sin(arg))
+            shifts = [p.camera_shift_px(k) for k in range(p.n_planes)]
+            even = all(sx == 0.0 and sy == 0.0 for sx, sy in shifts)
+            factors: list[Array | None] = []
+            for delta, (sx, sy) in zip(p.defocus_planes_rad, shifts, strict=True):
+                if delta == 0.0 and sx == 0.0 and sy == 0.0:
+                    factors.append(None)
+                    continue
+                f = np.exp(1j * delta * math.sqrt(3.0) * (2.0 * self._r**2 - 0.5))
+                fx = f * np.exp(-2j * np.pi * sx * p.camera_pitch * self._r)
+                fy = f * np.exp(-2j * np.pi * sy * p.camera_pitch * self._r)
+                g = np.outer(fy, fx)
+                factors.append(xp.complex(g[h:] if even else g))
+            norm = self._drho**2 / self._plan.e0
+            return (cos, sin, xp.real(cos.T), xp.real(sin.T), even, factors, norm)
+
+        return self._const("real_dft", make)
+
+    def _camera_planes_real(self, pupil: np.ndarray, factors: tuple[Any, ...]) -> Any:
+        """Yield each plane's normalised camera field ``(B, M, M)`` by real matrix products.
+
+        numpy: the y DFT is ``cos @ (sum)`` and ``sin @ (difference)`` of mirrored rows on the
+        complex pupil seen as pairs of reals; the x DFT the same on the (planar) result; the
+        four quadrants of the camera follow from the four real products (see
+        :meth:`_real_dft_factors`). Each stack's products are its own (``matmul`` over the
+        batch), so a stack renders the same in any batch.
+        """
+        cos, sin, cos_t, sin_t, even, plane_factors, norm = factors
+        n, m = self._n, self.params.camera_size_px
+        h, mh = n // 2, m // 2
+        b = pupil.shape[0]
+        rdt, cdt = self.xp.rdtype, self.xp.cdtype
+        up_m, lo_m = slice(mh, None), slice(mh - 1, None, -1)
+
+        def split_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            up, lo = a[:, h:], a[:, h - 1 :: -1]
+            return up + lo, up - lo
+
+        def planar(a: np.ndarray) -> np.ndarray:
+            # complex (B, M/2, N/2) -> real (B, M, N/2): each row's real part, then its imaginary
+            # part, so a real matrix on the right acts on both
+            pairs = a.view(rdt).reshape(b, mh, h, 2).transpose(0, 1, 3, 2)
+            return np.ascontiguousarray(pairs).reshape(b, 2 * mh, h)
+
+        def x_pass(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # the mirrored-column sum and difference of (B, M/2, N) complex rows, as planar
+            # reals, times the real matrices: planar (B, M/2, 2, M/2) cos and sin parts
+            up, lo = y[..., h:], y[..., h - 1 :: -1]
+            xc = np.matmul(planar(up + lo), cos_t).reshape(b, mh, 2, mh)
+            xs = np.matmul(planar(up - lo), sin_t).reshape(b, mh, 2, mh)
+            return xc, xs
+
+        if even:
+            pe, po = split_rows(pupil)
+        for g in plane_factors:
+            if even:
+                qe = pe if g is None else pe * g
+                qo = po if g is None else po * g
+            else:
+                qe, qo = split_rows(pupil if g is None else pupil * g)
+            ye = np.matmul(cos, qe.view(rdt)).view(cdt)  # (B, M/2, N): cos part of the y DFT
+            yo = np.matmul(sin, qo.view(rdt)).view(cdt)  # sin part
+            a1, a2 = x_pass(ye)
+            b1, b2 = x_pass(yo)
+            # E = X(ye - i yo) on the upper camera rows, X(ye + i yo) on the lower; X(.) on the
+            # upper columns is (cos part) - i (sin part), on the lower (cos part) + i (sin part)
+            s, t = a1 - b2, a2 + b1
+            u, v = a1 + b2, a2 - b1
+            for z in (s, t, u, v):
+                z *= norm
+            e = np.empty((b, m, m), dtype=cdt)
+            er, ei = e.real, e.imag
+            np.add(s[:, :, 0], t[:, :, 1], out=er[:, up_m, up_m])  # s - i t
+            np.subtract(s[:, :, 1], t[:, :, 0], out=ei[:, up_m, up_m])
+            np.subtract(s[:, :, 0], t[:, :, 1], out=er[:, lo_m, lo_m])  # s + i t
+            np.add(s[:, :, 1], t[:, :, 0], out=ei[:, lo_m, lo_m])
+            np.subtract(u[:, :, 0], v[:, :, 1], out=er[:, up_m, lo_m])  # u + i v
+            np.add(u[:, :, 1], v[:, :, 0], out=ei[:, up_m, lo_m])
+            np.add(u[:, :, 0], v[:, :, 1], out=er[:, lo_m, up_m])  # u - i v
+            np.subtract(u[:, :, 1], v[:, :, 0], out=ei[:, lo_m, up_m])
+            yield e
+
     def _camera_planes(self, pupil: Array, phase_exact: bool = True) -> Any:
         """Yield the normalised camera field of each plane, ``(B, M, M)``.
 
         ``phase_exact=False`` lets the FFT path skip the unit-modulus output phase (intensity).
         """
         xp = self.xp
+        if xp.name == "numpy" and self.fast_transforms:
+            yield from self._camera_planes_real(np.ascontiguousarray(pupil),
+                                                self._real_dft_factors())
+            return
         fft = self._fft_factors()
         if fft is not None and xp.name != "numpy":
             # the same pruned FFT on torch (differentiable): pad, transform, keep M outputs

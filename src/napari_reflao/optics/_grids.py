@@ -59,6 +59,12 @@ class _Grids:
     imperfections: Imperfections
     n_modes: int
     xp: Any  # the array backend (napari_reflao.optics._backend)
+    #: numpy backend: the excitation SLM's Fresnel propagation by FFTs and the camera DFTs as
+    #: real cosine/sine matrix products (2-3x faster at N = 384-512, issue 29); ``False``: the
+    #: transforms used before them (pruned FFT cameras, matrix propagation), the same optics to
+    #: float rounding and the earlier images bit for bit (docs/datasets.md, "Across versions of
+    #: the transforms")
+    fast_transforms: bool = True
 
     def _set_grids(self) -> None:
         """Make the grids of ``self.params`` (pupil radii and ``lambda/NA``)."""

@@ -8,6 +8,7 @@ Paraxial Fresnel propagation, each step a chirp between two matrix DFTs: focus <
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -17,11 +18,16 @@ from napari_reflao.optics.pupil import pupil_polar
 from napari_reflao.optics.zernike import zernike
 
 if TYPE_CHECKING:
+    from napari_reflao.optics.forward import _Plan
     from napari_reflao.optics.parameters import Sample
 
 
 class _Propagation(_Grids):
     """The Fresnel propagators of a model: a part of :class:`~napari_reflao.optics.ForwardModel`."""
+
+    fft_workers: int | None
+    _disk: Array
+    _plan: _Plan
 
     def _chirp_coefficient(self, distance_um: float) -> float:
         """Quadratic phase (rad per (lambda/NA)^2) of propagating a focus by ``distance_um``."""
@@ -93,6 +99,86 @@ class _Propagation(_Grids):
             return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(beam)
 
         return self._const("exc_prop", make)
+
+    def _exc_to_pupil(self, slm_field: Array) -> Array:
+        """Excitation field on the objective pupil from the off-conjugate SLM field.
+
+        ``slm_field`` (``(B, S, S)`` on :attr:`exc_slm_coords`) times the beam, Fresnel
+        propagated onto the ``N x N`` pupil grid, times the objective aperture. numpy with
+        :attr:`fast_transforms`: :meth:`_exc_propagate_fft`; otherwise the matrices of
+        :meth:`_exc_propagator`.
+        """
+        if self.xp.name == "numpy" and self.fast_transforms:
+            return self._exc_propagate_fft(slm_field)
+        prop, prop_t, beam = self._exc_propagator()
+        return _apply(slm_field * beam, prop, prop_t) * self._disk
+
+    def _exc_fft_factors(self) -> tuple[int, int, Array, Array, Array, Array]:
+        """Constants of :meth:`_exc_propagate_fft`: ``j0, S``, input, chirp, mid and output factors.
+
+        On the extended grid (``L = 2N`` points, index ``j``) the pupil pitch times the focal
+        pitch is ``1/L``, so with ``c = (L - 1)/2`` each matrix of :meth:`_exc_propagator` is an
+        ordinary length-``L`` FFT between unit-modulus phases ``exp(+-2 pi i c j / L)``; the
+        phases between the forward and inverse FFT cancel and the constants multiply to 1:
+        per axis ``out = post * IFFT(q * FFT(pre * x))`` cropped to the pupil (``j = N/2 ..
+        3N/2 - 1``). The beam and the x input phase are folded into one ``(S, S)`` factor, the
+        x output phase and the y input phase into one ``(S, N)`` factor, the y output phase and
+        the aperture into one ``(N, N)`` factor.
+        """
+
+        def make() -> tuple[int, int, Array, Array, Array, Array]:
+            imp, n = self.imperfections, self._n
+            big = 2 * n
+            s = self._rs.size
+            j0 = round((self._rs[0] - self._r2[0]) / self._drho)
+            lam_mm = self.params.wavelength_um * 1e-3
+            alpha = math.pi * lam_mm * imp.exc_slm_offset_mm / imp.slm_pupil_radius_mm**2
+            self._check_chirp(abs(alpha), f"exc_slm_offset_mm={imp.exc_slm_offset_mm}")
+            q = np.exp(-1j * alpha * self._u2**2)
+            c = (big - 1) / 2.0
+            pre = np.exp(2j * np.pi * c * np.arange(j0, j0 + s) / big)
+            post = np.exp(-2j * np.pi * c * np.arange(n // 2, n // 2 + n) / big)
+            _, _, beam = self._exc_propagator()
+            xp = self.xp
+            into = xp.complex(pre[None, :] * xp.to_numpy(beam))  # beam, x input phase
+            mid = xp.complex(np.outer(pre, post))  # (S, N): y rows in, x columns out
+            out = xp.complex(post[:, None] * self._plan.disk)
+            return j0, s, xp.complex(q), into, mid, out
+
+        return self._const("exc_fft", make)
+
+    def _exc_propagate_fft(self, slm_field: Array) -> Array:
+        """:meth:`_exc_to_pupil` by zero-padded FFTs of length ``2N`` (numpy; exact).
+
+        Two FFTs per axis instead of an ``(N, S)`` matrix product: 2.2x faster at N = 512 on
+        one core (13 ms a stack instead of 35 ms, docs/benchmarks.md). A few stacks at a time keep the padded buffers small; each
+        stack is transformed on its own rows, so its result does not depend on the batch.
+        """
+        import scipy.fft
+
+        j0, s, q, into, mid, out_f = self._exc_fft_factors()
+        n, big = self._n, 2 * self._n
+        lo = n // 2
+        b = slm_field.shape[0]
+        workers = self.fft_workers or (2 if b > 1 else 1)
+        dtype = self.xp.cdtype
+        out = np.empty((b, n, n), dtype=dtype)
+        step = 2
+        for k in range(0, b, step):
+            m = min(step, b - k)
+            # zero-padded input buffers, reused: only their middle blocks are ever written
+            buf_x = self._const(("exc_buf_x", m), partial(np.zeros, (m, s, big), dtype))
+            buf_y = self._const(("exc_buf_y", m), partial(np.zeros, (m, big, n), dtype))
+            np.multiply(slm_field[k : k + m], into, out=buf_x[..., j0 : j0 + s])
+            x = scipy.fft.fft(buf_x, axis=-1, workers=workers)
+            x *= q
+            x = scipy.fft.ifft(x, axis=-1, workers=workers, overwrite_x=True)
+            np.multiply(x[..., lo : lo + n], mid, out=buf_y[:, j0 : j0 + s])
+            y = scipy.fft.fft(buf_y, axis=-2, workers=workers)
+            y *= q[:, None]
+            y = scipy.fft.ifft(y, axis=-2, workers=workers, overwrite_x=True)
+            np.multiply(y[:, lo : lo + n], out_f, out=out[k : k + m])
+        return out
 
     def _to_layer(self, pupil: Array, sample: Sample) -> Array:
         """Excitation field at the layer (extended pupil coordinates) after crossing it."""

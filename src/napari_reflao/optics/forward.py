@@ -376,8 +376,7 @@ class ForwardModel(_Propagation, _Cameras):
         if static is not None:
             slm_field = slm_field * static
         if self.imperfections.exc_slm_offset_mm != 0.0:
-            prop, prop_t, beam = self._exc_propagator()
-            pupil = _apply(slm_field * beam, prop, prop_t) * self._disk
+            pupil = self._exc_to_pupil(slm_field)
         else:
             pupil = slm_field * self._pupil_beam()
         pe, _ = self._pupil_phases(sample)
@@ -554,7 +553,7 @@ class ForwardModel(_Propagation, _Cameras):
                 x, y = pupil_coordinates(n)
                 wave = xp.complex(np.exp(-2j * np.pi * (x * x0 + y * y0)))
                 ret = wave[None] * amp[:, None, None]
-        ret = ret * self._disk * xp.exp_i(pd) * det_field
+        ret = ret * (self._disk * xp.exp_i(pd)) * det_field  # one pass less over the batch
         static = self._static_field("det")
         return ret if static is None else ret * static
 
@@ -585,10 +584,16 @@ class ForwardModel(_Propagation, _Cameras):
     def intensity_stack(self, exc_rad: Any, det_rad: Any, sample: Sample | None = None) -> Array:
         """Noise-free camera intensities ``(B, P, M, M)`` (or ``(P, M, M)`` for 1-D inputs).
 
-        Normalised so the unaberrated in-focus reflected peak is 1.
+        Normalised so the unaberrated in-focus reflected peak is 1. numpy: a batch whose
+        excitation is zero throughout (a ``"detection"`` dataset) has its excitation computed
+        once -- the same numbers bit for bit (a zero phase is exactly zero however the batch is
+        cut), without its cost per stack.
         """
-        _, batched_e = self._coeffs(exc_rad, "exc_rad")
-        _, batched_d = self._coeffs(det_rad, "det_rad")
+        exc, batched_e = self._coeffs(exc_rad, "exc_rad")
+        det, batched_d = self._coeffs(det_rad, "det_rad")
+        b = exc.shape[0]
+        if self.xp.name == "numpy" and b > 1 and det.shape[0] == b and not np.any(exc):
+            exc_rad = exc[:1]  # broadcast over the detection batch by _return_pupil
         out = self._intensity(
             self.excitation_pupil(exc_rad, sample), self.slm_field(det_rad, "det"), sample
         )
