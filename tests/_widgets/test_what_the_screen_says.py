@@ -77,6 +77,7 @@ def test_the_predicted_rms_is_shown_after_a_closed_loop(sim_core, tiny_models, q
     row = METRIC_ROWS.index("predicted RMS (rad)")
     last = w.loop_result.residual_rms_rad[-1]  # the network's last reading of what is left
     assert w.metrics.item(row, 1).text() == f"{last:.3f}"
+    assert w.progress.native.text().endswith("updates")  # Closed loop has its progress bar
 
 
 def test_apply_is_not_promised_without_a_microscope(viewer, core, tiny_models, qtbot, wait_idle,

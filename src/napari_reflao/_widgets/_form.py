@@ -205,11 +205,15 @@ def progress_bar(text: str = "%v / %m") -> ProgressBar:
 
 
 def set_progress(bar: ProgressBar, done: int, total: int | None = None) -> None:
-    """Move a progress bar to ``done`` (of ``total``, when given)."""
+    """Move a progress bar to ``done`` (of ``total``, when given; counts of the task's steps).
+
+    A blank (idle) bar takes its :func:`progress_bar` text again; a text set on a moving bar
+    (``"%v / %m updates"``) is kept.
+    """
     if total is not None:
         bar.max = max(int(total), 1)
     text = bar.native.property("reflao_format")
-    if text is not None:
+    if text is not None and not bar.native.format():
         bar.native.setFormat(text)
     bar.value = min(int(done), bar.max)
 
