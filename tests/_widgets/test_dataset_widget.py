@@ -73,7 +73,8 @@ def test_an_existing_store_is_explained_with_the_widgets_own_controls(core, qtbo
     w.generate()  # again, overwrite not ticked
     wait_idle(w)
     assert len(errors) == 1
-    assert "tick 'overwrite'" in errors[0] and "press Resume" in errors[0]
+    assert "tick 'overwrite an existing store'" in errors[0]  # the checkbox, as it reads
+    assert "press Resume" in errors[0]
     assert "overwrite=True" not in errors[0] and "--overwrite" not in errors[0]
     assert "not generated" in w.status.text()
 

@@ -103,8 +103,8 @@ class DatasetWidget(ResumableWidget):
         if isinstance(exc, StoreExistsError) and "already exists" in str(exc):
             path = self.params.values()["path"]
             exc = StoreExistsError(
-                f"{path} already exists: tick 'overwrite' to replace it, or press Resume to "
-                "continue it")
+                f"{path} already exists: tick '{self.params.overwrite.text}' to replace it, or "
+                "press Resume to continue it")
         show_failure("Dataset", exc)
         self.status.setText(f"<b>not generated</b>: {wrap_path(exc)}")
         reset_progress(self.progress)  # idle again: blank, not "0 / 4 samples"
