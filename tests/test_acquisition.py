@@ -604,3 +604,56 @@ def test_a_watcher_sees_every_frame_and_can_stop_a_step_in_the_middle(scope) -> 
     assert_shows(scope, before, exc, det)
     scope.display(None, None)  # no watcher outside the block
     assert len(seen) == 5
+
+
+# ------------------------------------------------------------------ the system correction
+def test_every_frame_shows_the_system_correction_beneath_the_record(scope) -> None:
+    exc, det = coefficients(51)
+    system = np.zeros(11)
+    system[4:] = np.linspace(-0.3, 0.3, 7)
+    scope.display(exc, det)
+    scope.set_system_correction(system)
+    total = padded(exc) + padded(system)
+    from napari_reflao.slm import FastPatternRenderer
+
+    reference = FastPatternRenderer(scope.layout, 28).frame(total, padded(det))
+    shown = np.asarray(scope.core.getSLMImage(scope.slm))
+    assert np.array_equal(shown, reference)  # shown again at once, over the new correction
+    np.testing.assert_array_equal(scope.exc_rad, padded(exc))  # the record: above it
+    np.testing.assert_array_equal(scope.system_exc_rad, padded(system))
+    assert np.array_equal(scope.frame(exc, det), reference)
+    # acquire draws the same frames as display
+    pairs = [coefficients(52), coefficients(53)]
+    stacks = list(scope.acquire(pairs))
+    for (e, d), s in zip(pairs, stacks, strict=True):
+        scope.display(e, d)
+        np.testing.assert_array_equal(s, scope.snap_stack())
+    assert scope.describe()["system_exc_rad"][4:11] == pytest.approx(system[4:].tolist())
+
+
+def test_undo_takes_a_system_correction_back(scope) -> None:
+    exc, det = coefficients(54)
+    scope.display(exc, det)
+    before = np.asarray(scope.core.getSLMImage(scope.slm)).copy()
+    system = np.zeros(28)
+    system[6] = 0.4
+    scope.set_system_correction(system)
+    assert scope.history[-1] == "system correction"
+    assert not np.array_equal(np.asarray(scope.core.getSLMImage(scope.slm)), before)
+    scope.undo()
+    assert not scope.system_exc_rad.any()
+    assert np.array_equal(np.asarray(scope.core.getSLMImage(scope.slm)), before)
+    with pytest.raises(ValueError, match="system correction"):
+        scope.set_system_correction(np.array([0.0, np.nan]))
+    assert not scope.system_exc_rad.any()
+
+
+def test_a_raw_frame_records_what_it_shows_above_the_system_correction(scope) -> None:
+    system = np.zeros(28)
+    system[5] = 0.5
+    scope.set_system_correction(system)
+    exc, det = coefficients(55, rms=0.5)
+    frame = scope.frame(exc, det)  # drawn over the system correction, then shown as is
+    scope.display_frame(frame)
+    assert np.array_equal(np.asarray(scope.core.getSLMImage(scope.slm)), frame)
+    assert np.abs(scope.exc_rad - padded(exc)).max() < QUANTUM  # the system part taken off

@@ -106,3 +106,29 @@ def test_the_return_static_aberration_is_what_a_mirror_sees_and_moves_only_the_c
     assert moved.value("det_static_rad[Z7]") == pytest.approx(0.5)
     names = [p.name for p in parameter_names(rig, static="return")]
     assert "return_static_rad[Z5]" in names and "exc_static_rad[Z5]" not in names
+
+
+def test_the_system_correction_is_the_negative_of_the_excitation_aberration(tmp_path):
+    typical = RigProfile.typical()
+    assert typical.system_correction_rad.size == 0  # nothing measured, nothing shown
+    rig = draw_rig(7201)
+    np.testing.assert_array_equal(rig.system_correction_rad,
+                                  -np.asarray(rig.imperfections.exc_static_rad))
+    seen = rig.as_corrected()
+    assert seen.imperfections.exc_static_rad == ()
+    assert seen.imperfections.det_static_rad == rig.imperfections.det_static_rad
+    assert seen.params == rig.params
+    # a measured excitation part, with its sigma and record, survives the file
+    e = np.zeros(28)
+    e[4:15] = np.linspace(-0.2, 0.2, 11)
+    measured = typical.with_excitation_static(e, np.full(28, 0.01), modes=tuple(range(5, 16)),
+                                              record={"frames": 73})
+    assert measured.sigma["exc_static_rad[Z9]"] == 0.01
+    assert measured.fit["excitation"] == {"frames": 73}
+    # what a mirror sees is unchanged: the camera arm takes the rest
+    for j in range(5, 16):
+        assert measured.value(f"return_static_rad[Z{j}]") == pytest.approx(
+            typical.value(f"return_static_rad[Z{j}]"), abs=1e-12)
+    assert RigProfile.load(measured.save(tmp_path / "m.rig.json")) == measured
+    with pytest.raises(ValueError, match="finite"):
+        typical.with_excitation_static(np.array([0.0, np.inf]))

@@ -32,19 +32,34 @@ class SLMState:
     geometry
         The SLM device's calibration properties ``(name, value)`` the frame was drawn with
         (pupil centres, radii, rotation, flip, the 2 pi grey level), as the device gives them.
+    system_exc_rad
+        The system correction shown beneath the excitation record (``(J,)`` radians;
+        ``None``: none).
     """
 
     frame: np.ndarray
     exc_rad: np.ndarray
     det_rad: np.ndarray
     geometry: tuple[tuple[str, str], ...]
+    system_exc_rad: np.ndarray | None = None
 
     def same_as(self, other: SLMState) -> bool:
         """Whether ``other`` shows exactly this (the same pixels, record and calibration)."""
         return (self.geometry == other.geometry
+                and _same_system(self.system_exc_rad, other.system_exc_rad)
                 and np.array_equal(self.exc_rad, other.exc_rad)
                 and np.array_equal(self.det_rad, other.det_rad)
                 and np.array_equal(self.frame, other.frame))
+
+
+def _same_system(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Two system corrections are the same (``None`` is all zeros)."""
+    za = a is None or not np.any(a)
+    zb = b is None or not np.any(b)
+    if za or zb:
+        return za and zb
+    assert a is not None and b is not None
+    return a.shape == b.shape and bool(np.array_equal(a, b))
 
 
 @dataclass(frozen=True)

@@ -110,6 +110,11 @@ class Microscope(_Steps):
     (zeros). A display the SLM refuses leaves the record as it was. Frames sent to the core
     directly (``setSLMImage``) bypass the record.
 
+    **The system correction.** :meth:`use_rig` (or :meth:`set_system_correction`) puts the
+    rig's own excitation correction beneath every excitation pattern
+    (:attr:`system_exc_rad`): the SLM shows ``exc_rad + system_exc_rad`` on the excitation
+    half, and the record, the stacks and every estimate speak of the pattern above it.
+
     **Steps, undo.** A step is one action (:meth:`transaction`; a :meth:`display`,
     :meth:`display_frame` or :meth:`acquire` outside one is a step of its own). A failure or a
     cancel (any exception) inside a step shows again exactly what the SLM showed before it:
@@ -178,6 +183,7 @@ class Microscope(_Steps):
         self._frame: np.ndarray | None = None  # the frame shown (None: unknown, read it back)
         # (exc, det) shown, replaced as one tuple: a reader never sees halves of two displays
         self._shown = (np.zeros(self._n_modes), np.zeros(self._n_modes))
+        self._system = np.zeros(self._n_modes)  # beneath every excitation pattern (use_rig)
         # what the SLM showed before is unknown (a pattern left by an earlier script): flatten
         self._show(np.zeros((core.getSLMHeight(self.slm), core.getSLMWidth(self.slm)), np.uint8))
 
@@ -260,8 +266,71 @@ class Microscope(_Steps):
 
         Drawn with the SLM device's current geometry properties; ``None`` for a flat half.
         """
-        sizes = [np.size(c) for c in (exc_rad, det_rad) if c is not None]
-        return self._get_renderer(max(sizes, default=2)).frame(exc_rad, det_rad)
+        exc = self._beneath(exc_rad)
+        sizes = [np.size(c) for c in (exc, det_rad) if c is not None]
+        return self._get_renderer(max(sizes, default=2)).frame(exc, det_rad)
+
+    def _beneath(self, exc_rad: Any) -> Any:
+        """``exc_rad`` with the system correction beneath it (what the excitation half shows)."""
+        system = self._system
+        if not system.any():
+            return exc_rad
+        if exc_rad is None:
+            return system.copy()
+        e = coefficient_vector(exc_rad, max(np.size(exc_rad), system.size), "exc_rad")
+        e[: system.size] += system
+        return e
+
+    # ------------------------------------------------------------------ system correction
+    @property
+    def system_exc_rad(self) -> np.ndarray:
+        """The system correction beneath every excitation pattern: ``(J,)`` radians, a copy.
+
+        The rig's own excitation aberration cancelled at the SLM (a
+        :class:`~napari_reflao.optics.RigProfile`'s ``system_correction_rad``, shown by
+        :meth:`use_rig`). Every frame this microscope draws -- :meth:`display`,
+        :meth:`acquire`, the MDA engine, a search's probes -- shows ``exc + system`` on the
+        excitation half; :attr:`exc_rad` and everything computed from stacks speak of the
+        pattern *above* it. Zeros until set.
+        """
+        return self._system.copy()
+
+    def set_system_correction(self, exc_rad: Any) -> None:
+        """Show ``exc_rad`` (``(J,)`` radians, ``None`` for none) beneath every excitation pattern.
+
+        One step (undo takes it back): the SLM shows the current record again over the new
+        system correction at once.
+
+        Raises
+        ------
+        ValueError
+            For coefficients that are not a finite 1-D vector, or a pattern the SLM cannot
+            show faithfully; the SLM and the system correction stay as they were.
+        """
+        if exc_rad is not None and np.size(exc_rad) == 0:
+            exc_rad = None  # a profile without an excitation static aberration: none
+        n = max(self._shown[0].size, np.size(exc_rad) if exc_rad is not None else 0)
+        system = coefficient_vector(exc_rad, n, "system correction (exc_rad)")
+        before = self._system
+        with self._own_step("system correction"):
+            self._system = system
+            try:
+                self._show(self.frame(*self._shown))
+            except BaseException:
+                self._system = before
+                raise
+            self._record(*self._shown)
+
+    def use_rig(self, profile: Any) -> None:
+        """Cancel this rig's own excitation aberration: show its profile's system correction.
+
+        ``profile`` is a :class:`~napari_reflao.optics.RigProfile` (``reflao calibrate rig``
+        measures the excitation's static aberration with the two-photon search); its
+        ``system_correction_rad`` is shown beneath every excitation pattern from now on
+        (:meth:`set_system_correction`). A profile without an excitation static aberration
+        shows none.
+        """
+        self.set_system_correction(profile.system_correction_rad)
 
     @property
     def exc_rad(self) -> np.ndarray:
@@ -299,7 +368,9 @@ class Microscope(_Steps):
         The record (:attr:`exc_rad`, :attr:`det_rad`) becomes the coefficients fitted to the
         frame (:func:`~napari_reflao.slm.coefficients_from_frame`, a few hundred ms): for a
         Zernike pattern, its coefficients to within grey-level quantisation; for any other
-        frame, the Zernike pattern nearest to it.
+        frame, the Zernike pattern nearest to it. The frame is shown as it is (no system
+        correction is added); the excitation record is what it shows minus
+        :attr:`system_exc_rad`, as for every other display.
 
         Raises
         ------
@@ -311,9 +382,11 @@ class Microscope(_Steps):
         layout = self.layout
         f = check_frame(frame, layout.shape)
         fitted = coefficients_from_frame(f, self._shown[0].size, layout)
+        exc = fitted[0].copy()
+        exc[: self._system.size] -= self._system[: exc.size]  # the record: above the system
         with self._own_step("display frame"):
             self._show(f)
-            self._record(fitted[0], fitted[1])
+            self._record(exc, fitted[1])
 
     def _show(self, frame: np.ndarray) -> None:
         """Check a frame, show it and wait until settled; raises before showing a bad frame."""
@@ -584,7 +657,7 @@ class Microscope(_Steps):
         core = self.core
         shape = (core.getSLMHeight(self.slm), core.getSLMWidth(self.slm))
         sizes = [np.size(c) for c in first if c is not None]
-        renderer = self._get_renderer(max(sizes, default=2))
+        renderer = self._get_renderer(max([*sizes, self._system.size], default=2))
 
         def draw(pair: Any) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
             exc, det = pair
@@ -593,7 +666,7 @@ class Microscope(_Steps):
                 raise ValueError(
                     f"coefficients have {need} modes, the first pair had {renderer.n_modes}"
                 )
-            return renderer.frame(exc, det), self._as_record(exc, det)
+            return renderer.frame(self._beneath(exc), det), self._as_record(exc, det)
 
         shown: tuple[np.ndarray, np.ndarray] | None = None
         own_step = self._depth() == 0
@@ -769,6 +842,7 @@ class Microscope(_Steps):
             "stack_shape": list(self.stack_shape),
             "axis_px": {k: list(v) for k, v in self._axis.items()},
             "slm_layout": asdict(self.layout),
+            "system_exc_rad": self._system.tolist(),
         }
 
 

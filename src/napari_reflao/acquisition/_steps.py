@@ -28,6 +28,7 @@ class _Steps:
     history_changed: Any
     _frame: np.ndarray | None
     _shown: tuple[np.ndarray, np.ndarray]
+    _system: np.ndarray  # the system correction beneath the excitation record
     _steps: Any  # threading.local: depth of open transactions and display hooks
     _history: SLMHistory
 
@@ -49,7 +50,7 @@ class _Steps:
             except Exception:
                 frame = self.frame(*self._shown)
         exc, det = self._shown
-        return SLMState(frame, exc.copy(), det.copy(), self._geometry())
+        return SLMState(frame, exc.copy(), det.copy(), self._geometry(), self._system.copy())
 
     def _geometry(self) -> tuple[tuple[str, str], ...]:
         core, slm = self.core, self.slm
@@ -74,6 +75,8 @@ class _Steps:
             self._show(state.frame)
         finally:
             self._steps.hooks = hooks if hooks is not None else []
+        system = state.system_exc_rad
+        self._system = np.zeros_like(self._system) if system is None else system.copy()
         self._record(state.exc_rad.copy(), state.det_rad.copy())
 
     def _depth(self) -> int:

@@ -244,6 +244,81 @@ class RigProfile:
                              camera_shifts_px=tuple((x, y) for x, y in shifts))
         return replace(self, params=new_params, imperfections=new_imp)
 
+    # ------------------------------------------------------------------ the system correction
+    @property
+    def system_correction_rad(self) -> np.ndarray:
+        """What the excitation half shows beneath every pattern on this rig: ``(J,)`` radians.
+
+        The negative of the excitation beam's own static aberration (``exc_static_rad``, Noll
+        ``Z_1 .. Z_J``; zeros for a profile that has none, e.g. one fitted on a mirror alone,
+        which cannot see it). :meth:`napari_reflao.acquisition.Microscope.use_rig` shows it.
+        """
+        return -np.asarray(self.imperfections.exc_static_rad, dtype=float)
+
+    def as_corrected(self) -> RigProfile:
+        """The rig as patterns see it while its system correction is shown.
+
+        The excitation's static aberration is cancelled at the SLM by
+        :attr:`system_correction_rad`, so a model of what a pattern does (the refinement,
+        training data for this rig) sees none; everything else (the camera arm's static
+        aberration, registrations, beam, planes) is unchanged.
+        """
+        imp = replace(self.imperfections, exc_static_rad=())
+        return replace(self, imperfections=imp)
+
+    def with_excitation_static(self, exc_rad: np.ndarray, sigma_rad: np.ndarray | None = None,
+                               *, modes: tuple[int, ...] | None = None,
+                               record: dict[str, Any] | None = None) -> RigProfile:
+        """A copy whose excitation beam carries ``exc_rad``, what a mirror sees kept the same.
+
+        Parameters
+        ----------
+        exc_rad
+            The excitation's static aberration, ``(J,)`` radians (Noll ``Z_1 .. Z_J``), as a
+            two-photon search measures it (the negative of the correction it finds).
+        sigma_rad
+            Its one-sigma uncertainty per mode, ``(J,)`` radians (recorded in :attr:`sigma`
+            for ``modes``).
+        modes
+            The Noll indices measured (default: every nonzero entry of ``exc_rad``).
+        record
+            What the measurement did (frames, signal before / after), kept in
+            ``fit["excitation"]``.
+
+        Notes
+        -----
+        The return light of a mirror carries ``(-1)^m exc + det`` per mode; a calibration on a
+        mirror fitted that sum into ``det_static_rad``. The camera arm's part becomes
+        ``return - (-1)^m exc`` here, so the profile predicts the same mirror stacks.
+        """
+        e = np.asarray(exc_rad, dtype=float)
+        if e.ndim != 1 or not np.all(np.isfinite(e)):
+            raise ValueError(f"exc_rad must be a finite (J,) vector of radians, got shape "
+                             f"{e.shape}")
+        chosen = tuple(modes) if modes is not None else tuple(
+            int(j) + 1 for j in np.flatnonzero(e))
+        names = sorted({*chosen, *range(1, len(self.imperfections.exc_static_rad) + 1)})
+        returned = {f"return_static_rad[Z{j}]": self.value(f"return_static_rad[Z{j}]")
+                    for j in names}
+        static = list(self.imperfections.exc_static_rad) + [0.0] * max(
+            0, e.size - len(self.imperfections.exc_static_rad))
+        for j in chosen:
+            static[j - 1] = float(e[j - 1])
+        out = replace(self, imperfections=replace(self.imperfections,
+                                                  exc_static_rad=tuple(static)))
+        out = out.with_values(returned)
+        sigma = dict(self.sigma)
+        if sigma_rad is not None:
+            sg = np.asarray(sigma_rad, dtype=float)
+            for j in chosen:
+                sigma[f"exc_static_rad[Z{j}]"] = float(sg[j - 1])
+        fit = dict(self.fit)
+        if record is not None:
+            fit["excitation"] = dict(record)
+        unidentified = tuple(n for n in self.unidentified
+                             if not any(n == f"exc_static_rad[Z{j}]" for j in chosen))
+        return replace(out, sigma=sigma, fit=fit, unidentified=unidentified)
+
     # ------------------------------------------------------------------ files
     def to_plain(self) -> dict[str, Any]:
         """The profile as plain JSON data (the file's content)."""
