@@ -33,6 +33,11 @@
   :class:`~napari_reflao.optics.RigProfile` to the stacks (registrations, SLM distance, beam,
   camera planes, static aberrations), with uncertainties and a held-out check.
 
+- **The excitation's own aberration** (``_excitation``): :func:`calibrate_excitation`
+  measures it once per rig with the two-photon search on a calibration sample and writes it
+  into the :class:`~napari_reflao.optics.RigProfile`, whose system correction the microscope
+  then shows beneath every pattern (``Microscope.use_rig``).
+
 - **The gate before the SLM** (``_gate``): :func:`check_correction` checks every correction
   about to be displayed against :class:`CorrectionBounds` (per mode, RMS, the phase step per
   SLM pixel, finite sigmas) and raises :class:`ImplausibleCorrectionError` before anything is
@@ -52,6 +57,11 @@ from napari_reflao.correction._calibration import (
     load_matrix,
     measure_correspondence,
     save_matrix,
+)
+from napari_reflao.correction._excitation import (
+    ExcitationCalibration,
+    calibrate_excitation,
+    excitation_min_frames,
 )
 from napari_reflao.correction._gate import (
     DEFAULT_BOUNDS,
@@ -126,6 +136,7 @@ __all__ = [
     "CurvatureCalibration",
     "DarkFrameError",
     "Estimate",
+    "ExcitationCalibration",
     "HybridResult",
     "IllConditionedMatrixError",
     "ImplausibleCorrectionError",
@@ -144,6 +155,7 @@ __all__ = [
     "blind_modes",
     "calibrate_blind_curvature",
     "calibrate_curvature",
+    "calibrate_excitation",
     "calibrate_rig",
     "calibration_patterns",
     "centre_slm_half",
@@ -155,6 +167,7 @@ __all__ = [
     "curvature_sensorless",
     "deviation_from_parity",
     "excitation_from_detection",
+    "excitation_min_frames",
     "fit_rig_profile",
     "frame_metric",
     "heldout_patterns",

@@ -247,8 +247,19 @@ class Corrector:
         """A corrector with a model file or shipped model name (``network2``, ``network3``).
 
         ``rig=`` a calibrated :class:`~napari_reflao.optics.RigProfile` makes the refinement
-        model that rig (:func:`~napari_reflao.correction.refiner_for`); the other keywords go
-        to :class:`Corrector`.
+        model that rig (:func:`~napari_reflao.correction.refiner_for`) and the microscope
+        show its system correction beneath every pattern from now on
+        (``microscope.use_rig(rig)``: the negative of the excitation's measured static
+        aberration, :func:`~napari_reflao.correction.calibrate_excitation`), so the refinement
+        models the rig as its patterns see it (:meth:`RigProfile.as_corrected
+        <napari_reflao.optics.RigProfile.as_corrected>`). The other keywords go to
+        :class:`Corrector`.
+
+        Raises
+        ------
+        ValueError
+            For a ``rig`` with an excitation static aberration and a microscope that cannot
+            show a system correction (no ``use_rig``).
         """
         from napari_reflao.network import load_model, predict, resolve_model_path
 
@@ -260,6 +271,15 @@ class Corrector:
 
         kwargs.setdefault("n_modes", spec.n_modes)
         rig = kwargs.pop("rig", None)  # a calibrated RigProfile: what the refinement models
+        if rig is not None:
+            if hasattr(microscope, "use_rig"):
+                microscope.use_rig(rig)  # the rig's own excitation aberration cancelled
+            elif np.any(rig.system_correction_rad):
+                raise ValueError(
+                    "the rig profile holds an excitation static aberration, but this microscope "
+                    "cannot show its system correction (no use_rig): use napari_reflao."
+                    "acquisition.Microscope, or a profile without it")
+            rig = rig.as_corrected()
         if kwargs.get("refine") is True:
             from napari_reflao.correction._refine import refiner_for
 

@@ -133,6 +133,13 @@ class RigCalibration:
         CPU wall time of the fit (seconds).
     improved
         The fitted profile explains the held-out patterns better than the start.
+    report
+        Lines of text on what was measured and what could not be.
+    two_photon_frames
+        Two-photon frames of the excitation measurement (0 when not measured).
+    excitation
+        The excitation measurement (:class:`~napari_reflao.correction.ExcitationCalibration`)
+        or ``None``.
     """
 
     profile: RigProfile
@@ -154,6 +161,8 @@ class RigCalibration:
     elapsed_s: float = 0.0
     improved: bool = False
     report: list[str] = field(default_factory=list)
+    two_photon_frames: int = 0
+    excitation: Any = None
 
     def table(self) -> list[dict[str, Any]]:
         """One row per parameter: name, unit, start, value, sigma, prior sigma, identified."""
@@ -506,9 +515,14 @@ def calibrate_rig(
     n_heldout: int = 6,
     modes: Sequence[int] = PATTERN_MODES,
     progress: Callable[[str], None] | None = None,
+    excitation: bool | None = None,
     **fit_kwargs: Any,
 ) -> RigCalibration:
     """Calibrate the rig on a mirror: display the designed patterns, take a stack each, fit.
+
+    Then, with a two-photon detector and beads on the mirror, measure the excitation's own
+    static aberration (:func:`~napari_reflao.correction.calibrate_excitation`), which no
+    stack can see, into the profile.
 
     Parameters
     ----------
@@ -523,14 +537,22 @@ def calibrate_rig(
         The modes of the designed patterns (:func:`calibration_patterns`).
     progress
         Called with one line of text per pattern and per fit step.
+    excitation
+        Measure the excitation's static aberration after the fit: ``None`` (default) when the
+        microscope has a two-photon detector (a dark first frame -- no beads -- is reported in
+        ``report`` and the profile keeps its excitation part), ``True`` always (a dark frame
+        raises), ``False`` never.
     fit_kwargs
         Passed to :func:`fit_rig_profile`.
 
     Returns
     -------
     RigCalibration
-        ``frames`` and ``rig_time_s`` count every stack taken; the SLM shows what it showed
-        before.
+        ``frames`` and ``rig_time_s`` count every stack taken, ``two_photon_frames`` and
+        ``rig_time_s`` the excitation measurement's too; ``excitation`` holds it
+        (:class:`~napari_reflao.correction.ExcitationCalibration`, ``None`` when not measured).
+        The SLM shows what it showed before (its record and its system correction). The
+        stacks are taken without a system correction beneath the patterns.
     """
     from napari_reflao.correction._gate import check_correction
 
@@ -542,17 +564,25 @@ def calibrate_rig(
         check_correction(e, d, layout=getattr(microscope, "layout", None),
                          cause="a calibration pattern's amplitude (amplitude_rad) too large "
                                "for this SLM")
+    if excitation is True and getattr(microscope, "two_photon", None) is None:
+        raise ValueError("excitation=True needs a two-photon detector (the excitation's own "
+                         "aberration is measured on the two-photon signal of beads)")
     before = getattr(microscope, "counts", None)
     shown = (np.array(microscope.exc_rad, dtype=float), np.array(microscope.det_rad, dtype=float))
+    system = getattr(microscope, "system_exc_rad", None)
     stacks = []
     all_exc, all_det = np.concatenate([exc, h_exc]), np.concatenate([det, h_det])
     try:
+        if system is not None and np.any(system):  # the fit models the patterns alone
+            microscope.set_system_correction(None)
         for i, (e, d) in enumerate(zip(all_exc, all_det, strict=True)):
             microscope.display(e, d)
             stacks.append(np.asarray(microscope.snap_stack()))
             if progress is not None:
                 progress(f"pattern {i + 1}/{len(all_exc)}")
     finally:
+        if system is not None and np.any(system):
+            microscope.set_system_correction(system)
         microscope.display(*shown)
     frames_taken = len(stacks)
     rig_s = 0.0
@@ -570,4 +600,25 @@ def calibrate_rig(
     out.frames = frames_taken
     out.rig_time_s = rig_s
     out.profile.fit.update(frames=frames_taken, rig_time_s=rig_s)
+    measure = excitation if excitation is not None else (
+        getattr(microscope, "two_photon", None) is not None
+        and hasattr(microscope, "set_system_correction"))
+    if measure and out.improved:
+        from napari_reflao.correction._excitation import calibrate_excitation
+        from napari_reflao.correction._twophoton import DarkFrameError
+
+        try:
+            exc_out = calibrate_excitation(microscope, out.profile, progress=progress)
+        except DarkFrameError as e:
+            if excitation:
+                raise
+            out.report.append(f"excitation static aberration not measured: {e}")
+        else:
+            out.excitation = exc_out
+            out.profile = exc_out.profile
+            out.two_photon_frames = exc_out.frames
+            out.rig_time_s += exc_out.rig_time_s
+            out.profile.fit.update(rig_time_s=out.rig_time_s,
+                                   two_photon_frames=exc_out.frames)
+            out.report.extend(exc_out.report)
     return out

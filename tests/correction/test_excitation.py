@@ -1,0 +1,163 @@
+"""The excitation beam's own aberration: measured by the two-photon search, cancelled at the SLM.
+
+Issue 26: a mirror sees only ``(-1)^m exc + det`` of the paths' static aberrations and a guide
+star only the detection path's, so the excitation's part is measured on the two-photon signal
+of beads on the mirror and shown beneath every pattern (``Microscope.use_rig``). The rigs here
+have their own seeds and were never used for tuning.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from napari_reflao.acquisition import from_config
+from napari_reflao.correction import (
+    Corrector,
+    DarkFrameError,
+    calibrate_excitation,
+    excitation_min_frames,
+)
+from napari_reflao.optics import ForwardModel, RigProfile, draw_rig
+from napari_reflao.truth import BenchTruth
+
+SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
+MODES = tuple(range(5, 16))
+
+
+def _exc_static_rig(seed: int, rms_rad: float = 0.5) -> RigProfile:
+    """The typical rig with an excitation static aberration of ``rms_rad`` over Z5..Z15."""
+    gen = np.random.default_rng(seed)
+    c = gen.normal(size=len(MODES))
+    c *= rms_rad / np.sqrt(np.sum(c**2))
+    return RigProfile.typical().with_values(
+        {f"exc_static_rad[Z{j}]": float(v) for j, v in zip(MODES, c, strict=True)})
+
+
+def _padded(c: np.ndarray, n: int = 28) -> np.ndarray:
+    out = np.zeros(n)
+    out[: min(n, c.size)] = c[:n]
+    return out
+
+
+@pytest.fixture
+def beads_on_mirror(tmp_path):
+    """The simulated rig with beads on a clean mirror at the focus; its truth set per test."""
+    mic = from_config(SIM_CFG)
+    core, bench = mic.core, mic.bench
+    core.setProperty(bench, "Reflector", "Beads on mirror")
+    core.setProperty(bench, "AberrationRMS_rad", 0.0)
+    core.setProperty(bench, "MirrorZ_um", 0.0)
+
+    def use(truth: RigProfile) -> BenchTruth:
+        path = truth.save(tmp_path / "truth.rig.json")
+        core.setProperty(bench, "RigProfile", str(path))
+        from napari_reflao.devices import bench_of
+
+        return BenchTruth(bench_of(core))
+
+    yield mic, use
+    mic.close()
+
+
+def test_the_search_measures_the_excitation_aberration_and_its_system_correction_cancels_it(
+        beads_on_mirror):
+    mic, use = beads_on_mirror
+    truth_rig = _exc_static_rig(7101)
+    truth = use(truth_rig)
+    true_static = _padded(np.asarray(truth_rig.imperfections.exc_static_rad))
+    flat = truth(None).two_photon
+    best = truth(-true_static).two_photon  # the rig's own aberration cancelled exactly
+    assert flat < 0.85 < 0.97 < best  # 0.5 rad RMS costs a sixth of the signal
+    shown = np.zeros(28)
+    shown[4] = 0.2
+    mic.display(shown, None)
+    counts = mic.counts
+    out = calibrate_excitation(mic, RigProfile.typical())
+    # the SLM shows what it showed before: the record, and no system correction
+    np.testing.assert_array_equal(mic.exc_rad, shown)
+    assert not mic.system_exc_rad.any()
+    # every two-photon frame counted, within the documented budget
+    taken = mic.counts - counts
+    assert taken.two_photon_frames == out.frames <= excitation_min_frames(len(MODES))
+    assert out.rig_time_s > 0
+    # what was measured is the aberration (to a tenth of a radian RMS) ...
+    err = (out.exc_static_rad - true_static)[4:15]
+    assert np.sqrt(np.sum(err**2)) < 0.1
+    assert np.all(np.isfinite(out.sigma_rad[4:15])) and np.all(out.sigma_rad[4:15] > 0)
+    # ... and showing its negative beneath a flat pattern restores the signal
+    mic.use_rig(out.profile)
+    np.testing.assert_allclose(mic.system_exc_rad[:15], -out.exc_static_rad[:15])
+    after = truth(mic.system_exc_rad).two_photon
+    assert after > best - 0.02
+    assert out.signal_after > out.signal_before
+    assert out.profile.fit["excitation"]["frames"] == out.frames
+
+
+def test_a_second_measurement_starts_from_the_first_and_changes_little(beads_on_mirror):
+    mic, use = beads_on_mirror
+    truth = use(_exc_static_rig(7102))
+    first = calibrate_excitation(mic, RigProfile.typical())
+    second = calibrate_excitation(mic, first.profile)
+    # the second search ran with the first's correction shown: it found only a residual
+    assert np.sqrt(np.sum(second.correction_rad[4:15] ** 2)) < 0.1
+    assert second.signal_before > 0.95 * first.signal_after
+    mic.use_rig(second.profile)
+    assert truth(mic.system_exc_rad).two_photon > 0.95
+
+
+def test_the_measured_profile_predicts_the_same_mirror_stacks():
+    """A mirror sees (-1)^m exc + det: moving the excitation's part leaves its stacks alone."""
+    rig = draw_rig(7103)
+    names = [f"return_static_rad[Z{j}]" for j in MODES]
+    mirror_only = rig.with_values({f"exc_static_rad[Z{j}]": 0.0 for j in MODES})
+    mirror_only = mirror_only.with_values(dict(zip(names, rig.values(names), strict=True)))
+    measured = mirror_only.with_excitation_static(
+        _padded(np.asarray(rig.imperfections.exc_static_rad)), modes=MODES)
+    np.testing.assert_allclose(measured.values(names), rig.values(names), atol=1e-12)
+    np.testing.assert_allclose(measured.imperfections.exc_static_rad[4:15],
+                               rig.imperfections.exc_static_rad[4:15], atol=1e-12)
+    stacks = []
+    for prof in (mirror_only, measured):
+        m = ForwardModel(prof.params, prof.imperfections, 28)
+        stacks.append(np.asarray(m.intensity_stack(np.zeros(28), np.zeros(28))))
+    assert np.abs(stacks[0] - stacks[1]).max() < 2e-3 * stacks[1].max()
+
+
+def test_a_dark_sample_is_refused_and_leaves_the_slm_as_it_was(tmp_path):
+    mic = from_config(SIM_CFG)
+    try:
+        mic.core.setProperty(mic.bench, "Reflector", "Mirror")  # no beads: no fluorescence
+        shown = np.zeros(28)
+        shown[5] = 0.3
+        mic.display(shown, None)
+        with pytest.raises(DarkFrameError, match="dark"):
+            calibrate_excitation(mic, _exc_static_rig(7104))
+        np.testing.assert_array_equal(mic.exc_rad, shown)
+        assert not mic.system_exc_rad.any()
+        with pytest.raises(ValueError, match="bias_rad"):
+            calibrate_excitation(mic, bias_rad=0.0)
+        with pytest.raises(ValueError, match="modes"):
+            calibrate_excitation(mic, modes=(1,))
+    finally:
+        mic.close()
+
+
+def test_the_corrector_with_a_profile_shows_its_system_correction_and_models_the_rest():
+    mic = from_config(SIM_CFG)
+    try:
+        rig = _exc_static_rig(7105)
+        corr = Corrector.from_model(mic, "network2", rig=rig, refine=True)
+        np.testing.assert_allclose(mic.system_exc_rad[:15],
+                                   -np.asarray(rig.imperfections.exc_static_rad)[:15])
+        # the refinement models the rig as its patterns see it: the excitation's part cancelled
+        assert corr.rig.imperfections.exc_static_rad == ()
+        assert corr.refiner is not None
+        assert corr.refiner.model.imperfections.exc_static_rad == ()
+        # and a profile without an excitation aberration shows none
+        Corrector.from_model(mic, "network2", rig=RigProfile.typical())
+        assert not mic.system_exc_rad.any()
+    finally:
+        mic.close()
