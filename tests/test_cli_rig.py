@@ -6,6 +6,9 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from napari_reflao.cli import main
 from napari_reflao.optics import OpticalParams, RigProfile
 
@@ -125,6 +128,9 @@ def test_simulate_with_a_rig_records_it_and_resumes_on_it(tmp_path, capsys):
     imp = open_store(out).attrs["optics"]["imperfections"]
     assert imp["beam_waist"] == rig.imperfections.beam_waist
     assert imp["exc_slm_offset_mm"] == rig.imperfections.exc_slm_offset_mm
+    # simulated as its patterns see it: the excitation's own part cancelled at the SLM
+    assert rig.imperfections.exc_static_rad and not imp.get("exc_static_rad")
+    assert imp["det_static_rad"] == list(rig.imperfections.det_static_rad)
     assert open_store(out).attrs["optics"]["params"]["camera_shifts_px"] == [
         list(p) for p in rig.params.camera_shifts_px]
     assert main([*args, "-n", "8", "--resume", "--json"]) == 0  # rebuilt exactly from the store
@@ -132,3 +138,39 @@ def test_simulate_with_a_rig_records_it_and_resumes_on_it(tmp_path, capsys):
     assert main(["simulate", "--kind", "independent", "-n", "4", "--out", str(tmp_path / "x"),
                  "--rig", str(path), "--ideal"]) == 2
     assert "--ideal and --rig" in capsys.readouterr().err
+
+
+def test_calibrate_rig_with_beads_measures_the_excitation_and_correct_shows_it(tmp_path, capsys):
+    """Beads on the mirror: the excitation's own aberration is searched on the two-photon signal,
+    written into the profile, and `correct` shows its negative beneath every pattern."""
+    modes = tuple(range(5, 16))
+    c = np.random.default_rng(7401).normal(size=len(modes))
+    c *= 0.45 / np.sqrt(np.sum(c**2))
+    truth = RigProfile.typical().with_values(
+        {"return_static_rad[Z5]": 0.25,
+         **{f"exc_static_rad[Z{j}]": float(v) for j, v in zip(modes, c, strict=True)}})
+    truth_path = truth.save(tmp_path / "truth.json")
+    cfg = tmp_path / "beads.cfg"
+    cfg.write_text(SIM.read_text() + f"\n#py Property,Bench,RigProfile,{truth_path}\n"
+                   "#py Property,Bench,Reflector,Beads on mirror\n")
+    argv = ["calibrate", "rig", "--config", str(cfg), "--pattern-modes", "4", "5",
+            "--fit", "return_static_rad[Z5]"]
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    exc = out["excitation"]
+    assert exc is not None and exc["modes"] == list(modes)
+    assert out["two_photon_frames"] == exc["frames"] > 2 * len(modes)
+    assert exc["signal_after"] > exc["signal_before"]
+    written = RigProfile.load(out["profile"])
+    measured = np.asarray(written.imperfections.exc_static_rad)[4:15]
+    assert np.sqrt(np.sum((measured - c) ** 2)) < 0.1
+    assert main(["correct", "--config", str(cfg), "--sample-scale", "0.1", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["system_correction_rms_rad"] == pytest.approx(exc["rms_rad"], rel=1e-6)
+    # the table names what was measured; --no-excitation skips it
+    assert main([*argv, "--no-excitation", "--profile", str(tmp_path / "b.rig.json")]) == 0
+    text = capsys.readouterr().out
+    assert "not measured" in text and "exc_static_rad" not in text
+    assert main([*argv]) == 0
+    text = capsys.readouterr().out
+    assert "measured by the two-photon search" in text and "exc_static_rad[Z5]" in text

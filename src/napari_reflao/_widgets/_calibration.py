@@ -360,6 +360,12 @@ class CalibrationWidget(ReflaoWidget):
         out, origin, written = result
         self.rig_result, self.rig_written = out, written
         rows = out.table()
+        exc = out.excitation
+        if exc is not None:  # the excitation's own aberration, measured on the two-photon signal
+            rows += [{"name": f"exc_static_rad[Z{j}]", "start": 0.0,
+                      "value": float(exc.exc_static_rad[j - 1]),
+                      "sigma": float(exc.sigma_rad[j - 1]), "unit": "rad", "identified": True}
+                     for j in exc.modes]
         self.rig_table.setRowCount(len(rows))
         for i, r in enumerate(rows):
             name = r["name"] + ("" if r["identified"] else " (not identified)")
@@ -372,6 +378,16 @@ class CalibrationWidget(ReflaoWidget):
         unidentified = [r["name"] for r in rows if not r["identified"]]
         chi2 = (f"held-out reduced chi-square <b>{out.heldout_reduced_chi2:.3f}</b> (the start's "
                 f"{out.start_heldout_reduced_chi2:.3f}; the noise floor is 1)")
+        if exc is not None:
+            d = exc.to_dict()
+            chi2 += (f"; the excitation's own aberration {d['rms_rad']:.2f} rad RMS, measured "
+                     f"on the two-photon signal ({exc.frames} frames, signal x{exc.gain:.2f} "
+                     "cancelled): Correct shows its negative beneath every pattern")
+        else:
+            missed = next((r for r in out.report if "not measured" in r), "")
+            chi2 += ("; the excitation's own aberration was not measured"
+                     + (f" ({html.escape(missed.partition(': ')[2])})" if missed else
+                        " (no two-photon detector)"))
         if written is not None:
             self.rig_status.setText(f"<b>written</b> {wrap_path(written)}: {chi2}")
         else:
@@ -379,7 +395,8 @@ class CalibrationWidget(ReflaoWidget):
                 "<b>nothing was written</b>: the fit explains the held-out patterns no better "
                 f"than the start: {chi2}; check that the mirror is clean and in focus")
         self.rig_status.setToolTip(
-            f"{out.frames} stacks ({out.rig_time_s:.1f} s on the rig), fitted in "
+            f"{out.frames} stacks and {out.two_photon_frames} two-photon frames "
+            f"({out.rig_time_s:.1f} s on the rig), fitted in "
             f"{out.elapsed_s:.0f} s from {origin}; not identified: "
             + (", ".join(unidentified) if unidentified else "none"))
         top = int(self.progress.max)

@@ -389,7 +389,9 @@ def add_simulator_options(p: Any, when: str, camera_default: str = "192") -> Non
     p.add_argument("--rig", default=None, metavar="PROFILE",
                    help=f"{when}simulate this rig (a profile from `reflao calibrate rig`: its "
                         "optics, imperfections, camera planes and noise) instead of the "
-                        "typical one")
+                        "typical one, as its patterns see it: its measured excitation "
+                        "aberration cancelled by the system correction `reflao correct` "
+                        "shows")
 
 
 def add_layer_options(p: Any, scale_help: str, reflector: str) -> None:
@@ -441,7 +443,8 @@ def simulator_parts(args: argparse.Namespace) -> dict[str, Any]:
         profile = RigProfile.load(rig)
         return {
             "params": profile.params.with_(**sizes),
-            "imperfections": profile.imperfections,
+            # patterns are shown above the system correction: the excitation's own part is gone
+            "imperfections": profile.as_corrected().imperfections,
             "camera": replace(profile.camera, noise=False) if args.noiseless else profile.camera,
         }
     return {

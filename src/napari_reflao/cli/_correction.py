@@ -212,7 +212,8 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                    help="simulated rig: strength of that layer (recipe x S, default 0.25; "
                         "0: no aberration)")
     p.add_argument("--rig", default=None, metavar="PROFILE",
-                   help="the rig profile the refinement models (reflao calibrate rig writes "
+                   help="the rig profile: its system correction is shown beneath every "
+                        "pattern and the refinement models the rig (reflao calibrate rig writes "
                         "one; default: <config stem>.rig.json beside the config when there is "
                         "one; none: the typical rig the networks assume)")
     p.add_argument("--revert-if-worse", action="store_true",
@@ -360,6 +361,8 @@ def _cmd_correct(args: argparse.Namespace) -> int:
     """
     import time
 
+    import numpy as np
+
     t0 = time.perf_counter()
     if args.watch_signal and (args.method != "network" or args.closed_loop == 0):
         raise ValueError("--watch-signal watches a closed loop: use it with --method network "
@@ -389,11 +392,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
     from napari_reflao.cli._rig import load_rig_option
 
     rig_profile, rig_path = load_rig_option(args.rig, args.config)
+    # every method shows the profile's system correction; the refinement also models the rig
+    system_profile = rig_profile
     if rig_profile is not None and (args.method == "sensorless" or not refine):
-        if args.rig is not None:
-            raise ValueError("--rig is the profile the refinement models: use it with "
-                             "--method network / hybrid and refinement on")
-        rig_profile = rig_path = None  # the config's profile has nothing to refine here
+        rig_profile = None
     matrix = None
     if args.matrix is not None:  # read and checked (conditioning too) before the rig opens
         from napari_reflao.correction import load_matrix
@@ -411,6 +413,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             truth = BenchTruth(bench)
 
         out: dict[str, Any] = {"method": args.method, "rig_profile": rig_path}
+        if system_profile is not None:
+            mic.use_rig(system_profile)  # the rig's own excitation aberration, cancelled
+            out["system_correction_rms_rad"] = float(np.sqrt(np.sum(
+                system_profile.system_correction_rad ** 2)))
         if sample is not None:
             out["sample"] = sample
         counted = mic.counts  # every frame from here on is the correction's
@@ -522,7 +528,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                     out["reverted"] = True
         out["correction_rad"] = [float(v) for v in correction]
         if truth is not None:
-            before, after = truth(None), truth(correction)
+            shown = np.zeros(max(np.size(correction), mic.system_exc_rad.size))
+            shown[: np.size(correction)] += np.asarray(correction, dtype=float)
+            shown[: mic.system_exc_rad.size] += mic.system_exc_rad  # what the SLM shows
+            before, after = truth(None), truth(shown)
             out.update(strehl_before=before.strehl, strehl_after=after.strehl,
                        two_photon_before=before.two_photon, two_photon_after=after.two_photon)
             if after.strehl < before.strehl:
@@ -617,6 +626,10 @@ def _calibrate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pattern-modes", nargs="+", type=int, default=None, metavar="J",
                    help="rig: the Zernike modes of the designed patterns (default 4-11; fewer: "
                         "fewer stacks, a faster and less precise fit)")
+    p.add_argument("--no-excitation", dest="excitation", action="store_false",
+                   help="rig: skip measuring the excitation beam's own static aberration with "
+                        "the two-photon search (measured by default when the config has a "
+                        "two-photon detector and beads sit on the mirror)")
     p.add_argument("--half", choices=("exc", "det"), default="exc", help="centre: which half")
     p.add_argument("--model", default="network3", metavar="M",
                    help="matrix: detection network (default network3)")
@@ -636,8 +649,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     modulations on a mirror, read them with a detection network (network3), fit the J x J matrix,
     save it (JSON) and its figure. rig: display 43 known patterns on a mirror at the focus (37
     fitted, 6 held out), fit the rig profile (registrations, SLM distance, beam, camera planes,
-    static aberrations) with its uncertainties, check it on the held-out patterns and write it
-    beside the config, where `reflao correct` finds it (docs/hardware.md).
+    static aberrations) with its uncertainties, check it on the held-out patterns, then (with a
+    two-photon detector and beads on the mirror) measure the excitation beam's own static
+    aberration with the two-photon search, and write it beside the config, where `reflao
+    correct` finds it and shows its system correction (docs/hardware.md).
     """
     import time
     from dataclasses import asdict
@@ -648,9 +663,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     if args.what != "rig" and (args.start is not None or args.out_file is not None
-                               or args.fit is not None or args.pattern_modes is not None):
-        raise ValueError("--start, --profile, --fit and --pattern-modes are options of "
-                         "`reflao calibrate rig`")
+                               or args.fit is not None or args.pattern_modes is not None
+                               or not args.excitation):
+        raise ValueError("--start, --profile, --fit, --pattern-modes and --no-excitation are "
+                         "options of `reflao calibrate rig`")
     mic = _open_microscope(args.config)
     try:
         if args.what == "rig":

@@ -80,6 +80,8 @@ def calibrate_rig_command(args: argparse.Namespace, mic: Any) -> dict[str, Any]:
         extra["modes"] = tuple(args.pattern_modes)
     if getattr(args, "fit", None):
         extra["fit"] = list(args.fit)
+    if getattr(args, "excitation", True) is False:
+        extra["excitation"] = False
     out = calibrate_rig(mic, start, progress=progress, **extra)
     record: dict[str, Any] = {
         "profile": None,
@@ -91,6 +93,9 @@ def calibrate_rig_command(args: argparse.Namespace, mic: Any) -> dict[str, Any]:
         "start_heldout_reduced_chi2": out.start_heldout_reduced_chi2,
         "parameters": out.table(),
         "unidentified": list(out.profile.unidentified),
+        "two_photon_frames": out.two_photon_frames,
+        "excitation": None if out.excitation is None else out.excitation.to_dict(),
+        "report": list(out.report),
     }
     if not out.improved and out.start_heldout_reduced_chi2 < AT_THE_NOISE_FLOOR:
         record["note"] = (f"the starting profile already explains the held-out patterns at the "
@@ -114,8 +119,9 @@ def calibrate_rig_command(args: argparse.Namespace, mic: Any) -> dict[str, Any]:
 def calibration_text(out: dict[str, Any]) -> str:
     """The table ``calibrate rig`` prints: each parameter with its sigma and unit."""
     rows = [
-        f"rig profile from {out['frames']} focus stacks ({out['rig_time_s']:.1f} s on the rig), "
-        f"fitted in {out['fit_s']:.0f} s",
+        f"rig profile from {out['frames']} focus stacks and {out.get('two_photon_frames', 0)} "
+        f"two-photon frames ({out['rig_time_s']:.1f} s on the rig), fitted in "
+        f"{out['fit_s']:.0f} s",
         f"  written       {out['profile']}" if out["profile"] else f"  {out['note']}",
         f"  residual      reduced chi-square {out['reduced_chi2']:.3f} on the fitted patterns, "
         f"{out['heldout_reduced_chi2']:.3f} on held-out ones (the starting profile: "
@@ -126,8 +132,22 @@ def calibration_text(out: dict[str, Any]) -> str:
         flag = "" if r["identified"] else "   not identified: kept near the start"
         rows.append(f"  {r['name']:<30s} {r['start']:10.4f} {r['value']:11.4f} "
                     f"+/- {r['sigma']:<8.4f} {r['unit']}{flag}")
-    rows.append("  not fitted    the excitation beam's own static aberration (a mirror sees "
-                "only the return path's: return_static_rad = (-1)^m exc + det)")
+    exc = out.get("excitation")
+    if exc is not None:
+        rows.append(f"  excitation    its own static aberration, {exc['rms_rad']:.3f} rad RMS over "
+                    f"Z{exc['modes'][0]}-Z{exc['modes'][-1]}, measured by the two-photon search "
+                    f"({exc['frames']} two-photon frames): the signal x"
+                    f"{exc['signal_after'] / max(exc['signal_before'], 1e-300):.2f} with it "
+                    "cancelled (the system correction `reflao correct` shows beneath every "
+                    "pattern)")
+        for j, v, sg in zip(exc["modes"], exc["exc_static_rad"], exc["sigma_rad"],
+                            strict=True):
+            rows.append(f"  {f'exc_static_rad[Z{j}]':<30s} {'':10s} {v:11.4f} +/- {sg:<8.4f} rad")
+    else:
+        why = next((r for r in out.get("report", []) if "not measured" in r), "")
+        rows.append("  not measured  the excitation beam's own static aberration (a mirror sees "
+                    "only the return path's: return_static_rad = (-1)^m exc + det; it needs the "
+                    "two-photon detector and beads on the mirror)" + (f": {why}" if why else ""))
     return "\n".join(rows)
 
 
