@@ -20,7 +20,9 @@ stars: ``loop_search_45+refine`` -- three ways:
 ``uncalibrated``
     on the drawn rig, the correction assuming the typical rig;
 ``calibrated``
-    on the drawn rig, the refinement modelling the calibrated profile.
+    on the drawn rig, the refinement modelling the calibrated profile and the microscope
+    showing its system correction (the excitation's own aberration measured by the
+    two-photon search on beads on the mirror, ``Microscope.use_rig``).
 
 Rows are saved after every sample (the run resumes). ``--summary-only`` re-prints the table.
 """
@@ -59,7 +61,8 @@ def _save(path: Path, result: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def calibrate(rig: Rig, seed: int, folder: Path) -> tuple[dict[str, Any], Any]:
+def calibrate(rig: Rig, seed: int, folder: Path,
+              excitation: bool = True) -> tuple[dict[str, Any], Any]:
     """Make the bench the drawn rig ``seed``, calibrate it; the record and the fitted profile."""
     from napari_reflao.correction import calibrate_rig
     from napari_reflao.optics import RigProfile, draw_rig
@@ -69,12 +72,22 @@ def calibrate(rig: Rig, seed: int, folder: Path) -> tuple[dict[str, Any], Any]:
     rig.core.setProperty(rig.label, "AberrationRMS_rad", 0.0)  # a clean mirror at the focus
     rig.core.setProperty(rig.label, "AberrationScale", 0.0)
     rig.core.setProperty(rig.label, "MirrorZ_um", 0.0)
-    rig.core.setProperty(rig.label, "Reflector", "Mirror")
+    rig.core.setProperty(rig.label, "Reflector", "Beads on mirror")  # for the excitation part
     rig.core.setProperty(rig.label, "LayerDistance_um", 0.0)
     rig.core.setProperty(rig.label, "RigProfile", str(path))
+    rig.mic.set_system_correction(None)
     rig.mic.display(None, None)
-    out = calibrate_rig(rig.mic, RigProfile.typical())
+    out = calibrate_rig(rig.mic, RigProfile.typical(), excitation=excitation)
     z = (out.values - truth.values(out.names)) / out.sigma
+    exc = None if out.excitation is None else out.excitation.to_dict()
+    if exc is not None:  # against the truth: the static aberration a flat SLM leaves
+        true = np.zeros(len(out.excitation.exc_static_rad))
+        t = np.asarray(truth.imperfections.exc_static_rad, dtype=float)[: true.size]
+        true[: t.size] = t
+        idx = [j - 1 for j in out.excitation.modes]
+        exc["true_rms_rad"] = float(np.sqrt(np.sum(true[idx] ** 2)))
+        exc["error_rms_rad"] = float(np.sqrt(np.sum((out.excitation.exc_static_rad - true)[idx]
+                                                    ** 2)))
     rec = {"seed": seed, "frames": out.frames, "rig_time_s": out.rig_time_s,
            "fit_s": out.elapsed_s, "reduced_chi2": out.reduced_chi2,
            "heldout_reduced_chi2": out.heldout_reduced_chi2,
@@ -82,6 +95,7 @@ def calibrate(rig: Rig, seed: int, folder: Path) -> tuple[dict[str, Any], Any]:
            "within_1_sigma": float(np.mean(np.abs(z) < 1)),
            "within_2_sigma": float(np.mean(np.abs(z) < 2)),
            "z": dict(zip(out.names, np.round(z, 2).tolist(), strict=True)),
+           "two_photon_frames": out.two_photon_frames, "excitation": exc,
            "profile": out.profile.to_plain()}
     return rec, out.profile
 
@@ -98,6 +112,9 @@ def main() -> None:
     p.add_argument("--rms", type=float, nargs="+", default=[1.0, 1.5])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "rig.json"))
+    p.add_argument("--no-excitation", dest="excitation", action="store_false",
+                   help="calibrate without measuring the excitation's own aberration (the "
+                        "profile of a mirror alone, as before issue 26's second part)")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
     path = Path(args.json)
@@ -120,7 +137,7 @@ def main() -> None:
             for rs in range(args.first_rig_seed, args.first_rig_seed + args.rigs):
                 key_rig = str(rs)
                 if key_rig not in result["rigs"]:
-                    rec, _ = calibrate(rig, rs, folder)
+                    rec, _ = calibrate(rig, rs, folder, args.excitation)
                     result["rigs"][key_rig] = rec
                     _save(path, result)
                     print(f"rig {rs}: calibrated from {rec['frames']} stacks in "
@@ -150,6 +167,10 @@ def main() -> None:
                                     rig.core.setProperty(
                                         rig.label, "RigProfile",
                                         "" if cond == "typical" else str(truth_path))
+                                    if cond == "calibrated":  # its system correction shown
+                                        rig.mic.use_rig(fitted)
+                                    else:
+                                        rig.mic.set_system_correction(None)
                                     row = run_sample(rig, correctors[cond], None, [METHOD[case]],
                                                      (case, spectrum, rms, seed))
                                     m = row[METHOD[case]]
@@ -176,6 +197,13 @@ def table(result: dict[str, Any]) -> str:
                      f"{rec['heldout_reduced_chi2']:.3f} (start "
                      f"{rec['start_heldout_reduced_chi2']:.2f}), within 1 / 2 sigma "
                      f"{rec['within_1_sigma']:.2f} / {rec['within_2_sigma']:.2f}")
+        exc = rec.get("excitation")
+        if exc:
+            lines.append(f"    excitation: {exc['rms_rad']:.3f} rad RMS measured (true "
+                         f"{exc.get('true_rms_rad', float('nan')):.3f}, error "
+                         f"{exc.get('error_rms_rad', float('nan')):.3f}) from {exc['frames']} "
+                         f"two-photon frames, signal "
+                         f"x{exc['signal_after'] / exc['signal_before']:.2f}")
     cells = sorted({(r["case"], r["spectrum"], r["rms_rad"]) for r in rows})
     lines.append("case spectrum rms | " + " | ".join(f"{c}: median after (worse, frames)"
                                                       for c in CONDITIONS))

@@ -170,10 +170,21 @@ class Rig:
         c.setProperty(lab, "MirrorZ_um", 0.0)
         c.setProperty(lab, "AberrationRMS_rad", float(rms))
 
-    def focus(self, exc_rad: Any) -> tuple[float, float]:
-        """(Strehl, two-photon signal) of the true excitation focus with ``exc_rad`` shown."""
+    def focus(self, exc_rad: Any, *, system: bool = True) -> tuple[float, float]:
+        """(Strehl, two-photon signal) of the true excitation focus with ``exc_rad`` shown.
+
+        ``exc_rad`` is the microscope's record: the system correction it shows beneath
+        (``Microscope.use_rig``) is added unless ``system=False`` (the rig untouched).
+        """
         from napari_reflao.optics.forward import PhaseStepError
 
+        shown = self.mic.system_exc_rad
+        if system and shown.any():
+            e = np.zeros(max(28, shown.size))
+            if exc_rad is not None:
+                e[: np.size(exc_rad)] += np.asarray(exc_rad, dtype=float)
+            e[: shown.size] += shown
+            exc_rad = e
         try:
             t = self.truth(exc_rad)
         except PhaseStepError:
@@ -323,7 +334,7 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
             rig.set_sample(case, spectrum, rms, seed, pupil_px)
             out = dict(row) if row is not None else None
             if out is None:
-                s0, t0 = rig.focus(None)
+                s0, t0 = rig.focus(None, system=False)  # the rig as it is
                 out = {"case": case, "spectrum": spectrum, "rms_rad": rms, "seed": seed,
                        "strehl_before": s0, "two_photon_before": t0}
             for m in methods:
