@@ -311,3 +311,30 @@ def test_the_focus_stack_layers_are_refreshed_after_correct(viewer, sim_core, ti
     assert not errors
     assert viewer.layers["focus stack: at focus"] is layer  # updated in place
     assert not np.array_equal(layer.data, snapped)  # the cameras with the correction on
+
+
+def test_correct_shows_its_result_over_several_event_loop_turns(viewer, sim_core, tiny_models,
+                                                                qtbot, wait_idle, errors):
+    from qtpy.QtCore import QTimer
+
+    sim_core.setProperty("Bench", "Reflector", "Beads on mirror")  # two-photon frames too
+    w = CorrectionWidget(viewer, mmcore=sim_core)
+    viewer.window.add_dock_widget(w)
+    w.params.model.value = str(tiny_models["network2"])
+    w.params.method.value = "network"
+    turns = [0]  # a zero-interval timer fires once per pass of the event loop
+    ticker = QTimer()
+    ticker.setInterval(0)
+    ticker.timeout.connect(lambda: turns.__setitem__(0, turns[0] + 1))
+    inserted: list[tuple[str, int]] = []
+    viewer.layers.events.inserted.connect(lambda e: inserted.append((e.value.name, turns[0])))
+    ticker.start()
+    w.correct_button.clicked.emit(True)
+    at_click = turns[0]
+    wait_idle(w, 120_000)
+    ticker.stop()
+    assert not errors
+    counts = [t for _, t in inserted]
+    assert len(counts) >= 6, inserted  # focus stack, two-photon frames, focus before / after
+    assert counts[0] > at_click + 10  # the loop turned while the correction ran (the worker)
+    assert len(set(counts)) >= 4, inserted  # never the whole result in one pass
