@@ -36,10 +36,14 @@ fi
 
 python -m venv "$work/venv"
 py="$work/venv/bin/python"
-"$py" -m pip install -q --no-compile -c "$repo/.ci/constraints.txt" "$wheel" 2>&1 \
-  | grep -v -e "^WARNING: Location" -e "^WARNING: Running pip as" || true
-"$py" -m pip show -q napari-reflao >/dev/null || {
-  echo "check_wheel: napari-reflao did not install into $work/venv" >&2; exit 1; }
+install_ok=1
+"$py" -m pip install -q --no-compile -c "$repo/.ci/constraints.txt" "$wheel" \
+  >"$work/install.log" 2>&1 || install_ok=0
+grep -v -e "^WARNING: Location" -e "^WARNING: Running pip as" "$work/install.log" || true
+"$py" -m pip show -q napari-reflao >/dev/null 2>&1 || {
+  # pip's own words (a registry that did not answer, a full disk) say why: shown above
+  echo "check_wheel: napari-reflao did not install into $work/venv (pip exit ok=$install_ok;" \
+       "its log is printed above)" >&2; exit 1; }
 step "installed into a fresh venv ($("$py" -m pip list 2>/dev/null | tail -n +3 | wc -l) packages)"
 
 cd "$work"  # nothing of the checkout on the path from here on
