@@ -420,6 +420,11 @@ def test_the_refinement_models_the_rig_profile_beside_the_config(sim_core, qtbot
     (tmp_path / "out" / "calibration").mkdir(parents=True)
     profile.save(tmp_path / "out" / "calibration" / "reflao_sim.rig.json")
     corr = w._corrector_for(form)  # a new calibration: a new corrector
-    assert corr.rig == RigProfile.load(tmp_path / "out" / "calibration" / "reflao_sim.rig.json")
-    assert corr.refiner.model.imperfections == profile.imperfections
+    loaded = RigProfile.load(tmp_path / "out" / "calibration" / "reflao_sim.rig.json")
+    # the rig as its patterns see it: its excitation aberration cancelled beneath every pattern
+    assert corr.rig == loaded.as_corrected()
+    assert corr.refiner.model.imperfections == profile.as_corrected().imperfections
+    np.testing.assert_array_equal(
+        corr.microscope.system_exc_rad[: len(profile.imperfections.exc_static_rad)],
+        -np.asarray(profile.imperfections.exc_static_rad))
     assert w._corrector_for(form, still=True).rig is None  # stacks from layers: no rig
