@@ -33,3 +33,20 @@ def test_images_differ_from_the_earlier_transforms_by_at_most_a_count_on_rare_pi
     diff = np.abs(fast.astype(np.int16) - before)
     assert diff.max() <= 1
     assert (diff > 0).mean() < 1e-4
+
+
+def test_render_threads_sharing_one_models_constants_render_what_two_models_do():
+    coeffs = draw_modulations("independent", 12, 0, 8, 28, 0.25).astype(np.float32)
+
+    def make() -> ForwardModel:
+        return ForwardModel(OpticalParams(), Imperfections.typical(), 28, precision="single")
+
+    shared = _render_models(make)
+    assert shared[1]._plan is shared[0]._plan and shared[1]._cache is not shared[0]._cache
+    separate = (make(), make())
+    for m in separate:
+        m.fft_workers = 1
+    for _ in range(2):  # a second chunk reuses each model's work buffers
+        a = _render_chunk(shared, coeffs, 0, 12, 4, CameraModel(), Sample())
+        b = _render_chunk(separate, coeffs, 0, 12, 4, CameraModel(), Sample())
+        assert np.array_equal(a, b)

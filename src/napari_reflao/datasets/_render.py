@@ -171,8 +171,13 @@ def _render_chunk(
 
 
 def _render_models(make: Callable[[], Any], n_threads: int = 2) -> tuple[Any, ...]:
-    """``n_threads`` models from ``make()``, each using one FFT worker (the threads are ours)."""
-    models = tuple(make() for _ in range(n_threads))
+    """``n_threads`` models from one ``make()``, each using one FFT worker (the threads are ours).
+
+    The others are ``copy_for_thread()`` of the first: one set of constants (the SLM bases:
+    ~230 MiB and 2 s at N = 512), a memo of work buffers each.
+    """
+    first = make()
+    models = (first, *(first.copy_for_thread() for _ in range(n_threads - 1)))
     for m in models:
         m.fft_workers = 1
     return models

@@ -91,14 +91,19 @@ class _Propagation(_Grids):
             k = _dft(self._u2, self._rs, -1, self._drho)
             h = _dft(self._r, self._u2, +1, 0.25)  # back onto the N pupil grid
             prop = h @ (q[:, None] * k)  # (N, S)
-            rho = np.hypot(*np.meshgrid(self._rs, self._rs))
-            beam = (rho <= imp.beam_fill).astype(float)
-            if imp.beam_waist is not None:  # a Gaussian beam, cut off at beam_fill
-                beam = beam * np.exp(-(rho**2) / imp.beam_waist**2)
             xp = self.xp
-            return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(beam)
+            return xp.complex(prop), xp.complex(prop.T.copy()), xp.real(self._exc_beam())
 
         return self._const("exc_prop", make)
+
+    def _exc_beam(self) -> np.ndarray:
+        """The excitation beam's amplitude on the SLM grid :attr:`exc_slm_coords` (numpy)."""
+        imp = self.imperfections
+        rho = np.hypot(*np.meshgrid(self._rs, self._rs))
+        beam = (rho <= imp.beam_fill).astype(float)
+        if imp.beam_waist is not None:  # a Gaussian beam, cut off at beam_fill
+            beam = beam * np.exp(-(rho**2) / imp.beam_waist**2)
+        return beam
 
     def _exc_to_pupil(self, slm_field: Array) -> Array:
         """Excitation field on the objective pupil from the off-conjugate SLM field.
@@ -138,9 +143,8 @@ class _Propagation(_Grids):
             c = (big - 1) / 2.0
             pre = np.exp(2j * np.pi * c * np.arange(j0, j0 + s) / big)
             post = np.exp(-2j * np.pi * c * np.arange(n // 2, n // 2 + n) / big)
-            _, _, beam = self._exc_propagator()
             xp = self.xp
-            into = xp.complex(pre[None, :] * xp.to_numpy(beam))  # beam, x input phase
+            into = xp.complex(pre[None, :] * self._exc_beam())  # beam, x input phase
             mid = xp.complex(np.outer(pre, post))  # (S, N): y rows in, x columns out
             out = xp.complex(post[:, None] * self._plan.disk)
             return j0, s, xp.complex(q), into, mid, out

@@ -26,7 +26,9 @@ the pinhole and cameras (``_cameras``) and its memory estimate (``_memory``).
 
 from __future__ import annotations
 
+import copy
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -132,6 +134,17 @@ class ForwardModel(_Propagation, _Cameras):
         self._cam_lt = xp.complex(np.ascontiguousarray(self._plan.cam_l.transpose(0, 2, 1)))
         #: FFT threads per camera transform; ``None``: 2 for a batch, 1 for a single stack
         self.fft_workers: int | None = None
+
+    def copy_for_thread(self) -> ForwardModel:
+        """A model for another thread: the same optics, sharing this one's read-only constants.
+
+        The grids, SLM bases and plan (about 230 MiB and 2 s to make at N = 512, 28 modes) are
+        shared; the memo of work buffers and lazily made constants is the copy's own, so the
+        two models can render at once. Renders exactly what this model renders.
+        """
+        other = copy.copy(self)
+        other._cache = OrderedDict()
+        return other
 
     # ------------------------------------------------------------------ memory
     @staticmethod
