@@ -428,3 +428,22 @@ def test_the_refinement_models_the_rig_profile_beside_the_config(sim_core, qtbot
         corr.microscope.system_exc_rad[: len(profile.imperfections.exc_static_rad)],
         -np.asarray(profile.imperfections.exc_static_rad))
     assert w._corrector_for(form, still=True).rig is None  # stacks from layers: no rig
+
+
+def test_the_ground_truth_counts_the_system_correction_shown_beneath(sim_core, qtbot):
+    """On the simulated rig the widget's Strehl / two-photon figures are of what the SLM shows:
+    the pattern plus the rig's system correction beneath it."""
+    from napari_reflao.truth import BenchTruth
+
+    w = CorrectionWidget(mmcore=sim_core)
+    qtbot.addWidget(w)
+    scope = w.rig.microscope
+    system = np.zeros(28)
+    system[5:9] = [0.4, -0.3, 0.2, 0.3]
+    exc = np.zeros(28)
+    exc[4] = 0.2
+    truth = BenchTruth(w.rig.bench, 28)
+    assert w._focus(exc).two_photon == pytest.approx(truth(exc).two_photon)
+    scope.set_system_correction(system)
+    assert w._focus(exc).two_photon == pytest.approx(truth(exc + system).two_photon)
+    assert w._focus(exc).two_photon < truth(exc).two_photon

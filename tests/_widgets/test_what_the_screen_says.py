@@ -77,6 +77,8 @@ def test_the_predicted_rms_is_shown_after_a_closed_loop(sim_core, tiny_models, q
     row = METRIC_ROWS.index("predicted RMS (rad)")
     last = w.loop_result.residual_rms_rad[-1]  # the network's last reading of what is left
     assert w.metrics.item(row, 1).text() == f"{last:.3f}"
+    first = w.loop_result.residual_rms_rad[0]  # and its first, of the stack before the loop
+    assert w.metrics.item(row, 0).text() == f"{first:.3f}"
     assert w.progress.native.text().endswith("updates")  # Closed loop has its progress bar
 
 

@@ -347,6 +347,13 @@ class CorrectionWidget(ReflaoWidget):
             return None
         if self._truth is None or self._truth.bench is not bench:
             self._truth = BenchTruth(bench, self.rig.n_modes)
+        scope = self.rig.microscope
+        system = getattr(scope, "system_exc_rad", None)
+        if system is not None and system.any():  # what the SLM shows: the pattern above it
+            shown = np.zeros(max(np.size(exc_rad), system.size))
+            shown[: np.size(exc_rad)] += np.asarray(exc_rad, dtype=float)
+            shown[: system.size] += system
+            exc_rad = shown
         try:
             return self._truth(exc_rad, focus_px=_FOCUS_CROP_PX)
         except ValueError as e:  # e.g. a phase too steep for the bench's pupil grid
@@ -588,7 +595,8 @@ class CorrectionWidget(ReflaoWidget):
         self.loop_result = loop
         self._set_frames(*frames)
         self._now(metrics, "")
-        if loop.residual_rms_rad:  # the network's last reading of what is left
+        if loop.residual_rms_rad:  # the network's first and last readings of what is left
+            self._set_metrics(0, self.before, float(loop.residual_rms_rad[0]))
             self._set_metrics(1, metrics, float(loop.residual_rms_rad[-1]))
         res = ", ".join(f"{r:.3f}" for r in loop.residual_rms_rad)
         self.bars.show_coefficients({"excitation correction": loop.correction_rad},

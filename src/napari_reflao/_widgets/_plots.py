@@ -54,6 +54,19 @@ class PlotCanvas(FigureCanvasQTAgg):  # type: ignore[misc]
         self.figure.tight_layout(pad=0.6)
         self.draw_idle()
 
+    def draw(self) -> None:
+        """Render the figure and repaint; nothing once Qt has deleted the widget.
+
+        A repaint queued (``draw_idle``) just before the widget closes can run while Qt
+        deletes it; matplotlib would print the ``RuntimeError`` of the repaint request as a
+        traceback on the terminal. Nothing is left to paint then; any other error propagates.
+        """
+        try:
+            super().draw()
+        except RuntimeError as e:
+            if "has been deleted" not in str(e):
+                raise
+
 
 class LossCanvas(PlotCanvas):
     """Training loss per step and validation MAE per epoch (radians), log scale."""
