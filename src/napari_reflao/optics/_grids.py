@@ -60,7 +60,7 @@ class _Grids:
     n_modes: int
     xp: Any  # the array backend (napari_reflao.optics._backend)
     #: numpy backend: the excitation SLM's Fresnel propagation by FFTs and the camera DFTs as
-    #: real cosine/sine matrix products (2-3x faster at N = 384-512, issue 29); ``False``: the
+    #: real cosine/sine matrix products (1.8-4x faster at N = 384-512, issue 29); ``False``: the
     #: transforms used before them (pruned FFT cameras, matrix propagation), the same optics to
     #: float rounding and the earlier images bit for bit (docs/datasets.md, "Across versions of
     #: the transforms")
