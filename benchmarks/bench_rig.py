@@ -61,10 +61,30 @@ def _save(path: Path, result: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def calibrate(rig: Rig, seed: int, folder: Path,
-              excitation: bool = True) -> tuple[dict[str, Any], Any]:
-    """Make the bench the drawn rig ``seed``, calibrate it; the record and the fitted profile."""
-    from napari_reflao.correction import calibrate_rig
+CENTRES = ("ExcCentreX_px", "ExcCentreY_px", "DetCentreX_px", "DetCentreY_px")
+
+
+def geometry(rig: Rig) -> dict[str, float]:
+    """The SLM halves' pupil centres the patterns are drawn with (pixels)."""
+    return {n: float(rig.core.getProperty(rig.mic.slm, n)) for n in CENTRES}
+
+
+def set_geometry(rig: Rig, centres: dict[str, float]) -> None:
+    """Draw the patterns with these pupil centres (pixels)."""
+    for n, v in centres.items():
+        rig.core.setProperty(rig.mic.slm, n, float(v))
+
+
+def calibrate(rig: Rig, seed: int, folder: Path, excitation: bool = True,
+              centre: bool = False) -> tuple[dict[str, Any], Any]:
+    """Make the bench the drawn rig ``seed``, calibrate it; the record and the fitted profile.
+
+    With ``centre`` the documented workflow's first step comes first: each SLM half centred on
+    the pupil (``centre_slm_half``, a scan wide enough for the drawn rigs' shifts: 64 px of a
+    450 px radius, three rounds); the centres found are recorded and used by the calibrated
+    condition only.
+    """
+    from napari_reflao.correction import calibrate_rig, centre_slm_half
     from napari_reflao.optics import RigProfile, draw_rig
 
     truth = draw_rig(seed)
@@ -77,7 +97,15 @@ def calibrate(rig: Rig, seed: int, folder: Path,
     rig.core.setProperty(rig.label, "RigProfile", str(path))
     rig.mic.set_system_correction(None)
     rig.mic.display(None, None)
+    default = geometry(rig)
+    centring = {}
+    if centre:
+        for half in ("exc", "det"):
+            c = centre_slm_half(rig.mic, half, search_px=64.0, rounds=3)
+            centring[half] = {"stacks": c.stacks_used, "moved_px": list(c.moved_px)}
+    centres = geometry(rig)
     out = calibrate_rig(rig.mic, RigProfile.typical(), excitation=excitation)
+    set_geometry(rig, default)
     z = (out.values - truth.values(out.names)) / out.sigma
     exc = None if out.excitation is None else out.excitation.to_dict()
     if exc is not None:  # against the truth: the static aberration a flat SLM leaves
@@ -96,6 +124,7 @@ def calibrate(rig: Rig, seed: int, folder: Path,
            "within_2_sigma": float(np.mean(np.abs(z) < 2)),
            "z": dict(zip(out.names, np.round(z, 2).tolist(), strict=True)),
            "two_photon_frames": out.two_photon_frames, "excitation": exc,
+           "centring": centring, "centres_px": centres, "default_centres_px": default,
            "profile": out.profile.to_plain()}
     return rec, out.profile
 
@@ -115,6 +144,13 @@ def main() -> None:
     p.add_argument("--no-excitation", dest="excitation", action="store_false",
                    help="calibrate without measuring the excitation's own aberration (the "
                         "profile of a mirror alone, as before issue 26's second part)")
+    p.add_argument("--centre", action="store_true",
+                   help="centre the SLM halves before calibrating (the workflow's step 1); "
+                        "measured on draw_rig(2602): the symmetric-pattern centring is pulled "
+                        "by the rig's static aberrations (it moved the excitation centre by "
+                        "(-63, -23) px; the half's shift is (0.095, 0.016) pupil radii, (43, 7) "
+                        "px of its 450 px radius) and the calibrated correction fell from "
+                        "0.78-0.88 to 0.29-0.60: off by default (docs/benchmarks.md)")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
     path = Path(args.json)
@@ -137,7 +173,7 @@ def main() -> None:
             for rs in range(args.first_rig_seed, args.first_rig_seed + args.rigs):
                 key_rig = str(rs)
                 if key_rig not in result["rigs"]:
-                    rec, _ = calibrate(rig, rs, folder, args.excitation)
+                    rec, _ = calibrate(rig, rs, folder, args.excitation, args.centre)
                     result["rigs"][key_rig] = rec
                     _save(path, result)
                     print(f"rig {rs}: calibrated from {rec['frames']} stacks in "
@@ -167,9 +203,12 @@ def main() -> None:
                                     rig.core.setProperty(
                                         rig.label, "RigProfile",
                                         "" if cond == "typical" else str(truth_path))
-                                    if cond == "calibrated":  # its system correction shown
+                                    rec = result["rigs"][key_rig]
+                                    if cond == "calibrated":  # centred, its system correction
+                                        set_geometry(rig, rec.get("centres_px") or {})
                                         rig.mic.use_rig(fitted)
                                     else:
+                                        set_geometry(rig, rec.get("default_centres_px") or {})
                                         rig.mic.set_system_correction(None)
                                     row = run_sample(rig, correctors[cond], None, [METHOD[case]],
                                                      (case, spectrum, rms, seed))
