@@ -155,8 +155,9 @@ class _Propagation(_Grids):
         """:meth:`_exc_to_pupil` by zero-padded FFTs of length ``2N`` (numpy; exact).
 
         Two FFTs per axis instead of an ``(N, S)`` matrix product: 2.2x faster at N = 512 on
-        one core (13 ms a stack instead of 35 ms, docs/benchmarks.md). A few stacks at a time keep the padded buffers small; each
-        stack is transformed on its own rows, so its result does not depend on the batch.
+        one core (13 ms a stack instead of 35 ms, docs/benchmarks.md). A few stacks at a time
+        keep the padded buffers small; each stack is transformed on its own rows, so its
+        result does not depend on the batch.
         """
         import scipy.fft
 
