@@ -156,6 +156,13 @@ def test_the_corrector_with_a_profile_shows_its_system_correction_and_models_the
         assert corr.rig.imperfections.exc_static_rad == ()
         assert corr.refiner is not None
         assert corr.refiner.model.imperfections.exc_static_rad == ()
+        # every correction is drawn through the profile's registration of each half
+        from napari_reflao.optics.pupil import pupil_to_slm_matrix
+
+        np.testing.assert_allclose(
+            corr.slm_maps["exc"], pupil_to_slm_matrix(rig.imperfections.exc_registration, 28))
+        assert Corrector.from_model(mic, "network2", rig=rig, register=False).slm_maps is None
+        assert Corrector.from_model(mic, "network2").slm_maps is None  # no profile: as before
         # and a profile without an excitation aberration shows none
         Corrector.from_model(mic, "network2", rig=RigProfile.typical())
         assert not mic.system_exc_rad.any()

@@ -212,3 +212,45 @@ def test_the_corrector_state_is_the_microscope_record_so_displays_elsewhere_are_
     np.testing.assert_array_equal(scope.exc, elsewhere)  # undo returns to the record before
     with pytest.raises(AttributeError):
         corr.exc_rad = np.zeros(J)  # read-only: there is no second copy to set
+
+
+class RegisteredScope(FakeScope):
+    """The excitation half lands on the pupil through a registration: a pattern ``c`` is the
+    pupil phase ``B c``; the 'network' reads the pupil phase (sample + B c)."""
+
+    def __init__(self, sample_exc, b):
+        super().__init__(sample_exc)
+        self.b = b
+
+    def pupil_residual(self):
+        return self.sample_exc + self.b @ self.exc
+
+    def predictor(self, stacks):
+        k = len(stacks)
+        return {"exc": np.tile(self.pupil_residual(), (k, 1)),
+                "det": np.tile(self.sample_det + self.det, (k, 1))}
+
+
+def test_a_correction_is_drawn_through_the_halfs_registration():
+    from napari_reflao.optics.pupil import Registration, pupil_to_slm_matrix
+
+    reg = Registration(shift_x=0.09, shift_y=0.02, scale=0.96, rotation_deg=1.4)
+    k = pupil_to_slm_matrix(reg, J)
+    b = np.zeros((J, J))
+    b[1:, 1:] = np.linalg.inv(k[1:, 1:])  # the pupil phase of a pattern, within Z2..ZJ
+    plain = RegisteredScope(aberration(), b)
+    Corrector(plain, plain.predictor, n_modes=J).correct()
+    left_plain = np.sqrt(np.sum(plain.pupil_residual()[1:] ** 2))
+    drawn = RegisteredScope(aberration(), b)
+    corr = Corrector(drawn, drawn.predictor, n_modes=J)
+    corr.slm_maps = {"exc": k}
+    corr.correct()
+    np.testing.assert_allclose(drawn.exc, -k @ aberration(), atol=1e-12)
+    left = np.sqrt(np.sum(drawn.pupil_residual()[1:] ** 2))
+    assert left < 1e-9 < 0.05 < left_plain  # the plain one misses by the registration
+    # modes left alone stay as they are, through the map too
+    corr2 = Corrector(drawn, drawn.predictor, n_modes=J, modes=(4, 5, 6))
+    corr2.slm_maps = {"exc": k}
+    before = drawn.exc.copy()
+    corr2.correct()
+    np.testing.assert_array_equal(np.delete(drawn.exc, [3, 4, 5]), np.delete(before, [3, 4, 5]))

@@ -105,3 +105,24 @@ def test_phase_map_and_fit_are_inverse():
 def test_nan_coefficients_are_refused():
     with pytest.raises(ValueError, match="NaN or inf"):
         phase_map(np.array([0.0, np.nan]), 32)
+
+
+def test_the_pupil_to_slm_map_undoes_a_rotation_and_a_shift_in_closed_form():
+    """A pattern reaches the pupil through the registration; the map draws what cancels it."""
+    from napari_reflao.optics.pupil import Registration, pupil_to_slm_matrix
+
+    np.testing.assert_allclose(pupil_to_slm_matrix(Registration(), 15),
+                               np.diag([0.0] + [1.0] * 14), atol=1e-9)
+    # a rotation by a on the pupil: an m = 2 pair is drawn rotated by -2a, Z4 and Z11 stay
+    a = np.deg2rad(10.0)
+    k = pupil_to_slm_matrix(Registration(rotation_deg=10.0), 15)
+    np.testing.assert_allclose(k[4:6, 5], [-np.sin(2 * a), np.cos(2 * a)], atol=1e-9)
+    for j in (4, 11):
+        assert k[j - 1, j - 1] == pytest.approx(1.0, abs=1e-9)
+    # a shift s and a magnification 1/scale (pattern inside its circle, no rim): defocus Z4
+    # drawn at u = (rho - s) / scale needs scale^2 Z4 and tilts 2 sqrt(3) scale s
+    sx, sy, sc = 0.05, -0.03, 1.2
+    k = pupil_to_slm_matrix(Registration(shift_x=sx, shift_y=sy, scale=sc), 15)
+    want = np.zeros(15)
+    want[1], want[2], want[3] = 2 * np.sqrt(3) * sc * sx, 2 * np.sqrt(3) * sc * sy, sc**2
+    np.testing.assert_allclose(k[:, 3], want, atol=1e-9)

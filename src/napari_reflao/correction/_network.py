@@ -145,6 +145,12 @@ class Corrector:
     last_applied
         The :class:`Estimate` whose correction the SLM shows: ``None`` before the first
         :meth:`apply` and after :meth:`reset`; :meth:`revert` puts the previous one back.
+    slm_maps
+        ``{"exc": K, "det": K}``: per half the ``(J, J)`` map from a pupil phase's
+        coefficients to the SLM pattern that makes it through the rig's registration
+        (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`; set by :meth:`from_model`
+        with a rig profile), used by :meth:`apply`; ``None``: the SLM's coordinates are taken
+        for the pupil's.
     """
 
     def __init__(
@@ -217,6 +223,10 @@ class Corrector:
                     f"corrector has n_modes={n_modes}: build the Refiner with n_modes={n_modes}")
             self.refiner = refine
         self._kept_refiner = self.refiner  # what use_refinement(True) puts back
+        # per half ("exc", "det"): the (J, J) map from pupil to SLM coefficients of the rig's
+        # registration (from_model with a rig profile); None: the SLM's coordinates are taken
+        # for the pupil's
+        self.slm_maps: dict[str, np.ndarray] | None = None
         self._acquired: tuple[np.ndarray, list[float] | None] | None = None
         # (exc, det, last_applied) before each step: revert() puts all three back
         self._undo: list[tuple[np.ndarray, np.ndarray, Estimate | None]] = []
@@ -242,7 +252,8 @@ class Corrector:
 
     @classmethod
     def from_model(
-        cls, microscope: StackMicroscope, model: str = "network2", **kwargs: Any
+        cls, microscope: StackMicroscope, model: str = "network2", *, register: bool = True,
+        **kwargs: Any
     ) -> Corrector:
         """A corrector with a model file or shipped model name (``network2``, ``network3``).
 
@@ -252,8 +263,12 @@ class Corrector:
         (``microscope.use_rig(rig)``: the negative of the excitation's measured static
         aberration, :func:`~napari_reflao.correction.calibrate_excitation`), so the refinement
         models the rig as its patterns see it (:meth:`RigProfile.as_corrected
-        <napari_reflao.optics.RigProfile.as_corrected>`). The other keywords go to
-        :class:`Corrector`.
+        <napari_reflao.optics.RigProfile.as_corrected>`). With ``register`` (default) every
+        correction it displays is drawn through the profile's registration of each half
+        (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`, :attr:`slm_maps`): the
+        estimate's sample phase is in the pupil's coordinates, the pattern in the SLM's; a
+        half 0.1 pupil radii off centre would otherwise miss the aberration it cancels. The
+        other keywords go to :class:`Corrector`.
 
         Raises
         ------
@@ -280,6 +295,13 @@ class Corrector:
                     "cannot show its system correction (no use_rig): use napari_reflao."
                     "acquisition.Microscope, or a profile without it")
             rig = rig.as_corrected()
+        maps = None
+        if rig is not None and register:
+            from napari_reflao.optics.pupil import pupil_to_slm_matrix
+
+            j = int(kwargs["n_modes"])
+            maps = {"exc": pupil_to_slm_matrix(rig.imperfections.exc_registration, j),
+                    "det": pupil_to_slm_matrix(rig.imperfections.det_registration, j)}
         if kwargs.get("refine") is True:
             from napari_reflao.correction._refine import refiner_for
 
@@ -289,6 +311,7 @@ class Corrector:
         corr = cls(microscope, predictor, outputs=outputs, **kwargs)
         corr.spec = spec  # type: ignore[attr-defined]
         corr.rig = rig  # type: ignore[attr-defined]
+        corr.slm_maps = maps
         return corr
 
     def use_refinement(self, on: bool = True) -> None:
@@ -469,15 +492,17 @@ class Corrector:
         n = max(exc.size, det.size)
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
         gated = self.gated_modes(estimate)
+        maps = getattr(self, "slm_maps", None) or {}
         step_exc = self._applied(coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad"))
-        step_exc[[j - 1 for j in gated["exc"] if j <= n]] = 0.0
+        step_exc = self._through(maps.get("exc"), step_exc, self._applied(exc), gated["exc"])
         new_exc = exc - gain * step_exc
         new_det = det.copy()
         if detection:
             if estimate.det_rad is None:
                 raise ValueError("this network has no detection output to correct with")
             step_det = coefficient_vector(estimate.det_rad, n, "estimate.det_rad")
-            step_det[[j - 1 for j in gated["det"] if j <= n]] = 0.0
+            step_det = self._through(maps.get("det"), step_det, det.copy(), gated["det"],
+                                     modes=False)
             new_det = det - gain * step_det
         gate_on = self.uncertainty_threshold is not None
         check_correction(
@@ -490,6 +515,34 @@ class Corrector:
         self._undo.append((exc, det, self.last_applied))
         self.last_applied = estimate
         return new_exc
+
+    def _through(self, k: np.ndarray | None, step: np.ndarray, shown: np.ndarray,
+                 gated: Sequence[int], *, modes: bool = True) -> np.ndarray:
+        """The step of one half, its sample part drawn through the half's registration.
+
+        ``step`` is the estimate (``shown + s``: the sample's phase ``s`` in pupil
+        coordinates on top of what the half shows) with the left-alone modes zeroed. Without a
+        map the step is ``step`` itself (the SLM's coordinates taken for the pupil's); with
+        ``k`` (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`) it is
+        ``shown + k s``, so that the new pattern ``shown - step = -k s`` cancels ``s`` on the
+        pupil. ``modes``: :attr:`modes` masks this half (the excitation's).
+        """
+        idx = [j - 1 for j in gated if j <= step.size]
+        step = step.copy()
+        step[idx] = 0.0
+        if k is None:
+            return step
+        base = shown.copy()
+        base[idx] = 0.0
+        if modes:
+            base = self._applied(base)
+        sample = step - base
+        m = min(k.shape[0], sample.size)
+        moved = sample.copy()
+        moved[:m] = k[:m, :m] @ sample[:m]
+        out = self._applied(base + moved) if modes else base + moved
+        out[idx] = 0.0
+        return out
 
     def _likely_cause(self) -> str:
         """What most likely made an estimate implausible, for the gate's message."""
