@@ -492,7 +492,7 @@ class Corrector:
         n = max(exc.size, det.size)
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
         gated = self.gated_modes(estimate)
-        maps = getattr(self, "slm_maps", None) or {}
+        maps = self.slm_maps or {}
         step_exc = self._applied(coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad"))
         step_exc = self._through(maps.get("exc"), step_exc, self._applied(exc), gated["exc"])
         new_exc = exc - gain * step_exc
