@@ -13,6 +13,7 @@ def test_a_repaint_of_a_canvas_qt_deleted_is_skipped_and_other_errors_still_rais
     canvas = BarCanvas()
     qtbot.addWidget(canvas)
     canvas.show_coefficients({"excitation": np.linspace(0, 1, 8)})
+    qtbot.waitUntil(lambda: not canvas._draw_pending)  # its queued repaint done before patching
 
     def gone(self):
         raise RuntimeError("wrapped C/C++ object of type BarCanvas has been deleted")

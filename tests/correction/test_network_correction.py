@@ -254,3 +254,29 @@ def test_a_correction_is_drawn_through_the_halfs_registration():
     before = drawn.exc.copy()
     corr2.correct()
     np.testing.assert_array_equal(np.delete(drawn.exc, [3, 4, 5]), np.delete(before, [3, 4, 5]))
+
+
+def test_recentred_moves_each_plane_light_back_onto_the_axis():
+    """A camera crop offset by (x, y) px holds the light at -(x, y): recentred undoes it."""
+    from napari_reflao.correction import recentred
+    from napari_reflao.optics import ForwardModel, Imperfections, OpticalParams
+
+    offsets = ((0.0, 0.0), (3.2, -2.0), (-1.6, 4.4))
+    params = OpticalParams().with_(camera_shifts_px=offsets)
+    model = ForwardModel(params, Imperfections.none(), 15)
+    st = np.asarray(model.intensity_stack(np.zeros(15), np.zeros(15)))
+    back = recentred(st[None], offsets)[0]
+    y, x = np.indices(st.shape[1:])
+    c = (st.shape[-1] - 1) / 2
+    for k, (ox, oy) in enumerate(offsets):
+        img = back[k]
+        cx, cy = (img * x).sum() / img.sum() - c, (img * y).sum() / img.sum() - c
+        assert abs(cx - (round(ox) - ox)) < 0.05 and abs(cy - (round(oy) - oy)) < 0.05
+    np.testing.assert_array_equal(back[0], st[0])  # a centred plane is left alone
+    u8 = np.full((2, 3, 8, 8), 7, np.uint8)
+    u8[:, 1, 4, 4] = 200
+    moved = recentred(u8, ((0, 0), (-2, 1), (0, 0)))
+    assert moved.dtype == np.uint8 and moved[0, 1, 5, 2] == 200
+    assert (moved[:, 1, :, 6:] == 7).all() and (moved[:, 1, 0, :] == 7).all()  # dark fill
+    with pytest.raises(ValueError, match="3 planes"):
+        recentred(u8[:, :2], ((0, 0), (1, 1), (0, 0)))

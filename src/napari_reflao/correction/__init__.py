@@ -98,6 +98,7 @@ from napari_reflao.correction._network import (
     StackMicroscope,
     check_stack,
     excitation_from_detection,
+    recentred,
 )
 from napari_reflao.correction._parity import deviation_from_parity
 from napari_reflao.correction._refine import Refinement, Refiner, refiner_for
@@ -181,6 +182,7 @@ __all__ = [
     "measure_correspondence",
     "modal_sensorless",
     "model_sensorless",
+    "recentred",
     "refiner_for",
     "save_matrix",
     "search_min_frames",

@@ -80,7 +80,53 @@ __all__ = [
     "StackMicroscope",
     "check_stack",
     "excitation_from_detection",
+    "recentred",
 ]
+
+def recentred(stacks: np.ndarray, offsets_px: Sequence[tuple[float, float]]) -> np.ndarray:
+    """Each plane of ``stacks`` moved so that its light lies on the crop's centre again.
+
+    Parameters
+    ----------
+    stacks
+        ``(..., P, M, M)`` camera images (any dtype).
+    offsets_px
+        Per plane, the camera crop's lateral offset ``(x, y)`` in camera pixels
+        (:meth:`OpticalParams.camera_shift_px
+        <napari_reflao.optics.OpticalParams.camera_shift_px>`; the light then lies at
+        ``-offset`` in the crop).
+
+    Returns
+    -------
+    ndarray
+        The same shape and dtype: plane ``k`` moved by the nearest whole pixels of
+        ``offsets_px[k]`` (what is left is below half a pixel), the rows and columns moved in
+        from outside filled with the plane's lowest value (its dark level). A network trained
+        on planes centred on the axis reads a rig's stack as it was trained to.
+    """
+    a = np.asarray(stacks)
+    if a.ndim < 3 or a.shape[-3] != len(offsets_px):
+        raise ValueError(f"stacks must be (..., P, M, M) with P = {len(offsets_px)} planes, got "
+                         f"shape {a.shape}")
+    out = a.copy()
+    for k, (ox, oy) in enumerate(offsets_px):
+        dx, dy = round(float(ox)), round(float(oy))
+        if dx == 0 and dy == 0:
+            continue
+        plane = a[..., k, :, :]
+        fill = plane.min(axis=(-2, -1), keepdims=True)
+        moved = np.roll(plane, (dy, dx), axis=(-2, -1))
+        if dy > 0:
+            moved[..., :dy, :] = fill
+        elif dy < 0:
+            moved[..., dy:, :] = fill
+        if dx > 0:
+            moved[..., :, :dx] = fill
+        elif dx < 0:
+            moved[..., :, dx:] = fill
+        out[..., k, :, :] = moved
+    return out
+
 
 class Corrector:
     """Aberration correction on any microscope that can display SLM patterns and snap stacks.
@@ -267,8 +313,10 @@ class Corrector:
         correction it displays is drawn through the profile's registration of each half
         (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`, :attr:`slm_maps`): the
         estimate's sample phase is in the pupil's coordinates, the pattern in the SLM's; a
-        half 0.1 pupil radii off centre would otherwise miss the aberration it cancels. The
-        other keywords go to :class:`Corrector`.
+        half 0.1 pupil radii off centre would otherwise miss the aberration it cancels -- and
+        the network reads each plane re-centred on its camera's measured offset
+        (:func:`recentred`; the refinement models the stacks as taken). The other keywords go
+        to :class:`Corrector`.
 
         Raises
         ------
@@ -280,12 +328,16 @@ class Corrector:
 
         net, spec = load_model(resolve_model_path(model))
         outputs = tuple(k for k in ("exc", "det") if k in spec.outputs)
+        rig = kwargs.pop("rig", None)  # a calibrated RigProfile: what the refinement models
+        offsets = None
+        if rig is not None and register:  # the network was trained on planes centred on axis
+            offsets = [rig.params.camera_shift_px(k) for k in range(rig.params.n_planes)]
 
         def predictor(stacks: np.ndarray) -> dict[str, np.ndarray | None]:
-            return predict(net, spec, stacks)
+            seen = stacks if offsets is None else recentred(stacks, offsets)
+            return predict(net, spec, seen)
 
         kwargs.setdefault("n_modes", spec.n_modes)
-        rig = kwargs.pop("rig", None)  # a calibrated RigProfile: what the refinement models
         if rig is not None:
             if hasattr(microscope, "use_rig"):
                 microscope.use_rig(rig)  # the rig's own excitation aberration cancelled
