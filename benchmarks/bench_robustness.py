@@ -178,13 +178,8 @@ class Rig:
         """
         from napari_reflao.optics.forward import PhaseStepError
 
-        shown = self.mic.system_exc_rad
-        if system and shown.any():
-            e = np.zeros(max(28, shown.size))
-            if exc_rad is not None:
-                e[: np.size(exc_rad)] += np.asarray(exc_rad, dtype=float)
-            e[: shown.size] += shown
-            exc_rad = e
+        if system and self.mic.system_exc_rad.any():
+            exc_rad = self.mic.exc_shown(exc_rad)
         try:
             t = self.truth(exc_rad)
         except PhaseStepError:

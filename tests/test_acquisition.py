@@ -629,6 +629,8 @@ def test_every_frame_shows_the_system_correction_beneath_the_record(scope) -> No
         scope.display(e, d)
         np.testing.assert_array_equal(s, scope.snap_stack())
     assert scope.describe()["system_exc_rad"][4:11] == pytest.approx(system[4:].tolist())
+    np.testing.assert_allclose(scope.exc_shown(exc), total)  # what the light meets
+    np.testing.assert_allclose(scope.exc_shown(None), padded(system))
 
 
 def test_undo_takes_a_system_correction_back(scope) -> None:

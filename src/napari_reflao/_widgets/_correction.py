@@ -348,12 +348,8 @@ class CorrectionWidget(ReflaoWidget):
         if self._truth is None or self._truth.bench is not bench:
             self._truth = BenchTruth(bench, self.rig.n_modes)
         scope = self.rig.microscope
-        system = getattr(scope, "system_exc_rad", None)
-        if system is not None and system.any():  # what the SLM shows: the pattern above it
-            shown = np.zeros(max(np.size(exc_rad), system.size))
-            shown[: np.size(exc_rad)] += np.asarray(exc_rad, dtype=float)
-            shown[: system.size] += system
-            exc_rad = shown
+        if scope is not None:  # what the SLM shows: the pattern over the system correction
+            exc_rad = scope.exc_shown(exc_rad)
         try:
             return self._truth(exc_rad, focus_px=_FOCUS_CROP_PX)
         except ValueError as e:  # e.g. a phase too steep for the bench's pupil grid

@@ -295,6 +295,16 @@ class Microscope(_Steps):
         """
         return self._system.copy()
 
+    def exc_shown(self, exc_rad: Any = None) -> np.ndarray:
+        """What the excitation half shows for the record ``exc_rad``: ``exc + system``, radians.
+
+        ``(J,)`` Noll coefficients (``None``: a flat pattern, the system correction alone);
+        the truth of a simulated focus, or anything that models the light, is of this.
+        """
+        shown = self._beneath(exc_rad)
+        n = max(np.size(shown) if shown is not None else 0, self._system.size)
+        return coefficient_vector(shown, n, "exc_rad")
+
     def set_system_correction(self, exc_rad: Any) -> None:
         """Show ``exc_rad`` (``(J,)`` radians, ``None`` for none) beneath every excitation pattern.
 

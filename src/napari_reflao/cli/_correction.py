@@ -528,10 +528,7 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                     out["reverted"] = True
         out["correction_rad"] = [float(v) for v in correction]
         if truth is not None:
-            shown = np.zeros(max(np.size(correction), mic.system_exc_rad.size))
-            shown[: np.size(correction)] += np.asarray(correction, dtype=float)
-            shown[: mic.system_exc_rad.size] += mic.system_exc_rad  # what the SLM shows
-            before, after = truth(None), truth(shown)
+            before, after = truth(None), truth(mic.exc_shown(correction))  # what the SLM shows
             out.update(strehl_before=before.strehl, strehl_after=after.strehl,
                        two_photon_before=before.two_photon, two_photon_after=after.two_photon)
             if after.strehl < before.strehl:
