@@ -157,7 +157,7 @@ def test_the_corrector_with_a_profile_shows_its_system_correction_and_models_the
         assert corr.refiner is not None
         assert corr.refiner.model.imperfections.exc_static_rad == ()
         # every correction is drawn through the profile's registration of each half
-        from napari_reflao.optics.pupil import pupil_to_slm_matrix
+        from napari_reflao.optics.zernike import pupil_to_slm_matrix
 
         np.testing.assert_allclose(
             corr.slm_maps["exc"], pupil_to_slm_matrix(rig.imperfections.exc_registration, 28))

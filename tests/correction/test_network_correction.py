@@ -232,7 +232,8 @@ class RegisteredScope(FakeScope):
 
 
 def test_a_correction_is_drawn_through_the_halfs_registration():
-    from napari_reflao.optics.pupil import Registration, pupil_to_slm_matrix
+    from napari_reflao.optics.pupil import Registration
+    from napari_reflao.optics.zernike import pupil_to_slm_matrix
 
     reg = Registration(shift_x=0.09, shift_y=0.02, scale=0.96, rotation_deg=1.4)
     k = pupil_to_slm_matrix(reg, J)

@@ -109,7 +109,8 @@ def test_nan_coefficients_are_refused():
 
 def test_the_pupil_to_slm_map_undoes_a_rotation_and_a_shift_in_closed_form():
     """A pattern reaches the pupil through the registration; the map draws what cancels it."""
-    from napari_reflao.optics.pupil import Registration, pupil_to_slm_matrix
+    from napari_reflao.optics.pupil import Registration
+    from napari_reflao.optics.zernike import pupil_to_slm_matrix
 
     np.testing.assert_allclose(pupil_to_slm_matrix(Registration(), 15),
                                np.diag([0.0] + [1.0] * 14), atol=1e-9)

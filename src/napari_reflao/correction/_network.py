@@ -194,7 +194,7 @@ class Corrector:
     slm_maps
         ``{"exc": K, "det": K}``: per half the ``(J, J)`` map from a pupil phase's
         coefficients to the SLM pattern that makes it through the rig's registration
-        (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`; set by :meth:`from_model`
+        (:func:`~napari_reflao.optics.zernike.pupil_to_slm_matrix`; set by :meth:`from_model`
         with a rig profile), used by :meth:`apply`; ``None``: the SLM's coordinates are taken
         for the pupil's.
     """
@@ -311,7 +311,7 @@ class Corrector:
         models the rig as its patterns see it (:meth:`RigProfile.as_corrected
         <napari_reflao.optics.RigProfile.as_corrected>`). With ``register`` (default) every
         correction it displays is drawn through the profile's registration of each half
-        (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`, :attr:`slm_maps`): the
+        (:func:`~napari_reflao.optics.zernike.pupil_to_slm_matrix`, :attr:`slm_maps`): the
         estimate's sample phase is in the pupil's coordinates, the pattern in the SLM's; a
         half 0.1 pupil radii off centre would otherwise miss the aberration it cancels -- and
         the network reads each plane re-centred on its camera's measured offset
@@ -349,7 +349,7 @@ class Corrector:
             rig = rig.as_corrected()
         maps = None
         if rig is not None and register:
-            from napari_reflao.optics.pupil import pupil_to_slm_matrix
+            from napari_reflao.optics.zernike import pupil_to_slm_matrix
 
             j = int(kwargs["n_modes"])
             maps = {"exc": pupil_to_slm_matrix(rig.imperfections.exc_registration, j),
@@ -575,7 +575,7 @@ class Corrector:
         ``step`` is the estimate (``shown + s``: the sample's phase ``s`` in pupil
         coordinates on top of what the half shows) with the left-alone modes zeroed. Without a
         map the step is ``step`` itself (the SLM's coordinates taken for the pupil's); with
-        ``k`` (:func:`~napari_reflao.optics.pupil.pupil_to_slm_matrix`) it is
+        ``k`` (:func:`~napari_reflao.optics.zernike.pupil_to_slm_matrix`) it is
         ``shown + k s``, so that the new pattern ``shown - step = -k s`` cancels ``s`` on the
         pupil. ``modes``: :attr:`modes` masks this half (the excitation's).
         """

@@ -22,7 +22,6 @@ __all__ = [
     "pupil_coordinates",
     "pupil_disk",
     "pupil_polar",
-    "pupil_to_slm_matrix",
 ]
 
 
@@ -127,37 +126,6 @@ class Registration:
         if self.flip_x:
             xr = -xr
         return xr, yr
-
-
-def pupil_to_slm_matrix(registration: Registration, n_modes: int,
-                        size: int = 96) -> np.ndarray:
-    """The ``(J, J)`` matrix taking a pupil phase's coefficients to the SLM pattern that makes it.
-
-    A pattern ``sum_j c_j Z_j`` on an SLM half reaches the objective pupil through
-    ``registration`` as ``sum_j c_j Z_j(T(rho))`` (``T`` = :meth:`Registration.to_slm`; beyond
-    its pupil circle a pattern holds its rim value, as the forward model draws it). For a
-    wanted pupil phase ``sum_i a_i Z_i(rho)`` (Noll ``Z_1 .. Z_J``, radians), ``c = K a`` is
-    the least-squares pattern over the unit pupil (``size`` x ``size`` grid): exact for a
-    rotation, a fit for a shift or a scale (what ``Z_1 .. Z_J`` of the SLM cannot hold is
-    left). Piston rows and columns are zero. Identity registration: ``K = I`` (to the grid's
-    orthonormality, ~1e-3).
-    """
-    from napari_reflao.optics.zernike import zernike
-
-    j_max = int(n_modes)
-    x, y = pupil_coordinates(int(size))
-    inside = np.hypot(x, y) <= 1.0
-    xs, ys = registration.to_slm(x[inside], y[inside])
-    rho_s, th_s = np.minimum(np.hypot(xs, ys), 1.0), np.arctan2(ys, xs)
-    rho, th = np.hypot(x[inside], y[inside]), np.arctan2(y[inside], x[inside])
-    seen = np.stack([zernike(j, rho_s, th_s) for j in range(2, j_max + 1)], axis=1)
-    want = np.stack([zernike(j, rho, th) for j in range(2, j_max + 1)], axis=1)
-    # the constant (piston) is free: fit it alongside and drop it
-    design = np.column_stack([np.ones(seen.shape[0]), seen])
-    sol = np.linalg.lstsq(design, want, rcond=None)[0][1:]
-    k = np.zeros((j_max, j_max))
-    k[1:, 1:] = sol
-    return k
 
 
 def mirror_defocus_phase(
