@@ -80,11 +80,19 @@ Methods, each from a flat SLM:
 ``loop_search_45``
     ``loop_search`` within 45 frames in all (``max_frames=45``: two network updates of the
     watched loop, then what is left for the search), the hybrid's budget (issue 25).
+``loop_diversity_45``
+    The watched loop (two network updates, as ``loop_search_45``), then
+    ``loop_and_search(search="diversity")``: the excitation phase fitted to the two-photon
+    frames of the beads themselves (Gonsalves' phase diversity with +/- 1 rad of defocus,
+    ``napari_reflao.correction.diversity_search``), within 45 frames in all.
+``hybrid_diversity``
+    ``hybrid_correct(search="diversity")``: the hybrid's network shots with the phase-diversity
+    fit in place of its blind-mode search, 45 frames at most.
 ``<method>+refine``
     ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search``,
-    ``loop_search_45`` or ``hybrid`` with every estimate refined: the forward model fitted
-    to the stacks the method took, started from the network (``Corrector(refine=...)``,
-    issue 25); the same frames.
+    ``loop_search_45``, ``hybrid`` or a diversity method with every estimate refined: the
+    forward model fitted to the stacks the method took, started from the network
+    (``Corrector(refine=...)``, issue 25); the same frames.
 
 Figures of merit, from the bench's true optics (:class:`napari_reflao.truth.BenchTruth`): the
 two-photon signal of a fluorescent plane relative to diffraction limited (tilt-invariant; what
@@ -124,7 +132,8 @@ METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "clos
            "sensorless_same_budget", "curvature_same_budget", "sensorless_converged",
            "loop_search_45", "one_shot+refine", "one_shot_even+refine",
            "closed_loop_watched+refine", "loop_search+refine", "loop_search_45+refine",
-           "hybrid+refine")
+           "hybrid+refine", "loop_diversity_45", "hybrid_diversity", "loop_diversity_45+refine",
+           "hybrid_diversity+refine")
 REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -274,12 +283,26 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
         extra["stopped_by"] = res.stopped_by
         if signal is not None:
             extra["two_photon_per_state_shown"] = shown[1:]  # [0] is the flat start
-    elif method == "hybrid":
+    elif method in ("hybrid", "hybrid_diversity"):
         from napari_reflao.correction._hybrid import hybrid_correct
         from napari_reflao.correction._twophoton import TwoPhotonSignal
 
-        res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET)
+        res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET,
+                             search="diversity" if method == "hybrid_diversity" else "curvature")
         extra["search_frames"] = res.search.measurements
+    elif method == "loop_diversity_45":
+        from napari_reflao.correction._hybrid import loop_and_search
+        from napari_reflao.correction._twophoton import TwoPhotonSignal
+
+        res = loop_and_search(corrector, TwoPhotonSignal(rig.mic), loop_iterations=2,
+                              z_offsets_um=list(Z_OFFSETS_UM), search="diversity",
+                              max_frames=HYBRID_BUDGET)
+        assert res.loop is not None
+        fits = getattr(res.search, "fits", [])
+        extra.update(updates_kept=res.loop.iterations, stopped_by=res.loop.stopped_by,
+                     search_frames=res.search.measurements,
+                     two_photon_after_loop=rig.focus(res.loop.correction_rad)[1],
+                     fit_s=[f.elapsed_s for f in fits])
     elif method in ("loop_search", "loop_search_45"):
         from napari_reflao.correction._hybrid import loop_and_search
         from napari_reflao.correction._twophoton import TwoPhotonSignal
@@ -333,7 +356,7 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
                 out = {"case": case, "spectrum": spectrum, "rms_rad": rms, "seed": seed,
                        "strehl_before": s0, "two_photon_before": t0}
             for m in methods:
-                if m.removesuffix(REFINE) == "hybrid" and CASES[case][3] != "mirror":
+                if m.removesuffix(REFINE).startswith("hybrid") and CASES[case][3] != "mirror":
                     continue  # the hybrid is mirror mode's (issue 16); guide: loop_search
                 out[m] = run_method(rig, corrector, m, out, loop_iterations, search_min_gain)
                 out[m]["pupil_px"] = pupil_px

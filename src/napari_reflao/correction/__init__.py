@@ -9,6 +9,10 @@
   the stacks already taken, started from the network's estimate (the return phase, with each
   stack's exposure and dark pedestal; Levenberg–Marquardt, Fisher sigmas);
   ``Corrector(refine=...)`` puts it in every estimate.
+- **Two-photon phase diversity** (``_diversity``): :class:`DiversityFitter` fits the excitation
+  phase to two-photon frames of beads taken with known SLM patterns (Gonsalves' metric: the
+  bead map eliminated), every mode included; :func:`diversity_search` corrects with it
+  (``search="diversity"`` in :func:`hybrid_correct` and :func:`loop_and_search`).
 - **Modal sensorless AO** (``_sensorless``): :func:`modal_sensorless` maximises a scalar metric
   (e.g. the two-photon signal) with ``2N + 1`` measurements per round: the classical baseline,
   and the fallback where there is no reflection to sense.
@@ -57,6 +61,12 @@ from napari_reflao.correction._calibration import (
     load_matrix,
     measure_correspondence,
     save_matrix,
+)
+from napari_reflao.correction._diversity import (
+    DiversityFit,
+    DiversityFitter,
+    diversity_fitter_for,
+    diversity_search,
 )
 from napari_reflao.correction._excitation import (
     ExcitationCalibration,
@@ -136,6 +146,8 @@ __all__ = [
     "Corrector",
     "CurvatureCalibration",
     "DarkFrameError",
+    "DiversityFit",
+    "DiversityFitter",
     "Estimate",
     "ExcitationCalibration",
     "HybridResult",
@@ -167,6 +179,8 @@ __all__ = [
     "correspondence_matrix",
     "curvature_sensorless",
     "deviation_from_parity",
+    "diversity_fitter_for",
+    "diversity_search",
     "excitation_from_detection",
     "excitation_min_frames",
     "fit_rig_profile",

@@ -76,9 +76,11 @@ tilt do not change the two-photon signal of a plane). Chosen on the guide-star b
 (docs/correction.md, 5 samples a cell at 2.2 and 3 rad): Z4-Z15 left 0.03-0.16 of the signal
 behind, Z4-Z28 gained nothing over Z4-Z21 for 21 more frames."""
 
-SEARCHES = ("curvature", "modal", "model")
+SEARCHES = ("curvature", "modal", "model", "diversity")
 """Sensorless searches :func:`hybrid_correct` can run (``N + 1`` with a calibrated curvature,
-``2N + 1`` modal, model-based least squares)."""
+``2N + 1`` modal, model-based least squares, and two-photon phase diversity: the excitation
+phase fitted to the bead images themselves, :func:`~napari_reflao.correction.diversity_search`,
+2 frames a round)."""
 
 DEFAULT_CURVATURE: dict[int, float] = {
     4: 1.86, 5: 1.42, 6: 1.42, 7: 1.76, 8: 1.76, 9: 1.44, 10: 1.44,
@@ -291,12 +293,13 @@ def search_min_frames(search: str, n_modes_searched: int) -> int:
     ``"curvature"``: the first frame, one probe a mode, the curvature-scale probe and the
     accept frame (``N + 3``; with fewer the search ends before its first round). ``"model"``:
     the first frame, one probe a mode and the fitted optimum (``N + 2``). ``"modal"``: the first
-    frame, ``2N`` probes and up to two accept frames (``2N + 3``).
+    frame, ``2N`` probes and up to two accept frames (``2N + 3``). ``"diversity"``: the first
+    frame, two diversity frames and the check of the fitted move (4, whatever the modes).
     """
     if search not in SEARCHES:
         raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
     n = int(n_modes_searched)
-    return {"curvature": n + 3, "model": n + 2, "modal": 2 * n + 3}[search]
+    return {"curvature": n + 3, "model": n + 2, "modal": 2 * n + 3, "diversity": 4}[search]
 
 
 def hybrid_min_frames(n_planes: int, n_stacks: int, n_modes_searched: int, *,
@@ -338,7 +341,7 @@ def _check_search_args(search: str, modes: tuple[int, ...], n: int, *, rounds: A
                          f"{rounds!r}")
     _bias_and_cap(bias_rad, None)
     _distinct_modes(n, modes)
-    if search != "modal":
+    if search not in ("modal", "diversity"):
         _curvatures(_curvature_vector(curvature, n), n, list(modes))
     if max_frames is not None and (isinstance(max_frames, bool)
                                    or not isinstance(max_frames, (int, np.integer))):
@@ -356,13 +359,27 @@ def _search(
     rounds: int,
     cap: int | None,
     min_gain: float | None = None,
+    corrector: Corrector | None = None,
 ) -> SensorlessResult:
     """One of :data:`SEARCHES` from ``start`` (radians) over ``modes``, in at most ``cap`` frames.
 
     ``cap=None``: ``rounds`` rounds; the model-based search then gets as many frames as
-    ``rounds`` rounds of ``N + 3``. ``min_gain``: the curvature search's early stop.
+    ``rounds`` rounds of ``N + 3``, the diversity search ``2 + 4 rounds``. ``min_gain``: the
+    curvature search's early stop. ``corrector``: whose rig the diversity fit models
+    (:meth:`Corrector.diversity_fitter`).
     """
     size = start.size
+    if search == "diversity":
+        from napari_reflao.correction._diversity import diversity_search
+
+        assert corrector is not None
+        mic: Any = corrector.microscope
+        maps = corrector.slm_maps
+        return diversity_search(
+            signal, corrector.diversity_fitter, start, modes=modes,
+            max_measurements=2 + 4 * rounds if cap is None else cap,
+            shown=getattr(mic, "exc_shown", None),
+            to_slm=None if maps is None else maps["exc"])
     if search == "modal":
         fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(modes) + 1)))
         return modal_sensorless(signal, size, modes, bias_rad=bias_rad, rounds=fit,
@@ -409,7 +426,8 @@ def hybrid_correct(
     network_modes
         Noll indices applied from the network (default :func:`visible_modes` of the mode).
     search_modes
-        Noll indices searched (default :data:`BLIND_MODES` within ``Z2..ZJ`` in mirror mode;
+        Noll indices searched (``"diversity"``: fitted, default Z4..ZJ, every mode the bead
+        images show; otherwise default :data:`BLIND_MODES` within ``Z2..ZJ`` in mirror mode;
         in guide-star mode, where the stack sees every mode, Z4-Z15 are refined).
     search
         ``"curvature"`` (``N + 1`` per round, the default), ``"modal"`` (``2N + 1``) or
@@ -463,7 +481,9 @@ def hybrid_correct(
     bad = [j for j in net_modes if not 2 <= j <= n]
     if bad:
         raise ValueError(f"network_modes must be Noll indices in 2..{n}, got {bad}")
-    if search_modes is None:
+    if search_modes is None and search == "diversity":
+        s_modes = tuple(range(4, n + 1))  # the bead images see every mode
+    elif search_modes is None:
         s_modes = (tuple(j for j in BLIND_MODES if j <= n) if corrector.mode == "mirror"
                    else tuple(range(4, min(15, n) + 1)))
     else:
@@ -506,7 +526,7 @@ def hybrid_correct(
         cap = int(max_frames) - used - later  # >= one round: checked before the first frame
     with _corrector_bounds(signal, corrector):
         res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
-                      rounds=rounds, cap=cap)
+                      rounds=rounds, cap=cap, corrector=corrector)
     history = list(res.metric_history)
     if first is not None and res.metric < first:
         # the first shot lowered the signal and the search did not recover it: undo both
@@ -596,7 +616,8 @@ def loop_and_search(
         Correct the detection half as well at every update (the next stack then shows the
         residual, like the small-residual stacks a range-trained network has seen).
     search_modes
-        Noll indices searched (default :data:`GUIDE_STAR_SEARCH_MODES` within ``Z4..ZJ``).
+        Noll indices searched (default :data:`GUIDE_STAR_SEARCH_MODES` within ``Z4..ZJ``;
+        ``"diversity"``: fitted, default Z4..ZJ).
     search, curvature, bias_rad, rounds
         As :func:`hybrid_correct`.
     max_frames
@@ -629,8 +650,11 @@ def loop_and_search(
     mic: Any = corrector.microscope
     t0 = time.perf_counter()
     n = corrector.n_modes
-    s_modes = (tuple(j for j in GUIDE_STAR_SEARCH_MODES if j <= n) if search_modes is None
-               else tuple(int(j) for j in search_modes))
+    if search_modes is None:
+        s_modes = (tuple(range(4, n + 1)) if search == "diversity"  # the images see every mode
+                   else tuple(j for j in GUIDE_STAR_SEARCH_MODES if j <= n))
+    else:
+        s_modes = tuple(int(j) for j in search_modes)
     if not s_modes:
         raise ValueError("search_modes is empty: name the Noll indices to search (e.g. 4..21)")
     # every argument is checked before the first frame: a refusal leaves the SLM as it was
@@ -659,7 +683,7 @@ def loop_and_search(
     cap = None if max_frames is None else int(max_frames) - (mic.counts - before).frames
     with _corrector_bounds(signal, corrector):
         res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
-                      rounds=rounds, cap=cap, min_gain=min_gain)
+                      rounds=rounds, cap=cap, min_gain=min_gain, corrector=corrector)
     _display_checked(corrector, res.correction_rad)  # the search may end on a probe
     applied = corrector.modes if corrector.modes is not None else tuple(range(2, n + 1))
     return HybridResult(

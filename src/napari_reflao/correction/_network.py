@@ -387,6 +387,24 @@ class Corrector:
                                                    rig=getattr(self, "rig", None)))
         self.refiner = self._kept_refiner
 
+    def diversity_fitter(self, frame_shape: Sequence[int]) -> Any:
+        """The :class:`~napari_reflao.correction.DiversityFitter` of this corrector's rig.
+
+        For two-photon frames of ``frame_shape`` (pixels, ``(2N, 2N)`` at ``lambda / 4 NA``):
+        the rig profile's optics (:meth:`from_model` with ``rig=``) or the model's recorded
+        instrument, built once per shape and kept.
+        """
+        from napari_reflao.correction._diversity import diversity_fitter_for
+
+        key = tuple(int(v) for v in frame_shape)
+        cache = self.__dict__.setdefault("_diversity_fitters", {})
+        if key not in cache:
+            spec = getattr(self, "spec", None)
+            cache[key] = diversity_fitter_for(
+                None if spec is None else spec.optical_params, self.n_modes, key,
+                rig=getattr(self, "rig", None))
+        return cache[key]
+
     # ------------------------------------------------------------------ estimate
     def acquire(self, z_offsets_um: Sequence[float] | None = None) -> np.ndarray:
         """Snap one stack ``(1, P, M, M)`` or one per axial offset ``(K, P, M, M)``.

@@ -154,6 +154,9 @@ class TwoPhotonSignal:
 
     def snap(self) -> float:
         """The metric of what the SLM shows now (``frames_per_measurement`` frames averaged)."""
+        return self._snap(None)
+
+    def _snap(self, kept: list[np.ndarray] | None) -> float:
         values = []
         for _ in range(self.frames_per_measurement):
             frame = np.asarray(self.microscope.snap_two_photon())
@@ -166,6 +169,8 @@ class TwoPhotonSignal:
                         f"{full}): lower the PMT gain or the laser power"
                     )
             values.append(frame_metric(frame, self.dark_counts_per_px))
+            if kept is not None:
+                kept.append(frame.astype(np.float64))
             if self.measurements == 0 and len(values) == 1:
                 photons = values[0] * frame.size
                 if photons < _MIN_PHOTONS:
@@ -176,6 +181,33 @@ class TwoPhotonSignal:
                         "'Beads on mirror' or 'Beads in agarose')"
                     )
         return float(np.mean(values))
+
+    def frame(self, exc_rad: Any) -> tuple[np.ndarray, float]:
+        """Display ``exc_rad`` (radians; through the gate), snap: ``(frame, metric)``.
+
+        The frame is the mean of ``frames_per_measurement`` frames (counts, float64): what a
+        phase-diversity fit reads (:func:`~napari_reflao.correction.diversity_search`). Counted
+        and recorded like :meth:`__call__`.
+        """
+        exc = np.asarray(exc_rad, dtype=float).copy()
+        check_correction(exc, None, bounds=self.bounds,
+                         layout=getattr(self.microscope, "layout", None),
+                         cause="a diversity fit that ran away, or a pattern in the wrong units "
+                               "(radians)")
+        self.microscope.display(exc, self.microscope.det_rad)
+        kept: list[np.ndarray] = []
+        value = self._snap(kept)
+        self.measurements += 1
+        self.history.append((exc, value))
+        return np.mean(kept, axis=0), value
+
+    def display_record(self, exc_rad: Any) -> None:
+        """Display ``exc_rad`` on the excitation half (detection kept), through the gate."""
+        exc = np.asarray(exc_rad, dtype=float).copy()
+        check_correction(exc, None, bounds=self.bounds,
+                         layout=getattr(self.microscope, "layout", None),
+                         cause="a search result beyond the bounds")
+        self.microscope.display(exc, self.microscope.det_rad)
 
     def __call__(self, exc_rad: Any) -> float:
         """Display ``exc_rad`` (radians) on the excitation half (detection kept); measure.

@@ -181,6 +181,33 @@ class DifferentiableModel(ForwardModel):
         finally:
             self._active = None
 
+    def excitation_intensity(
+        self,
+        sample: Sample,
+        *,
+        exc_slm_rad: Any = None,
+        exc_rad: Any = None,
+        layer_rad: Any = None,
+    ) -> Any:
+        """Excitation intensity at the reflector plane, ``(B, 2N, 2N)``, differentiable.
+
+        What a two-photon detector's scan sees (a bead's image is its square,
+        :mod:`napari_reflao.optics.scanning`): the excitation SLM half (``exc_slm_rad``,
+        radians, ``(J,)`` or ``(B, J)``) through its registration and the off-conjugate
+        propagation, the excitation beam's static aberration, the pupil-plane sample phase
+        ``exc_rad`` and the layer ``layer_rad`` (radians), on the full-period focal grid (pitch
+        ``lambda / 4 NA``, ``2N`` samples), relative to the unaberrated peak. Equal to
+        ``|ForwardModel.excitation_field|^2`` of the same inputs.
+        """
+        geometry, active, exc, _ = self._light(sample, exc_slm_rad, None, exc_rad, None,
+                                               layer_rad, None)
+        self._active = active
+        try:
+            e = self._focus_from_pupil(self._exc_pupil(exc, geometry), geometry, None)
+        finally:
+            self._active = None
+        return e.real**2 + e.imag**2
+
     @property
     def pupil_basis(self) -> Any:
         """Zernike modes ``Z_1 .. Z_J`` on the pupil grid, ``(J, N, N)`` (piston 0, 0 outside)."""

@@ -1,0 +1,195 @@
+"""Two-photon phase diversity: the excitation phase read from the bead images (issue 25).
+
+Physical facts first: a two-photon frame of point beads is the bead map convolved with
+``I_exc^2``; one frame cannot tell ``phi(rho)`` from ``-phi(-rho)`` (the even modes' sign), a
+frame with a known defocus added can; the odd modes a mirror hides are in the images. Then the
+search on the simulated microscope: it raises the true two-photon signal, never ends below its
+start, and counts every frame.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from napari_reflao.correction import (
+    DiversityFitter,
+    TwoPhotonSignal,
+    diversity_fitter_for,
+    diversity_search,
+)
+from napari_reflao.optics import ForwardModel, Imperfections, Sample
+from napari_reflao.optics.metrics import _ideal_two_photon_sum
+from napari_reflao.optics.scanning import BeadField, scanned_two_photon_image
+
+SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
+FRAME = (128, 128)  # a 64 px pupil: 2N x 2N pixels at lambda / 4 NA
+
+
+def _aberration(seed: int, rms: float, modes: tuple[int, ...]) -> np.ndarray:
+    gen = np.random.default_rng(seed)
+    a = np.zeros(28)
+    v = gen.normal(size=len(modes))
+    a[[j - 1 for j in modes]] = v * rms / np.sqrt(np.sum(v**2))
+    return a
+
+
+@pytest.fixture(scope="module")
+def fitter() -> DiversityFitter:
+    return diversity_fitter_for(None, 28, FRAME, max_iterations=200)
+
+
+def _frames(fitter: DiversityFitter, aberration: np.ndarray, patterns: list[np.ndarray],
+            photons_per_bead: float | None = None, seed: int = 0) -> np.ndarray:
+    """Frames of 30 beads under ``aberration`` (pupil, radians) with ``patterns`` on the SLM."""
+    m = fitter.model
+    ref = ForwardModel(m.params, m.imperfections, 28, precision="double")
+    beads = BeadField(count=30, seed=11, margin_um=6.0).map(m.params)
+    out = []
+    for p in patterns:
+        e = np.asarray(ref.excitation_field(p, Sample(reflector="mirror", exc_rad=aberration)))[0]
+        img = scanned_two_photon_image(np.abs(e) ** 2, beads) / _ideal_two_photon_sum(m.params)
+        out.append(img)
+    frames = np.array(out)
+    if photons_per_bead is not None:
+        frames = np.random.default_rng(seed).poisson(frames * photons_per_bead).astype(float)
+    return frames
+
+
+def _defocus(rad: float) -> np.ndarray:
+    p = np.zeros(28)
+    p[3] = rad
+    return p
+
+
+def test_differentiable_excitation_intensity_is_the_forward_models(fitter):
+    m = fitter.model
+    ref = ForwardModel(m.params, m.imperfections, 28, precision="double")
+    a = _aberration(1, 0.6, tuple(range(4, 16)))
+    slm = _aberration(2, 0.3, tuple(range(2, 12)))
+    want = np.abs(np.asarray(ref.excitation_field(slm, Sample(exc_rad=a))))[0] ** 2
+    got = m.excitation_intensity(Sample(), exc_slm_rad=slm, exc_rad=a).detach().numpy()[0]
+    np.testing.assert_allclose(got, want, atol=2e-6 * want.max())
+
+
+def test_one_frame_cannot_tell_the_sign_of_the_even_modes_and_a_defocused_one_can(fitter):
+    # |F{A exp(i phi(rho))}|^2 = |F{A exp(-i phi(-rho))}|^2: flip the even modes, keep the odd
+    a = _aberration(3, 0.5, (5, 6, 7, 8, 9, 10, 11, 12))
+    twin = a.copy()
+    even = [4, 5, 10, 11]  # Z5, Z6, Z11, Z12 (0-based indices)
+    twin[even] = -twin[even]
+    fitter_i = DiversityFitter(fitter.model.params, Imperfections.none(), 28, gamma=1e-6)
+    one = _frames(fitter_i, a, [np.zeros(28)])
+    c_true = fitter_i.fit(one, np.zeros((1, 28)), start_rad=a, modes=(4,)).start_cost
+    c_twin = fitter_i.fit(one, np.zeros((1, 28)), start_rad=twin, modes=(4,)).start_cost
+    assert c_true == pytest.approx(c_twin, abs=1e-9)
+    pats = [np.zeros(28), _defocus(1.0), _defocus(-1.0)]
+    three = _frames(fitter_i, a, pats)
+    c_true = fitter_i.fit(three, np.array(pats), start_rad=a, modes=(4,)).start_cost
+    c_twin = fitter_i.fit(three, np.array(pats), start_rad=twin, modes=(4,)).start_cost
+    assert c_true < 1e-4 and c_twin > 100 * c_true, (c_true, c_twin)
+
+
+def test_the_fit_finds_coma_and_trefoil_a_mirror_cannot_see_and_their_sign(fitter):
+    a = _aberration(4, 0.5, (7, 8, 9, 10))  # odd modes only: invisible to a mirror's stack
+    pats = [np.zeros(28), _defocus(1.0), _defocus(-1.0)]
+    # 30 beads of 20000 photons (bright beads, or frames averaged); at 2000 photons the fit
+    # reads trefoil to ~0.09 rad, the shot-noise limit of so few photons
+    frames = _frames(fitter, a, pats, photons_per_bead=20000.0)
+    fit = fitter.fit(frames, np.array(pats))  # from zero
+    err = fit.exc_rad[3:] - a[3:]
+    assert np.max(np.abs(err[3:7])) < 0.03  # Z7..Z10, sign and size, to a few hundredths
+    assert np.sqrt(np.sum(err**2)) < 0.05
+    assert fit.cost < fit.start_cost
+
+
+def test_bad_frames_are_refused_with_what_to_do(fitter):
+    with pytest.raises(ValueError, match="lambda / 4 NA"):
+        fitter.fit(np.zeros((2, 100, 100)), np.zeros((2, 28)))
+    with pytest.raises(ValueError, match="2 frames but 3 SLM patterns"):
+        fitter.fit(np.ones((2, *FRAME)), np.zeros((3, 28)))
+    with pytest.raises(ValueError, match="no light"):
+        fitter.fit(np.zeros((2, *FRAME)), np.zeros((2, 28)))
+    with pytest.raises(ValueError, match="square frame"):
+        diversity_fitter_for(None, 28, (128, 96))
+
+
+# ---------------------------------------------------------------------- on the simulated rig
+@pytest.fixture
+def beads_in_agarose():
+    from napari_reflao.acquisition import from_config
+    from napari_reflao.devices import bench_of
+    from napari_reflao.truth import BenchTruth
+
+    mic = from_config(SIM_CFG)
+    core, bench = mic.core, mic.bench
+    core.setProperty(bench, "Reflector", "Beads in agarose")
+    core.setProperty(bench, "AberrationRMS_rad", 0.0)
+    core.setProperty(bench, "MirrorZ_um", 0.0)
+    yield mic, BenchTruth(bench_of(core))
+    mic.close()
+
+
+def _put(mic, spectrum: str, rms: float, seed: int) -> None:
+    core, bench = mic.core, mic.bench
+    core.setProperty(bench, "AberrationSpectrum", spectrum)
+    core.setProperty(bench, "AberrationParity", "All")
+    core.setProperty(bench, "LayerDistance_um", 0.0)
+    core.setProperty(bench, "AberrationSeed", seed)
+    core.setProperty(bench, "AberrationRMS_rad", rms)
+
+
+def test_the_search_corrects_from_the_bead_images_and_counts_every_frame(beads_in_agarose):
+    mic, truth = beads_in_agarose
+    _put(mic, "Tissue", 0.8, 9901)
+    start = truth(None).two_photon
+    assert start < 0.6
+    signal = TwoPhotonSignal(mic)
+    fitter = diversity_fitter_for(None, 28, mic.snap_two_photon().shape)
+    before = mic.counts
+    res = diversity_search(signal, fitter, np.zeros(28), max_measurements=12)
+    used = mic.counts - before
+    assert used.two_photon_frames == res.measurements <= 12
+    np.testing.assert_allclose(mic.exc_rad[:28], res.correction_rad[:28])
+    after = truth(mic.exc_rad).two_photon
+    assert after > 0.9 > start
+    assert res.metric_history == sorted(res.metric_history)  # the best measured, kept
+    assert len(res.fits) >= 1 and all(f.cost <= f.start_cost for f in res.fits)
+
+
+def test_the_search_refuses_bad_arguments_before_the_first_frame(beads_in_agarose):
+    mic, _ = beads_in_agarose
+    fitter = diversity_fitter_for(None, 28, mic.snap_two_photon().shape)
+    signal = TwoPhotonSignal(mic)
+    for kwargs, match in (({"max_measurements": 3}, "at least 4"),
+                          ({"max_measurements": 8, "diversity_rad": 0.0}, "diversity_rad"),
+                          ({"max_measurements": 8, "fit_frames": 2}, "fit_frames"),
+                          ({"max_measurements": 8, "patience": 0}, "patience")):
+        before = mic.counts
+        with pytest.raises(ValueError, match=match):
+            diversity_search(signal, fitter, np.zeros(28), **kwargs)
+        assert (mic.counts - before).frames == 0
+
+
+def test_loop_and_search_and_the_hybrid_run_the_diversity_search_within_their_budget(
+        beads_in_agarose):
+    from napari_reflao.correction import Corrector, hybrid_correct, loop_and_search
+
+    mic, truth = beads_in_agarose
+    _put(mic, "Recipe", 1.0, 9902)
+    start = truth(None).two_photon
+    corr = Corrector.from_model(mic, "network3-range", mode="guide_star", mapping="point")
+    res = loop_and_search(corr, TwoPhotonSignal(mic), loop_iterations=1, search="diversity",
+                          max_frames=24)
+    assert res.counts.frames <= 24
+    assert res.search_modes == tuple(range(4, 29))
+    assert truth(mic.exc_rad).two_photon > max(0.9, start)
+    mic.display(None, None)
+    core, bench = mic.core, mic.bench
+    core.setProperty(bench, "Reflector", "Beads on mirror")
+    mirror = Corrector.from_model(mic, "network2", mode="mirror")
+    out = hybrid_correct(mirror, TwoPhotonSignal(mic), search="diversity", max_frames=20)
+    assert out.counts.frames <= 20
+    assert out.search.measurements >= 4
