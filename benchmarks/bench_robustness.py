@@ -88,6 +88,10 @@ Methods, each from a flat SLM:
 ``hybrid_diversity``
     ``hybrid_correct(search="diversity")``: the hybrid's network shots with the phase-diversity
     fit in place of its blind-mode search, 45 frames at most.
+``hybrid_curvature_diversity``
+    ``hybrid_correct(search="curvature+diversity")``: one round of the hybrid's curvature search
+    of the blind modes (13 frames), then the diversity fit of every mode with what is left of
+    the 45 frames.
 ``<method>+refine``
     ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search``,
     ``loop_search_45``, ``hybrid`` or a diversity method with every estimate refined: the
@@ -133,7 +137,8 @@ METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "clos
            "loop_search_45", "one_shot+refine", "one_shot_even+refine",
            "closed_loop_watched+refine", "loop_search+refine", "loop_search_45+refine",
            "hybrid+refine", "loop_diversity_45", "hybrid_diversity", "loop_diversity_45+refine",
-           "hybrid_diversity+refine")
+           "hybrid_diversity+refine", "hybrid_curvature_diversity",
+           "hybrid_curvature_diversity+refine")
 REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -283,12 +288,14 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
         extra["stopped_by"] = res.stopped_by
         if signal is not None:
             extra["two_photon_per_state_shown"] = shown[1:]  # [0] is the flat start
-    elif method in ("hybrid", "hybrid_diversity"):
+    elif method in ("hybrid", "hybrid_diversity", "hybrid_curvature_diversity"):
         from napari_reflao.correction._hybrid import hybrid_correct
         from napari_reflao.correction._twophoton import TwoPhotonSignal
 
+        search = {"hybrid": "curvature", "hybrid_diversity": "diversity",
+                  "hybrid_curvature_diversity": "curvature+diversity"}[method]
         res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET,
-                             search="diversity" if method == "hybrid_diversity" else "curvature")
+                             search=search)
         extra["search_frames"] = res.search.measurements
     elif method == "loop_diversity_45":
         from napari_reflao.correction._hybrid import loop_and_search

@@ -316,6 +316,19 @@ def test_the_guide_star_hybrid_keeps_to_a_frame_budget_and_says_so_in_text(capsy
     assert "give at least 32" in capsys.readouterr().err
 
 
+def test_the_guide_star_hybrid_with_the_diversity_search_fits_every_mode_in_its_budget(capsys):
+    argv = ["correct", "--guide-star", "--method", "hybrid", "--sample-seed", "3",
+            "--search", "diversity", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["two_photon_after"] > 0.8 > out["two_photon_before"]
+    assert out["search"] == "diversity" and out["search_modes"] == list(range(4, 29))
+    assert out["frames"] <= 45 and out["measurements"] >= 4
+    assert 1 <= out["iterations"] <= 2  # two network updates leave the fit its frames
+    h = out["metric_history"]
+    assert h[-1] >= h[0]
+
+
 def test_min_gain_is_refused_where_it_would_do_nothing(capsys):
     assert main(["correct", "--method", "hybrid", "--min-gain", "0.02"]) == 2
     assert "--min-gain ends the curvature search of --method hybrid --guide-star" in (

@@ -173,23 +173,16 @@ def test_the_search_refuses_bad_arguments_before_the_first_frame(beads_in_agaros
         assert (mic.counts - before).frames == 0
 
 
-def test_loop_and_search_and_the_hybrid_run_the_diversity_search_within_their_budget(
-        beads_in_agarose):
-    from napari_reflao.correction import Corrector, hybrid_correct, loop_and_search
+def test_the_hybrid_runs_the_diversity_search_within_its_budget(beads_in_agarose):
+    from napari_reflao.correction import Corrector, hybrid_correct
 
     mic, truth = beads_in_agarose
-    _put(mic, "Recipe", 1.0, 9902)
-    start = truth(None).two_photon
-    corr = Corrector.from_model(mic, "network3-range", mode="guide_star", mapping="point")
-    res = loop_and_search(corr, TwoPhotonSignal(mic), loop_iterations=1, search="diversity",
-                          max_frames=24)
-    assert res.counts.frames <= 24
-    assert res.search_modes == tuple(range(4, 29))
-    assert truth(mic.exc_rad).two_photon > max(0.9, start)
-    mic.display(None, None)
     core, bench = mic.core, mic.bench
     core.setProperty(bench, "Reflector", "Beads on mirror")
+    _put(mic, "Recipe", 0.7, 9902)
+    start = truth(None).two_photon
     mirror = Corrector.from_model(mic, "network2", mode="mirror")
     out = hybrid_correct(mirror, TwoPhotonSignal(mic), search="diversity", max_frames=20)
     assert out.counts.frames <= 20
-    assert out.search.measurements >= 4
+    assert out.search.measurements >= 4 and out.search_modes == tuple(range(4, 29))
+    assert truth(mic.exc_rad).two_photon > start

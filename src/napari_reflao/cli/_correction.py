@@ -175,9 +175,11 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                         "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon; at "
                         f"least {LEAST_HYBRID_FRAMES}, and what the run names: 21 on a mirror, "
                         "32 for guide stars with the curvature search)")
-    p.add_argument("--search", choices=("curvature", "modal", "model"), default="curvature",
+    p.add_argument("--search", choices=("curvature", "modal", "model", "diversity"),
+                   default="curvature",
                    help="--method hybrid: the search (default curvature: N+2 frames a round "
-                        "with a calibrated curvature)")
+                        "with a calibrated curvature; diversity: the excitation phase fitted "
+                        "to the two-photon bead images, 2 frames a round, docs/correction.md)")
     p.add_argument("--min-gain", type=float_at_least(0), default=None, metavar="F",
                    help="--method hybrid --guide-star: end the search after a round that raised "
                         "the signal by less than F (e.g. 0.02: one round where the loop left "
@@ -454,7 +456,8 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             rounds = 3 if args.rounds is None else args.rounds
             if args.guide_star:  # every mode is seen: the watched loop, then a short search
                 hyb = loop_and_search(
-                    corr, signal, loop_iterations=args.closed_loop or 3,
+                    corr, signal,
+                    loop_iterations=args.closed_loop or (2 if args.search == "diversity" else 3),
                     z_offsets_um=(-2.0, 0.0, 2.0) if args.z_offsets_um is None
                     else args.z_offsets_um or None,
                     search=args.search, rounds=rounds, min_gain=args.min_gain,

@@ -76,11 +76,12 @@ tilt do not change the two-photon signal of a plane). Chosen on the guide-star b
 (docs/correction.md, 5 samples a cell at 2.2 and 3 rad): Z4-Z15 left 0.03-0.16 of the signal
 behind, Z4-Z28 gained nothing over Z4-Z21 for 21 more frames."""
 
-SEARCHES = ("curvature", "modal", "model", "diversity")
+SEARCHES = ("curvature", "modal", "model", "diversity", "curvature+diversity")
 """Sensorless searches :func:`hybrid_correct` can run (``N + 1`` with a calibrated curvature,
 ``2N + 1`` modal, model-based least squares, and two-photon phase diversity: the excitation
 phase fitted to the bead images themselves, :func:`~napari_reflao.correction.diversity_search`,
-2 frames a round)."""
+2 frames a round; ``"curvature+diversity"``: one round of the curvature search of the searched
+modes first, to bring what a mirror hides into the fit's reach, then the diversity fit)."""
 
 DEFAULT_CURVATURE: dict[int, float] = {
     4: 1.86, 5: 1.42, 6: 1.42, 7: 1.76, 8: 1.76, 9: 1.44, 10: 1.44,
@@ -294,12 +295,14 @@ def search_min_frames(search: str, n_modes_searched: int) -> int:
     accept frame (``N + 3``; with fewer the search ends before its first round). ``"model"``:
     the first frame, one probe a mode and the fitted optimum (``N + 2``). ``"modal"``: the first
     frame, ``2N`` probes and up to two accept frames (``2N + 3``). ``"diversity"``: the first
-    frame, two diversity frames and the check of the fitted move (4, whatever the modes).
+    frame, two diversity frames and the check of the fitted move (4, whatever the modes);
+    ``"curvature+diversity"`` both (``N + 7``).
     """
     if search not in SEARCHES:
         raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
     n = int(n_modes_searched)
-    return {"curvature": n + 3, "model": n + 2, "modal": 2 * n + 3, "diversity": 4}[search]
+    return {"curvature": n + 3, "model": n + 2, "modal": 2 * n + 3, "diversity": 4,
+            "curvature+diversity": n + 7}[search]
 
 
 def hybrid_min_frames(n_planes: int, n_stacks: int, n_modes_searched: int, *,
@@ -369,17 +372,35 @@ def _search(
     (:meth:`Corrector.diversity_fitter`).
     """
     size = start.size
-    if search == "diversity":
+    if search in ("diversity", "curvature+diversity"):
         from napari_reflao.correction._diversity import diversity_search
 
         assert corrector is not None
         mic: Any = corrector.microscope
         maps = corrector.slm_maps
-        return diversity_search(
-            signal, corrector.diversity_fitter, start, modes=modes,
-            max_measurements=2 + 4 * rounds if cap is None else cap,
+        first = None
+        frames = 2 + 4 * rounds if cap is None else cap
+        if search == "curvature+diversity":  # one round brings the blind modes within reach
+            first = curvature_sensorless(signal, _curvature_vector(curvature, size), size, modes,
+                                         bias_rad=bias_rad, rounds=1, start_rad=start,
+                                         max_measurements=len(modes) + 3)
+            start = first.correction_rad
+            frames -= first.measurements
+        res = diversity_search(
+            signal, corrector.diversity_fitter, start,
+            modes=modes if search == "diversity" else None, max_measurements=frames,
             shown=getattr(mic, "exc_shown", None),
             to_slm=None if maps is None else maps["exc"])
+        if first is not None:
+            fits = res.fits  # type: ignore[attr-defined]
+            res = SensorlessResult(
+                correction_rad=res.correction_rad, metric=res.metric,
+                measurements=first.measurements + res.measurements,
+                history=np.concatenate([first.history, res.history[1:]]),
+                metric_history=[*first.metric_history, *res.metric_history[1:]],
+                elapsed_s=first.elapsed_s + res.elapsed_s)
+            res.fits = fits  # type: ignore[attr-defined]
+        return res
     if search == "modal":
         fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(modes) + 1)))
         return modal_sensorless(signal, size, modes, bias_rad=bias_rad, rounds=fit,
@@ -481,7 +502,7 @@ def hybrid_correct(
     bad = [j for j in net_modes if not 2 <= j <= n]
     if bad:
         raise ValueError(f"network_modes must be Noll indices in 2..{n}, got {bad}")
-    if search_modes is None and search == "diversity":
+    if search_modes is None and search == "diversity":  # (curvature+diversity: the blind ones)
         s_modes = tuple(range(4, n + 1))  # the bead images see every mode
     elif search_modes is None:
         s_modes = (tuple(j for j in BLIND_MODES if j <= n) if corrector.mode == "mirror"
