@@ -182,7 +182,17 @@ def test_the_hybrid_runs_the_diversity_search_within_its_budget(beads_in_agarose
     _put(mic, "Recipe", 0.7, 9902)
     start = truth(None).two_photon
     mirror = Corrector.from_model(mic, "network2", mode="mirror")
-    out = hybrid_correct(mirror, TwoPhotonSignal(mic), search="diversity", max_frames=20)
-    assert out.counts.frames <= 20
+    out = hybrid_correct(mirror, TwoPhotonSignal(mic), search="diversity", max_frames=14)
+    assert out.counts.frames <= 14
     assert out.search.measurements >= 4 and out.search_modes == tuple(range(4, 29))
+    assert truth(mic.exc_rad).two_photon > start
+    # one curvature round of the blind modes first, then the fit: refused below its least
+    mic.display(None, None)
+    with pytest.raises(ValueError, match="give at least 25"):
+        hybrid_correct(mirror, TwoPhotonSignal(mic), search="curvature+diversity",
+                       max_frames=24)
+    out = hybrid_correct(mirror, TwoPhotonSignal(mic), search="curvature+diversity",
+                         max_frames=26)
+    assert out.counts.frames <= 26 and out.search_modes == (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    assert out.search.measurements >= 13 + 4  # the curvature round and one diversity round
     assert truth(mic.exc_rad).two_photon > start
