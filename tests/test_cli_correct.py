@@ -329,6 +329,17 @@ def test_the_guide_star_hybrid_with_the_diversity_search_fits_every_mode_in_its_
     assert h[-1] >= h[0]
 
 
+def test_the_mirror_hybrid_with_a_curvature_round_then_diversity_keeps_to_its_budget(capsys):
+    argv = ["correct", "--method", "hybrid", "--sample-seed", "0", "--search",
+            "curvature+diversity", "--max-frames", "30", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["two_photon_after"] > out["two_photon_before"]
+    assert out["frames"] <= 30 and out["search"] == "curvature+diversity"
+    assert out["search_modes"] == [7, 8, 9, 10, 16, 17, 18, 19, 20, 21]  # the curvature round's
+    assert out["measurements"] >= 13 + 4
+
+
 def test_min_gain_is_refused_where_it_would_do_nothing(capsys):
     assert main(["correct", "--method", "hybrid", "--min-gain", "0.02"]) == 2
     assert "--min-gain ends the curvature search of --method hybrid --guide-star" in (

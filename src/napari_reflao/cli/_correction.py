@@ -175,11 +175,13 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                         "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon; at "
                         f"least {LEAST_HYBRID_FRAMES}, and what the run names: 21 on a mirror, "
                         "32 for guide stars with the curvature search)")
-    p.add_argument("--search", choices=("curvature", "modal", "model", "diversity"),
+    p.add_argument("--search", choices=("curvature", "modal", "model", "diversity",
+                                        "curvature+diversity"),
                    default="curvature",
                    help="--method hybrid: the search (default curvature: N+2 frames a round "
                         "with a calibrated curvature; diversity: the excitation phase fitted "
-                        "to the two-photon bead images, 2 frames a round, docs/correction.md)")
+                        "to the two-photon bead images, 2 frames a round; curvature+diversity: "
+                        "one curvature round first, for a mirror; docs/correction.md)")
     p.add_argument("--min-gain", type=float_at_least(0), default=None, metavar="F",
                    help="--method hybrid --guide-star: end the search after a round that raised "
                         "the signal by less than F (e.g. 0.02: one round where the loop left "

@@ -279,7 +279,6 @@ class DiversityFitter:
         return noise / max(obj, 1e-30)
 
 
-
 def diversity_search(
     signal: Any,
     fitter: Any,
