@@ -451,8 +451,10 @@ def hybrid_correct(
         images show; otherwise default :data:`BLIND_MODES` within ``Z2..ZJ`` in mirror mode;
         in guide-star mode, where the stack sees every mode, Z4-Z15 are refined).
     search
-        ``"curvature"`` (``N + 1`` per round, the default), ``"modal"`` (``2N + 1``) or
-        ``"model"`` (model-based least squares).
+        ``"curvature"`` (``N + 1`` per round, the default), ``"modal"`` (``2N + 1``),
+        ``"model"`` (model-based least squares), ``"diversity"`` (the excitation phase fitted
+        to the two-photon bead images, :func:`~napari_reflao.correction.diversity_search`) or
+        ``"curvature+diversity"`` (one curvature round of ``search_modes`` first).
     curvature
         Calibrated ``k_j`` (per rad^2) for ``"curvature"`` / ``"model"``: a
         :class:`CurvatureCalibration`, ``{noll: k}`` or a ``(J,)`` vector; default
