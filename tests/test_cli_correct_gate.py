@@ -120,7 +120,7 @@ def test_a_model_output_of_1e4_rad_is_refused_before_the_slm_changes(monkeypatch
     assert displayed["patterns"] == []
 
 
-@pytest.mark.parametrize("argv", [["--rounds", "0"], ["--max-frames", "15"]])
+@pytest.mark.parametrize("argv", [["--rounds", "0"], ["--max-frames", "11"]])
 def test_hybrid_arguments_below_what_the_search_needs_fail_in_the_parser(capsys, displayed, argv):
     assert main(["correct", "--method", "hybrid", *argv]) == 2
     err = capsys.readouterr().err
@@ -130,7 +130,8 @@ def test_hybrid_arguments_below_what_the_search_needs_fail_in_the_parser(capsys,
 
 def test_a_budget_the_parser_allows_but_the_run_cannot_hold_is_refused_before_a_frame(
         capsys, displayed):
-    # 20 frames hold the model search's round, not the curvature search's (21)
+    # 20 frames hold the model search's round (and the diversity search's, 12), not the
+    # curvature search's (21)
     assert main(["correct", "--method", "hybrid", "--max-frames", "20", "--no-refine"]) == 2
     _one_line_error(capsys, "max_frames=20", "at least 21")
     assert displayed == {"patterns": [], "stacks": 0}

@@ -25,12 +25,13 @@ from napari_reflao.cli._common import (
 )
 from napari_reflao.network.spec import DEFAULT_MODELS
 
-LEAST_HYBRID_FRAMES = 20
+LEAST_HYBRID_FRAMES = 12
 """The least ``--max-frames`` of any ``--method hybrid`` on the simulated rig (3 camera planes):
-:func:`~napari_reflao.correction.hybrid_min_frames` of the mirror's hybrid with the model search
-(1 + 3 + 3 + 1 guard and stack frames, 12 for one cycle over the 10 blind modes); the curvature
-search needs 21, the modal 31, guide stars 32. A budget above it that a run still cannot hold is
-refused by the run itself, naming its least, before the first frame. (Not computed here: building
+:func:`~napari_reflao.correction.hybrid_min_frames` of the mirror's hybrid with the diversity
+search (1 + 3 + 3 + 1 guard and stack frames, 4 for its first round); the model search needs
+20, the curvature search 21, curvature+diversity 25, the modal 31, guide stars 32 (curvature).
+A budget above it that a run still cannot hold is refused by the run itself, naming its least,
+before the first frame. (Not computed here: building
 the parser imports no optics; tests/correction/test_gate.py checks the number.)"""
 
 
