@@ -189,37 +189,34 @@ class TwoPhotonSignal:
         phase-diversity fit reads (:func:`~napari_reflao.correction.diversity_search`). Counted
         and recorded like :meth:`__call__`.
         """
-        exc = np.asarray(exc_rad, dtype=float).copy()
-        check_correction(exc, None, bounds=self.bounds,
-                         layout=getattr(self.microscope, "layout", None),
-                         cause="a diversity fit that ran away, or a pattern in the wrong units "
-                               "(radians)")
-        self.microscope.display(exc, self.microscope.det_rad)
+        exc = self.display_record(exc_rad, cause="a diversity fit that ran away, or a pattern "
+                                                 "in the wrong units (radians)")
         kept: list[np.ndarray] = []
         value = self._snap(kept)
         self.measurements += 1
         self.history.append((exc, value))
         return np.mean(kept, axis=0), value
 
-    def display_record(self, exc_rad: Any) -> None:
-        """Display ``exc_rad`` on the excitation half (detection kept), through the gate."""
+    def display_record(self, exc_rad: Any, *,
+                       cause: str = "a search result beyond the bounds") -> np.ndarray:
+        """Display ``exc_rad`` on the excitation half (detection kept), through the gate.
+
+        ``cause`` names the likely reason in the gate's refusal. Returns what was displayed
+        (radians, a copy).
+        """
         exc = np.asarray(exc_rad, dtype=float).copy()
         check_correction(exc, None, bounds=self.bounds,
-                         layout=getattr(self.microscope, "layout", None),
-                         cause="a search result beyond the bounds")
+                         layout=getattr(self.microscope, "layout", None), cause=cause)
         self.microscope.display(exc, self.microscope.det_rad)
+        return exc
 
     def __call__(self, exc_rad: Any) -> float:
         """Display ``exc_rad`` (radians) on the excitation half (detection kept); measure.
 
         ``exc_rad`` passes the gate before the SLM first (:attr:`bounds`, the SLM's layout).
         """
-        exc = np.asarray(exc_rad, dtype=float).copy()
-        check_correction(exc, None, bounds=self.bounds,
-                         layout=getattr(self.microscope, "layout", None),
-                         cause="a search probe from a start beyond the bounds, or a bias in the "
-                               "wrong units (radians)")
-        self.microscope.display(exc, self.microscope.det_rad)
+        exc = self.display_record(exc_rad, cause="a search probe from a start beyond the "
+                                                 "bounds, or a bias in the wrong units (radians)")
         value = self.snap()
         self.measurements += 1
         self.history.append((exc, value))
