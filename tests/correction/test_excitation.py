@@ -81,7 +81,9 @@ def test_the_search_measures_the_excitation_aberration_and_its_system_correction
     assert not mic.system_exc_rad.any()
     # every two-photon frame counted, within the documented budget
     taken = mic.counts - counts
-    assert taken.two_photon_frames == out.frames <= excitation_min_frames(len(MODES))
+    assert taken.two_photon_frames == out.frames <= excitation_min_frames(len(MODES),
+                                                                          n_curvature_modes=25)
+    assert out.curvature_frames == 2 * 25 + 1
     assert out.rig_time_s > 0
     # what was measured is the aberration (to a tenth of a radian RMS) ...
     err = (out.exc_static_rad - true_static)[4:15]
@@ -94,6 +96,32 @@ def test_the_search_measures_the_excitation_aberration_and_its_system_correction
     assert after > best - 0.02
     assert out.signal_after > out.signal_before
     assert out.profile.fit["excitation"]["frames"] == out.frames
+
+
+def test_the_curvature_is_measured_at_the_rigs_optimum_and_a_gaussian_beam_lowers_it(
+        beads_on_mirror):
+    """A Gaussian beam on the SLM weights the pupil's centre: the outer modes matter less.
+
+    The curvature the calibration measures on the beads (shot noise and all) equals the noise-
+    free curvature of the true bench at its optimum, and on a beam of waist 1.1 pupil radii the
+    high-order modes' falls well below the flat-beam (typical) value.
+    """
+    from napari_reflao.correction import DEFAULT_CURVATURE, calibrate_curvature
+
+    mic, use = beads_on_mirror
+    truth_rig = _exc_static_rig(7105, rms_rad=0.3).with_values({"beam_apodisation": 0.8})
+    truth = use(truth_rig)
+    out = calibrate_excitation(mic, RigProfile.typical(), curvature_modes=(7, 9, 16, 20))
+    assert out.curvature_frames == 9 and set(out.curvature) == {7, 9, 16, 20}
+    assert out.profile.two_photon_curvature == out.curvature
+    true_static = _padded(np.asarray(truth_rig.imperfections.exc_static_rad))
+    exact = calibrate_curvature(lambda c: truth(c - true_static).two_photon, 28, (7, 9, 16, 20),
+                                bias_rad=0.7)
+    for j, k in zip(exact.modes, exact.curvature_per_rad2, strict=True):
+        assert out.curvature[j] == pytest.approx(k, rel=0.08), j
+    assert exact.curvature_per_rad2[-1] < 0.8 * DEFAULT_CURVATURE[20]  # Z20: the rim's mode
+    with pytest.raises(ValueError, match="curvature_bias_rad"):
+        calibrate_excitation(mic, RigProfile.typical(), curvature_bias_rad=0.0)
 
 
 def test_a_second_measurement_starts_from_the_first_and_changes_little(beads_on_mirror):

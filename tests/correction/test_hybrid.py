@@ -10,6 +10,7 @@ import pytest
 from napari_reflao.acquisition import from_config
 from napari_reflao.correction import (
     BLIND_MODES,
+    DEFAULT_CURVATURE,
     GUIDE_STAR_SEARCH_MODES,
     Corrector,
     TwoPhotonSignal,
@@ -17,10 +18,11 @@ from napari_reflao.correction import (
     blind_modes,
     hybrid_correct,
     loop_and_search,
+    rig_curvature,
     visible_modes,
 )
 from napari_reflao.devices import bench_of
-from napari_reflao.optics import parity_vector
+from napari_reflao.optics import RigProfile, parity_vector
 from napari_reflao.truth import BenchTruth
 
 SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
@@ -111,6 +113,30 @@ def test_the_hybrid_reaches_the_diffraction_limit_that_the_odd_guess_would_spoil
     assert res.rig_time_s >= c.two_photon_frames * 0.1  # 100 ms frames
     d = res.to_dict()
     assert d["frames"] == c.frames and d["two_photon_frames"] == c.two_photon_frames
+
+
+def test_the_search_steps_with_the_curvature_the_rig_profile_measured(scope, monkeypatch):
+    """A rig's measured two-photon curvature replaces the typical one, mode by mode."""
+    import napari_reflao.correction._hybrid as hybrid
+
+    corr = Corrector(scope, MirrorNetwork(scope), n_modes=J)
+    assert rig_curvature(corr) == DEFAULT_CURVATURE  # no rig: the simulator's typical values
+    corr.rig = RigProfile.typical().with_two_photon_curvature(  # what from_model(rig=) sets
+        (7, 8), [0.9, 1.1], bias_rad=0.7, frames=5)
+    seen = []
+    real = hybrid.curvature_sensorless
+
+    def spy(measure, k, *args, **kwargs):
+        seen.append(np.array(k, dtype=float))
+        return real(measure, k, *args, **kwargs)
+
+    monkeypatch.setattr(hybrid, "curvature_sensorless", spy)
+    hybrid_correct(corr, TwoPhotonSignal(scope))
+    assert seen[0][6] == 0.9 and seen[0][7] == 1.1  # measured
+    assert seen[0][8] == DEFAULT_CURVATURE[9]  # not measured: typical
+    seen.clear()
+    hybrid_correct(corr, TwoPhotonSignal(scope), curvature={j: 2.0 for j in range(4, J + 1)})
+    assert seen[0][6] == 2.0  # one passed explicitly wins
 
 
 def test_the_guard_never_leaves_the_focus_worse_than_it_found_it(scope) -> None:

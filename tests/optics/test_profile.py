@@ -63,6 +63,13 @@ def test_a_profile_survives_its_file_exactly(tmp_path):
     ('{"format": "napari-reflao rig profile", "version": 1, '
      '"params": {"camera_shifts_px": [[1, 2]]}}',
      "camera_shifts_px has 1 pairs for 3 camera planes"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "fit": {"two_photon_curvature": '
+     '{"modes": [7, 8], "curvature_per_rad2": [1.5, -0.2]}}}',
+     "the curvature of modes \\[8\\] is not a finite number > 0"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "fit": {"two_photon_curvature": '
+     '{"modes": [7, 8], "curvature_per_rad2": [1.5]}}}', "2 modes but 1 curvatures"),
+    ('{"format": "napari-reflao rig profile", "version": 1, "fit": {"two_photon_curvature": '
+     '{"modes": [1], "curvature_per_rad2": [1.5]}}}', "Noll indices >= 2"),
     ("[" * 5000 + "]" * 5000, "nested deeper"),
     ("{", "not valid JSON"),
 ])
@@ -72,6 +79,21 @@ def test_a_bad_profile_file_is_refused_in_one_line_naming_it(tmp_path, content, 
     with pytest.raises(ValueError, match=match) as info:
         RigProfile.load(f)
     assert "bad.rig.json" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_the_measured_two_photon_curvature_survives_the_file_and_is_read_per_mode(tmp_path):
+    prof = RigProfile.typical()
+    assert prof.two_photon_curvature is None  # nobody measured it
+    measured = prof.with_two_photon_curvature((7, 8, 20), [1.21, 1.19, 0.9], bias_rad=0.7,
+                                              frames=7)
+    assert measured.two_photon_curvature == {7: 1.21, 8: 1.19, 20: 0.9}
+    back = RigProfile.load(measured.save(tmp_path / "c.rig.json"))
+    assert back == measured and back.two_photon_curvature == {7: 1.21, 8: 1.19, 20: 0.9}
+    assert back.fit["two_photon_curvature"]["frames"] == 7
+    # what a system correction's model sees keeps it (the searches read it from there)
+    assert measured.as_corrected().two_photon_curvature == measured.two_photon_curvature
+    with pytest.raises(ValueError, match="not a finite number > 0"):
+        prof.with_two_photon_curvature((7,), [0.0], bias_rad=0.7, frames=3)
 
 
 def test_drawn_rigs_are_reproducible_and_stay_in_their_documented_ranges():

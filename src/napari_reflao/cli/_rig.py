@@ -95,6 +95,7 @@ def calibrate_rig_command(args: argparse.Namespace, mic: Any) -> dict[str, Any]:
         "unidentified": list(out.profile.unidentified),
         "two_photon_frames": out.two_photon_frames,
         "excitation": None if out.excitation is None else out.excitation.to_dict(),
+        "two_photon_curvature": out.profile.fit.get("two_photon_curvature"),
         "report": list(out.report),
     }
     if not out.improved and out.start_heldout_reduced_chi2 < AT_THE_NOISE_FLOOR:
@@ -143,6 +144,17 @@ def calibration_text(out: dict[str, Any]) -> str:
         for j, v, sg in zip(exc["modes"], exc["exc_static_rad"], exc["sigma_rad"],
                             strict=True):
             rows.append(f"  {f'exc_static_rad[Z{j}]':<30s} {'':10s} {v:11.4f} +/- {sg:<8.4f} rad")
+        curv = out.get("two_photon_curvature")
+        if curv:
+            from napari_reflao.correction import DEFAULT_CURVATURE
+
+            ratio = [k / DEFAULT_CURVATURE[j] for j, k in zip(
+                curv["modes"], curv["curvature_per_rad2"], strict=True) if j in DEFAULT_CURVATURE]
+            rows.append(f"  curvature     of the two-photon signal, Z{curv['modes'][0]}-"
+                        f"Z{curv['modes'][-1]} at the optimum ({curv['frames']} two-photon "
+                        "frames)" + (f": {min(ratio):.2f}-{max(ratio):.2f} x the simulator's "
+                                     "typical" if ratio else "")
+                        + " (the curvature searches of `reflao correct` use it)")
     else:
         why = next((r for r in out.get("report", []) if "not measured" in r), "")
         rows.append("  not measured  the excitation beam's own static aberration (a mirror sees "

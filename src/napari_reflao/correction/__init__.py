@@ -96,6 +96,7 @@ from napari_reflao.correction._hybrid import (
     loop_and_search,
     loop_and_search_min_frames,
     mask_estimate,
+    rig_curvature,
     search_min_frames,
     visible_modes,
 )
@@ -198,6 +199,7 @@ __all__ = [
     "model_sensorless",
     "recentred",
     "refiner_for",
+    "rig_curvature",
     "save_matrix",
     "search_min_frames",
     "visible_modes",

@@ -11,6 +11,12 @@ modes finds the correction that cancels it; the profile records its negative as
 ``exc_static_rad`` (with a one-sigma uncertainty per mode from the last round's parabolas and
 repeated frames), keeping what a mirror sees unchanged, and every correction then shows it
 beneath its own pattern (:meth:`napari_reflao.acquisition.Microscope.use_rig`).
+
+At that optimum the same beads then give the rig's **curvature of the two-photon signal** per
+mode (:func:`~napari_reflao.correction.calibrate_curvature`, ``2N + 1`` frames), which the
+curvature searches need: a Gaussian beam on the SLM or a shifted, scaled half make it 0.6-1.2x
+the simulator's typical values, and a search with the wrong curvature steps short or long
+(docs/benchmarks.md). The profile records it (:attr:`RigProfile.two_photon_curvature`).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_reflao.correction._gate import DEFAULT_BOUNDS, CorrectionBounds
+from napari_reflao.correction._hybrid import DEFAULT_CURVATURE
 from napari_reflao.correction._sensorless import modal_sensorless
 from napari_reflao.correction._twophoton import TwoPhotonSignal
 from napari_reflao.optics import RigProfile
@@ -36,16 +43,25 @@ __all__ = ["ExcitationCalibration", "calibrate_excitation", "excitation_min_fram
 #: Frames of the centre repeated in the last round (the noise of one measurement).
 REPEATS = 3
 
+#: Modes whose two-photon curvature :func:`calibrate_excitation` measures by default: Z4..Z28,
+#: every mode a curvature search may step (the hybrid's blind modes, the guide stars' Z4-Z21).
+CURVATURE_MODES = tuple(range(4, 29))
 
-def excitation_min_frames(n_modes_searched: int, rounds: int = 2) -> int:
+#: Bias of the curvature measurement (radians): the searches' own (``bias_rad`` 0.7).
+CURVATURE_BIAS_RAD = 0.7
+
+
+def excitation_min_frames(n_modes_searched: int, rounds: int = 2,
+                          n_curvature_modes: int = 0) -> int:
     """Two-photon frames :func:`calibrate_excitation` takes at most for ``N`` modes.
 
     ``rounds`` modal rounds of ``2N + 1`` measurements plus their accept checks (at most 2
     each), the measured last round (``2N`` probes, :data:`REPEATS` centre frames) and its
-    accept check (at most 2).
+    accept check (at most 2); then the curvature of ``n_curvature_modes`` modes at the
+    optimum (``2M + 1``; 0: not measured).
     """
-    n = int(n_modes_searched)
-    return 1 + rounds * (2 * n + 2) + 2 * n + REPEATS + 2
+    n, m = int(n_modes_searched), int(n_curvature_modes)
+    return 1 + rounds * (2 * n + 2) + 2 * n + REPEATS + 2 + (2 * m + 1 if m > 0 else 0)
 
 
 @dataclass
@@ -74,6 +90,11 @@ class ExcitationCalibration:
         What they cost on the rig (seconds; the microscope's timing), 0 when unknown.
     elapsed_s
         Wall time (seconds).
+    curvature
+        The two-photon curvature measured at the optimum, ``{noll: k_j}`` per rad^2 (only
+        the modes that showed a maximum), or ``None`` when not measured.
+    curvature_frames
+        Two-photon frames that took (included in ``frames``).
     """
 
     profile: RigProfile
@@ -87,6 +108,8 @@ class ExcitationCalibration:
     rig_time_s: float = 0.0
     elapsed_s: float = 0.0
     report: list[str] = field(default_factory=list)
+    curvature: dict[int, float] | None = None
+    curvature_frames: int = 0
 
     @property
     def gain(self) -> float:
@@ -105,6 +128,7 @@ class ExcitationCalibration:
             "signal_after": float(self.signal_after),
             "frames": int(self.frames),
             "rig_time_s": float(self.rig_time_s),
+            "curvature_frames": int(self.curvature_frames),
         }
 
 
@@ -130,6 +154,8 @@ def calibrate_excitation(
     rounds: int = 2,
     bounds: CorrectionBounds = DEFAULT_BOUNDS,
     progress: Callable[[str], None] | None = None,
+    curvature_modes: Sequence[int] | None = CURVATURE_MODES,
+    curvature_bias_rad: float = CURVATURE_BIAS_RAD,
 ) -> ExcitationCalibration:
     """Measure the excitation beam's static aberration with the two-photon search.
 
@@ -154,6 +180,12 @@ def calibrate_excitation(
         The gate every probe passes (:class:`~napari_reflao.correction.CorrectionBounds`).
     progress
         Called with one line of text per round.
+    curvature_modes
+        Noll indices whose two-photon curvature is then measured at the optimum found
+        (``2N + 1`` frames; default Z4..Z28, 51 frames; ``None`` or empty: not measured).
+        Modes beyond the microscope's are left out.
+    curvature_bias_rad
+        Bias of that measurement (radians; default 0.7, the searches' own).
 
     Returns
     -------
@@ -179,6 +211,14 @@ def calibrate_excitation(
         raise ValueError(f"bias_rad must be a finite number of radians > 0, got {bias_rad}")
     if isinstance(rounds, bool) or int(rounds) < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
+    curv_modes = tuple(sorted({int(j) for j in (curvature_modes or ())
+                               if int(j) <= int(np.asarray(microscope.exc_rad).size)}))
+    if curv_modes and curv_modes[0] < 2:
+        raise ValueError(f"curvature_modes must be Noll indices >= 2 (e.g. 4..28), got "
+                         f"{list(curvature_modes or ())}")
+    if curv_modes and not (math.isfinite(curvature_bias_rad) and curvature_bias_rad > 0):
+        raise ValueError(f"curvature_bias_rad must be a finite number of radians > 0, got "
+                         f"{curvature_bias_rad}")
     if not hasattr(microscope, "set_system_correction"):
         raise ValueError("this microscope cannot show a system correction beneath its patterns "
                          "(napari_reflao.acquisition.Microscope can)")
@@ -225,6 +265,19 @@ def calibrate_excitation(
             final = centre
         if progress is not None:
             progress(f"last round: {signal.measurements} frames in all")
+        curvature, curvature_frames = None, 0
+        if curv_modes:
+            from napari_reflao.correction._search import calibrate_curvature
+
+            before_curv = signal.measurements
+            cal = calibrate_curvature(signal, n, list(curv_modes), bias_rad=curvature_bias_rad,
+                                      start_rad=c)
+            curvature_frames = signal.measurements - before_curv
+            curvature = {j: k for j, k in zip(cal.modes, cal.curvature_per_rad2, strict=True)
+                         if math.isfinite(k) and k > 0}
+            if progress is not None:
+                progress(f"two-photon curvature of Z{curv_modes[0]}-Z{curv_modes[-1]}: "
+                         f"{curvature_frames} frames")
     finally:
         microscope.set_system_correction(system_before)
         microscope.display(*shown)
@@ -241,9 +294,22 @@ def calibrate_excitation(
         profile=start, exc_static_rad=measured, sigma_rad=out_sigma, modes=mode_list,
         correction_rad=c, signal_before=float(res.metric_history[0]), signal_after=float(final),
         frames=int(signal.measurements), rig_time_s=rig_s,
-        elapsed_s=time.perf_counter() - t0)
+        elapsed_s=time.perf_counter() - t0, curvature=curvature or None,
+        curvature_frames=curvature_frames)
     result.profile = start.with_excitation_static(measured, out_sigma, modes=mode_list,
                                                   record=result.to_dict())
+    if curvature:
+        result.profile = result.profile.with_two_photon_curvature(
+            tuple(curvature), list(curvature.values()), bias_rad=curvature_bias_rad,
+            frames=curvature_frames)
+        missed = [j for j in curv_modes if j not in curvature]
+        ratio = [k / DEFAULT_CURVATURE[j] for j, k in curvature.items() if j in DEFAULT_CURVATURE]
+        result.report.append(
+            f"two-photon curvature: Z{curv_modes[0]}-Z{curv_modes[-1]} measured at the optimum "
+            f"({curvature_frames} frames)"
+            + (f", {min(ratio):.2f}-{max(ratio):.2f} x the simulator's typical" if ratio else "")
+            + (f"; no maximum on {', '.join(f'Z{j}' for j in missed)} (the typical "
+                         "value is used)" if missed else ""))
     result.report.append(
         f"excitation static aberration: {result.to_dict()['rms_rad']:.3f} rad RMS over "
         f"Z{mode_list[0]}-Z{mode_list[-1]} (median sigma "

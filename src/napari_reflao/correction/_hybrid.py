@@ -62,6 +62,7 @@ __all__ = [
     "loop_and_search",
     "loop_and_search_min_frames",
     "mask_estimate",
+    "rig_curvature",
     "search_min_frames",
     "visible_modes",
 ]
@@ -273,6 +274,19 @@ _SEARCH_CAUSE = ("a search that ran away on a flat or noisy metric, from a start
                  "bounds: check the two-photon signal and the bias")
 
 
+def rig_curvature(corrector: Any) -> dict[int, float]:
+    """The curvature ``k_j`` (per rad^2) the searches use on ``corrector``'s rig.
+
+    :data:`DEFAULT_CURVATURE` (the simulator's typical rig), with each mode the corrector's
+    rig profile measured (:attr:`RigProfile.two_photon_curvature
+    <napari_reflao.optics.RigProfile.two_photon_curvature>`, ``reflao calibrate rig`` with a
+    two-photon detector) replaced by the measured value.
+    """
+    rig = getattr(corrector, "rig", None)
+    measured = None if rig is None else rig.two_photon_curvature
+    return {**DEFAULT_CURVATURE, **(measured or {})}
+
+
 def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None,
                       n_modes: int) -> np.ndarray:
     if curvature is None:
@@ -458,7 +472,8 @@ def hybrid_correct(
     curvature
         Calibrated ``k_j`` (per rad^2) for ``"curvature"`` / ``"model"``: a
         :class:`CurvatureCalibration`, ``{noll: k}`` or a ``(J,)`` vector; default
-        :data:`DEFAULT_CURVATURE`.
+        :func:`rig_curvature`: the corrector's rig profile's measured curvature where it has
+        one, :data:`DEFAULT_CURVATURE` otherwise.
     bias_rad
         Bias of the search's probes (radians).
     rounds
@@ -511,6 +526,8 @@ def hybrid_correct(
                    else tuple(range(4, min(15, n) + 1)))
     else:
         s_modes = tuple(int(j) for j in search_modes)
+    if curvature is None:  # the rig's measured curvature where its profile has one
+        curvature = rig_curvature(corrector)
     # every argument is checked before the first frame: a refusal leaves the SLM as it was
     _check_search_args(search, s_modes, n, rounds=rounds, bias_rad=bias_rad,
                        curvature=curvature, max_frames=max_frames)
@@ -680,6 +697,8 @@ def loop_and_search(
         s_modes = tuple(int(j) for j in search_modes)
     if not s_modes:
         raise ValueError("search_modes is empty: name the Noll indices to search (e.g. 4..21)")
+    if curvature is None:  # the rig's measured curvature where its profile has one
+        curvature = rig_curvature(corrector)
     # every argument is checked before the first frame: a refusal leaves the SLM as it was
     _check_search_args(search, s_modes, n, rounds=rounds, bias_rad=bias_rad,
                        curvature=curvature, max_frames=max_frames)

@@ -148,7 +148,10 @@ class RigProfile:
         Parameters a calibration could not pin down (their value is the starting one).
     fit
         What the calibration that wrote the profile measured (plain data: frames, reduced
-        chi-square on fitted and held-out patterns, date); empty otherwise.
+        chi-square on fitted and held-out patterns, date); empty otherwise. Its
+        ``"two_photon_curvature"`` entry, where a calibration with a two-photon detector wrote
+        one, is the rig's measured curvature of the two-photon signal per mode
+        (:attr:`two_photon_curvature`).
     """
 
     params: OpticalParams = field(default_factory=OpticalParams)
@@ -319,6 +322,45 @@ class RigProfile:
                              if not any(n == f"exc_static_rad[Z{j}]" for j in chosen))
         return replace(out, sigma=sigma, fit=fit, unidentified=unidentified)
 
+    # ------------------------------------------------------------------ the two-photon curvature
+    @property
+    def two_photon_curvature(self) -> dict[int, float] | None:
+        """The rig's measured curvature ``k_j`` of ``log(two-photon signal)``, per rad^2.
+
+        ``{noll: k_j}`` for the modes a calibration measured (``reflao calibrate rig`` with a
+        two-photon detector and beads on the mirror,
+        :func:`~napari_reflao.correction.calibrate_excitation`), at the rig's own optimum
+        with its system correction shown; ``None`` where none was measured. The curvature
+        searches use it instead of the simulator's typical values: a Gaussian beam on the SLM,
+        a shifted or scaled half change them by 0.6-1.2x (docs/benchmarks.md).
+        """
+        rec = self.fit.get("two_photon_curvature")
+        if rec is None:
+            return None
+        return {int(j): float(k) for j, k in zip(rec["modes"], rec["curvature_per_rad2"],
+                                                 strict=True)}
+
+    def with_two_photon_curvature(self, modes: tuple[int, ...], curvature_per_rad2: Any,
+                                  *, bias_rad: float, frames: int) -> RigProfile:
+        """A copy that records the measured two-photon curvature (see :attr:`two_photon_curvature`).
+
+        Parameters
+        ----------
+        modes
+            Noll indices measured (>= 2).
+        curvature_per_rad2
+            ``k_j`` of each, per rad^2 (finite, > 0: the signal has its maximum there).
+        bias_rad
+            The probes' bias (radians).
+        frames
+            Two-photon frames the measurement took.
+        """
+        rec = {"modes": [int(j) for j in modes],
+               "curvature_per_rad2": [float(k) for k in np.asarray(curvature_per_rad2).ravel()],
+               "bias_rad": float(bias_rad), "frames": int(frames)}
+        _check_curvature_record(rec)
+        return replace(self, fit={**self.fit, "two_photon_curvature": rec})
+
     # ------------------------------------------------------------------ files
     def to_plain(self) -> dict[str, Any]:
         """The profile as plain JSON data (the file's content)."""
@@ -375,9 +417,9 @@ class RigProfile:
                 name=name,
                 sigma=sigma,
                 unidentified=tuple(str(n) for n in d.get("unidentified") or ()),
-                fit=dict(d.get("fit") or {}),
+                fit=_checked_fit(d.get("fit")),
             )
-        except (TypeError, ValueError, AttributeError) as e:
+        except (TypeError, ValueError, AttributeError, KeyError) as e:
             raise ValueError(f"{source}: {e}") from None
 
     def save(self, path: str | Path) -> Path:
@@ -397,6 +439,33 @@ class RigProfile:
         """Plain data of the instrument (``params``, ``imperfections``, ``camera``)."""
         d = self.to_plain()
         return {k: d[k] for k in ("name", "params", "imperfections", "camera")}
+
+
+def _check_curvature_record(rec: Any) -> None:
+    """Refuse a ``fit["two_photon_curvature"]`` record that is not modes with positive ``k_j``."""
+    if not isinstance(rec, dict) or not {"modes", "curvature_per_rad2"} <= set(rec):
+        raise ValueError("fit.two_photon_curvature must hold 'modes' and 'curvature_per_rad2'")
+    modes, ks = list(rec["modes"]), list(rec["curvature_per_rad2"])
+    if len(modes) != len(ks) or not modes:
+        raise ValueError(f"fit.two_photon_curvature: {len(modes)} modes but {len(ks)} "
+                         "curvatures")
+    if any(isinstance(j, bool) or int(j) != j or j < 2 for j in modes):
+        raise ValueError(f"fit.two_photon_curvature: modes must be Noll indices >= 2, got "
+                         f"{modes}")
+    bad = [int(j) for j, k in zip(modes, ks, strict=True)
+           if not (isinstance(k, (int, float)) and math.isfinite(k) and k > 0)]
+    if bad:
+        raise ValueError(f"fit.two_photon_curvature: the curvature of modes {bad} is not a "
+                         "finite number > 0 per rad^2; measure it again with `reflao calibrate "
+                         "rig` (beads on the mirror, a two-photon detector)")
+
+
+def _checked_fit(fit: Any) -> dict[str, Any]:
+    """The ``fit`` record of a profile file, its two-photon curvature checked."""
+    out = dict(fit or {})
+    if "two_photon_curvature" in out:
+        _check_curvature_record(out["two_photon_curvature"])
+    return out
 
 
 def _indexed(name: str) -> tuple[str, Any]:
