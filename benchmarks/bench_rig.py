@@ -22,7 +22,11 @@ stars: ``loop_search_45+refine`` -- three ways:
 ``calibrated``
     on the drawn rig, the refinement modelling the calibrated profile and the microscope
     showing its system correction (the excitation's own aberration measured by the
-    two-photon search on beads on the mirror, ``Microscope.use_rig``).
+    two-photon search on beads on the mirror, ``Microscope.use_rig``);
+``adapted``
+    as ``calibrated``, the network fine-tuned on the rig's calibrated twin (``reflao train
+    --init M --rig PROFILE``, issue 26 item 3): only with ``--adapted DIR``, for the rigs
+    with a model at ``DIR/<rig seed>/<case>/model``.
 
 Rows are saved after every sample (the run resumes). ``--summary-only`` re-prints the table.
 """
@@ -47,7 +51,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_robustness import Rig, run_sample  # noqa: E402
 
 METHOD = {"layer": "hybrid+refine", "guide": "loop_search_45+refine"}
-CONDITIONS = ("typical", "uncalibrated", "calibrated")
+CONDITIONS = ("typical", "uncalibrated", "calibrated", "adapted")
 
 
 def _load(path: Path) -> dict[str, Any]:
@@ -129,6 +133,39 @@ def calibrate(rig: Rig, seed: int, folder: Path, excitation: bool = True,
     return rec, out.profile
 
 
+def measure_curvature(rig: Rig, seed: int, folder: Path, rec: dict[str, Any]) -> None:
+    """Add the two-photon curvature to a rig's calibration record (``--measure-curvature``).
+
+    What :func:`~napari_reflao.correction.calibrate_excitation` now measures at its end, for a
+    record calibrated before it did: beads on the clean mirror at the focus, the fitted
+    profile's system correction shown (the optimum the excitation search found), the
+    curvature of Z4..Z28 at bias 0.7 rad (51 two-photon frames), written into the profile.
+    """
+    from napari_reflao.correction import TwoPhotonSignal, calibrate_curvature
+    from napari_reflao.correction._excitation import CURVATURE_BIAS_RAD, CURVATURE_MODES
+    from napari_reflao.optics import RigProfile, draw_rig
+
+    truth = draw_rig(seed).save(folder / f"rig-{seed}.rig.json")
+    for name, value in (("AberrationRMS_rad", 0.0), ("AberrationScale", 0.0),
+                        ("MirrorZ_um", 0.0), ("Reflector", "Beads on mirror"),
+                        ("LayerDistance_um", 0.0), ("RigProfile", str(truth))):
+        rig.core.setProperty(rig.label, name, value)
+    fitted = RigProfile.from_plain(rec["profile"])
+    set_geometry(rig, rec.get("centres_px") or {})
+    rig.mic.use_rig(fitted)
+    rig.mic.display(None, None)
+    signal = TwoPhotonSignal(rig.mic)
+    cal = calibrate_curvature(signal, 28, list(CURVATURE_MODES), bias_rad=CURVATURE_BIAS_RAD)
+    keep = [(j, k) for j, k in zip(cal.modes, cal.curvature_per_rad2, strict=True) if k > 0]
+    prof = fitted.with_two_photon_curvature(tuple(j for j, _ in keep), [k for _, k in keep],
+                                            bias_rad=CURVATURE_BIAS_RAD,
+                                            frames=signal.measurements)
+    rec["profile"] = prof.to_plain()
+    rec["curvature_frames"] = signal.measurements
+    set_geometry(rig, rec.get("default_centres_px") or {})
+    rig.mic.set_system_correction(None)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(ROOT / "mm_config" / "reflao_sim.cfg"))
@@ -151,10 +188,37 @@ def main() -> None:
                         "(-63, -23) px; the half's shift is (0.095, 0.016) pupil radii, (43, 7) "
                         "px of its 450 px radius) and the calibrated correction fell from "
                         "0.78-0.88 to 0.29-0.60: off by default (docs/benchmarks.md)")
+    p.add_argument("--share-typical", action="store_true",
+                   help="the typical condition is the same rig for every drawn rig: take its "
+                        "rows from the first rig's (same samples; reruns of it differ by < "
+                        "0.005, a frame's noise) instead of measuring them again")
+    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS[:3]), choices=CONDITIONS)
+    p.add_argument("--adapted", default=None,
+                   help="folder of adapted models, DIR/<rig seed>/<case>/model (the adapted "
+                        "condition)")
+    p.add_argument("--rigs-from", default=None,
+                   help="take the rigs' calibrations (their fitted profiles) from this result "
+                        "JSON instead of calibrating again: the profiles the adapted models were "
+                        "trained on")
+    p.add_argument("--also", nargs="*", default=[],
+                   help="with --summary-only: also count the rows of these result JSONs")
+    p.add_argument("--measure-curvature", action="store_true",
+                   help="add the two-photon curvature (51 frames, what calibrate rig measures "
+                        "since it does) to calibrations recorded before it did")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
+    if args.also and not args.summary_only:
+        p.error("--also merges result files for the summary: use it with --summary-only")
+    if "adapted" in args.conditions and args.adapted is None:
+        p.error("--conditions adapted needs --adapted DIR (DIR/<rig seed>/<case>/model)")
     path = Path(args.json)
     result = _load(path)
+    for extra_json in args.also:
+        for k, row in _load(Path(extra_json))["rows"].items():
+            result["rows"].setdefault(k, row)
+    if args.rigs_from:
+        for k, rec in _load(Path(args.rigs_from))["rigs"].items():
+            result["rigs"].setdefault(k, rec)
     if not args.summary_only:
         import torch
 
@@ -179,6 +243,11 @@ def main() -> None:
                     print(f"rig {rs}: calibrated from {rec['frames']} stacks in "
                           f"{rec['fit_s']:.0f} s, held-out chi2 {rec['heldout_reduced_chi2']:.3f}"
                           f" (start {rec['start_heldout_reduced_chi2']:.2f})", flush=True)
+                if (args.measure_curvature and "two_photon_curvature"
+                        not in result["rigs"][key_rig]["profile"].get("fit", {})):
+                    measure_curvature(rig, rs, folder, result["rigs"][key_rig])
+                    _save(path, result)
+                    print(f"rig {rs}: two-photon curvature measured", flush=True)
                 fitted = RigProfile.from_plain(result["rigs"][key_rig]["profile"])
                 truth_path = folder / f"rig-{rs}.rig.json"
                 if not truth_path.exists():
@@ -193,18 +262,31 @@ def main() -> None:
                                                            rig=fitted, **extra),
                     }
                     correctors["uncalibrated"] = correctors["typical"]
+                    adapted = (None if args.adapted is None
+                               else Path(args.adapted) / key_rig / case / "model")
+                    if adapted is not None and adapted.is_dir():
+                        correctors["adapted"] = Corrector.from_model(
+                            rig.mic, str(adapted), mode=mode, rig=fitted, **extra)
                     for spectrum in args.spectra:
                         for rms in args.rms:
                             for seed in range(args.first_seed, args.first_seed + args.n):
-                                for cond in CONDITIONS:
+                                for cond in args.conditions:
                                     key = f"{rs}|{case}|{spectrum}|{rms:g}|{seed}|{cond}"
-                                    if key in result["rows"]:
+                                    if key in result["rows"] or cond not in correctors:
+                                        continue
+                                    first = (f"{args.first_rig_seed}|{case}|{spectrum}|{rms:g}|"
+                                             f"{seed}|{cond}")
+                                    if (args.share_typical and cond == "typical"
+                                            and first in result["rows"]):
+                                        shared = dict(result["rows"][first], rig=rs,
+                                                      shared_from=args.first_rig_seed)
+                                        result["rows"][key] = shared
                                         continue
                                     rig.core.setProperty(
                                         rig.label, "RigProfile",
                                         "" if cond == "typical" else str(truth_path))
                                     rec = result["rigs"][key_rig]
-                                    if cond == "calibrated":  # centred, its system correction
+                                    if cond in ("calibrated", "adapted"):  # its system correction
                                         set_geometry(rig, rec.get("centres_px") or {})
                                         rig.mic.use_rig(fitted)
                                     else:
@@ -224,6 +306,43 @@ def main() -> None:
         finally:
             rig.mic.close()
     print(table(result))
+    print(per_rig(result))
+
+
+def per_rig(result: dict[str, Any], within: float = 0.05) -> str:
+    """Per rig and cell the median two-photon signal after, each condition; rigs within ``within``.
+
+    A rig meets the target in a cell when the median over its samples of a condition is within
+    ``within`` of the median of the same samples on the typical rig (issue 26).
+    """
+    rows = list(result["rows"].values())
+    cells = sorted({(r["case"], r["spectrum"], r["rms_rad"]) for r in rows})
+    rigs = sorted({r["rig"] for r in rows})
+    lines = []
+    for case, spectrum, rms in cells:
+        lines.append(f"{case} {spectrum} {rms:g} rad: rig | "
+                     + " | ".join(f"{c} (n)" for c in CONDITIONS))
+        count = dict.fromkeys(CONDITIONS[1:], 0)
+        shown = dict.fromkeys(CONDITIONS[1:], 0)
+        for rs in rigs:
+            med = {}
+            for cond in CONDITIONS:
+                sel = [r["two_photon_after"] for r in rows
+                       if (r["rig"], r["case"], r["spectrum"], r["rms_rad"], r["condition"])
+                       == (rs, case, spectrum, rms, cond)]
+                med[cond] = (float(np.median(sel)), len(sel)) if sel else None
+            if med["typical"] is None:
+                continue
+            for cond in CONDITIONS[1:]:
+                if med[cond] is not None:
+                    shown[cond] += 1
+                    count[cond] += med[cond][0] >= med["typical"][0] - within
+            lines.append(f"  {rs} | " + " | ".join("-" if med[c] is None else
+                                                   f"{med[c][0]:.3f} ({med[c][1]})"
+                                                   for c in CONDITIONS))
+        lines.append(f"  within {within:.2f} of typical: " + ", ".join(
+            f"{c} {count[c]}/{shown[c]}" for c in CONDITIONS[1:] if shown[c]))
+    return "\n".join(lines)
 
 
 def table(result: dict[str, Any]) -> str:

@@ -4,7 +4,7 @@ Usage::
 
     python benchmarks/correction_ceiling.py [--cases guide layer] [--spectra concentrated recipe]
         [--rms 2.0 2.5] [--first-seed 9300] [--n 10] [--modes 28]
-        [--json benchmarks/results/ceiling.json]
+        [--rig 2602] [--json benchmarks/results/ceiling.json]
 
 For each held-out sample of ``bench_robustness.py`` (the same config, seeds and properties), the
 excitation SLM pattern ``Z4 .. ZJ`` that maximises the *true* two-photon signal of a plane is
@@ -16,7 +16,9 @@ the pupil, and a phase-only pattern on the (off-conjugate) SLM cannot undo it ex
 
 Printed and written per sample: the true signal with the negated layer shown (``minus_true``)
 and with the oracle's pattern (``oracle``); per cell their medians and the oracle's minimum.
-Resumable: a re-run skips what the JSON holds.
+Resumable: a re-run skips what the JSON holds. ``--rig SEED`` makes the bench the drawn rig
+``draw_rig(SEED)`` (``bench_rig.py``'s rigs; its registrations, static aberrations, camera
+planes): the ceiling on that rig, its keys ending ``/rig<SEED>``.
 """
 
 from __future__ import annotations
@@ -89,6 +91,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=10)
     ap.add_argument("--modes", type=int, default=28)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rig", type=int, default=None,
+                    help="the bench made draw_rig(SEED) (default: the typical rig)")
     ap.add_argument("--config", default=str(ROOT / "mm_config" / "reflao_sim.cfg"))
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "ceiling.json"))
     args = ap.parse_args()
@@ -96,27 +100,38 @@ def main() -> None:
     path = Path(args.json)
     result = json.loads(path.read_text()) if path.exists() else {"rows": {}}
     rig = br.Rig(args.config)
+    suffix = ""
+    if args.rig is not None:
+        import tempfile
+
+        from napari_reflao.optics import draw_rig
+
+        truth = draw_rig(args.rig).save(Path(tempfile.mkdtemp()) / f"rig-{args.rig}.rig.json")
+        rig.core.setProperty(rig.label, "RigProfile", str(truth))
+        rig.mic.set_system_correction(None)
+        suffix = f"/rig{args.rig}"
     t0 = time.perf_counter()
     try:
         for case in args.cases:
             for spectrum in args.spectra:
                 for rms in args.rms:
                     for seed in range(args.first_seed, args.first_seed + args.n):
-                        key = f"{br._key(case, spectrum, rms, seed)}/J{args.modes}"
+                        key = f"{br._key(case, spectrum, rms, seed)}/J{args.modes}{suffix}"
                         if key in result["rows"]:
                             continue
                         rig.set_sample(case, spectrum, rms, seed)
                         minus, best = oracle(rig, args.modes)
                         result["rows"][key] = {"case": case, "spectrum": spectrum, "rms_rad": rms,
                                                "seed": seed, "modes": args.modes,
-                                               "minus_true": minus, "oracle": best}
+                                               "minus_true": minus, "oracle": best,
+                                               "rig": args.rig}
                         path.parent.mkdir(parents=True, exist_ok=True)
                         tmp = path.with_suffix(".tmp")
                         tmp.write_text(json.dumps(result, indent=1) + "\n")
                         os.replace(tmp, path)
                     rows = [r for r in result["rows"].values()
-                            if (r["case"], r["spectrum"], r["rms_rad"], r["modes"])
-                            == (case, spectrum, rms, args.modes)]
+                            if (r["case"], r["spectrum"], r["rms_rad"], r["modes"],
+                                r.get("rig")) == (case, spectrum, rms, args.modes, args.rig)]
                     o = np.array([r["oracle"] for r in rows])
                     mt = np.array([r["minus_true"] for r in rows])
                     print(f"{case} {spectrum} {rms:g} rad, Z4-Z{args.modes} (n = {len(rows)}): "

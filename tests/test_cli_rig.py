@@ -161,7 +161,10 @@ def test_calibrate_rig_with_beads_measures_the_excitation_and_correct_shows_it(t
     assert exc is not None and exc["modes"] == list(modes)
     assert out["two_photon_frames"] == exc["frames"] > 2 * len(modes)
     assert exc["signal_after"] > exc["signal_before"]
+    curv = out["two_photon_curvature"]  # measured at the optimum: Z4..Z28, 2N + 1 frames
+    assert curv["frames"] == exc["curvature_frames"] == 51 and curv["modes"] == list(range(4, 29))
     written = RigProfile.load(out["profile"])
+    assert written.fit["two_photon_curvature"] == curv
     measured = np.asarray(written.imperfections.exc_static_rad)[4:15]
     assert np.sqrt(np.sum((measured - c) ** 2)) < 0.1
     assert main(["correct", "--config", str(cfg), "--sample-scale", "0.1", "--json"]) == 0
@@ -174,3 +177,4 @@ def test_calibrate_rig_with_beads_measures_the_excitation_and_correct_shows_it(t
     assert main([*argv]) == 0
     text = capsys.readouterr().out
     assert "measured by the two-photon search" in text and "exc_static_rad[Z5]" in text
+    assert "curvature     of the two-photon signal, Z4-Z28" in text

@@ -43,7 +43,10 @@ def test_calibrate_rig_measures_and_shows_the_excitation_aberration(
     text = w.rig_status.text()
     assert "excitation's own aberration" in text and "two-photon" in text, text
     assert "two-photon frames" in w.rig_status.toolTip()
+    # and the two-photon curvature at the optimum, Z4..Z28 (the microscope shows 28 modes)
+    assert "two-photon curvature of 25 modes measured (51 frames" in text, text
     written = RigProfile.load(w.rig_written)
+    assert sorted(written.two_photon_curvature) == list(range(4, 29))
     measured = np.asarray(written.imperfections.exc_static_rad)[4:15]
     assert np.sqrt(np.sum((measured - c) ** 2)) < 0.1  # the truth, to a tenth of a radian
     assert not w.rig.microscope.system_exc_rad.any()  # restored: Correct shows it, not this

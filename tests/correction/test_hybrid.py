@@ -135,7 +135,7 @@ def test_the_search_steps_with_the_curvature_the_rig_profile_measured(scope, mon
     assert seen[0][6] == 0.9 and seen[0][7] == 1.1  # measured
     assert seen[0][8] == DEFAULT_CURVATURE[9]  # not measured: typical
     seen.clear()
-    hybrid_correct(corr, TwoPhotonSignal(scope), curvature={j: 2.0 for j in range(4, J + 1)})
+    hybrid_correct(corr, TwoPhotonSignal(scope), curvature=dict.fromkeys(range(4, J + 1), 2.0))
     assert seen[0][6] == 2.0  # one passed explicitly wins
 
 

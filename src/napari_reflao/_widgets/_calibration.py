@@ -383,6 +383,14 @@ class CalibrationWidget(ReflaoWidget):
             chi2 += (f"; the excitation's own aberration {d['rms_rad']:.2f} rad RMS, measured "
                      f"on the two-photon signal ({exc.frames} frames, signal x{exc.gain:.2f} "
                      "cancelled): Correct shows its negative beneath every pattern")
+            if exc.curvature:
+                from napari_reflao.correction import DEFAULT_CURVATURE
+
+                ratio = [k / DEFAULT_CURVATURE[j] for j, k in exc.curvature.items()
+                         if j in DEFAULT_CURVATURE]
+                span = f", {min(ratio):.2f}-{max(ratio):.2f} x typical" if ratio else ""
+                chi2 += (f"; the two-photon curvature of {len(exc.curvature)} modes measured "
+                         f"({exc.curvature_frames} frames{span}): the searches step with it")
         else:
             missed = next((r for r in out.report if "not measured" in r), "")
             chi2 += ("; the excitation's own aberration was not measured"
