@@ -205,8 +205,11 @@ def main() -> None:
     p.add_argument("--measure-curvature", action="store_true",
                    help="add the two-photon curvature (51 frames, what calibrate rig measures "
                         "since it does) to calibrations recorded before it did")
+    p.add_argument("--layer-method", default=METHOD["layer"],
+                   help="the mirror's method (default hybrid+refine; e.g. hybrid_retry+refine)")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
+    METHOD["layer"] = args.layer_method
     if args.also and not args.summary_only:
         p.error("--also merges result files for the summary: use it with --summary-only")
     if "adapted" in args.conditions and args.adapted is None:
