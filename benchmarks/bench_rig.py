@@ -206,7 +206,8 @@ def main() -> None:
                    help="add the two-photon curvature (51 frames, what calibrate rig measures "
                         "since it does) to calibrations recorded before it did")
     p.add_argument("--layer-method", default=METHOD["layer"],
-                   help="the mirror's method (default hybrid+refine; e.g. hybrid_retry+refine)")
+                   help="the mirror's method (default hybrid+refine, the default path; any of "
+                        "bench_robustness.py's mirror methods, e.g. hybrid_diversity+refine)")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
     METHOD["layer"] = args.layer_method

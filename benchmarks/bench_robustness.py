@@ -138,8 +138,7 @@ METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "clos
            "closed_loop_watched+refine", "loop_search+refine", "loop_search_45+refine",
            "hybrid+refine", "loop_diversity_45", "hybrid_diversity", "loop_diversity_45+refine",
            "hybrid_diversity+refine", "hybrid_curvature_diversity",
-           "hybrid_curvature_diversity+refine", "hybrid_z3", "hybrid_z3+refine",
-           "hybrid_retry+refine")
+           "hybrid_curvature_diversity+refine", "hybrid_z3", "hybrid_z3+refine")
 REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -289,20 +288,17 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
         extra["stopped_by"] = res.stopped_by
         if signal is not None:
             extra["two_photon_per_state_shown"] = shown[1:]  # [0] is the flat start
-    elif method in ("hybrid", "hybrid_diversity", "hybrid_curvature_diversity", "hybrid_z3",
-                    "hybrid_retry"):
+    elif method in ("hybrid", "hybrid_diversity", "hybrid_curvature_diversity", "hybrid_z3"):
         from napari_reflao.correction._hybrid import hybrid_correct
         from napari_reflao.correction._twophoton import TwoPhotonSignal
 
         search = {"hybrid": "curvature", "hybrid_diversity": "diversity",
                   "hybrid_curvature_diversity": "curvature+diversity",
-                  "hybrid_z3": "curvature", "hybrid_retry": "curvature"}[method]
+                  "hybrid_z3": "curvature"}[method]
         # hybrid_z3: each network shot reads three stacks, the mirror at -2, 0, +2 um (9 frames)
         z = list(Z_OFFSETS_UM) if method == "hybrid_z3" else None
-        # hybrid_retry: three such stacks only where the first shot's refinement failed
-        retry = list(Z_OFFSETS_UM) if method == "hybrid_retry" else None
         res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET,
-                             search=search, z_offsets_um=z, retry_offsets_um=retry)
+                             search=search, z_offsets_um=z)
         extra["search_frames"] = res.search.measurements
     elif method == "loop_diversity_45":
         from napari_reflao.correction._hybrid import loop_and_search

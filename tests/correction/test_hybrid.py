@@ -139,51 +139,6 @@ def test_the_search_steps_with_the_curvature_the_rig_profile_measured(scope, mon
     assert seen[0][6] == 2.0  # one passed explicitly wins
 
 
-def _failing_first_fit(corr, chi2s):
-    """Make the corrector's estimates report these refinement chi-squares, in turn."""
-    from dataclasses import replace
-    from types import SimpleNamespace
-
-    real_estimate, real_acquire = corr.estimate, corr.acquire
-    offsets = []
-
-    def estimate(stacks, *args, **kwargs):
-        chi2 = chi2s[min(len(offsets) - 1, len(chi2s) - 1)]
-        return replace(real_estimate(stacks, *args, **kwargs),
-                       refinement=SimpleNamespace(reduced_chi2=chi2))
-
-    def acquire(z=None):
-        offsets.append(None if z is None else [float(v) for v in z])
-        return real_acquire(z)
-
-    corr.estimate, corr.acquire = estimate, acquire
-    return offsets
-
-
-def test_a_failed_first_fit_is_retried_on_stacks_through_focus_within_the_budget(scope) -> None:
-    corr = Corrector(scope, MirrorNetwork(scope), n_modes=J)
-    offsets = _failing_first_fit(corr, [10.0, 1.1, 1.1])  # the first fit missed its basin
-    res = hybrid_correct(corr, TwoPhotonSignal(scope), retry_offsets_um=(-2, 0, 2))
-    assert offsets == [None, [-2.0, 0.0, 2.0], None]  # the retry, then the last shot
-    assert len(res.estimates) == 3 and res.counts.camera_frames == 3 + 9 + 3
-    assert res.counts.frames <= 45
-    # a fit at the noise is not retried
-    offsets = _failing_first_fit(corr, [1.1])
-    hybrid_correct(corr, TwoPhotonSignal(scope), retry_offsets_um=(-2, 0, 2))
-    assert offsets == [None, None]
-    # the retry only where a round of the search still fits after it: 24 = 1 + 3 + 9 + 7 + 4
-    for budget, retried in ((24, True), (23, False)):
-        offsets = _failing_first_fit(corr, [10.0, 1.1, 1.1])
-        res = hybrid_correct(corr, TwoPhotonSignal(scope), retry_offsets_um=(-2, 0, 2),
-                             max_frames=budget)
-        assert (len(offsets) == 3) is retried and res.counts.frames <= budget
-    # bad offsets are refused before the first frame
-    counts = scope.counts
-    with pytest.raises(ValueError):
-        hybrid_correct(corr, TwoPhotonSignal(scope), retry_offsets_um=[float("nan")])
-    assert (scope.counts - counts).frames == 0
-
-
 def test_the_guard_never_leaves_the_focus_worse_than_it_found_it(scope) -> None:
     truth = BenchTruth(bench_of(scope.core), n_modes=J)
     start = np.zeros(J)

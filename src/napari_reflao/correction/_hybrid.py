@@ -428,12 +428,6 @@ def _search(
                             else cap)
 
 
-def _refinement_failed(corrector: Corrector, est: Any) -> bool:
-    """The estimate's refinement ended far above the noise (it kept the network's guess)."""
-    fit = getattr(est, "refinement", None)
-    return fit is not None and fit.reduced_chi2 > corrector.refine_max_chi2
-
-
 def hybrid_correct(
     corrector: Corrector,
     signal: TwoPhotonSignal,
@@ -450,7 +444,6 @@ def hybrid_correct(
     final_shot: bool = True,
     detection: bool = True,
     guard: bool = True,
-    retry_offsets_um: Sequence[float] | None = None,
 ) -> HybridResult:
     """One network shot for the visible modes, a short sensorless search for the blind ones.
 
@@ -503,12 +496,6 @@ def hybrid_correct(
         Measure the two-photon signal before the first shot and after the last one, and
         undo a shot that lowered it (one frame each): the result is never worse than the
         start by more than one frame's noise.
-    retry_offsets_um
-        With refinement on: where the first shot's fit ends far above the camera noise
-        (reduced chi-square above the corrector's ``refine_max_chi2``: its start lay outside
-        the optimum's basin), take stacks at these reflector offsets (micrometres, e.g.
-        ``(-2, 0, 2)``) and estimate from them instead, when the budget still holds a round
-        of the search after them. ``None`` (default): no retry.
 
     Returns
     -------
@@ -545,7 +532,6 @@ def hybrid_correct(
     _check_search_args(search, s_modes, n, rounds=rounds, bias_rad=bias_rad,
                        curvature=curvature, max_frames=max_frames)
     z = _check_offsets(z_offsets_um)
-    zr = None if retry_offsets_um is None else _check_offsets(retry_offsets_um)
     n_stack_frames = mic.n_planes * (1 if z is None else len(z))
     if max_frames is not None:
         least = hybrid_min_frames(mic.n_planes, 1 if z is None else len(z), len(s_modes),
@@ -563,21 +549,8 @@ def hybrid_correct(
     # the guard's reference: what the SLM shows now
     first = signal(corrector.exc_rad) if guard else None
     est = corrector.estimate(corrector.acquire(z))
-    estimates = [est]
-    if zr is not None and _refinement_failed(corrector, est):
-        # the fit ended far above the camera noise: its start lay outside the optimum's basin.
-        # Stacks with the mirror moved through focus (defocus diversity) widen the basin; take
-        # them where the budget still holds a round of the search after them
-        extra = mic.n_planes * len(zr)
-        if max_frames is None or (int(max_frames) - (mic.counts - before).frames - extra
-                                  - (n_stack_frames + (1 if guard else 0) if final_shot else 0)
-                                  >= search_min_frames(search, len(s_modes))):
-            retry = corrector.estimate(corrector.acquire(zr))
-            estimates.append(retry)
-            if not _refinement_failed(corrector, retry) or (
-                    retry.refinement.reduced_chi2 < est.refinement.reduced_chi2):
-                est = retry
     apply_visible(corrector, est, modes=net_modes, detection=detection)
+    estimates = [est]
     start = corrector.exc_rad
     size = start.size
     if warm_start:
