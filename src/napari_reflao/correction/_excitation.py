@@ -52,13 +52,13 @@ CURVATURE_BIAS_RAD = 0.7
 
 
 def excitation_min_frames(n_modes_searched: int, rounds: int = 2,
-                          n_curvature_modes: int = 0) -> int:
+                          n_curvature_modes: int = len(CURVATURE_MODES)) -> int:
     """Two-photon frames :func:`calibrate_excitation` takes at most for ``N`` modes.
 
     ``rounds`` modal rounds of ``2N + 1`` measurements plus their accept checks (at most 2
     each), the measured last round (``2N`` probes, :data:`REPEATS` centre frames) and its
     accept check (at most 2); then the curvature of ``n_curvature_modes`` modes at the
-    optimum (``2M + 1``; 0: not measured).
+    optimum (``2M + 1``; default :data:`CURVATURE_MODES`' 25: 51 frames; 0: not measured).
     """
     n, m = int(n_modes_searched), int(n_curvature_modes)
     return 1 + rounds * (2 * n + 2) + 2 * n + REPEATS + 2 + (2 * m + 1 if m > 0 else 0)
@@ -298,6 +298,11 @@ def calibrate_excitation(
         curvature_frames=curvature_frames)
     result.profile = start.with_excitation_static(measured, out_sigma, modes=mode_list,
                                                   record=result.to_dict())
+    result.report.append(
+        f"excitation static aberration: {result.to_dict()['rms_rad']:.3f} rad RMS over "
+        f"Z{mode_list[0]}-Z{mode_list[-1]} (median sigma "
+        f"{float(np.nanmedian(out_sigma[idx])):.3f} rad), two-photon signal x{result.gain:.2f} "
+        f"with it corrected, {result.frames} two-photon frames")
     if curvature:
         result.profile = result.profile.with_two_photon_curvature(
             tuple(curvature), list(curvature.values()), bias_rad=curvature_bias_rad,
@@ -308,11 +313,10 @@ def calibrate_excitation(
             f"two-photon curvature: Z{curv_modes[0]}-Z{curv_modes[-1]} measured at the optimum "
             f"({curvature_frames} frames)"
             + (f", {min(ratio):.2f}-{max(ratio):.2f} x the simulator's typical" if ratio else "")
-            + (f"; no maximum on {', '.join(f'Z{j}' for j in missed)} (the typical "
-                         "value is used)" if missed else ""))
-    result.report.append(
-        f"excitation static aberration: {result.to_dict()['rms_rad']:.3f} rad RMS over "
-        f"Z{mode_list[0]}-Z{mode_list[-1]} (median sigma "
-        f"{float(np.nanmedian(out_sigma[idx])):.3f} rad), two-photon signal x{result.gain:.2f} "
-        f"with it corrected, {result.frames} two-photon frames")
+            + (f"; no maximum on {', '.join(f'Z{j}' for j in missed)} (the typical value "
+               "is used)" if missed else ""))
+    elif curv_modes:
+        result.report.append(
+            f"two-photon curvature: no mode of Z{curv_modes[0]}-Z{curv_modes[-1]} showed a "
+            f"maximum ({curvature_frames} frames): the searches keep the typical values")
     return result
