@@ -16,6 +16,7 @@ from napari_reflao.correction import (
     TwoPhotonSignal,
     apply_visible,
     blind_modes,
+    curvature_span,
     hybrid_correct,
     loop_and_search,
     rig_curvature,
@@ -137,6 +138,10 @@ def test_the_search_steps_with_the_curvature_the_rig_profile_measured(scope, mon
     seen.clear()
     hybrid_correct(corr, TwoPhotonSignal(scope), curvature=dict.fromkeys(range(4, J + 1), 2.0))
     assert seen[0][6] == 2.0  # one passed explicitly wins
+    # what a report says of it: the range against the typical values, over the modes both know
+    assert curvature_span({7: 0.5 * DEFAULT_CURVATURE[7], 9: 1.2 * DEFAULT_CURVATURE[9],
+                           99: 5.0}) == pytest.approx((0.5, 1.2))
+    assert curvature_span({99: 1.0}) is None
 
 
 def test_the_guard_never_leaves_the_focus_worse_than_it_found_it(scope) -> None:

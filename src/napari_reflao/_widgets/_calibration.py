@@ -384,13 +384,12 @@ class CalibrationWidget(ReflaoWidget):
                      f"on the two-photon signal ({exc.frames} frames, signal x{exc.gain:.2f} "
                      "cancelled): Correct shows its negative beneath every pattern")
             if exc.curvature:
-                from napari_reflao.correction import DEFAULT_CURVATURE
+                from napari_reflao.correction import curvature_span
 
-                ratio = [k / DEFAULT_CURVATURE[j] for j, k in exc.curvature.items()
-                         if j in DEFAULT_CURVATURE]
-                span = f", {min(ratio):.2f}-{max(ratio):.2f} x typical" if ratio else ""
+                span = curvature_span(exc.curvature)
+                ratio = f", {span[0]:.2f}-{span[1]:.2f} x typical" if span else ""
                 chi2 += (f"; the two-photon curvature of {len(exc.curvature)} modes measured "
-                         f"({exc.curvature_frames} frames{span}): the searches step with it")
+                         f"({exc.curvature_frames} frames{ratio}): the searches step with it")
         else:
             missed = next((r for r in out.report if "not measured" in r), "")
             chi2 += ("; the excitation's own aberration was not measured"

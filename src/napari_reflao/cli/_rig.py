@@ -146,14 +146,14 @@ def calibration_text(out: dict[str, Any]) -> str:
             rows.append(f"  {f'exc_static_rad[Z{j}]':<30s} {'':10s} {v:11.4f} +/- {sg:<8.4f} rad")
         curv = out.get("two_photon_curvature")
         if curv:
-            from napari_reflao.correction import DEFAULT_CURVATURE
+            from napari_reflao.correction import curvature_span
 
-            ratio = [k / DEFAULT_CURVATURE[j] for j, k in zip(
-                curv["modes"], curv["curvature_per_rad2"], strict=True) if j in DEFAULT_CURVATURE]
+            span = curvature_span(dict(zip(curv["modes"], curv["curvature_per_rad2"],
+                                           strict=True)))
             rows.append(f"  curvature     of the two-photon signal, Z{curv['modes'][0]}-"
                         f"Z{curv['modes'][-1]} at the optimum ({curv['frames']} two-photon "
-                        "frames)" + (f": {min(ratio):.2f}-{max(ratio):.2f} x the simulator's "
-                                     "typical" if ratio else "")
+                        "frames)" + (f": {span[0]:.2f}-{span[1]:.2f} x the simulator's "
+                                     "typical" if span else "")
                         + " (the curvature searches of `reflao correct` use it)")
     else:
         why = next((r for r in out.get("report", []) if "not measured" in r), "")

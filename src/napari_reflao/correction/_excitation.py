@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_reflao.correction._gate import DEFAULT_BOUNDS, CorrectionBounds
-from napari_reflao.correction._hybrid import DEFAULT_CURVATURE
+from napari_reflao.correction._hybrid import curvature_span
 from napari_reflao.correction._sensorless import modal_sensorless
 from napari_reflao.correction._twophoton import TwoPhotonSignal
 from napari_reflao.optics import RigProfile
@@ -308,11 +308,11 @@ def calibrate_excitation(
             tuple(curvature), list(curvature.values()), bias_rad=curvature_bias_rad,
             frames=curvature_frames)
         missed = [j for j in curv_modes if j not in curvature]
-        ratio = [k / DEFAULT_CURVATURE[j] for j, k in curvature.items() if j in DEFAULT_CURVATURE]
+        span = curvature_span(curvature)
         result.report.append(
             f"two-photon curvature: Z{curv_modes[0]}-Z{curv_modes[-1]} measured at the optimum "
             f"({curvature_frames} frames)"
-            + (f", {min(ratio):.2f}-{max(ratio):.2f} x the simulator's typical" if ratio else "")
+            + (f", {span[0]:.2f}-{span[1]:.2f} x the simulator's typical" if span else "")
             + (f"; no maximum on {', '.join(f'Z{j}' for j in missed)} (the typical value "
                "is used)" if missed else ""))
     elif curv_modes:

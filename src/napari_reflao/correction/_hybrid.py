@@ -57,6 +57,7 @@ __all__ = [
     "apply_visible",
     "blind_modes",
     "calibrate_blind_curvature",
+    "curvature_span",
     "hybrid_correct",
     "hybrid_min_frames",
     "loop_and_search",
@@ -285,6 +286,16 @@ def rig_curvature(corrector: Any) -> dict[int, float]:
     rig = getattr(corrector, "rig", None)
     measured = None if rig is None else rig.two_photon_curvature
     return {**DEFAULT_CURVATURE, **(measured or {})}
+
+
+def curvature_span(curvature: dict[int, float]) -> tuple[float, float] | None:
+    """Least and largest ratio of measured curvatures to :data:`DEFAULT_CURVATURE` (or None).
+
+    What a report says of a rig's measured two-photon curvature (``{noll: k_j}``, per rad^2):
+    how far it lies from the simulator's typical rig over the modes both have.
+    """
+    ratio = [k / DEFAULT_CURVATURE[j] for j, k in curvature.items() if j in DEFAULT_CURVATURE]
+    return (min(ratio), max(ratio)) if ratio else None
 
 
 def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None,
