@@ -3,7 +3,7 @@
 Usage::
 
     python benchmarks/rig_fit_bias.py --rig 2601 [--grids 64 128] [--offsets 25 6 40]
-        [--no-exc-static] [--flat-beam]
+        [--no-exc-static] [--flat-beam] [--only PREFIX ...] [--typical]
 
 One set of calibration stacks of ``draw_rig(SEED)`` on a clean mirror (the 37 designed patterns
 and 6 held out, as ``calibrate rig`` takes them) is fitted several ways from the typical
@@ -12,6 +12,9 @@ distance of ``--offsets`` (mm). Printed: each fit's chi-square and the fraction 
 within 1 / 2 stated sigmas of the truth, then per parameter the fitted values, the truth and
 ``z = (fit - truth) / sigma``. ``--no-exc-static`` takes the excitation's static aberration out
 of the truth, ``--flat-beam`` its Gaussian beam: what remains of the bias without them.
+``--only PREFIX ...`` makes the truth the typical rig with only the drawn rig's parameters whose
+names start so (e.g. ``camera_shift`` or ``exc_registration det_registration``); ``--typical``
+the typical rig itself (the fit's start).
 
 Measured on rig 2601 (docs/benchmarks.md, "What the coverage miss is not"): the grid and the
 start do not move the optimum; its bias is largest in the beam's apodisation.
@@ -42,15 +45,25 @@ def main() -> None:
                    help="excitation-SLM distances from the conjugate plane to start from (mm)")
     p.add_argument("--no-exc-static", action="store_true")
     p.add_argument("--flat-beam", action="store_true")
+    p.add_argument("--only", nargs="+", default=None, metavar="PREFIX",
+                   help="the truth: typical, with only these of the drawn rig's parameters")
+    p.add_argument("--typical", action="store_true", help="the truth: the typical rig")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     import torch
 
     from napari_reflao.correction import calibration_patterns, fit_rig_profile, heldout_patterns
-    from napari_reflao.optics import RigProfile, draw_rig
+    from napari_reflao.optics import RigProfile, draw_rig, parameter_names
 
     torch.set_num_threads(args.threads)
     truth = draw_rig(args.rig)
+    if args.typical:
+        truth = RigProfile.typical()
+    elif args.only:
+        names = [q.name for q in parameter_names(truth, static="paths")
+                 if q.name.startswith(tuple(args.only))]
+        truth = RigProfile.typical().with_values(dict(zip(names, truth.values(names),
+                                                          strict=True)))
     if args.no_exc_static:
         truth = truth.with_values({f"exc_static_rad[Z{j}]": 0.0 for j in range(5, 16)})
     if args.flat_beam:
