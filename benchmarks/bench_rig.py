@@ -133,7 +133,7 @@ def calibrate(rig: Rig, seed: int, folder: Path, excitation: bool = True,
     return rec, out.profile
 
 
-def measure_curvature(rig: Rig, seed: int, folder: Path, rec: dict[str, Any]) -> None:
+def add_curvature(rig: Rig, seed: int, folder: Path, rec: dict[str, Any]) -> None:
     """Add the two-photon curvature to a rig's calibration record (``--measure-curvature``).
 
     What :func:`~napari_reflao.correction.calibrate_excitation` now measures at its end, for a
@@ -141,8 +141,8 @@ def measure_curvature(rig: Rig, seed: int, folder: Path, rec: dict[str, Any]) ->
     profile's system correction shown (the optimum the excitation search found), the
     curvature of Z4..Z28 at bias 0.7 rad (51 two-photon frames), written into the profile.
     """
-    from napari_reflao.correction import TwoPhotonSignal, calibrate_curvature
-    from napari_reflao.correction._excitation import CURVATURE_BIAS_RAD, CURVATURE_MODES
+    from napari_reflao.correction import TwoPhotonSignal
+    from napari_reflao.correction._excitation import CURVATURE_BIAS_RAD, measure_curvature
     from napari_reflao.optics import RigProfile, draw_rig
 
     truth = draw_rig(seed).save(folder / f"rig-{seed}.rig.json")
@@ -155,9 +155,8 @@ def measure_curvature(rig: Rig, seed: int, folder: Path, rec: dict[str, Any]) ->
     rig.mic.use_rig(fitted)
     rig.mic.display(None, None)
     signal = TwoPhotonSignal(rig.mic)
-    cal = calibrate_curvature(signal, 28, list(CURVATURE_MODES), bias_rad=CURVATURE_BIAS_RAD)
-    keep = [(j, k) for j, k in zip(cal.modes, cal.curvature_per_rad2, strict=True) if k > 0]
-    prof = fitted.with_two_photon_curvature(tuple(j for j, _ in keep), [k for _, k in keep],
+    curvature = measure_curvature(signal, 28)
+    prof = fitted.with_two_photon_curvature(tuple(curvature), list(curvature.values()),
                                             bias_rad=CURVATURE_BIAS_RAD,
                                             frames=signal.measurements)
     rec["profile"] = prof.to_plain()
@@ -210,7 +209,7 @@ def main() -> None:
                         "bench_robustness.py's mirror methods, e.g. hybrid_diversity+refine)")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
-    METHOD["layer"] = args.layer_method
+    methods = {**METHOD, "layer": args.layer_method}
     if args.also and not args.summary_only:
         p.error("--also merges result files for the summary: use it with --summary-only")
     if "adapted" in args.conditions and args.adapted is None:
@@ -249,7 +248,7 @@ def main() -> None:
                           f" (start {rec['start_heldout_reduced_chi2']:.2f})", flush=True)
                 if (args.measure_curvature and "two_photon_curvature"
                         not in result["rigs"][key_rig]["profile"].get("fit", {})):
-                    measure_curvature(rig, rs, folder, result["rigs"][key_rig])
+                    add_curvature(rig, rs, folder, result["rigs"][key_rig])
                     _save(path, result)
                     print(f"rig {rs}: two-photon curvature measured", flush=True)
                 fitted = RigProfile.from_plain(result["rigs"][key_rig]["profile"])
@@ -296,9 +295,10 @@ def main() -> None:
                                     else:
                                         set_geometry(rig, rec.get("default_centres_px") or {})
                                         rig.mic.set_system_correction(None)
-                                    row = run_sample(rig, correctors[cond], None, [METHOD[case]],
+                                    row = run_sample(rig, correctors[cond], None,
+                                                     [methods[case]],
                                                      (case, spectrum, rms, seed))
-                                    m = row[METHOD[case]]
+                                    m = row[methods[case]]
                                     result["rows"][key] = {
                                         "rig": rs, "case": case, "spectrum": spectrum,
                                         "rms_rad": rms, "seed": seed, "condition": cond,

@@ -38,7 +38,8 @@ from napari_reflao.optics.profile import STATIC_MODES
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
-__all__ = ["ExcitationCalibration", "calibrate_excitation", "excitation_min_frames"]
+__all__ = ["ExcitationCalibration", "calibrate_excitation", "excitation_min_frames",
+           "measure_curvature"]
 
 #: Frames of the centre repeated in the last round (the noise of one measurement).
 REPEATS = 3
@@ -49,6 +50,25 @@ CURVATURE_MODES = tuple(range(4, 29))
 
 #: Bias of the curvature measurement (radians): the searches' own (``bias_rad`` 0.7).
 CURVATURE_BIAS_RAD = 0.7
+
+
+def measure_curvature(signal: Callable[[np.ndarray], float], n_modes: int,
+                      modes: Sequence[int] = CURVATURE_MODES, *,
+                      bias_rad: float = CURVATURE_BIAS_RAD,
+                      start_rad: np.ndarray | None = None) -> dict[int, float]:
+    """The two-photon curvature ``{noll: k_j}`` (per rad^2) of ``modes`` at ``start_rad``.
+
+    :func:`~napari_reflao.correction.calibrate_curvature` (``2N + 1`` frames of ``signal``)
+    with only the modes that showed a maximum kept (finite ``k_j > 0``): what a profile's
+    :meth:`RigProfile.with_two_photon_curvature` records. ``start_rad``: the optimum (radians,
+    ``(J,)``; default zero, the flat pattern above the system correction).
+    """
+    from napari_reflao.correction._search import calibrate_curvature
+
+    cal = calibrate_curvature(signal, n_modes, list(modes), bias_rad=bias_rad,
+                              start_rad=start_rad)
+    return {j: k for j, k in zip(cal.modes, cal.curvature_per_rad2, strict=True)
+            if math.isfinite(k) and k > 0}
 
 
 def excitation_min_frames(n_modes_searched: int, rounds: int = 2,
@@ -267,14 +287,10 @@ def calibrate_excitation(
             progress(f"last round: {signal.measurements} frames in all")
         curvature, curvature_frames = None, 0
         if curv_modes:
-            from napari_reflao.correction._search import calibrate_curvature
-
             before_curv = signal.measurements
-            cal = calibrate_curvature(signal, n, list(curv_modes), bias_rad=curvature_bias_rad,
-                                      start_rad=c)
+            curvature = measure_curvature(signal, n, curv_modes, bias_rad=curvature_bias_rad,
+                                          start_rad=c)
             curvature_frames = signal.measurements - before_curv
-            curvature = {j: k for j, k in zip(cal.modes, cal.curvature_per_rad2, strict=True)
-                         if math.isfinite(k) and k > 0}
             if progress is not None:
                 progress(f"two-photon curvature of Z{curv_modes[0]}-Z{curv_modes[-1]}: "
                          f"{curvature_frames} frames")
