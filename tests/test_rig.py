@@ -107,6 +107,21 @@ def test_without_a_config_the_rig_says_what_to_do():
         LockedAcquisition(rig)
 
 
+
+def test_after_the_devices_were_unloaded_the_rig_has_no_microscope_even_before_the_notice(rig):
+    # core.unloadAllDevices() says so late, from the core's callback thread: until that notice
+    # rebuilds the rig, the microscope of the last config must not be handed out (CI stop 35)
+    core = rig.core
+    core.events.systemConfigurationLoaded.disconnect(rig._on_config_loaded)
+    try:
+        core.unloadAllDevices()
+        assert rig.microscope is None and "devices were unloaded" in rig.problem
+        with pytest.raises(NoMicroscopeError, match="devices were unloaded"):
+            rig.display(None, None)
+    finally:
+        core.events.systemConfigurationLoaded.connect(rig._on_config_loaded)
+
+
 def _lock_is_free(rig, wait_s: float = 0.0) -> bool:
     """Whether another thread can take the rig's lock within ``wait_s`` (re-entrant in this one).
 

@@ -167,22 +167,37 @@ class Rig:
     # ------------------------------------------------------------------ microscope
     @property
     def microscope(self) -> Microscope | None:
-        """The microscope on this core, or ``None`` (see :attr:`problem`)."""
-        return self._microscope
+        """The microscope on this core, or ``None`` (see :attr:`problem`).
+
+        Also ``None`` once its devices were unloaded (``core.unloadAllDevices()`` by a script or
+        napari-micromanager), before the core's late notice of it has rebuilt the rig.
+        """
+        scope = self._microscope
+        return None if scope is None or self._unloaded(scope) else scope
+
+    def _unloaded(self, scope: Microscope) -> bool:
+        try:
+            return scope.slm not in self.core.getLoadedDevices()
+        except RuntimeError:  # a core being torn down
+            return True
 
     @property
     def problem(self) -> str:
         """Why there is no microscope ("" when there is one)."""
-        return "" if self._microscope is not None else self._problem
+        scope = self._microscope
+        if scope is None:
+            return self._problem
+        return "its devices were unloaded; load a config" if self._unloaded(scope) else ""
 
     def require_microscope(self) -> Microscope:
         """The microscope, or :class:`NoMicroscopeError` saying what to do."""
-        if self._microscope is None:
+        scope = self.microscope
+        if scope is None:
             raise NoMicroscopeError(
-                f"no microscope ({self._problem}): load a config in the napari-reflao "
+                f"no microscope ({self.problem}): load a config in the napari-reflao "
                 "Microscope widget first"
             )
-        return self._microscope
+        return scope
 
     def load_config(self, path: str | Path) -> Microscope:
         """Validate and load a Micro-Manager config into the core; build the microscope.

@@ -50,3 +50,26 @@ def test_the_widgets_default_to_the_shared_core(core, qtbot):
     w = MicroscopeWidget()
     qtbot.addWidget(w)
     assert w.core is core
+
+
+def test_a_refresh_after_the_devices_were_unloaded_says_so(core, qtbot, wait_idle, sim_cfg,
+                                                            errors):
+    # core.unloadAllDevices() gives its notice late (from the core's callback thread): a refresh
+    # queued before it finds the microscope of the last config without its devices (CI, stop 35)
+    w = MicroscopeWidget(mmcore=core)
+    qtbot.addWidget(w)
+    w.load(sim_cfg)
+    wait_idle(w)
+    qtbot.waitUntil(lambda: "Bench" in w.status.text())
+    core.events.systemConfigurationLoaded.disconnect(w.rig._on_config_loaded)  # the late notice
+    try:
+        core.unloadAllDevices()
+        assert w.rig._microscope is not None  # nothing rebuilt it yet ...
+        assert w.rig.microscope is None  # ... but the rig knows it has no devices
+        assert "devices were unloaded" in w.rig.problem
+        w._refresh()
+        assert "devices were unloaded" in w.status.text()
+        assert w.devices.rowCount() == 0 and not w._sample_controls
+        assert not errors
+    finally:
+        core.events.systemConfigurationLoaded.connect(w.rig._on_config_loaded)
