@@ -96,6 +96,66 @@ def test_the_stated_uncertainty_covers_about_68_percent_of_the_errors(fits):
     assert 0.45 <= inside <= 0.9, inside  # 28 errors: 68 % +/- 2 binomial sigma
 
 
+
+BRIGHT = ["beam_apodisation", "exc_registration.scale", "det_registration.scale",
+          "defocus_planes_rad[0]"]
+
+
+@pytest.fixture(scope="module")
+def bright_fits(patterns):
+    """Four more rigs, with the parameters that change mostly how bright a stack is fitted."""
+    (exc, det), _ = patterns
+    out = []
+    for seed in (265, 266, 267, 268):
+        gen = np.random.default_rng(seed)
+        truth = _rig(seed).with_values({"beam_apodisation": gen.uniform(0.3, 0.6),
+                                         "exc_registration.scale": 1 + gen.normal(0, 0.02),
+                                         "det_registration.scale": 1 + gen.normal(0, 0.02)})
+        s = _stacks(truth, exc, det, seed)
+        out.append((truth, fit_rig_profile(s, exc, det, RigProfile.typical(SMALL), n_modes=J,
+                                           fit=SUBSET + BRIGHT)))
+    return out
+
+
+def test_a_beam_and_scales_are_recovered_within_their_sigmas_though_exposure_absorbs_them(
+        bright_fits):
+    # the exposure and pedestal are solved per stack: a parameter's brightness-like part is
+    # no information. Unprojected normal equations (before 2026-12-24) put the apodisation
+    # 17-23 sigma off (covering 0.43 at 1 sigma) and stopped at the iteration limit
+    zs = []
+    for truth, out in bright_fits:
+        z = (out.values - truth.values(out.names)) / out.sigma
+        assert np.all(np.abs(z) < 4), dict(zip(out.names, np.round(z, 1), strict=False))
+        assert out.iterations < 30
+        zs.append(z)
+    inside = float(np.mean(np.abs(np.concatenate(zs)) < 1.0))
+    assert 0.5 <= inside <= 0.86, inside  # 44 errors: 68 % +/- 2.5 binomial sigma
+
+
+def test_the_nuisance_projection_leaves_nothing_along_a_stacks_brightness_or_offset():
+    from napari_reflao.correction._rig_calibration import _Noise
+
+    gen = np.random.default_rng(5)
+    i = gen.uniform(0.0, 1.0, (3, 2, 4, 4))
+    data = np.round(i * 200 + 2).astype(np.uint8)
+    noise = _Noise(data, CameraModel())
+    w = noise.weights(i * 200 + 2, np.full(3, 2.0))
+    flat = i.reshape(3, -1)
+    jac = np.stack([
+        np.concatenate([flat[0] * 3.0, np.zeros_like(flat[1]), np.zeros_like(flat[2])]),
+        np.concatenate([np.full_like(flat[0], 2.0), flat[1] * -1.0, np.full_like(flat[2], 5.0)]),
+        gen.normal(size=flat.size),
+    ])
+    free = jac[2].copy()
+    out = noise.project(jac, i, w)
+    np.testing.assert_allclose(out[:2], 0.0, atol=1e-12)  # pure brightness / offset: nothing
+    ww = w.reshape(3, -1)
+    for k in range(3):  # the rest is W-orthogonal to each stack's i_k and 1
+        part = out[2].reshape(3, -1)[k]
+        assert abs((ww[k] * part * flat[k]).sum()) < 1e-9
+        assert abs((ww[k] * part).sum()) < 1e-9
+    assert np.linalg.norm(out[2]) < np.linalg.norm(free)
+
 def test_stacks_the_rig_model_cannot_explain_are_refused(patterns):
     (exc, det), _ = patterns
     truth = _rig(281)

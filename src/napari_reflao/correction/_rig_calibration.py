@@ -221,6 +221,33 @@ class _Noise:
         det = s_ww * s_wxx - s_wx**2
         return (s_ww * s_wxy - s_wx * s_wy) / det, (s_wxx * s_wy - s_wx * s_wxy) / det
 
+    def project(self, jac: np.ndarray, i: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``jac`` with each stack's exposure and pedestal directions taken out, in place.
+
+        ``jac`` is ``(Q, K * P * M * M)`` (d counts / d parameter), ``i`` the model intensities
+        ``(K, P, M, M)``, ``w`` the weights. The exposure ``a_k`` and pedestal ``b_k`` are
+        re-solved for every parameter vector, so a change of the parameters that only
+        brightens a stack (``d counts`` along ``i_k`` or along 1) costs nothing: the normal
+        equations of the parameters alone need the Jacobian projected, stack by stack,
+        orthogonally (in the ``w`` metric) to ``span{i_k, 1}`` (variable projection, Golub &
+        Pereyra 1973, in Kaufman's form). Unprojected, they overstate the curvature of every
+        brightness-like parameter (the beam's apodisation, the halves' scales, the planes'
+        defocus): too small sigmas, and Levenberg–Marquardt steps too short to reach the
+        optimum along them.
+        """
+        k = i.shape[0]
+        x, ww = i.reshape(k, -1), w.reshape(k, -1)
+        jr = jac.reshape(jac.shape[0], k, -1)
+        s_ww, s_wx, s_wxx = ww.sum(1), (ww * x).sum(1), (ww * x * x).sum(1)
+        t1 = np.einsum("kn,qkn->qk", ww, jr)
+        t2 = np.einsum("kn,qkn->qk", ww * x, jr)
+        det = s_wxx * s_ww - s_wx**2
+        c_x = (s_ww * t2 - s_wx * t1) / det
+        c_1 = (s_wxx * t1 - s_wx * t2) / det
+        jr -= c_x[..., None] * x[None]
+        jr -= c_1[..., None]
+        return jac
+
     def solve(self, i: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Exposure, pedestal, weights and the chi-square of intensities ``i`` (IRLS, 2 rounds)."""
         k = i.shape[0]
@@ -406,10 +433,11 @@ def fit_rig_profile(
             iterations += 1
             mu = inten * a[:, None, None, None] + b[:, None, None, None]
             resid = (noise.data - mu).ravel()
-            jac = jacobian(theta, inten, a, free)[free]
+            jac = noise.project(jacobian(theta, inten, a, free)[free], inten, w)
             wv = w.ravel()
             # exposure and pedestal are re-solved exactly at every trial: the normal
-            # equations are those of the free parameters alone
+            # equations are those of the free parameters alone, on the Jacobian projected
+            # off the nuisance directions (_Noise.project)
             pr = prior[free]
             h = (jac * wv) @ jac.T + np.diag(1.0 / pr**2)
             g = (jac * wv) @ resid - (theta[free] - theta0[free]) / pr**2
@@ -440,7 +468,7 @@ def fit_rig_profile(
             if drop * cost < tolerance_chi2:
                 break
     # posterior covariance at the optimum (the last Jacobian is close enough for sigmas)
-    jac = jacobian(theta, inten, a, np.ones(len(names), bool))
+    jac = noise.project(jacobian(theta, inten, a, np.ones(len(names), bool)), inten, w)
     wv = w.ravel()
     h = (jac * wv) @ jac.T + np.diag(1.0 / prior**2)
     chi2 = chi / dof
