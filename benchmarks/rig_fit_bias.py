@@ -39,7 +39,8 @@ from bench_robustness import Rig  # noqa: E402
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(ROOT / "mm_config" / "reflao_sim.cfg"))
-    p.add_argument("--rig", type=int, default=2601)
+    p.add_argument("--rig", type=int, nargs="+", default=[2601],
+                   help="rig seeds (draw_rig); several: each fitted, then the pooled coverage")
     p.add_argument("--grids", type=int, nargs="+", default=[64])
     p.add_argument("--offsets", type=float, nargs="+", default=[25.0],
                    help="excitation-SLM distances from the conjugate plane to start from (mm)")
@@ -48,15 +49,30 @@ def main() -> None:
     p.add_argument("--only", nargs="+", default=None, metavar="PREFIX",
                    help="the truth: typical, with only these of the drawn rig's parameters")
     p.add_argument("--typical", action="store_true", help="the truth: the typical rig")
+    p.add_argument("--no-windows", action="store_true",
+                   help="fit without the SLM halves' pixel areas (as before 2026-12-24)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     import torch
 
+    torch.set_num_threads(args.threads)
+    pooled: list[np.ndarray] = []
+    for seed in args.rig:
+        print(f"rig {seed}", flush=True)
+        pooled.append(fit_one(args, seed))
+    if len(args.rig) > 1:
+        z = np.abs(np.concatenate(pooled))
+        print(f"pooled over {len(args.rig)} rigs ({z.size} parameters, first fit of each): "
+              f"within 1 / 2 sigma {np.mean(z < 1):.2f} / {np.mean(z < 2):.2f}, worst |z| "
+              f"{z.max():.1f}")
+
+
+def fit_one(args: argparse.Namespace, seed: int) -> np.ndarray:
+    """Fit one rig's calibration stacks as ``args`` says; the first fit's z values."""
     from napari_reflao.correction import calibration_patterns, fit_rig_profile, heldout_patterns
     from napari_reflao.optics import RigProfile, draw_rig, parameter_names
 
-    torch.set_num_threads(args.threads)
-    truth = draw_rig(args.rig)
+    truth = draw_rig(seed)
     if args.typical:
         truth = RigProfile.typical()
     elif args.only:
@@ -90,6 +106,8 @@ def main() -> None:
         runs += [(args.grids[0], off) for off in args.offsets[1:]]
         for grid, off in runs:
             start = RigProfile.typical().with_values({"exc_slm_offset_mm": off})
+            if not args.no_windows:  # as calibrate_rig: the halves end where the pixels do
+                start = start.with_slm_windows(rig.mic.layout)
             t0 = time.perf_counter()
             out = fit_rig_profile(s[:k], exc, det, start, heldout=(s[k:], h_exc, h_det),
                                   pupil_size_px=grid)
@@ -107,6 +125,7 @@ def main() -> None:
             zs = [(f.values[i] - true[i]) / f.sigma[i] for _, f in fits]
             print(f"  {n:32s} " + " ".join(f"{v:10.4f}" for v in vals) + f" | {true[i]:10.4f} | "
                   + " ".join(f"{v:6.1f}" for v in zs))
+        return (fits[0][1].values - true) / fits[0][1].sigma
     finally:
         rig.mic.close()
 

@@ -95,7 +95,8 @@ class BenchTruth:
         """
         from napari_reflao.optics import ForwardModel
 
-        params, imperfections = self.bench.params, self.bench.imperfections
+        # the halves end where their pixels do, as the bench renders them
+        params, imperfections = self.bench.params, self.bench.true_imperfections
         key = (params, imperfections)
         if self._model is None or self._model_key != key:
             if self.pupil_size_px is not None:

@@ -202,6 +202,9 @@ def test_calibrate_rig_on_the_simulated_microscope_counts_frames_and_restores_th
         z = (out.values - truth.values(out.names)) / out.sigma
         assert np.all(np.abs(z) < 4), dict(zip(out.names, np.round(z, 1), strict=False))
         assert out.improved and out.heldout_reduced_chi2 < 1.2
+        # the profile ends each half where the microscope's SLM pixels do
+        assert out.profile.imperfections.exc_window == mic.layout.pupil_window("exc")
+        assert out.profile.imperfections.det_window == mic.layout.pupil_window("det")
     finally:
         mic.close()
 

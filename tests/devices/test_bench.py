@@ -228,3 +228,28 @@ def test_symmetry_breaking_switches_choose_the_true_imperfections() -> None:
     assert off.exc_slm_offset_mm == 25.0 and off.exc_registration.is_identity
     with pytest.raises(ValueError, match="symmetry breaking"):
         symmetry_breaking("some")
+
+
+def test_where_the_beam_overfills_a_half_the_model_ends_the_half_where_its_pixels_do() -> None:
+    # an excitation half 160 px wide holding a 76 px pupil radius: its pixels end 1.04 radii
+    # from the pattern's centre, inside the beam (beam_fill 1.25); shifted, closer still
+    from dataclasses import replace
+
+    from napari_reflao.optics import Registration
+
+    g = SLMGeometry(centre_x_px=80, centre_y_px=96, radius_px=76)
+    layout = SLMLayout(width_px=320, height_px=192, exc=g, det=g)
+    imp = replace(Imperfections.typical(), exc_registration=Registration(shift_x=0.06,
+                                                                         rotation_deg=0.5))
+    b = SimulatedBench(SMALL, imp, CameraModel.noiseless(), Sample(), layout, settle_ms=0.0,
+                       precision="double")
+    assert b.true_imperfections.exc_window == layout.pupil_window("exc")
+    exc = np.zeros(J)
+    exc[[5, 7]] = (0.5, 1.0)
+    b.display(PatternRenderer(layout, n_modes=J).frame(exc, np.zeros(J)))
+    shown = b.intensity()
+    windowed = b.reference_model(J).intensity_stack(exc, None)
+    unbounded = ForwardModel(SMALL, imp, J).intensity_stack(exc, None)
+    peak = unbounded.max()
+    assert np.abs(shown - windowed).max() < 0.0015 * peak  # the 8-bit quantisation's level
+    assert np.abs(shown - unbounded).max() > 2.5 * np.abs(shown - windowed).max()

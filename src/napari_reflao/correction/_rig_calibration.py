@@ -558,7 +558,9 @@ def calibrate_rig(
         A :class:`napari_reflao.acquisition.Microscope` with a clean mirror at the focus
         (``display``, ``snap_stack``, ``counts``, ``rig_time_s``, ``n_modes``).
     start
-        The profile to start from (default typical with the microscope's optics).
+        The profile to start from (default typical with the microscope's optics). Its SLM
+        halves are given the microscope's layout (:meth:`RigProfile.with_slm_windows`): the
+        profile written ends each half where its pixels do.
     n_heldout
         Random patterns displayed too but kept out of the fit, to check it.
     modes
@@ -623,6 +625,9 @@ def calibrate_rig(
         if progress is not None:
             progress(f"fit step {it}: reduced chi-square {chi2:.3f}")
 
+    layout = getattr(microscope, "layout", None)
+    if layout is not None:  # the halves end where the SLM's pixels do (Imperfections.exc_window)
+        start = (start if start is not None else RigProfile.typical()).with_slm_windows(layout)
     out = fit_rig_profile(s[:k], exc, det, start, heldout=(s[k:], h_exc, h_det),
                           progress=step, **fit_kwargs)
     out.frames = frames_taken

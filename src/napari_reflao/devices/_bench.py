@@ -291,10 +291,12 @@ class SimulatedBench:
         """The forward model the bench renders with (identity registrations, true offset)."""
         with self._lock:
             if self._model is None:
-                imp = replace(
+                imp = replace(  # the samplers read the halves' pixels (windows included)
                     self._imperfections,
                     exc_registration=Registration(),
                     det_registration=Registration(),
+                    exc_window=None,
+                    det_window=None,
                 )
                 self._model = ForwardModel(self._true_params(), imp, n_modes=1,
                                            precision=self._precision)
@@ -313,13 +315,27 @@ class SimulatedBench:
             shifts.append(sh)
         return self._params.with_(defocus_planes_rad=tuple(planes), camera_shifts_px=tuple(shifts))
 
+    @property
+    def true_imperfections(self) -> Imperfections:
+        """:attr:`imperfections` with each SLM half ending where the layout's pixels do.
+
+        What a coefficient-driven model of this bench needs
+        (:attr:`Imperfections.exc_window`): the bench reads each half's pixels, and beyond
+        them a flat SLM (the layout's pixels are the bench's: windows set in
+        :attr:`imperfections` are replaced).
+        """
+        lay = self._layout
+        return replace(self._imperfections, exc_window=lay.pupil_window("exc"),
+                       det_window=lay.pupil_window("det"))
+
     def reference_model(self, n_modes: int = 28, precision: str = "double") -> ForwardModel:
         """A coefficient-driven :class:`ForwardModel` of the same bench (true imperfections).
 
         What direct simulation of this bench uses; its ``intensity_stack(c_exc, c_det,
-        bench.sample)`` matches the bench's rendering of the corresponding SLM frame.
+        bench.sample)`` matches the bench's rendering of the corresponding SLM frame
+        (:attr:`true_imperfections`: the halves end where their pixels do).
         """
-        return ForwardModel(self._true_params(), self._imperfections, n_modes,
+        return ForwardModel(self._true_params(), self.true_imperfections, n_modes,
                             precision=precision)
 
     def _get_samplers(self) -> tuple[_HalfSampler, _HalfSampler]:

@@ -26,6 +26,7 @@ from napari_reflao.optics.parameters import (
     OpticalParams,
     Registration,
     Sample,
+    SLMWindow,
 )
 from napari_reflao.optics.profile import (
     RigParameter,
@@ -66,6 +67,7 @@ __all__ = [
     "Registration",
     "RigParameter",
     "RigProfile",
+    "SLMWindow",
     "Sample",
     "available_memory_bytes",
     "bead_image",

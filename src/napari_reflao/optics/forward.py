@@ -199,6 +199,14 @@ class ForwardModel(_Propagation, _Cameras):
         check_memory_fits(self.params, self.imperfections, self.n_modes, self._copy_bytes())
 
     # ------------------------------------------------------------------ constants
+    @staticmethod
+    def _window_mask(reg: Any, coords: np.ndarray, window: Any) -> np.ndarray | float:
+        """1 where the grid ``coords`` meets the half's pixels (:class:`SLMWindow`), else 0."""
+        if window is None:
+            return 1.0
+        x, y = np.meshgrid(coords, coords)
+        return window.inside(*reg.to_slm(x, y)).ravel().astype(float)
+
     def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:
         x, y = np.meshgrid(coords, coords)
         size = coords.size
@@ -214,10 +222,10 @@ class ForwardModel(_Propagation, _Cameras):
     def _make_plan(self) -> _Plan:
         imp, n = self.imperfections, self._n
         disk = self._mask.astype(float)
-        if imp.exc_slm_offset_mm != 0.0:
-            basis_exc = self._slm_basis(imp.exc_registration, self._rs)
-        else:
-            basis_exc = self._slm_basis(imp.exc_registration, self._r) * disk.ravel()
+        exc_coords = self._rs if imp.exc_slm_offset_mm != 0.0 else self._r
+        basis_exc = self._slm_basis(imp.exc_registration, exc_coords)
+        if imp.exc_slm_offset_mm == 0.0:
+            basis_exc = basis_exc * disk.ravel()
         basis_det = self._slm_basis(imp.det_registration, self._r) * disk.ravel()
         e0 = float(disk.sum() * self._drho**2)
         cam_t, cam_l = self._camera_dfts(e0)
@@ -228,6 +236,11 @@ class ForwardModel(_Propagation, _Cameras):
             s = self._rs.size
             m2 = np.hypot(*np.meshgrid(self._rs, self._rs)) <= imp.beam_fill
             steps_exc = np.array([max_phase_step(b.reshape(s, s), m2) for b in basis_exc])
+        # Beyond a half's pixels the light meets no pattern (phase 0): a real edge, so the
+        # sampling rule above is judged on the pattern itself
+        basis_exc = basis_exc * self._window_mask(imp.exc_registration, exc_coords,
+                                                  imp.exc_window)
+        basis_det = basis_det * self._window_mask(imp.det_registration, self._r, imp.det_window)
         return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0, steps_exc, steps)
 
     # ------------------------------------------------------------------ inputs

@@ -162,6 +162,59 @@ def _static(value: Any, name: str) -> tuple[float, ...]:
 
 
 @dataclass(frozen=True)
+class SLMWindow:
+    """The pixel area of one SLM half, in the coordinates of the pattern drawn on it.
+
+    A pattern point ``(x, y)`` (pupil radii about the pattern's centre, what a registration's
+    ``to_slm`` gives) lies on the half's pixels when, rotated and mirrored as the half's
+    geometry draws it (:meth:`napari_reflao.slm.SLMGeometry.pattern_to_pixel`), it falls inside
+    ``[x_lo, x_hi] x [y_lo, y_hi]``. Beyond that rectangle the light meets no pattern (on the
+    simulated bench: a flat SLM, phase 0). It matters where a beam overfills its half: an
+    excitation beam of ``beam_fill`` 1.25 pupil radii is wider than a 960-pixel half holding a
+    450-pixel pupil radius (the half's edges at +/-1.07 radii), and a shifted half moves its
+    edge into the light.
+
+    Attributes
+    ----------
+    x_lo, x_hi, y_lo, y_hi
+        The half's pixel area about the pattern's centre, in pupil radii (``x`` along the
+        half's columns, ``y`` along its rows); ``x_lo < 0 < x_hi`` need not hold.
+    rotation_deg, flip_x
+        The half's pattern rotation (degrees) and mirroring, as in its geometry.
+    """
+
+    x_lo: float
+    x_hi: float
+    y_lo: float
+    y_hi: float
+    rotation_deg: float = 0.0
+    flip_x: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("x_lo", "x_hi", "y_lo", "y_hi", "rotation_deg"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"SLMWindow.{name} must be a finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if not (self.x_lo < self.x_hi and self.y_lo < self.y_hi):
+            raise ValueError(f"SLMWindow needs x_lo < x_hi and y_lo < y_hi (pupil radii), got "
+                             f"x {self.x_lo}..{self.x_hi}, y {self.y_lo}..{self.y_hi}")
+        object.__setattr__(self, "flip_x", bool(self.flip_x))
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Whether pattern points ``(x, y)`` (pupil radii) lie on the half's pixels (bool)."""
+        a = math.radians(self.rotation_deg)
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        xs = math.cos(a) * x - math.sin(a) * y
+        ys = math.sin(a) * x + math.cos(a) * y
+        if self.flip_x:
+            xs = -xs
+        out: np.ndarray = (xs >= self.x_lo) & (xs <= self.x_hi) & (ys >= self.y_lo) & (
+            ys <= self.y_hi)
+        return out
+
+
+@dataclass(frozen=True)
 class Imperfections:
     """Effects that break the excitation/detection symmetry of an ideal reflection.
 
@@ -194,6 +247,10 @@ class Imperfections:
     det_static_rad
         Static aberration of the camera arm after the detection SLM half, Zernike coefficients
         in radians over the objective pupil; ``()`` for none.
+    exc_window, det_window
+        Each half's pixel area (:class:`SLMWindow`): beyond it the light meets no pattern
+        (phase 0). ``None``: the pattern extends without bound (holding its rim value), as
+        for a half much larger than the beam.
     """
 
     exc_registration: Registration = field(default_factory=Registration)
@@ -204,6 +261,8 @@ class Imperfections:
     beam_waist: float | None = None
     exc_static_rad: tuple[float, ...] = ()
     det_static_rad: tuple[float, ...] = ()
+    exc_window: SLMWindow | None = None
+    det_window: SLMWindow | None = None
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.exc_slm_offset_mm):
@@ -221,6 +280,12 @@ class Imperfections:
                 object.__setattr__(self, name, Registration(**v))
         for name in ("exc_static_rad", "det_static_rad"):
             object.__setattr__(self, name, _static(getattr(self, name), name))
+        for name in ("exc_window", "det_window"):
+            v = getattr(self, name)
+            if isinstance(v, dict):
+                object.__setattr__(self, name, SLMWindow(**v))
+            elif v is not None and not isinstance(v, SLMWindow):
+                raise ValueError(f"Imperfections.{name} must be an SLMWindow or None, got {v!r}")
 
     @classmethod
     def none(cls) -> Imperfections:
@@ -257,9 +322,9 @@ class Imperfections:
     def to_plain(self) -> dict[str, Any]:
         """Plain data of these imperfections (for metadata and files).
 
-        The fields added for real rigs (``beam_waist``, ``exc_static_rad``, ``det_static_rad``)
-        appear only when set, so a rig without them describes itself as before (stores and
-        checkpoints made earlier still match).
+        The fields added for real rigs (``beam_waist``, ``exc_static_rad``, ``det_static_rad``,
+        ``exc_window``, ``det_window``) appear only when set, so a rig without them describes
+        itself as before (stores and checkpoints made earlier still match).
         """
         d = asdict(self)
         for name in _RIG_ONLY:
@@ -268,7 +333,7 @@ class Imperfections:
         return d
 
 
-_RIG_ONLY = ("beam_waist", "exc_static_rad", "det_static_rad")
+_RIG_ONLY = ("beam_waist", "exc_static_rad", "det_static_rad", "exc_window", "det_window")
 
 
 def optical_params_plain(params: OpticalParams) -> dict[str, Any]:

@@ -269,6 +269,19 @@ class RigProfile:
         imp = replace(self.imperfections, exc_static_rad=())
         return replace(self, imperfections=imp)
 
+    def with_slm_windows(self, layout: Any) -> RigProfile:
+        """A copy whose SLM halves end where ``layout``'s pixels do (an ``SLMLayout``).
+
+        Beyond a half's pixel area the light meets no pattern
+        (:attr:`Imperfections.exc_window`); a rig whose excitation beam overfills its half
+        near an edge needs it in every model of what a pattern does (the calibration fit, the
+        refinement). The windows follow the layout's geometry: re-calibrate after moving a
+        half's centre.
+        """
+        imp = replace(self.imperfections, exc_window=layout.pupil_window("exc"),
+                      det_window=layout.pupil_window("det"))
+        return replace(self, imperfections=imp)
+
     def with_excitation_static(self, exc_rad: np.ndarray, sigma_rad: np.ndarray | None = None,
                                *, modes: tuple[int, ...] | None = None,
                                record: dict[str, Any] | None = None) -> RigProfile:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -122,6 +123,22 @@ class SLMLayout:
         """A copy with one half's geometry changed."""
         g = replace(self.geometry(half), **changes)  # type: ignore[arg-type]
         return replace(self, exc=g) if half == "exc" else replace(self, det=g)
+
+    def pupil_window(self, half: str) -> Any:
+        """The half's pixel area in its pattern's coordinates (an optics ``SLMWindow``).
+
+        Where the simulated bench reads the half (its bilinear samples need both neighbours:
+        pixel coordinates ``0 <= px < columns - 1``, ``0 <= py < rows - 1``), in pupil radii
+        about the pattern's centre, with the geometry's rotation and mirroring.
+        """
+        from napari_reflao.optics import SLMWindow
+
+        g = self.geometry(half)
+        rows, cols = self.half_shape
+        r = g.radius_px
+        return SLMWindow(-g.centre_x_px / r, (cols - 1 - g.centre_x_px) / r,
+                         -g.centre_y_px / r, (rows - 1 - g.centre_y_px) / r,
+                         rotation_deg=g.rotation_deg, flip_x=g.flip_x)
 
     def window(self, half: str) -> slice:
         """Column slice of a half in the full frame."""
