@@ -49,6 +49,9 @@ def main() -> None:
     p.add_argument("--only", nargs="+", default=None, metavar="PREFIX",
                    help="the truth: typical, with only these of the drawn rig's parameters")
     p.add_argument("--typical", action="store_true", help="the truth: the typical rig")
+    p.add_argument("--exc-static-known", action="store_true",
+                   help="the start carries the truth's excitation static aberration (what a "
+                        "refit after calibrate_excitation would hold, less its error)")
     p.add_argument("--no-windows", action="store_true",
                    help="fit without the SLM halves' pixel areas (as before 2026-12-24)")
     p.add_argument("--threads", type=int, default=2)
@@ -108,6 +111,9 @@ def fit_one(args: argparse.Namespace, seed: int) -> np.ndarray:
             start = RigProfile.typical().with_values({"exc_slm_offset_mm": off})
             if not args.no_windows:  # as calibrate_rig: the halves end where the pixels do
                 start = start.with_slm_windows(rig.mic.layout)
+            if args.exc_static_known:
+                start = start.with_excitation_static(
+                    np.asarray(truth.imperfections.exc_static_rad, dtype=float))
             t0 = time.perf_counter()
             out = fit_rig_profile(s[:k], exc, det, start, heldout=(s[k:], h_exc, h_det),
                                   pupil_size_px=grid)

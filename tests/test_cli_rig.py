@@ -165,6 +165,9 @@ def test_calibrate_rig_with_beads_measures_the_excitation_and_correct_shows_it(t
     assert curv["frames"] == exc["curvature_frames"] == 51 and curv["modes"] == list(range(4, 29))
     written = RigProfile.load(out["profile"])
     assert written.fit["two_photon_curvature"] == curv
+    # the stacks refitted with the measured excitation part held (it moves them off-conjugate)
+    assert any(r.startswith(("refitted", "the refit")) for r in out["report"]), out["report"]
+    assert "excitation" in written.fit and written.sigma["exc_static_rad[Z5]"] > 0
     measured = np.asarray(written.imperfections.exc_static_rad)[4:15]
     assert np.sqrt(np.sum((measured - c) ** 2)) < 0.1
     assert main(["correct", "--config", str(cfg), "--sample-scale", "0.1", "--json"]) == 0

@@ -95,7 +95,7 @@ def test_a_bad_window_is_refused_with_what_is_wrong(tmp_path):
     path = prof.save(tmp_path / "r.rig.json")
     text = path.read_text().replace('"x_lo"', '"x_low"')
     path.write_text(text)
-    with pytest.raises(ValueError, match="r.rig.json"):
+    with pytest.raises(ValueError, match=r"r\.rig\.json"):
         RigProfile.load(path)
 
 
