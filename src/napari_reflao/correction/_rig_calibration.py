@@ -667,48 +667,44 @@ def _refit_with_excitation(first: RigCalibration, exc_out: Any, stacks: np.ndarr
 
     The first fit holds the excitation's own static aberration at the start's (none): a
     mirror sees only ``(-1)^m exc + det`` in the pupil, but through the off-conjugate SLM
-    the excitation's part does move the stacks a little, and 0.4-0.6 rad RMS of it held at
+    the excitation's part does move the stacks a little, and 0.3-0.6 rad RMS of it held at
     zero biases the geometry by 2-4 sigma (its linear "consider" term does not cover that).
-    Held at what the two-photon search measured, the same stacks give the parameters their
-    stated coverage (docs/benchmarks.md). The prior stays centred on ``start``; the measured
-    excitation part, its sigma and the curvature stay as :func:`calibrate_excitation` wrote
-    them. Keeps the first fit where the refit explains the held-out patterns worse.
+    Held at what the two-photon search measured, the same stacks bring the parameters closer
+    to their stated coverage (ten rigs: 0.61 / 0.88 within 1 / 2 sigma; docs/benchmarks.md).
+    The prior stays centred on ``start``; the measured excitation part, its sigma and the
+    curvature stay as :func:`calibrate_excitation` wrote them. Keeps the first fit where the
+    refit explains the held-out patterns worse.
     """
-    m = exc_out.modes
-    base = (start if start is not None else RigProfile.typical())
-    if first.profile.imperfections.exc_window is not None:  # the same SLM windows
-        imp = first.profile.imperfections
-        base = replace(base, imperfections=replace(base.imperfections, exc_window=imp.exc_window,
-                                                   det_window=imp.det_window))
+    base = start if start is not None else RigProfile.typical()  # its SLM windows included
     held = base.with_excitation_static(np.asarray(exc_out.exc_static_rad, dtype=float),
-                                       modes=tuple(m))
+                                       modes=tuple(exc_out.modes))
     try:
-        re = fit_rig_profile(stacks[:k], exc, det, held, heldout=heldout, progress=step,
-                             **fit_kwargs)
+        refit = fit_rig_profile(stacks[:k], exc, det, held, heldout=heldout, progress=step,
+                                **fit_kwargs)
     except RigCalibrationError:
-        re = None
-    if re is None or re.heldout_reduced_chi2 > first.heldout_reduced_chi2 + 0.01:
+        refit = None
+    if refit is None or refit.heldout_reduced_chi2 > first.heldout_reduced_chi2 + 0.01:
         first.profile = exc_out.profile
         first.report.append("the refit with the excitation's aberration held explained the "
                             "held-out patterns no better: the first fit kept")
         return first
     measured = exc_out.profile
-    fitted = dict(zip(re.names, re.values.tolist(), strict=True))
+    fitted = dict(zip(refit.names, refit.values.tolist(), strict=True))
     sigma = {n: v for n, v in measured.sigma.items() if n.startswith("exc_static_rad")}
-    sigma.update(re.profile.sigma)
+    sigma.update(refit.profile.sigma)
     fit = dict(measured.fit)
-    fit.update(re.profile.fit)
-    re.profile = replace(measured.with_values(fitted), sigma=sigma,
-                         unidentified=re.profile.unidentified, fit=fit)
-    re.start, re.start_values = first.start, first.start_values
-    re.start_heldout_reduced_chi2 = first.start_heldout_reduced_chi2
-    re.improved = re.heldout_reduced_chi2 < re.start_heldout_reduced_chi2
-    re.frames, re.rig_time_s, re.report = first.frames, first.rig_time_s, first.report
-    re.iterations += first.iterations
-    re.evaluations += first.evaluations
-    re.elapsed_s += first.elapsed_s
-    re.profile.fit["elapsed_s"] = re.elapsed_s
-    re.report.append(f"refitted with the excitation's measured aberration held: held-out "
-                     f"reduced chi-square {first.heldout_reduced_chi2:.4f} -> "
-                     f"{re.heldout_reduced_chi2:.4f}")
-    return re
+    fit.update(refit.profile.fit)
+    refit.profile = replace(measured.with_values(fitted), sigma=sigma,
+                            unidentified=refit.profile.unidentified, fit=fit)
+    refit.start, refit.start_values = first.start, first.start_values
+    refit.start_heldout_reduced_chi2 = first.start_heldout_reduced_chi2
+    refit.improved = refit.heldout_reduced_chi2 < refit.start_heldout_reduced_chi2
+    refit.frames, refit.rig_time_s, refit.report = first.frames, first.rig_time_s, first.report
+    refit.iterations += first.iterations
+    refit.evaluations += first.evaluations
+    refit.elapsed_s += first.elapsed_s
+    refit.profile.fit["elapsed_s"] = refit.elapsed_s
+    refit.report.append(f"refitted with the excitation's measured aberration held: held-out "
+                        f"reduced chi-square {first.heldout_reduced_chi2:.4f} -> "
+                        f"{refit.heldout_reduced_chi2:.4f}")
+    return refit

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from napari_reflao.optics import SLMWindow
 
 HALVES = ("exc", "det")
 """The two SLM halves in frame order: left excitation, right detection."""
@@ -124,7 +127,7 @@ class SLMLayout:
         g = replace(self.geometry(half), **changes)  # type: ignore[arg-type]
         return replace(self, exc=g) if half == "exc" else replace(self, det=g)
 
-    def pupil_window(self, half: str) -> Any:
+    def pupil_window(self, half: str) -> SLMWindow:
         """The half's pixel area in its pattern's coordinates (an optics ``SLMWindow``).
 
         Where the simulated bench reads the half (its bilinear samples need both neighbours:
