@@ -113,3 +113,18 @@ def test_the_window_moves_with_the_registration():
     xs, _ = reg.to_slm(x, x.T)
     assert np.all(phase[inside & (xs > 1.0)] == 0.0) and np.any(inside & (xs > 1.0))
     assert np.all(phase[inside & (xs < 1.0) & (np.abs(xs) > 0.05)] != 0.0)
+
+
+def test_the_halfs_edge_is_no_undersampled_phase():
+    # a pattern the grid samples well keeps passing the sampling rule when the half's edge
+    # cuts it (a real step of the full rim value); an undersampled one is still refused
+    from napari_reflao.optics import PhaseStepError
+
+    cut = replace(Imperfections.typical(), exc_window=SLMWindow(-2.0, 0.9, -2.0, 2.0),
+                  det_window=SLMWindow(-0.9, 2.0, -2.0, 2.0))
+    m = ForwardModel(SMALL, cut, J)
+    c = np.zeros(J)
+    c[7] = 2.5  # 2.5 rad of coma: 7 rad across the edge, well sampled elsewhere
+    m.intensity_stack(c, c)
+    with pytest.raises(PhaseStepError):
+        m.intensity_stack(40 * c, None)

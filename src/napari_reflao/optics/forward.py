@@ -70,6 +70,10 @@ class _Plan:
     e0: float  # unaberrated on-axis focal amplitude
     step_exc: np.ndarray  # (J,) largest neighbour-pixel step of each excitation SLM mode
     step_det: np.ndarray  # (J,) same for the detection half
+    # (S, S) / (N, N) bool: where each half's grid meets its pixels (None: no SLMWindow); the
+    # sampling check skips the pairs across the edge, a real discontinuity
+    on_exc: np.ndarray | None = None
+    on_det: np.ndarray | None = None
 
 
 class ForwardModel(_Propagation, _Cameras):
@@ -200,12 +204,13 @@ class ForwardModel(_Propagation, _Cameras):
 
     # ------------------------------------------------------------------ constants
     @staticmethod
-    def _window_mask(reg: Any, coords: np.ndarray, window: Any) -> np.ndarray | float:
-        """1 where the grid ``coords`` meets the half's pixels (:class:`SLMWindow`), else 0."""
+    def _window_mask(reg: Any, coords: np.ndarray, window: Any) -> np.ndarray | None:
+        """``(S, S)`` bool: where the grid ``coords`` meets the half's pixels, or None."""
         if window is None:
-            return 1.0
+            return None
         x, y = np.meshgrid(coords, coords)
-        return window.inside(*reg.to_slm(x, y)).ravel().astype(float)
+        inside: np.ndarray = window.inside(*reg.to_slm(x, y))
+        return inside
 
     def _slm_basis(self, reg: Any, coords: np.ndarray) -> np.ndarray:
         x, y = np.meshgrid(coords, coords)
@@ -238,10 +243,14 @@ class ForwardModel(_Propagation, _Cameras):
             steps_exc = np.array([max_phase_step(b.reshape(s, s), m2) for b in basis_exc])
         # Beyond a half's pixels the light meets no pattern (phase 0): a real edge, so the
         # sampling rule above is judged on the pattern itself
-        basis_exc = basis_exc * self._window_mask(imp.exc_registration, exc_coords,
-                                                  imp.exc_window)
-        basis_det = basis_det * self._window_mask(imp.det_registration, self._r, imp.det_window)
-        return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0, steps_exc, steps)
+        on_exc = self._window_mask(imp.exc_registration, exc_coords, imp.exc_window)
+        on_det = self._window_mask(imp.det_registration, self._r, imp.det_window)
+        if on_exc is not None:
+            basis_exc = basis_exc * on_exc.ravel()
+        if on_det is not None:
+            basis_det = basis_det * on_det.ravel()
+        return _Plan(disk, basis_exc, basis_det, cam_t, cam_l, e0**2, e0, steps_exc, steps,
+                     on_exc, on_det)
 
     # ------------------------------------------------------------------ inputs
     def _coeffs(self, c: Any, name: str) -> tuple[Array, bool]:
@@ -308,7 +317,8 @@ class ForwardModel(_Propagation, _Cameras):
         return self._const(key, make)
 
     def _check_step(
-        self, phi: Array, size: int, what: str, coeffs: Array | None = None, steps: Any = None
+        self, phi: Array, size: int, what: str, coeffs: Array | None = None, steps: Any = None,
+        on_pixels: np.ndarray | None = None,
     ) -> None:
         if not self.check_sampling:
             return
@@ -326,6 +336,8 @@ class ForwardModel(_Propagation, _Cameras):
             mask = self._mask
         else:
             mask = np.hypot(*np.meshgrid(self._rs, self._rs)) <= self.imperfections.beam_fill
+        if on_pixels is not None:  # not across a half's edge (SLMWindow): a real step
+            mask = mask & on_pixels
         mx = xp.real(mask[:, 1:] & mask[:, :-1])
         my = xp.real(mask[1:, :] & mask[:-1, :])
         sx = xp.amax(abs(ph[..., :, 1:] - ph[..., :, :-1]) * mx, axis=(-2, -1))
@@ -351,9 +363,11 @@ class ForwardModel(_Propagation, _Cameras):
         basis = self._basis_exc if half == "exc" else self._basis_det
         size = round(math.sqrt(basis.shape[1]))
         phi = c @ basis
-        steps = self._plan.step_exc if half == "exc" else self._plan.step_det
+        plan = self._plan
+        steps = plan.step_exc if half == "exc" else plan.step_det
         self._check_step(
-            phi, size, f"{'excitation' if half == 'exc' else 'detection'} SLM phase", c, steps
+            phi, size, f"{'excitation' if half == 'exc' else 'detection'} SLM phase", c, steps,
+            plan.on_exc if half == "exc" else plan.on_det,
         )
         return phi.reshape(c.shape[0], size, size)
 
