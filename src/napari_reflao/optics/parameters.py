@@ -161,6 +161,21 @@ def _static(value: Any, name: str) -> tuple[float, ...]:
     return c
 
 
+def pattern_frame(x: Any, y: Any, rotation_deg: float, flip_x: bool
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Pattern coordinates (pupil radii) in an SLM half's pixel axes, about the pattern's centre.
+
+    The pattern is drawn rotated by ``rotation_deg`` (counter-clockwise) and mirrored along x
+    when ``flip_x``: the inverse of that drawing, still in pupil radii (multiply by the
+    half's pupil radius in pixels and add its centre for pixel coordinates).
+    """
+    a = math.radians(rotation_deg)
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    xs = math.cos(a) * x - math.sin(a) * y
+    ys = math.sin(a) * x + math.cos(a) * y
+    return (-xs if flip_x else xs), ys
+
+
 @dataclass(frozen=True)
 class SLMWindow:
     """The pixel area of one SLM half, in the coordinates of the pattern drawn on it.
@@ -203,12 +218,7 @@ class SLMWindow:
 
     def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Whether pattern points ``(x, y)`` (pupil radii) lie on the half's pixels (bool)."""
-        a = math.radians(self.rotation_deg)
-        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-        xs = math.cos(a) * x - math.sin(a) * y
-        ys = math.sin(a) * x + math.cos(a) * y
-        if self.flip_x:
-            xs = -xs
+        xs, ys = pattern_frame(x, y, self.rotation_deg, self.flip_x)
         out: np.ndarray = (xs >= self.x_lo) & (xs <= self.x_hi) & (ys >= self.y_lo) & (
             ys <= self.y_hi)
         return out

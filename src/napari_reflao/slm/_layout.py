@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from napari_reflao.optics.parameters import pattern_frame
+
 if TYPE_CHECKING:
     from napari_reflao.optics import SLMWindow
 
@@ -64,12 +66,7 @@ class SLMGeometry:
 
     def pattern_to_pixel(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pattern coordinates (pupil radii) -> half-window pixel coordinates (inverse map)."""
-        a = math.radians(self.rotation_deg)
-        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-        xs = math.cos(a) * x - math.sin(a) * y
-        ys = math.sin(a) * x + math.cos(a) * y
-        if self.flip_x:
-            xs = -xs
+        xs, ys = pattern_frame(x, y, self.rotation_deg, self.flip_x)
         return self.centre_x_px + xs * self.radius_px, self.centre_y_px + ys * self.radius_px
 
 
