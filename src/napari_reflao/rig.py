@@ -187,7 +187,7 @@ class Rig:
         scope = self._microscope
         if scope is None:
             return self._problem
-        return "its devices were unloaded; load a config" if self._unloaded(scope) else ""
+        return "its devices were unloaded (core.unloadAllDevices)" if self._unloaded(scope) else ""
 
     def require_microscope(self) -> Microscope:
         """The microscope, or :class:`NoMicroscopeError` saying what to do."""
