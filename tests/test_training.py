@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -318,6 +319,42 @@ def test_a_run_is_never_overwritten_and_resumes_only_the_same_configuration(defo
         _run(_config(epochs=2, steps_per_epoch=2), other, out, resume=True)
     done = _run(_config(epochs=2, steps_per_epoch=2), defocus_data, out, resume=True)
     assert done.epochs_completed == 2  # more epochs: the run goes on
+
+
+def test_a_run_resumes_across_versions_that_describe_an_unset_rig_field_differently(tmp_path):
+    # A checkpoint written before the SLM windows existed lacks their keys; one written by a
+    # version that knew them holds None. Both are the same rig: the run must go on. A field
+    # that is set (another beam) is other data and is refused.
+    import copy
+
+    from napari_reflao.optics import Imperfections
+
+    class Described(SimulatorSource):
+        def __init__(self, edit, **kw):
+            super().__init__("independent", 4, scale=0.1, params=TINY_OPTICS,
+                             camera=CameraModel(), seed=3, val_size=8, **kw)
+            self.edit = edit
+
+        def describe(self):
+            d = copy.deepcopy(super().describe())
+            self.edit(d["optics"]["imperfections"])
+            return d
+
+    def older(imp):
+        for k in ("exc_window", "det_window"):
+            imp.pop(k, None)
+        imp["beam_waist"], imp["exc_static_rad"] = None, []
+
+    out = tmp_path / "run"
+    config = _config(preset="network1", epochs=1, steps_per_epoch=2, batch_size=4)
+    _run(config, Described(older), out)
+    more = _config(preset="network1", epochs=2, steps_per_epoch=2, batch_size=4)
+    wider = Described(lambda imp: None,
+                      imperfections=replace(Imperfections.typical(), beam_waist=0.9))
+    with pytest.raises(CheckpointError, match="different data"):
+        _run(more, wider, out, resume=True)
+    done = _run(more, Described(lambda imp: None), out, resume=True)
+    assert done.epochs_completed == 2
 
 
 def test_a_checkpoint_is_safetensors_with_json_counters_and_refuses_corruption(

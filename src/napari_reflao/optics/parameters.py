@@ -336,14 +336,20 @@ class Imperfections:
         ``exc_window``, ``det_window``) appear only when set, so a rig without them describes
         itself as before (stores and checkpoints made earlier still match).
         """
-        d = asdict(self)
-        for name in _RIG_ONLY:
-            if not d[name]:
-                del d[name]
-        return d
+        return without_unset_rig_fields(asdict(self))
 
 
 _RIG_ONLY = ("beam_waist", "exc_static_rad", "det_static_rad", "exc_window", "det_window")
+
+
+def without_unset_rig_fields(imperfections: dict[str, Any]) -> dict[str, Any]:
+    """A copy of plain imperfections without the rig-only fields that are unset.
+
+    ``beam_waist``, ``exc_static_rad``, ``det_static_rad``, ``exc_window`` and ``det_window``
+    are dropped where ``None`` or empty: absent and unset mean the same rig, whichever version
+    of the package wrote the description.
+    """
+    return {k: v for k, v in imperfections.items() if not (k in _RIG_ONLY and not v)}
 
 
 def optical_params_plain(params: OpticalParams) -> dict[str, Any]:

@@ -101,7 +101,7 @@ def _resume(
             f"the checkpoint in {out} was written with a different configuration "
             f"({', '.join(f'{k}: {old.get(k)!r} -> {new.get(k)!r}' for k in diff)})"
         )
-    if _without_path(meta["data"]) != _without_path(data.describe()):
+    if _comparable(meta["data"]) != _comparable(data.describe()):
         raise CheckpointError(f"the checkpoint in {out} was trained on different data")
     if meta["world_size"] != d.world_size:
         raise CheckpointError(
@@ -126,9 +126,23 @@ def _resume(
     return state, meta.get("init"), meta["ema_state"]
 
 
-def _without_path(d: Mapping[str, Any]) -> dict[str, Any]:
-    """A data description without its location (a store may move between machines)."""
-    return {k: v for k, v in d.items() if k != "path"}
+def _comparable(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A data description as two runs of the same data agree on it.
+
+    Without its location (a store may move between machines), and with the rig-only fields of
+    the imperfections (``beam_waist``, the static aberrations, the SLM windows) dropped where
+    unset: a version that did not know a field wrote it as absent, one that did as ``None`` or
+    ``[]``, and both describe the same rig (:meth:`Imperfections.to_plain
+    <napari_reflao.optics.Imperfections.to_plain>`). A field that is set still counts.
+    """
+    from napari_reflao.optics.parameters import without_unset_rig_fields
+
+    out = {k: v for k, v in d.items() if k != "path"}
+    optics = out.get("optics")
+    if isinstance(optics, dict) and isinstance(optics.get("imperfections"), dict):
+        out["optics"] = {**optics,
+                         "imperfections": without_unset_rig_fields(optics["imperfections"])}
+    return out
 
 
 def init_lineage(name_or_path: str) -> dict[str, Any]:
