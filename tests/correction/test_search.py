@@ -58,6 +58,46 @@ def test_one_scale_probe_a_round_repairs_a_curvature_calibrated_20_percent_wrong
     assert np.abs(fixed.correction_rad - optimum()).max() > 0.02
 
 
+def heavy_tailed(optimum: np.ndarray, tailed: int, k: np.ndarray = K):
+    """Gaussian in every mode but ``tailed``, ``1 / (1 + k u^2 / 2)^2`` in that one.
+
+    The two-photon signal of a focus falls like that for one strong mode: its log has the
+    Gaussian's curvature ``-k`` at the optimum and turns convex beyond ~1 rad, where no parabola
+    through three probes peaks.
+    """
+    j = tailed - 1
+
+    def measure(c: np.ndarray) -> float:
+        u = c - optimum
+        rest = np.sum(np.delete(k * u**2, j))
+        return float(np.exp(-rest) / (1.0 + k[j] * u[j] ** 2 / 2) ** 2)
+    return measure
+
+
+def test_a_mode_on_the_metrics_tail_steps_uphill_without_rescaling_the_others() -> None:
+    # one coma 1.5 rad off, the rest within 0.2: at +/-0.7 rad the coma's probes rise
+    # monotonically (no maximum); the scale made from them (clipped to 0.2) makes every other
+    # mode step five times too far (Z5 and Z11 by the cap, 1.4 rad, the wrong way): the step is
+    # refused whole and halved, and the coma alone is tried
+    a = np.zeros(J)
+    a[np.array(MODES) - 1] = [0.1, -0.1, 1.5, 0.2, 0.0]
+    measure = heavy_tailed(a, 7)
+    start = measure(np.zeros(J))
+    res = curvature_sensorless(measure, K, J, MODES, bias_rad=0.7, rounds=1)
+    assert res.correction_rad[6] == pytest.approx(1.4)  # the cap, uphill
+    others = [j - 1 for j in MODES if j != 7]
+    assert np.all(res.correction_rad[others] == 0.0)
+    assert res.measurements == len(MODES) + 3 + 2  # the round, then two refused trials
+    assert res.metric > 5 * start
+    more = curvature_sensorless(measure, K, J, MODES, bias_rad=0.7, rounds=4)
+    assert np.abs(more.correction_rad - a).max() < 0.05
+    # from the other side, and with the bias of an odd round (-delta), it goes the other way
+    b = a.copy()
+    b[6] = -1.5
+    back = curvature_sensorless(heavy_tailed(b, 7), K, J, MODES, bias_rad=0.7, rounds=1)
+    assert back.correction_rad[6] == pytest.approx(-1.4)
+
+
 def test_the_model_based_fit_finds_it_with_n_plus_2_frames() -> None:
     res = model_sensorless(gaussian(optimum()), K, J, MODES, bias_rad=0.7,
                            max_measurements=len(MODES) + 2)

@@ -201,14 +201,18 @@ def _curvatures(calibration: CurvatureCalibration | np.ndarray, n_modes: int,
 
 
 def _accept(m: _Counter, c: np.ndarray, centre: float, step: np.ndarray,
-            budget: int | None) -> tuple[np.ndarray, float]:
-    """Keep ``c + step`` (or half of it) only if the measured metric rose."""
-    for fraction in (1.0, 0.5):
+            budget: int | None, alone: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Keep ``c + step`` (or half of it, or ``c + alone``) only if the measured metric rose.
+
+    ``alone`` is tried last, one more frame, only when both fractions of ``step`` were refused.
+    """
+    trials = [step, 0.5 * step] + ([] if alone is None else [alone])
+    for s in trials:
         if budget is not None and m.count >= budget:
             break
-        trial = m(c + fraction * step)
+        trial = m(c + s)
         if trial > centre:
-            return c + fraction * step, trial
+            return c + s, trial
     return c, centre
 
 
@@ -302,6 +306,7 @@ def curvature_sensorless(
             e = np.zeros(n_modes)
             e[j - 1] = delta
             diffs[j] = m.log(m(c + e)) - y0
+        tail = None  # a mode whose three probes show no maximum
         if scale_probe:
             jm = max(probe_modes, key=lambda j: abs(diffs[j]))
             e = np.zeros(n_modes)
@@ -310,12 +315,19 @@ def curvature_sensorless(
             measured = -(diffs[jm] + opposite) / (2 * delta * delta)
             # clipped: one noisy pair must not make the model absurd
             scale = float(np.clip(measured / k[jm - 1], 0.2, 1.5))
+            if measured <= 0:
+                # no maximum along jm within +/-delta: either every mode is far off (a flat
+                # metric: the floor's long steps) or jm alone is, on the metric's heavy tail
+                # (log(two-photon signal) is no parabola beyond ~1 rad). If the round's step
+                # is refused, jm alone is tried, by the cap uphill
+                tail = np.zeros(n_modes)
+                tail[jm - 1] = cap * math.copysign(1.0, (diffs[jm] - opposite) * delta)
         step = np.zeros(n_modes)
         for j in probe_modes:
             x = (diffs[j] / (scale * k[j - 1]) + delta * delta) / (2 * delta)
             step[j - 1] = float(np.clip(x, -cap, cap))
         before = centre
-        c, centre = _accept(m, c, centre, step, max_measurements)
+        c, centre = _accept(m, c, centre, step, max_measurements, tail)
         last_step = step
         m.keep(c, centre)
         if min_gain is not None and centre < before * (1.0 + min_gain):
