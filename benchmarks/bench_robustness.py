@@ -352,12 +352,13 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
 
     A sample whose phase (with the mirror's defocus at z = +/-2 um) changes by more than pi
     between pixels of the bench's 128 px pupil grid cannot be simulated there: it is rendered
-    on a 256 px grid (4x the cost), as a finer-sampled optics of the same rig.
+    on a 256 px grid (4x the cost), as a finer-sampled optics of the same rig, and on 512 px
+    (16x) where a correction at full strength (~6 rad RMS) outgrows 256 too.
     """
     from napari_reflao.optics.forward import PhaseStepError
 
     case, spectrum, rms, seed = sample
-    for pupil_px in (128, 256):
+    for pupil_px in (128, 256, 512):
         try:
             rig.set_sample(case, spectrum, rms, seed, pupil_px)
             out = dict(row) if row is not None else None
@@ -372,7 +373,7 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
                 out[m]["pupil_px"] = pupil_px
             return out
         except PhaseStepError:
-            if pupil_px == 256:
+            if pupil_px == 512:
                 raise
     raise AssertionError("unreachable")
 
