@@ -24,7 +24,12 @@ from napari_reflao._widgets._common import (
     table,
     wrap_path,
 )
-from napari_reflao._widgets._focus_stack import show_stack, show_stack_steps
+from napari_reflao._widgets._focus_stack import (
+    focus_stack_of,
+    is_focus_stack,
+    show_stack,
+    show_stack_steps,
+)
 from napari_reflao._widgets._form import progress_bar, set_progress
 from napari_reflao._widgets._models import MODE_NAMES, ModelChooser, model_preset, preset_mode
 from napari_reflao._widgets._notes import (
@@ -46,7 +51,7 @@ if TYPE_CHECKING:
     from napari_reflao.correction import Corrector, Estimate, HybridResult
     from napari_reflao.truth import BenchTruth, FocusTruth
 
-__all__ = ["SNAP", "CorrectionWidget", "focus_stack_of", "is_focus_stack"]
+__all__ = ["SNAP", "CorrectionWidget"]
 
 logger = logging.getLogger(__name__)
 
@@ -68,33 +73,6 @@ TWO_PHOTON_WIDTH_PX = 128
 _FOCUS_CROP_PX = 32  # of the full-period focal grid (pitch lambda / 4 NA): 8 lambda / NA wide
 _FOCUS_ZOOM = 4  # shown 128 px wide
 _LAYER_GAP_PX = 8
-
-
-def is_focus_stack(layer: Any) -> bool:
-    """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
-    shape: tuple[int, ...] = getattr(getattr(layer, "data", None), "shape", ())
-    return (type(layer).__name__ == "Image" and not getattr(layer, "rgb", False)
-            and not getattr(layer, "multiscale", False) and len(shape) >= 3
-            and shape[-3] == 3 and shape[-1] == shape[-2])
-
-
-def focus_stack_of(layer: Any, point: Any = None) -> np.ndarray:
-    """The ``(3, M, M)`` uint8 stack of an image layer.
-
-    A layer of several stacks (a dataset's ``(N, 3, M, M)`` images) gives the one at ``point``
-    (world coordinates: the viewer's slider).
-    """
-    data = layer.data
-    lead = data.ndim - 3
-    if lead:
-        where = np.zeros(lead) if point is None else np.asarray(layer.world_to_data(point))
-        data = data[tuple(int(np.clip(round(float(v)), 0, n - 1))
-                          for v, n in zip(where[:lead], data.shape[:lead], strict=True))]
-    stack = np.asarray(data)
-    if stack.dtype != np.uint8:
-        raise ValueError(f"layer {layer.name!r}: a focus stack is 8-bit camera counts (uint8), "
-                         f"this one is {stack.dtype}")
-    return stack
 
 
 _preloading: list[threading.Thread] = []

@@ -17,12 +17,39 @@ if TYPE_CHECKING:
 
     import napari
 
-__all__ = ["FocusStackWidget", "plane_names"]
+__all__ = ["FocusStackWidget", "focus_stack_of", "is_focus_stack", "plane_names"]
 
 LIVE_INTERVAL = Param("interval_ms", int, 50, label="Live interval (ms)", min=0,
                       widget={"max": 5000}, help="pause between live stacks")
 """The live view's parameter (:meth:`FocusStackWidget.start_live`)."""
 _GAP_PX = 8
+
+
+def is_focus_stack(layer: Any) -> bool:
+    """Whether an image layer holds focus stacks: ``(..., 3, M, M)``, one channel, one scale."""
+    shape: tuple[int, ...] = getattr(getattr(layer, "data", None), "shape", ())
+    return (type(layer).__name__ == "Image" and not getattr(layer, "rgb", False)
+            and not getattr(layer, "multiscale", False) and len(shape) >= 3
+            and shape[-3] == 3 and shape[-1] == shape[-2])
+
+
+def focus_stack_of(layer: Any, point: Any = None) -> np.ndarray:
+    """The ``(3, M, M)`` uint8 stack of an image layer.
+
+    A layer of several stacks (a dataset's ``(N, 3, M, M)`` images) gives the one at ``point``
+    (world coordinates: the viewer's slider).
+    """
+    data = layer.data
+    lead = data.ndim - 3
+    if lead:
+        where = np.zeros(lead) if point is None else np.asarray(layer.world_to_data(point))
+        data = data[tuple(int(np.clip(round(float(v)), 0, n - 1))
+                          for v, n in zip(where[:lead], data.shape[:lead], strict=True))]
+    stack = np.asarray(data)
+    if stack.dtype != np.uint8:
+        raise ValueError(f"layer {layer.name!r}: a focus stack is 8-bit camera counts (uint8), "
+                         f"this one is {stack.dtype}")
+    return stack
 
 
 def plane_names(n_planes: int) -> list[str]:
