@@ -152,7 +152,8 @@ class SimulatorSource:
         out: dict[str, Any] = {
             "optics": {
                 "params": to_plain(self.params),
-                "imperfections": to_plain(self.imperfections),
+                # as a store records it (ForwardModel.describe): unset rig fields left out
+                "imperfections": to_plain(self.imperfections.to_plain()),
             },
             "camera": to_plain(self.camera),
             "sample": to_plain(self.sample),
