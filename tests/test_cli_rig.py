@@ -64,6 +64,8 @@ def test_calibrate_rig_prints_its_table_with_units(tmp_path, capsys):
     assert f"written       {target}" in text
     assert "camera_shift_px[1].x" in text and " px" in text
     assert "reduced chi-square" in text and "held-out" in text
+    assert "grid bias     taken out of 2 parameters: the fit's 64 px pupil against the " \
+           "profile's 128 px" in text
 
 
 def test_rig_options_are_refused_where_they_mean_nothing(tmp_path, capsys):

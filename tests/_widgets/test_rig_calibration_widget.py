@@ -57,6 +57,8 @@ def test_the_rig_is_calibrated_shown_and_written_beside_the_config(
         out.profile.value("exc_registration.rotation_deg")
     text = w.rig_status.text()
     assert "<b>written</b>" in text and "held-out reduced chi-square" in text, text
+    # the written values are the fit's with its 64 px grid's bias taken out (128 px profile)
+    assert "the fit grid's bias taken out of 4 parameters" in text and "128 px" in text, text
     assert "stacks" in w.rig_status.toolTip() and "not identified" in w.rig_status.toolTip()
     np.testing.assert_allclose(w.rig.exc_rad, before)  # the SLM shows what it showed before
 

@@ -132,6 +132,34 @@ def test_a_beam_and_scales_are_recovered_within_their_sigmas_though_exposure_abs
     assert 0.5 <= inside <= 0.86, inside  # 44 errors: 68 % +/- 2.5 binomial sigma
 
 
+def test_the_fit_grids_bias_is_measured_and_taken_out_where_the_rig_is_finer(patterns):
+    # the rig on a 128-sample pupil (the simulator's grid), fitted on 64: the coarse model's
+    # error moves the parameters by up to 1.5 sigma even on noise-free counts (the expected
+    # counts, unrounded: 8-bit rounding of a smooth image is no white noise). The bootstrap at
+    # the fitted profile measures that bias and takes it out.
+    (exc, det), _ = patterns
+    fine = OpticalParams(pupil_size_px=128, camera_size_px=64)
+    truth = replace(_rig(311), params=fine).with_values({"beam_apodisation": 0.4})
+    model = ForwardModel(truth.params, truth.imperfections, J)
+    i = np.asarray(model.intensity_stack(exc, det, None), float)
+    counts = np.minimum(i * (250.0 / i.reshape(len(i), -1).max(1))[:, None, None, None] + 2.0,
+                        254.99)
+    out = fit_rig_profile(counts, exc, det, RigProfile.typical(fine), n_modes=J,
+                          fit=SUBSET + BRIGHT)
+    want = truth.values(out.names)
+    z_plain = (out.values + out.grid_bias - want) / out.sigma  # what the 64 px fit found
+    z = (out.values - want) / out.sigma
+    assert np.abs(z_plain).max() > 1.0, np.round(z_plain, 2)  # the grid's bias is real
+    assert np.abs(z).max() < 0.25, np.round(z, 2)  # and gone
+    assert out.profile.fit["fit_grid_px"] == 64 and out.profile.fit["heldout_grid_px"] == 128
+    for row in out.table():
+        assert row["grid_bias"] == pytest.approx(out.grid_bias[out.names.index(row["name"])])
+    # on the fit's own grid there is nothing to take out
+    same = fit_rig_profile(counts, exc, det, RigProfile.typical(SMALL), n_modes=J,
+                           fit=["camera_shift_px[1].x"], max_iterations=2)
+    assert not same.grid_bias.any() and same.profile.fit["grid_bias"] == {}
+
+
 def test_the_nuisance_projection_leaves_nothing_along_a_stacks_brightness_or_offset():
     from napari_reflao.correction._rig_calibration import _Noise
 

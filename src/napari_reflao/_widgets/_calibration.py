@@ -378,6 +378,9 @@ class CalibrationWidget(ReflaoWidget):
         unidentified = [r["name"] for r in rows if not r["identified"]]
         chi2 = (f"held-out reduced chi-square <b>{out.heldout_reduced_chi2:.3f}</b> (the start's "
                 f"{out.start_heldout_reduced_chi2:.3f}; the noise floor is 1)")
+        bias = out.grid_bias_text()
+        if bias:
+            chi2 += f"; the fit grid's bias {html.escape(bias)}"
         if exc is not None:
             d = exc.to_dict()
             chi2 += (f"; the excitation's own aberration {d['rms_rad']:.2f} rad RMS, measured "

@@ -96,6 +96,7 @@ def calibrate_rig_command(args: argparse.Namespace, mic: Any) -> dict[str, Any]:
         "two_photon_frames": out.two_photon_frames,
         "excitation": None if out.excitation is None else out.excitation.to_dict(),
         "two_photon_curvature": out.profile.fit.get("two_photon_curvature"),
+        "grid_bias": out.grid_bias_text(),
         "report": list(out.report),
     }
     if not out.improved and out.start_heldout_reduced_chi2 < AT_THE_NOISE_FLOOR:
@@ -129,6 +130,8 @@ def calibration_text(out: dict[str, Any]) -> str:
         f"{out['start_heldout_reduced_chi2']:.2f}; the noise floor is 1)",
         "  parameter                          start      fitted    +/- sigma",
     ]
+    if out.get("grid_bias"):
+        rows.insert(3, f"  grid bias     {out['grid_bias']}")
     for r in out["parameters"]:
         flag = "" if r["identified"] else "   not identified: kept near the start"
         rows.append(f"  {r['name']:<30s} {r['start']:10.4f} {r['value']:11.4f} "

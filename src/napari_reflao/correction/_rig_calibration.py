@@ -140,6 +140,9 @@ class RigCalibration:
     excitation
         The excitation measurement (:class:`~napari_reflao.correction.ExcitationCalibration`)
         or ``None``.
+    grid_bias
+        Per parameter, what the fit grid's model error had added and was taken out of
+        ``values`` (``fit_rig_profile(debias=True)``; zeros where not measured).
     """
 
     profile: RigProfile
@@ -163,15 +166,33 @@ class RigCalibration:
     report: list[str] = field(default_factory=list)
     two_photon_frames: int = 0
     excitation: Any = None
+    grid_bias: np.ndarray | None = None
+
+    def grid_bias_text(self) -> str | None:
+        """One line on the fit grid's bias taken out of the values, or None where none was."""
+        if self.grid_bias is None or not np.any(self.grid_bias):
+            return None
+        moved = np.abs(self.grid_bias) / np.where(self.sigma > 0, self.sigma, np.inf)
+        worst = int(np.argmax(moved))
+        fit = self.profile.fit
+        return (f"taken out of {int(np.count_nonzero(self.grid_bias))} parameters: the fit's "
+                f"{fit.get('fit_grid_px')} px pupil against the profile's "
+                f"{fit.get('heldout_grid_px')} px had moved them by up to {moved[worst]:.1f} "
+                f"sigma ({self.names[worst]})")
 
     def table(self) -> list[dict[str, Any]]:
-        """One row per parameter: name, unit, start, value, sigma, prior sigma, identified."""
+        """One row per parameter: its name, unit, start, value, sigma and prior sigma.
+
+        Also whether it was identified, and the grid bias taken out of its value (0 where
+        none was).
+        """
+        bias = np.zeros(len(self.names)) if self.grid_bias is None else self.grid_bias
         return [
             {"name": n, "unit": u, "start": float(s), "value": float(v), "sigma": float(sg),
-             "prior_sigma": float(ps), "identified": bool(i)}
-            for n, u, s, v, sg, ps, i in zip(self.names, self.units, self.start_values,
-                                             self.values, self.sigma, self.prior_sigma,
-                                             self.identified, strict=True)
+             "prior_sigma": float(ps), "identified": bool(i), "grid_bias": float(g)}
+            for n, u, s, v, sg, ps, i, g in zip(self.names, self.units, self.start_values,
+                                                self.values, self.sigma, self.prior_sigma,
+                                                self.identified, bias, strict=True)
         ]
 
 
@@ -313,6 +334,7 @@ def fit_rig_profile(
     max_reduced_chi2: float = 3.0,
     fit: Sequence[str] | None = None,
     progress: Callable[[int, float], None] | None = None,
+    debias: bool = True,
 ) -> RigCalibration:
     """Fit a rig profile to focus stacks of a mirror at focus under known SLM patterns.
 
@@ -346,6 +368,16 @@ def fit_rig_profile(
         static="return")``); the others are held at ``start``.
     progress
         ``progress(iteration, reduced_chi2)`` after each step.
+    debias
+        Take out the fit grid's bias (default): the fit models the rig on ``pupil_size_px``,
+        coarser than the grid the profile is used on (``start.params.pupil_size_px``, the
+        simulator's and the refinement's), and that model error moves the brightness-like
+        parameters (the halves' scales, the outer planes' defocus) by 1-2 sigma. The fitted
+        profile's own patterns are rendered noise-free on its grid (with the fit's exposures,
+        pedestals and saturated pixels) and fitted again from it; the offset is the bias of
+        the fit at this rig (a parametric bootstrap), subtracted from every identified
+        parameter (``grid_bias`` of the result). Skipped where the two grids are the same.
+        The held-out check then judges the written profile on its own grid.
 
     Returns
     -------
@@ -504,6 +536,15 @@ def fit_rig_profile(
             f"{chi2:.2f}, limit {max_reduced_chi2:g}; the noise gives 1): is a clean mirror at "
             "the focus, are the cameras the config's, is the SLM showing the patterns? No "
             "profile was written")
+    fine_px = int(start.params.pupil_size_px)
+    grid_bias = np.zeros(len(names))
+    judge = model  # the model the held-out patterns are predicted with
+    if debias and fine_px != int(pupil_size_px):
+        judge = _Model(start, names, exc, det, fine_px, window_px, n_modes)
+        grid_bias = _grid_bias(values, names, judge, noise, a, b, n_modes=n_modes,
+                               pupil_size_px=pupil_size_px, window_px=window_px,
+                               max_iterations=max_iterations, tolerance_chi2=tolerance_chi2)
+        values = lower(values - np.where(identified, grid_bias, 0.0))
     fitted = model.profile(values)
     if heldout is not None:
         hs, he, hd = heldout
@@ -511,8 +552,8 @@ def fit_rig_profile(
         hd = np.atleast_2d(np.asarray(hd, dtype=float))[:, :n_modes]
         hn = _Noise(_crop(np.asarray(hs), window_px), start.camera)
         hdof = max(float(hn.valid.sum()) - 2 * hn.data.shape[0], 1.0)
-        h_fit = hn.solve(model.intensity(values, he, hd))[3] / hdof
-        h_start = hn.solve(model.intensity(theta0, he, hd))[3] / hdof
+        h_fit = hn.solve(judge.intensity(values, he, hd))[3] / hdof
+        h_start = hn.solve(judge.intensity(theta0, he, hd))[3] / hdof
     else:
         h_fit = chi2
         h_start = noise.solve(model.intensity(theta0))[3] / dof
@@ -522,6 +563,8 @@ def fit_rig_profile(
     elapsed = time.perf_counter() - t0
     fit_info = {"reduced_chi2": chi2, "heldout_reduced_chi2": h_fit,
                 "start_heldout_reduced_chi2": h_start, "patterns": int(k),
+                "fit_grid_px": int(pupil_size_px), "heldout_grid_px": judge.pupil,
+                "grid_bias": {n: float(g) for n, g in zip(names, grid_bias, strict=True) if g},
                 "heldout_patterns": 0 if heldout is None else int(np.asarray(heldout[0]).shape[0]),
                 "elapsed_s": elapsed,
                 "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -532,8 +575,26 @@ def fit_rig_profile(
         values=values, start_values=theta0, sigma=sigma, prior_sigma=prior,
         identified=identified, reduced_chi2=chi2, heldout_reduced_chi2=h_fit,
         start_heldout_reduced_chi2=h_start,
-        iterations=iterations, evaluations=model.evaluations, elapsed_s=elapsed,
-        improved=h_fit < h_start)
+        iterations=iterations, evaluations=model.evaluations + judge.evaluations * (
+            judge is not model), elapsed_s=elapsed,
+        improved=h_fit < h_start, grid_bias=grid_bias)
+
+
+def _grid_bias(values: np.ndarray, names: list[str], fine: _Model, noise: _Noise,
+               a: np.ndarray, b: np.ndarray, **fit_kwargs: Any) -> np.ndarray:
+    """The coarse fit's bias at ``values``: noise-free stacks on ``fine``'s grid, fitted again.
+
+    The stacks are the expected counts ``a I + b`` of the fitted exposures ``a`` and pedestals
+    ``b`` (so the noise weights are the data's), saturated where the data were; the refit
+    starts at ``values`` with its prior centred there (the prior then pulls nowhere) and
+    fits the same parameters. Returns the refit minus ``values`` (each parameter's unit).
+    """
+    expected = fine.intensity(values) * a[:, None, None, None] + b[:, None, None, None]
+    counts = np.where(noise.valid > 0, np.minimum(expected, 254.99), 255.0)
+    here = fine.profile(values)
+    boot = fit_rig_profile(counts, fine.exc, fine.det, here, n_modes=fit_kwargs.pop("n_modes"),
+                           fit=names, max_reduced_chi2=np.inf, debias=False, **fit_kwargs)
+    return boot.values - values
 
 
 def calibrate_rig(
