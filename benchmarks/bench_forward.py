@@ -3,7 +3,8 @@
 Usage::
 
     python benchmarks/bench_forward.py [--sizes 128 256] [--batch 64] [--seconds 10]
-                                       [--backends numpy torch] [--json results.json]
+                                       [--backends numpy torch] [--device cuda]
+                                       [--no-yardstick] [--json results.json]
 
 For each pupil size N and backend, two configurations are timed:
 
@@ -53,12 +54,13 @@ def machine() -> dict:
     }
 
 
-def bench(n: int, backend: str, config: str, batch: int, seconds: float, scale: float) -> dict:
+def bench(n: int, backend: str, config: str, batch: int, seconds: float, scale: float,
+          device: str | None = None) -> dict:
     imp = Imperfections.none() if config == "reference" else Imperfections.typical()
     cam = CameraModel.noiseless() if config == "reference" else CameraModel()
     precision = "single"
     model = ForwardModel(OpticalParams(pupil_size_px=n), imp, 28, backend=backend,
-                         precision=precision)
+                         precision=precision, device=device if backend == "torch" else None)
     rng = np.random.default_rng(0)
     start = 0
     mods = draw_modulations("independent", 0, start, batch, n_modes=28, scale=scale)
@@ -76,6 +78,7 @@ def bench(n: int, backend: str, config: str, batch: int, seconds: float, scale: 
     return {
         "pupil_size_px": n,
         "backend": backend,
+        "device": str(model.xp.device) if backend == "torch" else "cpu",
         "config": config,
         "batch": batch,
         "scale": scale,
@@ -137,6 +140,10 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--scale", type=float, default=0.25)
+    ap.add_argument("--device", default=None,
+                    help="the torch backend's device (default: torch's choice, e.g. cuda)")
+    ap.add_argument("--no-yardstick", action="store_true",
+                    help="skip the plain numpy matrix-DFT baseline (a CPU figure)")
     ap.add_argument("--json", default=None, help="write results here")
     args = ap.parse_args()
     import torch
@@ -144,16 +151,17 @@ def main() -> None:
     torch.set_num_threads(os.cpu_count() or 1)
     results = []
     for n in args.sizes:
-        r = plain_baseline(n, args.batch, args.seconds, args.scale)
-        results.append(r)
-        print(f"N={n:4d} plain numpy matrix DFT (yardstick) {r['samples_per_s']:8.1f} samples/s",
-              flush=True)
+        if not args.no_yardstick:
+            r = plain_baseline(n, args.batch, args.seconds, args.scale)
+            results.append(r)
+            print(f"N={n:4d} plain numpy matrix DFT (yardstick) {r['samples_per_s']:8.1f} "
+                  "samples/s", flush=True)
         for backend in args.backends:
             for config in args.configs:
-                r = bench(n, backend, config, args.batch, args.seconds, args.scale)
+                r = bench(n, backend, config, args.batch, args.seconds, args.scale, args.device)
                 results.append(r)
-                print(f"N={n:4d} {backend:6s} {config:10s} {r['samples_per_s']:8.1f} samples/s",
-                      flush=True)
+                print(f"N={n:4d} {backend:6s} {r['device']:6s} {config:10s} "
+                      f"{r['samples_per_s']:8.1f} samples/s", flush=True)
     report = {
         "benchmark": "forward",
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
