@@ -122,7 +122,8 @@ class RigCalibration:
     reduced_chi2
         Weighted residual per degree of freedom of the fitted patterns (1: the noise).
     heldout_reduced_chi2, start_heldout_reduced_chi2
-        The same on the held-out patterns, for the fitted and the starting profile.
+        The same on the held-out patterns, for the fitted and the starting profile (on the
+        profile's own pupil grid where the grid's bias was taken out, the fit's otherwise).
     iterations, evaluations
         Levenberg–Marquardt steps and forward evaluations (a Jacobian is one per parameter).
     frames
@@ -142,7 +143,8 @@ class RigCalibration:
         or ``None``.
     grid_bias
         Per parameter, what the fit grid's model error had added and was taken out of
-        ``values`` (``fit_rig_profile(debias=True)``; zeros where not measured).
+        ``values`` (``fit_rig_profile(debias=True)``; zeros where nothing was: the grids the
+        same, or a parameter not identified).
     """
 
     profile: RigProfile
@@ -539,12 +541,14 @@ def fit_rig_profile(
     fine_px = int(start.params.pupil_size_px)
     grid_bias = np.zeros(len(names))
     judge = model  # the model the held-out patterns are predicted with
+    boot_evaluations = 0
     if debias and fine_px != int(pupil_size_px):
         judge = _Model(start, names, exc, det, fine_px, window_px, n_modes)
-        grid_bias = _grid_bias(values, names, judge, noise, a, b, n_modes=n_modes,
-                               pupil_size_px=pupil_size_px, window_px=window_px,
-                               max_iterations=max_iterations, tolerance_chi2=tolerance_chi2)
-        values = lower(values - np.where(identified, grid_bias, 0.0))
+        grid_bias, boot_evaluations = _grid_bias(
+            values, names, judge, noise, a, b, n_modes=n_modes, pupil_size_px=pupil_size_px,
+            window_px=window_px, max_iterations=max_iterations, tolerance_chi2=tolerance_chi2)
+        grid_bias = np.where(identified, grid_bias, 0.0)  # the prior holds the others
+        values = lower(values - grid_bias)
     fitted = model.profile(values)
     if heldout is not None:
         hs, he, hd = heldout
@@ -575,26 +579,27 @@ def fit_rig_profile(
         values=values, start_values=theta0, sigma=sigma, prior_sigma=prior,
         identified=identified, reduced_chi2=chi2, heldout_reduced_chi2=h_fit,
         start_heldout_reduced_chi2=h_start,
-        iterations=iterations, evaluations=model.evaluations + judge.evaluations * (
-            judge is not model), elapsed_s=elapsed,
+        iterations=iterations, elapsed_s=elapsed, evaluations=model.evaluations + (
+            judge.evaluations if judge is not model else 0) + boot_evaluations,
         improved=h_fit < h_start, grid_bias=grid_bias)
 
 
 def _grid_bias(values: np.ndarray, names: list[str], fine: _Model, noise: _Noise,
-               a: np.ndarray, b: np.ndarray, **fit_kwargs: Any) -> np.ndarray:
+               a: np.ndarray, b: np.ndarray, **fit_kwargs: Any) -> tuple[np.ndarray, int]:
     """The coarse fit's bias at ``values``: noise-free stacks on ``fine``'s grid, fitted again.
 
     The stacks are the expected counts ``a I + b`` of the fitted exposures ``a`` and pedestals
     ``b`` (so the noise weights are the data's), saturated where the data were; the refit
     starts at ``values`` with its prior centred there (the prior then pulls nowhere) and
-    fits the same parameters. Returns the refit minus ``values`` (each parameter's unit).
+    fits the same parameters. Returns the refit minus ``values`` (each parameter's unit) and
+    the forward evaluations it took.
     """
     expected = fine.intensity(values) * a[:, None, None, None] + b[:, None, None, None]
     counts = np.where(noise.valid > 0, np.minimum(expected, 254.99), 255.0)
     here = fine.profile(values)
     boot = fit_rig_profile(counts, fine.exc, fine.det, here, n_modes=fit_kwargs.pop("n_modes"),
                            fit=names, max_reduced_chi2=np.inf, debias=False, **fit_kwargs)
-    return boot.values - values
+    return boot.values - values, boot.evaluations + 1
 
 
 def calibrate_rig(
