@@ -715,6 +715,11 @@ def calibrate_rig(
         else:
             out = _refit_with_excitation(out, exc_out, s, exc, det, k, (s[k:], h_exc, h_det),
                                          start, step, fit_kwargs)
+            # the aberration as the written profile holds it (drawn through its registration)
+            final = np.asarray(out.profile.imperfections.exc_static_rad, dtype=float)
+            n = min(final.size, exc_out.exc_static_rad.size)
+            exc_out.exc_static_rad[:] = 0.0
+            exc_out.exc_static_rad[:n] = final[:n]
             out.excitation = exc_out
             out.two_photon_frames = exc_out.frames
             out.rig_time_s += exc_out.rig_time_s
@@ -722,6 +727,22 @@ def calibrate_rig(
                                    two_photon_frames=exc_out.frames)
             out.report.extend(exc_out.report)
     return out
+
+
+def _pattern_kept(profile: RigProfile) -> RigProfile:
+    """``profile`` with its excitation aberration drawn back through its own registration.
+
+    The aberration is recorded in the pupil's frame from the pattern the two-photon search
+    found (``fit["excitation"]["pattern_rad"]``); a refit that moves the excitation half's
+    registration moves that frame, and the system correction stays the pattern found.
+    """
+    rec = profile.fit.get("excitation")
+    if not isinstance(rec, dict) or "pattern_rad" not in rec:
+        return profile
+    modes = tuple(int(j) for j in rec["modes"])
+    pattern = np.zeros(max(modes))
+    pattern[np.asarray(modes) - 1] = rec["pattern_rad"]
+    return profile.with_excitation_pattern(pattern, modes=modes, record=rec)
 
 
 def _refit_with_excitation(first: RigCalibration, exc_out: Any, stacks: np.ndarray,
@@ -760,8 +781,8 @@ def _refit_with_excitation(first: RigCalibration, exc_out: Any, stacks: np.ndarr
     sigma.update(refit.profile.sigma)
     fit = dict(measured.fit)
     fit.update(refit.profile.fit)
-    refit.profile = replace(measured.with_values(fitted), sigma=sigma,
-                            unidentified=refit.profile.unidentified, fit=fit)
+    refit.profile = _pattern_kept(replace(measured.with_values(fitted), sigma=sigma,
+                                          unidentified=refit.profile.unidentified, fit=fit))
     refit.start, refit.start_values = first.start, first.start_values
     refit.start_heldout_reduced_chi2 = first.start_heldout_reduced_chi2
     refit.improved = refit.heldout_reduced_chi2 < refit.start_heldout_reduced_chi2

@@ -4,7 +4,7 @@ A :class:`RigProfile` is what the forward model needs to be *this* rig rather th
 simulator's typical one: the optics (:class:`OpticalParams`, camera planes and their offsets
 included), the imperfections (registrations of both SLM halves, the off-conjugate excitation
 SLM, the beam on the SLM, the static aberration of each path) and the camera's noise. It is
-plain data, written as JSON (``"format": "napari-reflao rig profile", "version": 1``), and is
+plain data, written as JSON (``"format": "napari-reflao rig profile", "version": 2``), and is
 what ``reflao calibrate rig`` fits and writes, what ``--rig PROFILE`` gives the simulator,
 the refinement and the Corrector, and what a config's ``<config stem>.rig.json`` beside its
 ``.cfg`` holds.
@@ -12,6 +12,11 @@ the refinement and the Corrector, and what a config's ``<config stem>.rig.json``
 Its scalar parameters have names (:func:`parameter_names`), e.g. ``exc_registration.shift_x``,
 ``camera_shift_px[2].y`` or ``det_static_rad[Z5]``, so that a fit, an uncertainty and a range
 of rigs drawn at random (:func:`draw_rig`) all speak of the same numbers in the same units.
+
+Version 2 holds the excitation's own aberration (``exc_static_rad``) in the objective pupil's
+frame, as the physics does, for calibrated profiles too; version 1 recorded a two-photon
+search's result in the SLM pattern's frame and is converted on reading (the SLM shows the same
+system correction).
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ __all__ = [
 ]
 
 PROFILE_FORMAT = "napari-reflao rig profile"
-PROFILE_VERSION = 1
+PROFILE_VERSION = 2
 
 #: Static aberration modes a profile's paths hold by default: Z5..Z15. Tip, tilt and defocus of
 #: a path are not separate parameters: on a mirror they are the cameras' common offset and the
@@ -249,14 +254,114 @@ class RigProfile:
 
     # ------------------------------------------------------------------ the system correction
     @property
+    def excitation_modes(self) -> tuple[int, ...]:
+        """The Noll indices of the excitation's own aberration this profile holds.
+
+        What the two-photon search measured (``fit["excitation"]["modes"]``) when it did,
+        otherwise every nonzero mode of ``exc_static_rad`` from Z2 on; ``()`` for none.
+        """
+        rec = self.fit.get("excitation")
+        if isinstance(rec, dict) and rec.get("modes"):
+            return tuple(int(j) for j in rec["modes"])
+        e = self.imperfections.exc_static_rad
+        return tuple(j for j, v in enumerate(e, start=1) if j > 1 and v != 0.0)
+
+    def excitation_map(self, modes: tuple[int, ...] | None = None) -> np.ndarray:
+        """``K_MM``: the excitation half's pupil-to-pattern matrix over ``modes`` (``(M, M)``).
+
+        :func:`~napari_reflao.optics.zernike.pupil_to_slm_matrix` over ``modes`` (default
+        :attr:`excitation_modes`) for this profile's excitation registration: the pattern
+        ``c_M = K_MM a_M`` (radians), holding only those modes, that comes closest to the
+        pupil phase ``a_M`` (piston, tip and tilt free). The excitation's aberration lives in
+        the pupil's frame (``exc_static_rad``, where the physics holds it); what the SLM shows
+        of it and what a search over those modes finds are patterns, drawn through this matrix
+        both ways.
+        """
+        from napari_reflao.optics.zernike import pupil_to_slm_matrix
+
+        m = self.excitation_modes if modes is None else tuple(int(j) for j in modes)
+        if not m:
+            return np.zeros((0, 0))
+        return pupil_to_slm_matrix(self.imperfections.exc_registration, 0, modes=m)
+
+    @property
     def system_correction_rad(self) -> np.ndarray:
         """What the excitation half shows beneath every pattern on this rig: ``(J,)`` radians.
 
-        The negative of the excitation beam's own static aberration (``exc_static_rad``, Noll
-        ``Z_1 .. Z_J``; zeros for a profile that has none, e.g. one fitted on a mirror alone,
-        which cannot see it). :meth:`napari_reflao.acquisition.Microscope.use_rig` shows it.
+        The SLM pattern that cancels the excitation beam's own static aberration over
+        :attr:`excitation_modes`: ``c_M = -K_MM a_M``, ``a = exc_static_rad`` (the objective
+        pupil's frame) drawn through the excitation half's registration
+        (:meth:`excitation_map`; Noll ``Z_1 .. Z_J``). For a calibrated profile it is the
+        pattern the two-photon search found, to rounding. Zeros for a profile that has none,
+        e.g. one fitted on a mirror alone, which cannot see it.
+        :meth:`napari_reflao.acquisition.Microscope.use_rig` shows it.
         """
-        return -np.asarray(self.imperfections.exc_static_rad, dtype=float)
+        e = np.asarray(self.imperfections.exc_static_rad, dtype=float)
+        modes = self.excitation_modes
+        out = np.zeros(max(e.size, max(modes, default=0)))
+        if modes:
+            idx = np.asarray(modes) - 1
+            out[idx] = -(self.excitation_map(modes) @ np.pad(e, (0, out.size - e.size))[idx])
+        return out
+
+    def with_excitation_pattern(self, pattern_rad: np.ndarray, sigma_rad: np.ndarray | None = None,
+                                *, modes: tuple[int, ...],
+                                record: dict[str, Any] | None = None) -> RigProfile:
+        """A copy whose excitation aberration is the one ``pattern_rad`` cancels on the SLM.
+
+        Parameters
+        ----------
+        pattern_rad
+            The excitation pattern that cancels the beam's own aberration, ``(J,)`` radians
+            (Noll ``Z_1 .. Z_J``): what a two-photon search over ``modes`` found, the system
+            correction shown beneath it included.
+        sigma_rad
+            The one-sigma uncertainty of the aberration, ``(J,)`` radians, in the pupil's
+            frame.
+        modes
+            The Noll indices measured.
+        record
+            What the measurement did (``fit["excitation"]``); its ``pattern_rad`` is set here.
+
+        The aberration recorded is ``a_M = -K_MM^-1 c_M`` (:meth:`excitation_map` of this
+        profile's registration), so :attr:`system_correction_rad` gives back ``c_M``; what a
+        mirror sees is kept the same (:meth:`with_excitation_static`).
+        """
+        c = np.asarray(pattern_rad, dtype=float)
+        m = tuple(sorted({int(j) for j in modes}))
+        if c.ndim != 1 or not np.all(np.isfinite(c)) or (m and c.size < max(m)):
+            raise ValueError(f"pattern_rad must be a finite (J,) vector of radians covering "
+                             f"Z{max(m, default=1)}, got shape {c.shape}")
+        idx = np.asarray(m, dtype=int) - 1
+        a = np.zeros(c.size)
+        if m:
+            a[idx] = -np.linalg.solve(self.excitation_map(m), c[idx])
+        rec = None
+        if record is not None:
+            rec = dict(record, modes=list(m), frame="pupil",
+                       pattern_rad=[float(c[i]) for i in idx],
+                       exc_static_rad=[float(a[i]) for i in idx])
+            if sigma_rad is not None:
+                rec["sigma_rad"] = [float(np.asarray(sigma_rad, dtype=float)[i]) for i in idx]
+            rec["rms_rad"] = float(np.sqrt(np.sum(a[idx] ** 2)))
+        return self.with_excitation_static(a, sigma_rad, modes=m, record=rec)
+
+    def pattern_sigma_to_pupil(self, sigma_rad: np.ndarray, modes: tuple[int, ...]) -> np.ndarray:
+        """One-sigma uncertainties of a pattern's ``modes`` (``(J,)`` radians) in the pupil's frame.
+
+        Independent errors ``sigma_c`` of the pattern's coefficients become
+        ``sqrt(diag(K^-1 diag(sigma_c^2) K^-T))`` of the aberration (:meth:`excitation_map`);
+        NaN elsewhere.
+        """
+        sg = np.asarray(sigma_rad, dtype=float)
+        m = tuple(sorted({int(j) for j in modes}))
+        out = np.full(sg.size, np.nan)
+        if not m:
+            return out
+        idx = np.asarray(m) - 1
+        k_inv = np.linalg.inv(self.excitation_map(m))
+        out[idx] = np.sqrt(np.diag(k_inv @ np.diag(sg[idx] ** 2) @ k_inv.T))
+        return out
 
     def as_corrected(self) -> RigProfile:
         """The rig as patterns see it while its system correction is shown.
@@ -423,7 +528,7 @@ class RigProfile:
             name = d.get("name", "")
             if not isinstance(name, str):
                 raise TypeError(f"name must be text, got {type(name).__name__}")
-            return cls(
+            out = cls(
                 params=OpticalParams(**params),
                 imperfections=Imperfections(**imp),
                 camera=CameraModel(**dict(d.get("camera") or {})),
@@ -432,8 +537,34 @@ class RigProfile:
                 unidentified=tuple(str(n) for n in d.get("unidentified") or ()),
                 fit=_checked_fit(d.get("fit")),
             )
-        except (TypeError, ValueError, AttributeError, KeyError) as e:
+            return out._from_version(version)
+        except (TypeError, ValueError, AttributeError, KeyError, np.linalg.LinAlgError) as e:
             raise ValueError(f"{source}: {e}") from None
+
+    def _from_version(self, version: int) -> RigProfile:
+        """The profile read from a file of ``version``, in the current version's meaning.
+
+        Version 1 recorded a two-photon search's result as ``exc_static_rad = -pattern``, the
+        SLM pattern's own frame (the physics holds it in the pupil's). Its pattern is kept --
+        the SLM shows what it showed -- and the aberration is drawn back through the file's
+        excitation registration (:meth:`with_excitation_pattern`), uncertainties with it.
+        """
+        rec = self.fit.get("excitation")
+        if version >= 2 or not isinstance(rec, dict) or rec.get("frame") == "pupil":
+            return self
+        modes = self.excitation_modes
+        e = np.asarray(self.imperfections.exc_static_rad, dtype=float)
+        j = max(max(modes, default=1), e.size)
+        pattern = np.zeros(j)
+        pattern[: e.size] = -e
+        names = [f"exc_static_rad[Z{m}]" for m in modes]
+        sigma = None
+        if all(n in self.sigma for n in names):
+            sg = np.full(j, np.nan)
+            for m, n in zip(modes, names, strict=True):
+                sg[m - 1] = self.sigma[n]
+            sigma = self.pattern_sigma_to_pupil(sg, modes)
+        return self.with_excitation_pattern(pattern, sigma, modes=modes, record=rec)
 
     def save(self, path: str | Path) -> Path:
         """Write the profile as JSON, atomically (the old file kept until the new one is whole)."""

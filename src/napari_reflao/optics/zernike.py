@@ -249,7 +249,7 @@ def fit_coefficients(
 
 
 def pupil_to_slm_matrix(registration: Registration, n_modes: int,
-                        size: int = 96) -> np.ndarray:
+                        size: int = 96, *, modes: tuple[int, ...] | None = None) -> np.ndarray:
     """The ``(J, J)`` matrix taking a pupil phase's coefficients to the SLM pattern that makes it.
 
     A pattern ``sum_j c_j Z_j`` on an SLM half reaches the objective pupil through
@@ -261,13 +261,29 @@ def pupil_to_slm_matrix(registration: Registration, n_modes: int,
     rotation, a fit for a shift or a scale (what ``Z_1 .. Z_J`` of the SLM cannot hold is
     left). Piston rows and columns are zero. Identity registration: ``K = I`` (to the grid's
     orthonormality, ~1e-3).
+
+    With ``modes`` (Noll indices >= 2): the ``(M, M)`` matrix of a pattern that holds only
+    those modes, e.g. a system correction over Z5..Z15 -- the least-squares pattern over
+    ``modes`` with piston, and tip and tilt where not in ``modes``, left free (the two-photon
+    signal of a plane does not see them), wanted phases over ``modes`` too. ``n_modes`` is
+    then ignored.
     """
-    j_max = int(n_modes)
     x, y = pupil_coordinates(int(size))
     inside = np.hypot(x, y) <= 1.0
     xs, ys = registration.to_slm(x[inside], y[inside])
     rho_s, th_s = np.minimum(np.hypot(xs, ys), 1.0), np.arctan2(ys, xs)
     rho, th = np.hypot(x[inside], y[inside]), np.arctan2(y[inside], x[inside])
+    if modes is not None:
+        m = [int(j) for j in modes]
+        if any(j < 2 for j in m) or len(set(m)) != len(m):
+            raise ValueError(f"modes must be distinct Noll indices >= 2, got {list(modes)}")
+        free = np.stack([np.ones_like(rho)] + [zernike(j, rho, th) for j in (2, 3)
+                                               if j not in m], axis=1)
+        seen = np.stack([zernike(j, rho_s, th_s) for j in m], axis=1)
+        want = np.stack([zernike(j, rho, th) for j in m], axis=1)
+        sol = np.linalg.lstsq(np.column_stack([free, seen]), want, rcond=None)[0]
+        return np.asarray(sol[free.shape[1]:])
+    j_max = int(n_modes)
     seen = np.stack([zernike(j, rho_s, th_s) for j in range(2, j_max + 1)], axis=1)
     want = np.stack([zernike(j, rho, th) for j in range(2, j_max + 1)], axis=1)
     # the constant (piston) is free: fit it alongside and drop it
