@@ -68,9 +68,11 @@ def test_the_search_measures_the_excitation_aberration_and_its_system_correction
     truth_rig = _exc_static_rig(7101)
     truth = use(truth_rig)
     true_static = _padded(np.asarray(truth_rig.imperfections.exc_static_rad))
+    cancel = _padded(truth_rig.system_correction_rad)  # through the half's true registration
     flat = truth(None).two_photon
-    best = truth(-true_static).two_photon  # the rig's own aberration cancelled exactly
+    best = truth(cancel).two_photon  # the rig's own aberration cancelled
     assert flat < 0.85 < 0.97 < best  # 0.5 rad RMS costs a sixth of the signal
+    assert truth(-true_static).two_photon < best - 0.002  # its negative is not the pattern
     shown = np.zeros(28)
     shown[4] = 0.2
     mic.display(shown, None)
@@ -85,17 +87,72 @@ def test_the_search_measures_the_excitation_aberration_and_its_system_correction
                                                                           n_curvature_modes=25)
     assert out.curvature_frames == 2 * 25 + 1
     assert out.rig_time_s > 0
-    # what was measured is the aberration (to a tenth of a radian RMS) ...
+    # what was measured is the aberration in the pupil's frame (to a few hundredths of a
+    # radian RMS), its sigma the photon noise and the search's own error together ...
     err = (out.exc_static_rad - true_static)[4:15]
-    assert np.sqrt(np.sum(err**2)) < 0.1
-    assert np.all(np.isfinite(out.sigma_rad[4:15])) and np.all(out.sigma_rad[4:15] > 0)
-    # ... and showing its negative beneath a flat pattern restores the signal
+    assert np.sqrt(np.sum(err**2)) < 0.05
+    sigma, photon = out.sigma_rad[4:15], out.photon_sigma_rad[4:15]
+    assert np.all(np.isfinite(sigma)) and np.all(sigma >= photon) and np.all(photon > 0)
+    assert out.replay is not None and out.replay.errors_rad.shape == (8, 28)
+    assert np.sqrt(np.mean((err / sigma) ** 2)) < 2.0  # the errors are of the sigmas' size
+    assert out.profile.fit["excitation"]["replay"]["replays"] == 8
+    # ... and the profile shows the pattern found, moved by the replays' offset, beneath a
+    # flat pattern: the signal restored
     mic.use_rig(out.profile)
-    np.testing.assert_allclose(mic.system_exc_rad[:15], -out.exc_static_rad[:15])
+    offset = RigProfile.typical().excitation_map(MODES) @ out.replay.bias_rad[4:15]
+    np.testing.assert_allclose(mic.system_exc_rad[4:15], out.correction_rad[4:15] + offset,
+                               atol=1e-12)
+    assert 0 < np.sqrt(np.sum(offset**2)) < 0.05
     after = truth(mic.system_exc_rad).two_photon
     assert after > best - 0.02
     assert out.signal_after > out.signal_before
     assert out.profile.fit["excitation"]["frames"] == out.frames
+
+
+def test_on_drawn_rigs_the_stated_sigma_covers_the_errors_of_the_excitation_aberration(
+        beads_on_mirror):
+    """Six rigs drawn at random (own seeds), each searched from its profile less the aberration.
+
+    The truth is the simulator's ``exc_static_rad`` (the pupil's frame). With the last round's
+    photon noise alone as sigma, and the SLM pattern's negative as the value, 15-36 % of the
+    errors fell within one sigma on the benchmark's rigs.
+    """
+    from dataclasses import replace
+
+    mic, use = beads_on_mirror
+    z, photon_z = [], []
+    for seed in range(7110, 7116):
+        truth_rig = draw_rig(seed)
+        use(truth_rig)
+        start = replace(truth_rig, imperfections=replace(truth_rig.imperfections,
+                                                         exc_static_rad=()))
+        out = calibrate_excitation(mic, start, curvature_modes=None)
+        err = (out.exc_static_rad - _padded(np.asarray(truth_rig.imperfections.exc_static_rad)))
+        z += list(err[4:15] / out.sigma_rad[4:15])
+        photon_z += list(err[4:15] / out.photon_sigma_rad[4:15])
+    z, photon_z = np.abs(np.array(z)), np.abs(np.array(photon_z))
+    assert 0.5 <= np.mean(z < 1) and 0.8 <= np.mean(z < 2)  # 66 modes: about 68 % / 95 %
+    assert np.mean(photon_z < 1) < np.mean(z < 1)  # the photon noise alone claims too much
+
+
+def test_the_replayed_search_finds_an_aligned_rigs_aberration_and_its_scatter_follows_the_noise():
+    """The replays' error: none without noise on an aligned half, in proportion to the noise."""
+    from napari_reflao.correction import replay_excitation_search
+    from napari_reflao.optics import Imperfections, OpticalParams
+
+    gen = np.random.default_rng(7106)
+    e = np.zeros(15)
+    e[4:15] = gen.normal(size=11) * 0.15 / np.sqrt(11)
+    aligned = RigProfile(OpticalParams(), Imperfections(exc_static_rad=tuple(e)))
+    quiet = replay_excitation_search(aligned, np.zeros(15), MODES, noise=0.0, replays=2)
+    assert np.abs(quiet.errors_rad).max() < 5e-3  # two rounds and the last one: found
+    assert quiet.evaluations <= 2 * excitation_min_frames(len(MODES), n_curvature_modes=0)
+    spreads = [replay_excitation_search(aligned, np.zeros(15), MODES, noise=noise, replays=12,
+                                        seed=3).scatter_rad[4:15] for noise in (0.01, 0.02)]
+    ratio = np.sqrt(np.sum(spreads[1] ** 2) / np.sum(spreads[0] ** 2))
+    assert 1.5 < ratio < 2.7  # one frame's noise, doubled: the search's scatter about doubles
+    with pytest.raises(ValueError, match="replays"):
+        replay_excitation_search(aligned, np.zeros(15), MODES, replays=1)
 
 
 def test_the_curvature_is_measured_at_the_rigs_optimum_and_a_gaussian_beam_lowers_it(
@@ -114,8 +171,8 @@ def test_the_curvature_is_measured_at_the_rigs_optimum_and_a_gaussian_beam_lower
     out = calibrate_excitation(mic, RigProfile.typical(), curvature_modes=(7, 9, 16, 20))
     assert out.curvature_frames == 9 and set(out.curvature) == {7, 9, 16, 20}
     assert out.profile.two_photon_curvature == out.curvature
-    true_static = _padded(np.asarray(truth_rig.imperfections.exc_static_rad))
-    exact = calibrate_curvature(lambda c: truth(c - true_static).two_photon, 28, (7, 9, 16, 20),
+    cancel = _padded(truth_rig.system_correction_rad)
+    exact = calibrate_curvature(lambda c: truth(c + cancel).two_photon, 28, (7, 9, 16, 20),
                                 bias_rad=0.7)
     for j, k in zip(exact.modes, exact.curvature_per_rad2, strict=True):
         assert out.curvature[j] == pytest.approx(k, rel=0.08), j
@@ -178,8 +235,7 @@ def test_the_corrector_with_a_profile_shows_its_system_correction_and_models_the
     try:
         rig = _exc_static_rig(7105)
         corr = Corrector.from_model(mic, "network2", rig=rig, refine=True)
-        np.testing.assert_allclose(mic.system_exc_rad[:15],
-                                   -np.asarray(rig.imperfections.exc_static_rad)[:15])
+        np.testing.assert_allclose(mic.system_exc_rad[:15], rig.system_correction_rad[:15])
         # the refinement models the rig as its patterns see it: the excitation's part cancelled
         assert corr.rig.imperfections.exc_static_rad == ()
         assert corr.refiner is not None

@@ -40,7 +40,8 @@
 - **The excitation's own aberration** (``_excitation``): :func:`calibrate_excitation`
   measures it once per rig with the two-photon search on a calibration sample and writes it
   into the :class:`~napari_reflao.optics.RigProfile`, whose system correction the microscope
-  then shows beneath every pattern (``Microscope.use_rig``).
+  then shows beneath every pattern (``Microscope.use_rig``); :func:`replay_excitation_search`
+  replays that search on the measured rig's model for its own error and offset.
 
 - **The gate before the SLM** (``_gate``): :func:`check_correction` checks every correction
   about to be displayed against :class:`CorrectionBounds` (per mode, RMS, the phase step per
@@ -70,8 +71,10 @@ from napari_reflao.correction._diversity import (
 )
 from napari_reflao.correction._excitation import (
     ExcitationCalibration,
+    ExcitationReplay,
     calibrate_excitation,
     excitation_min_frames,
+    replay_excitation_search,
 )
 from napari_reflao.correction._gate import (
     DEFAULT_BOUNDS,
@@ -152,6 +155,7 @@ __all__ = [
     "DiversityFitter",
     "Estimate",
     "ExcitationCalibration",
+    "ExcitationReplay",
     "HybridResult",
     "IllConditionedMatrixError",
     "ImplausibleCorrectionError",
@@ -201,6 +205,7 @@ __all__ = [
     "model_sensorless",
     "recentred",
     "refiner_for",
+    "replay_excitation_search",
     "rig_curvature",
     "save_matrix",
     "search_min_frames",
