@@ -86,7 +86,7 @@ def test_rig_typical_and_show_round_trip(tmp_path, capsys):
     assert RigProfile.load(path) == RigProfile.typical()
     assert main(["rig", "show", str(path), "--json"]) == 0
     shown = json.loads(capsys.readouterr().out)
-    assert shown["format"] == "napari-reflao rig profile" and shown["version"] == 1
+    assert shown["format"] == "napari-reflao rig profile" and shown["version"] == 2
     assert main(["rig", "show", str(path)]) == 0
     text = capsys.readouterr().out
     assert "exc_slm_offset_mm" in text and "25.0000" in text
@@ -174,7 +174,10 @@ def test_calibrate_rig_with_beads_measures_the_excitation_and_correct_shows_it(t
     assert np.sqrt(np.sum((measured - c) ** 2)) < 0.1
     assert main(["correct", "--config", str(cfg), "--sample-scale", "0.1", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
-    assert got["system_correction_rms_rad"] == pytest.approx(exc["rms_rad"], rel=1e-6)
+    # what it shows is the pattern that cancels it, the one recorded
+    assert written.fit["excitation"]["frame"] == "pupil"
+    assert got["system_correction_rms_rad"] == pytest.approx(
+        np.sqrt(np.sum(np.square(written.fit["excitation"]["pattern_rad"]))), rel=1e-6)
     # the table names what was measured; --no-excitation skips it
     assert main([*argv, "--no-excitation", "--profile", str(tmp_path / "b.rig.json")]) == 0
     text = capsys.readouterr().out

@@ -424,9 +424,10 @@ def test_the_refinement_models_the_rig_profile_beside_the_config(sim_core, qtbot
     # the rig as its patterns see it: its excitation aberration cancelled beneath every pattern
     assert corr.rig == loaded.as_corrected()
     assert corr.refiner.model.imperfections == profile.as_corrected().imperfections
-    np.testing.assert_array_equal(
-        corr.microscope.system_exc_rad[: len(profile.imperfections.exc_static_rad)],
-        -np.asarray(profile.imperfections.exc_static_rad))
+    np.testing.assert_allclose(
+        corr.microscope.system_exc_rad[: profile.system_correction_rad.size],
+        profile.system_correction_rad, atol=1e-12)
+    assert np.any(profile.system_correction_rad)
     assert w._corrector_for(form, still=True).rig is None  # stacks from layers: no rig
 
 

@@ -42,6 +42,7 @@ def test_calibrate_rig_measures_and_shows_the_excitation_aberration(
     assert [f"exc_static_rad[Z{j}]" for j in MODES] == names[-len(MODES):]
     text = w.rig_status.text()
     assert "excitation's own aberration" in text and "two-photon" in text, text
+    assert "pupil's frame" in text and "replayed 8 times" in text, text
     assert "two-photon frames" in w.rig_status.toolTip()
     # and the two-photon curvature at the optimum, Z4..Z28 (the microscope shows 28 modes)
     assert "two-photon curvature of 25 modes measured (51 frames" in text, text

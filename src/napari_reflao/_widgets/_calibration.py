@@ -385,7 +385,11 @@ class CalibrationWidget(ReflaoWidget):
             d = exc.to_dict()
             chi2 += (f"; the excitation's own aberration {d['rms_rad']:.2f} rad RMS, measured "
                      f"on the two-photon signal ({exc.frames} frames, signal x{exc.gain:.2f} "
-                     "cancelled): Correct shows its negative beneath every pattern")
+                     "cancelled; in the pupil's frame"
+                     + (f", its sigmas with the search's own error, replayed "
+                        f"{d['replay']['replays']} times on the fitted rig" if "replay" in d
+                        else "")
+                     + "): Correct shows the pattern that cancels it beneath every pattern")
             if exc.curvature:
                 from napari_reflao.correction import curvature_span
 

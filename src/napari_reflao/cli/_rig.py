@@ -144,6 +144,12 @@ def calibration_text(out: dict[str, Any]) -> str:
                     f"{exc['signal_after'] / max(exc['signal_before'], 1e-300):.2f} with it "
                     "cancelled (the system correction `reflao correct` shows beneath every "
                     "pattern)")
+        rep = exc.get("replay")
+        if rep:
+            rows.append(f"                in the objective pupil's frame; each sigma is the last "
+                        f"round's photon noise and the search's own error (the search replayed "
+                        f"{rep['replays']} times on the fitted rig: "
+                        f"{sum(v * v for v in rep['scatter_rad']) ** 0.5:.3f} rad RMS)")
         for j, v, sg in zip(exc["modes"], exc["exc_static_rad"], exc["sigma_rad"],
                             strict=True):
             rows.append(f"  {f'exc_static_rad[Z{j}]':<30s} {'':10s} {v:11.4f} +/- {sg:<8.4f} rad")
