@@ -120,6 +120,11 @@ def calibrate(rig: Rig, seed: int, folder: Path, excitation: bool = True,
         exc["true_rms_rad"] = float(np.sqrt(np.sum(true[idx] ** 2)))
         exc["error_rms_rad"] = float(np.sqrt(np.sum((out.excitation.exc_static_rad - true)[idx]
                                                     ** 2)))
+        # in units of the stated sigma (the pupil's frame, as the truth)
+        ez = (out.excitation.exc_static_rad - true)[idx] / out.excitation.sigma_rad[idx]
+        exc["z"] = np.round(ez, 2).tolist()
+        exc["within_1_sigma"] = float(np.mean(np.abs(ez) < 1))
+        exc["within_2_sigma"] = float(np.mean(np.abs(ez) < 2))
     rec = {"seed": seed, "frames": out.frames, "rig_time_s": out.rig_time_s,
            "fit_s": out.elapsed_s, "reduced_chi2": out.reduced_chi2,
            "heldout_reduced_chi2": out.heldout_reduced_chi2,
@@ -365,7 +370,9 @@ def table(result: dict[str, Any]) -> str:
                          f"{exc.get('true_rms_rad', float('nan')):.3f}, error "
                          f"{exc.get('error_rms_rad', float('nan')):.3f}) from {exc['frames']} "
                          f"two-photon frames, signal "
-                         f"x{exc['signal_after'] / exc['signal_before']:.2f}")
+                         f"x{exc['signal_after'] / exc['signal_before']:.2f}"
+                         + (f", within 1 / 2 sigma {exc['within_1_sigma']:.2f} / "
+                            f"{exc['within_2_sigma']:.2f}" if "within_1_sigma" in exc else ""))
     cells = sorted({(r["case"], r["spectrum"], r["rms_rad"]) for r in rows})
     lines.append("case spectrum rms | " + " | ".join(f"{c}: median after (worse, frames)"
                                                       for c in CONDITIONS))
