@@ -196,3 +196,109 @@ def test_the_hybrid_runs_the_diversity_search_within_its_budget(beads_in_agarose
     assert out.counts.frames <= 26 and out.search_modes == (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
     assert out.search.measurements >= 13 + 4  # the curvature round and one diversity round
     assert truth(mic.exc_rad).two_photon > start
+
+
+class _Gaussian:
+    """A two-photon signal ``exp(-sum_j k_j (c_j - c*_j)^2)`` with the TwoPhotonSignal API."""
+
+    def __init__(self, optimum: np.ndarray, k: np.ndarray) -> None:
+        self.optimum, self.k = optimum, k
+        self.dark_counts_per_px = 0.0
+        self.frames = 0
+        self.shown = np.zeros_like(optimum)
+
+    def __call__(self, rec: np.ndarray) -> float:
+        return self.frame(rec)[1]
+
+    def frame(self, rec: np.ndarray) -> tuple[np.ndarray, float]:
+        self.frames += 1
+        self.shown = np.asarray(rec, dtype=float)[: self.optimum.size].copy()
+        v = float(np.exp(-np.sum(self.k * (self.shown - self.optimum) ** 2)))
+        return np.full(FRAME, v), v
+
+    def display_record(self, rec: np.ndarray) -> None:
+        self.shown = np.asarray(rec, dtype=float)[: self.optimum.size].copy()
+
+
+class _MissingFitter:
+    """A fit whose every proposed move is 1 rad of Z7 the wrong way (the signal falls)."""
+
+    n_modes = 28
+
+    def fit(self, frames, exc_slm_rad, *, start_rad, dark_counts_per_px, modes):
+        from napari_reflao.correction import DiversityFit
+
+        a = np.asarray(start_rad, dtype=float).copy()
+        a[6] += 1.0
+        return DiversityFit(exc_rad=a, start_rad=start_rad, fitted_modes=(7,), cost=0.0,
+                            start_cost=0.0, iterations=1, frames=len(frames))
+
+
+def test_curvature_then_diversity_gives_the_frames_it_left_to_the_curvature_search():
+    """The fit stops after two refused moves; the frames left go on in the curvature search."""
+    from types import SimpleNamespace
+
+    from napari_reflao.correction._hybrid import DEFAULT_CURVATURE, _search
+
+    optimum = np.zeros(28)
+    blind = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    optimum[[j - 1 for j in blind]] = np.linspace(-0.5, 0.5, len(blind))
+    k = np.zeros(28)  # the curvature the search assumes: the Gaussian's own
+    for j, v in DEFAULT_CURVATURE.items():
+        k[j - 1] = v
+    signal = _Gaussian(optimum, k)
+    fake = SimpleNamespace(microscope=SimpleNamespace(), slm_maps={"exc": np.eye(28)},
+                           diversity_fitter=lambda shape: _MissingFitter())
+    res = _search(signal, "curvature+diversity", np.zeros(28), blind,
+                  curvature=DEFAULT_CURVATURE, bias_rad=0.7, rounds=3, cap=45, corrector=fake)
+    assert res.measurements == signal.frames <= 45
+    # one curvature round (N + 3 = 13), the fit's 3 + 2 refused moves (5), then the search
+    assert res.measurements > 13 + 5 + len(blind)
+    assert res.metric_history == sorted(res.metric_history)
+    start = float(np.exp(-np.sum(k * optimum**2)))
+    assert res.metric > start and res.metric > 0.99
+    np.testing.assert_allclose(res.correction_rad[:28], optimum, atol=0.06)
+
+
+def test_auto_fits_the_bead_images_on_a_mirror_where_the_budget_holds_it():
+    from napari_reflao.correction import MIRROR_SEARCH, auto_search, hybrid_min_frames
+
+    assert MIRROR_SEARCH == "curvature+diversity"
+    assert auto_search("mirror", 45, 3, 1, 10) == MIRROR_SEARCH
+    assert auto_search("mirror", None, 3, 1, 10) == MIRROR_SEARCH
+    least = hybrid_min_frames(3, 1, 10, search=MIRROR_SEARCH)
+    assert auto_search("mirror", least, 3, 1, 10) == MIRROR_SEARCH
+    assert auto_search("mirror", least - 1, 3, 1, 10) == "curvature"  # the fit would not fit
+    assert auto_search("guide_star", 45, 3, 3, 18) == "curvature"
+
+
+def test_auto_gives_the_fit_s_frames_to_the_curvature_search_where_frames_cannot_be_fitted():
+    """A detector whose frames are off the model's grid: no fit, the curvature search goes on."""
+    from types import SimpleNamespace
+
+    from napari_reflao.correction._hybrid import DEFAULT_CURVATURE, _search
+
+    k = np.zeros(28)
+    for j, v in DEFAULT_CURVATURE.items():
+        k[j - 1] = v
+    optimum = np.zeros(28)
+    blind = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    optimum[[j - 1 for j in blind]] = np.linspace(0.4, -0.4, len(blind))
+
+    def unfittable(shape):
+        raise ValueError("a two-photon frame of 100 x 60 pixels cannot be fitted")
+
+    fake = SimpleNamespace(microscope=SimpleNamespace(), slm_maps={"exc": np.eye(28)},
+                           diversity_fitter=unfittable)
+    signal = _Gaussian(optimum, k)
+    res = _search(signal, "curvature+diversity", np.zeros(28), blind,
+                  curvature=DEFAULT_CURVATURE, bias_rad=0.7, rounds=3, cap=45, corrector=fake,
+                  fallback=True)
+    assert "cannot be fitted" in res.note and "curvature search took" in res.note
+    assert res.measurements == signal.frames <= 45
+    assert res.measurements > 13 + 1 + len(blind)  # the round, the fit's one frame, the search
+    assert res.metric > 0.99
+    # asked for by name (not auto), the same detector is refused with the fitter's message
+    with pytest.raises(ValueError, match="cannot be fitted"):
+        _search(_Gaussian(optimum, k), "curvature+diversity", np.zeros(28), blind,
+                curvature=DEFAULT_CURVATURE, bias_rad=0.7, rounds=3, cap=45, corrector=fake)

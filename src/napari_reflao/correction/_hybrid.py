@@ -52,9 +52,11 @@ __all__ = [
     "BLIND_MODES",
     "DEFAULT_CURVATURE",
     "GUIDE_STAR_SEARCH_MODES",
+    "MIRROR_SEARCH",
     "SEARCHES",
     "HybridResult",
     "apply_visible",
+    "auto_search",
     "blind_modes",
     "calibrate_blind_curvature",
     "curvature_span",
@@ -78,12 +80,20 @@ tilt do not change the two-photon signal of a plane). Chosen on the guide-star b
 (docs/correction.md, 5 samples a cell at 2.2 and 3 rad): Z4-Z15 left 0.03-0.16 of the signal
 behind, Z4-Z28 gained nothing over Z4-Z21 for 21 more frames."""
 
-SEARCHES = ("curvature", "modal", "model", "diversity", "curvature+diversity")
+SEARCHES = ("auto", "curvature", "modal", "model", "diversity", "curvature+diversity")
 """Sensorless searches :func:`hybrid_correct` can run (``N + 1`` with a calibrated curvature,
 ``2N + 1`` modal, model-based least squares, and two-photon phase diversity: the excitation
 phase fitted to the bead images themselves, :func:`~napari_reflao.correction.diversity_search`,
 2 frames a round; ``"curvature+diversity"``: one round of the curvature search of the searched
-modes first, to bring what a mirror hides into the fit's reach, then the diversity fit)."""
+modes first, to bring what a mirror hides into the fit's reach, then the diversity fit, then the
+curvature search again with the frames the fit left; ``"auto"``: :func:`auto_search`)."""
+
+MIRROR_SEARCH = "curvature+diversity"
+"""What ``search="auto"`` runs on a mirror: chosen on pilot samples (seeds 9001-9008, beads on
+a mirror under a layer 0.5 mm above it, recipe and concentrated spectra, 1.0 / 1.5 / 2.2 rad):
+paired against the curvature search it gained +0.009 at 1 rad (7 of 8 samples better in both
+families), +0.195 for the concentrated family at 1.5 rad and +0.08 at 2.2 rad, and lost 0.002
+for the recipe at 1.5 and 2.2 rad (docs/benchmarks.md reports it on held-out samples)."""
 
 DEFAULT_CURVATURE: dict[int, float] = {
     4: 1.86, 5: 1.42, 6: 1.42, 7: 1.76, 8: 1.76, 9: 1.44, 10: 1.44,
@@ -208,6 +218,12 @@ class HybridResult:
         Wall time of the simulation (not the rig's).
     estimates
         The network estimates, in order.
+    loop
+        The watched loop's result (:func:`loop_and_search`), else ``None``.
+    search_name
+        The search that ran (one of :data:`SEARCHES`, ``"auto"`` resolved).
+    note
+        Why the search ran otherwise than asked (the diversity fit skipped), else ``None``.
     """
 
     correction_rad: np.ndarray
@@ -220,6 +236,8 @@ class HybridResult:
     elapsed_s: float
     estimates: list[Any] = field(default_factory=list)
     loop: LoopResult | None = None
+    search_name: str = ""
+    note: str | None = None
 
     @property
     def rig_time_s(self) -> float:
@@ -239,7 +257,10 @@ class HybridResult:
             "frames": self.counts.frames,
             "rig_time_s": self.rig_time_s,
             "elapsed_s": self.elapsed_s,
+            "search": self.search_name,
         }
+        if self.note is not None:
+            d["note"] = self.note
         if self.loop is not None:
             d["loop"] = {"updates_kept": self.loop.iterations, "stacks": self.loop.stacks_used,
                          "stopped_by": self.loop.stopped_by,
@@ -313,6 +334,26 @@ def _curvature_vector(curvature: CurvatureCalibration | dict[int, float] | np.nd
     return np.asarray(curvature, dtype=float)
 
 
+def auto_search(mode: str, max_frames: int | None, n_planes: int, n_stacks: int,
+                n_modes_searched: int, *, guard: bool = True, final_shot: bool = True) -> str:
+    """The search ``search="auto"`` runs (decided before the first frame).
+
+    On a mirror :data:`MIRROR_SEARCH` (one curvature round, the two-photon phase-diversity fit
+    of the bead images, the curvature search with what the fit left), where ``max_frames``
+    holds one round of it; otherwise, and in guide-star mode (the stack sees every mode), the
+    curvature search. Should the detector's frames not be on the model's focal grid, the
+    diversity fit is skipped and the curvature search takes its frames
+    (:attr:`HybridResult.search_name` says so).
+    """
+    if mode != "mirror":
+        return "curvature"
+    if max_frames is not None and int(max_frames) < hybrid_min_frames(
+            n_planes, n_stacks, n_modes_searched, search=MIRROR_SEARCH, guard=guard,
+            final_shot=final_shot):
+        return "curvature"
+    return MIRROR_SEARCH
+
+
 def search_min_frames(search: str, n_modes_searched: int) -> int:
     """Least two-photon frames one round of a search of ``n_modes_searched`` modes takes.
 
@@ -321,8 +362,11 @@ def search_min_frames(search: str, n_modes_searched: int) -> int:
     the first frame, one probe a mode and the fitted optimum (``N + 2``). ``"modal"``: the first
     frame, ``2N`` probes and up to two accept frames (``2N + 3``). ``"diversity"``: the first
     frame, two diversity frames and the check of the fitted move (4, whatever the modes);
-    ``"curvature+diversity"`` both (``N + 7``).
+    ``"curvature+diversity"`` both (``N + 7``); ``"auto"``: the curvature search's (what it
+    falls back to).
     """
+    if search == "auto":
+        search = "curvature"
     if search not in SEARCHES:
         raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
     n = int(n_modes_searched)
@@ -388,13 +432,16 @@ def _search(
     cap: int | None,
     min_gain: float | None = None,
     corrector: Corrector | None = None,
+    fallback: bool = False,
 ) -> SensorlessResult:
     """One of :data:`SEARCHES` from ``start`` (radians) over ``modes``, in at most ``cap`` frames.
 
     ``cap=None``: ``rounds`` rounds; the model-based search then gets as many frames as
     ``rounds`` rounds of ``N + 3``, the diversity search ``2 + 4 rounds``. ``min_gain``: the
     curvature search's early stop. ``corrector``: whose rig the diversity fit models
-    (:meth:`Corrector.diversity_fitter`).
+    (:meth:`Corrector.diversity_fitter`). ``fallback`` (``"curvature+diversity"``, as
+    ``"auto"`` runs it): where the detector's frames cannot be fitted, the curvature search
+    takes the fit's frames, and the result's ``note`` says why.
     """
     size = start.size
     if search in ("diversity", "curvature+diversity"):
@@ -411,20 +458,55 @@ def _search(
                                          max_measurements=len(modes) + 3)
             start = first.correction_rad
             frames -= first.measurements
-        res = diversity_search(
-            signal, corrector.diversity_fitter, start,
-            modes=modes if search == "diversity" else None, max_measurements=frames,
-            shown=getattr(mic, "exc_shown", None),
-            to_slm=None if maps is None else maps["exc"])
+        make = corrector.diversity_fitter
+        refused: list[str] = []
+        if fallback:
+            def make(shape: Any, _make: Any = corrector.diversity_fitter) -> Any:
+                try:
+                    return _make(shape)
+                except ValueError as exc:  # the frame is not on the model's focal grid
+                    refused.append(str(exc))
+                    raise
+        try:
+            res = diversity_search(
+                signal, make, start,
+                modes=modes if search == "diversity" else None, max_measurements=frames,
+                shown=getattr(mic, "exc_shown", None),
+                to_slm=None if maps is None else maps["exc"])
+        except ValueError:
+            if not refused:
+                raise
+            # the fit took the start's frame and could go no further: the SLM shows the start
+            res = SensorlessResult(correction_rad=start.copy(), metric=first.metric if first
+                                   else float("nan"), measurements=1,
+                                   history=start[None].copy(),
+                                   metric_history=[first.metric if first else float("nan")])
+            res.fits = []  # type: ignore[attr-defined]
+            why = (f"the diversity fit was skipped ({refused[0]}); the curvature search took "
+                   "its frames")
+            res.note = why  # type: ignore[attr-defined]
         if first is not None:
             fits = res.fits  # type: ignore[attr-defined]
+            note = getattr(res, "note", None)
+            parts = [first, res]
+            left = frames - res.measurements
+            if left >= len(modes) + 1:
+                # the fit stopped (two moves in a row refused) with frames to spare: the
+                # curvature search goes on from where it left the correction
+                parts.append(curvature_sensorless(
+                    signal, _curvature_vector(curvature, size), size, modes, bias_rad=bias_rad,
+                    rounds=rounds, start_rad=res.correction_rad, max_measurements=left))
+            last = parts[-1]
             res = SensorlessResult(
-                correction_rad=res.correction_rad, metric=res.metric,
-                measurements=first.measurements + res.measurements,
-                history=np.concatenate([first.history, res.history[1:]]),
-                metric_history=[*first.metric_history, *res.metric_history[1:]],
-                elapsed_s=first.elapsed_s + res.elapsed_s)
+                correction_rad=last.correction_rad, metric=last.metric,
+                measurements=sum(p.measurements for p in parts),
+                history=np.concatenate([parts[0].history, *(p.history[1:] for p in parts[1:])]),
+                metric_history=[*parts[0].metric_history,
+                                *(v for p in parts[1:] for v in p.metric_history[1:])],
+                elapsed_s=sum(p.elapsed_s for p in parts))
             res.fits = fits  # type: ignore[attr-defined]
+            if note is not None:
+                res.note = note  # type: ignore[attr-defined]
         return res
     if search == "modal":
         fit = rounds if cap is None else min(rounds, max(1, (cap - 2) // (2 * len(modes) + 1)))
@@ -446,7 +528,7 @@ def hybrid_correct(
     z_offsets_um: Sequence[float] | None = None,
     network_modes: Sequence[int] | None = None,
     search_modes: Sequence[int] | None = None,
-    search: str = "curvature",
+    search: str = "auto",
     curvature: CurvatureCalibration | dict[int, float] | np.ndarray | None = None,
     bias_rad: float = 0.7,
     rounds: int = 3,
@@ -476,10 +558,13 @@ def hybrid_correct(
         images show; otherwise default :data:`BLIND_MODES` within ``Z2..ZJ`` in mirror mode;
         in guide-star mode, where the stack sees every mode, Z4-Z15 are refined).
     search
-        ``"curvature"`` (``N + 1`` per round, the default), ``"modal"`` (``2N + 1``),
-        ``"model"`` (model-based least squares), ``"diversity"`` (the excitation phase fitted
-        to the two-photon bead images, :func:`~napari_reflao.correction.diversity_search`) or
-        ``"curvature+diversity"`` (one curvature round of ``search_modes`` first).
+        ``"auto"`` (the default, :func:`auto_search`: on a mirror ``"curvature+diversity"``
+        where the budget holds it, else ``"curvature"``), ``"curvature"`` (``N + 1`` per round),
+        ``"modal"`` (``2N + 1``), ``"model"`` (model-based least squares), ``"diversity"`` (the
+        excitation phase fitted to the two-photon bead images,
+        :func:`~napari_reflao.correction.diversity_search`) or ``"curvature+diversity"`` (one
+        curvature round of ``search_modes`` first, the fit, then the curvature search with the
+        frames the fit left).
     curvature
         Calibrated ``k_j`` (per rad^2) for ``"curvature"`` / ``"model"``: a
         :class:`CurvatureCalibration`, ``{noll: k}`` or a ``(J,)`` vector; default
@@ -530,6 +615,15 @@ def hybrid_correct(
     bad = [j for j in net_modes if not 2 <= j <= n]
     if bad:
         raise ValueError(f"network_modes must be Noll indices in 2..{n}, got {bad}")
+    automatic = search == "auto"
+    if automatic:
+        z_auto = _check_offsets(z_offsets_um)
+        n_auto = (len(search_modes) if search_modes is not None
+                  else len([j for j in BLIND_MODES if j <= n]) if corrector.mode == "mirror"
+                  else min(15, n) - 3)
+        search = auto_search(corrector.mode, max_frames, mic.n_planes,
+                             1 if z_auto is None else len(z_auto), n_auto, guard=guard,
+                             final_shot=final_shot)
     if search_modes is None and search == "diversity":  # (curvature+diversity: the blind ones)
         s_modes = tuple(range(4, n + 1))  # the bead images see every mode
     elif search_modes is None:
@@ -577,7 +671,7 @@ def hybrid_correct(
         cap = int(max_frames) - used - later  # >= one round: checked before the first frame
     with _corrector_bounds(signal, corrector):
         res = _search(signal, search, start, s_modes, curvature=curvature, bias_rad=bias_rad,
-                      rounds=rounds, cap=cap, corrector=corrector)
+                      rounds=rounds, cap=cap, corrector=corrector, fallback=automatic)
     history = list(res.metric_history)
     if first is not None and res.metric < first:
         # the first shot lowered the signal and the search did not recover it: undo both
@@ -606,6 +700,8 @@ def hybrid_correct(
         timing=mic.timing,
         elapsed_s=time.perf_counter() - t0,
         estimates=estimates,
+        search_name=search,
+        note=getattr(res, "note", None),
     )
 
 
@@ -694,6 +790,8 @@ def loop_and_search(
     if isinstance(loop_iterations, bool) or not isinstance(
             loop_iterations, (int, np.integer)) or loop_iterations < 1:
         raise ValueError(f"loop_iterations must be an integer >= 1, got {loop_iterations!r}")
+    if search == "auto":  # guide stars: the curvature search (the loop leaves it close)
+        search = "curvature"
     if min_gain is not None and search != "curvature":  # refused before any frame is taken
         raise ValueError(f"min_gain stops the curvature search early; search={search!r} "
                          "runs its rounds or frames to the end: leave min_gain at None")
@@ -749,4 +847,5 @@ def loop_and_search(
         timing=mic.timing,
         elapsed_s=time.perf_counter() - t0,
         loop=loop,
+        search_name=search,
     )
