@@ -280,9 +280,11 @@ def test_sensorless_and_hybrid_need_a_two_photon_detector(tmp_path, capsys):
 
 
 def test_the_hybrid_with_the_shipped_network_corrects_what_a_mirror_hides(capsys):
-    argv = ["correct", "--method", "hybrid", "--sample-seed", "0", "--json"]
+    argv = ["correct", "--method", "hybrid", "--sample-seed", "0", "--search", "curvature",
+            "--json"]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
+    assert out["search"] == "curvature"
     assert out["two_photon_after"] > 0.8 > out["two_photon_before"]
     assert out["frames"] <= 45 and out["camera_frames"] == 6  # one stack per network shot
     assert out["two_photon_frames"] == out["measurements"] + 2  # the search and two guards

@@ -183,16 +183,16 @@ def test_the_network_alone_on_a_mirror_leaves_the_odd_modes_and_says_which(untra
     assert res.two_photon_frames == 0 and res.frames_total == res.frames_used == 3
 
 
-def test_reflao_demo_meets_the_target_on_its_default_seed_and_says_so(tmp_path, capsys):
+def test_reflao_demo_meets_the_target_with_the_curvature_search_and_says_so(tmp_path, capsys):
     from napari_reflao.cli import main
 
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--search", "curvature"]) == 0
     out = capsys.readouterr().out
     assert "method             hybrid" in out
     assert "target             two-photon signal >= 0.8 with <= 45 frames: met" in out
-    assert main(["demo", "--out", str(tmp_path), "--json"]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--search", "curvature", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert d["method"] == "hybrid" and d["meets_target"]
+    assert d["method"] == "hybrid" and d["meets_target"] and d["search"] == "curvature"
     assert d["two_photon_after"] >= 0.8 and d["frames_total"] <= 45
     assert d["frames_used"] == 6 and d["two_photon_frames"] == d["frames_total"] - 6
     assert d["rig_time_s"] > 0.1 * d["two_photon_frames"]
@@ -206,3 +206,14 @@ def test_the_demo_figure_counts_every_frame_the_instrument_took(untrained, tmp_p
     assert "network correction" in head
     assert f"{res.frames_used} camera + {res.two_photon_frames} two-photon frames" in head
     assert f"= {res.frames_total}" in head and "s on a rig" in head
+
+
+def test_reflao_demo_runs_the_default_search_and_says_truly_whether_it_met_the_target(capsys):
+    """The default (auto) fits the bead images on the mirror; the verdict is the numbers'."""
+    from napari_reflao.cli import main
+
+    assert main(["demo", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["method"] == "hybrid" and d["search"] == "curvature+diversity"
+    assert d["frames_total"] <= 45 and d["two_photon_after"] > 5 * d["two_photon_before"]
+    assert d["meets_target"] == (d["two_photon_after"] >= 0.8 and d["frames_total"] <= 45)

@@ -94,6 +94,7 @@ class DemoResult:
     left_alone: list[int] = field(default_factory=list)
     searched: list[int] = field(default_factory=list)
     refined: bool = False
+    search: str = ""
 
     @property
     def two_photon_gain(self) -> float:
@@ -174,6 +175,7 @@ def run_demo(
     progress: Callable[[int, int], Any] | None = None,
     method: str = "auto",
     refine: bool = True,
+    search: str = "auto",
 ) -> DemoResult:
     """Run the simulated AO experiment end to end; see the module docstring.
 
@@ -220,6 +222,10 @@ def run_demo(
         Refine every network estimate by fitting the forward model to the stacks already
         taken (``Corrector(refine=...)``, no extra frame; default on, as ``reflao correct``);
         ``False``: the network alone.
+    search
+        The hybrid's two-photon search (:data:`~napari_reflao.correction.SEARCHES`; default
+        ``"auto"``: on a mirror one curvature round, the phase-diversity fit of the bead images
+        and the curvature search with the frames left; for guide stars the curvature search).
     """
     from napari_reflao.acquisition import from_config
     from napari_reflao.correction import (
@@ -266,16 +272,20 @@ def run_demo(
         step()
         counted = mic.counts
         searched: list[int] = []
+        search_ran = ""
         if chosen == "hybrid" and guide_star:
             # refined, two network updates and the search fit in the mirror's 45 frames and
             # reach >= 0.89 up to 2 rad (docs/correction.md); the network alone needs ~93
             hybrid = loop_and_search(corrector, TwoPhotonSignal(mic),
                                      z_offsets_um=list(z_offsets_um) if z_offsets_um else None,
-                                     max_frames=TARGET_FRAMES if refine else None)
+                                     max_frames=TARGET_FRAMES if refine else None,
+                                     search=search)
             searched = list(hybrid.search_modes)
+            search_ran = hybrid.search_name
         elif chosen == "hybrid":
-            hybrid = hybrid_correct(corrector, TwoPhotonSignal(mic))
+            hybrid = hybrid_correct(corrector, TwoPhotonSignal(mic), search=search)
             searched = list(hybrid.search_modes)
+            search_ran = hybrid.search_name
         else:
             offsets = tuple(z_offsets_um) if z_offsets_um else None
             corrector.correct(list(offsets) if offsets else None)
@@ -331,6 +341,7 @@ def run_demo(
             left_alone=[] if visible is None else [j for j in range(2, 29) if j not in visible],
             searched=searched,
             refined=bool(refine),
+            search=search_ran,
         )
     finally:
         mic.close()

@@ -134,10 +134,11 @@ def test_correct_runs_the_hybrid_on_a_rig_with_a_two_photon_detector(
     w.params.model.value = str(tiny_models["network2"])
     assert w.params.method.value == "auto"
     w.correct_button.clicked.emit(True)
-    wait_idle(w)
+    wait_idle(w, timeout_ms=180_000)  # the default search fits the bead images (seconds)
     assert not errors
     res = w.correction_result
     assert res.search_modes == (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    assert res.search_name == "curvature+diversity"
     assert "hybrid" in w.status.text() and "two-photon frames" in w.status.text()
     # the table counts every frame of the correction, and its time on a rig
     assert int(w.metrics.item(3, 1).text()) == res.counts.camera_frames == 6

@@ -622,7 +622,9 @@ class CorrectionWidget(ReflaoWidget):
                     result = hybrid_correct(corr, TwoPhotonSignal(scope))
                     note = ("hybrid: the network for " + modes_text(result.network_modes)
                             + uncertain_note(corr)
-                            + "; two-photon search of " + modes_text(result.search_modes))
+                            + "; two-photon search of " + modes_text(result.search_modes)
+                            + f" ({result.search_name})"
+                            + ("" if result.note is None else "; " + result.note))
                 else:
                     est = corr.estimate(corr.acquire())
                     if form["mode"] == "mirror":

@@ -58,6 +58,10 @@ def _demo_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="refine every network estimate by fitting the forward model to the "
                         "stacks already taken (default on; --no-refine: the network alone)")
+    p.add_argument("--search", choices=("auto", "curvature", "modal", "model", "diversity",
+                                        "curvature+diversity"), default="auto",
+                   help="the hybrid's two-photon search (default auto: curvature+diversity on "
+                        "a mirror, curvature for guide stars; as reflao correct --search)")
     p.add_argument("--out", default="out/demo", metavar="DIR", type=output_dir("--out"),
                    help="folder of the figure, demo-mirror.png or demo-guide-star.png: one per "
                         "mode (default out/demo)")
@@ -92,6 +96,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             progress=progress,
             method=args.method,
             refine=args.refine,
+            search=args.search,
         )
     d = res.to_dict()
     if args.json:
@@ -128,10 +133,14 @@ def _demo_method_text(res: Any) -> str:
     """The method line(s) of the demo's report."""
     if res.method == "hybrid" and res.mode == "guide_star":
         return ("  method             hybrid: the network's closed loop watching the two-photon "
-                f"signal, then {noll_ranges(res.searched)} searched on two-photon frames\n")
+                f"signal, then {noll_ranges(res.searched)} searched on two-photon frames "
+                f"({res.search})\n")
     if res.method == "hybrid":
+        how = {"curvature+diversity": "a curvature round, the bead images fitted, curvature "
+               "rounds"}.get(res.search, res.search)
         return ("  method             hybrid: the network for the even modes, the odd ones "
-                f"searched on two-photon frames ({' '.join(f'Z{j}' for j in res.searched)})\n")
+                f"searched on two-photon frames ({' '.join(f'Z{j}' for j in res.searched)}; "
+                f"{how})\n")
     if res.left_alone:
         return ("  method             network alone; left alone (a reflected stack cannot see "
                 f"them): {' '.join(f'Z{j}' for j in res.left_alone)}\n")
@@ -176,13 +185,15 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                         "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon; at "
                         f"least {LEAST_HYBRID_FRAMES}, and what the run names: 21 on a mirror, "
                         "32 for guide stars with the curvature search)")
-    p.add_argument("--search", choices=("curvature", "modal", "model", "diversity",
+    p.add_argument("--search", choices=("auto", "curvature", "modal", "model", "diversity",
                                         "curvature+diversity"),
-                   default="curvature",
-                   help="--method hybrid: the search (default curvature: N+2 frames a round "
+                   default="auto",
+                   help="--method hybrid: the search (default auto: curvature+diversity on a "
+                        "mirror, curvature for guide stars; curvature: N+2 frames a round "
                         "with a calibrated curvature; diversity: the excitation phase fitted "
                         "to the two-photon bead images, 2 frames a round; curvature+diversity: "
-                        "one curvature round first, for a mirror; docs/correction.md)")
+                        "one curvature round, the fit, then curvature rounds with the frames "
+                        "left; docs/correction.md)")
     p.add_argument("--min-gain", type=float_at_least(0), default=None, metavar="F",
                    help="--method hybrid --guide-star: end the search after a round that raised "
                         "the signal by less than F (e.g. 0.02: one round where the loop left "
@@ -376,9 +387,10 @@ def _cmd_correct(args: argparse.Namespace) -> int:
         raise ValueError("--revert-if-worse applies to --method network: its check is the "
                          "predicted residual of the reflected stacks")
     if args.min_gain is not None and not (args.method == "hybrid" and args.guide_star
-                                          and args.search == "curvature"):
+                                          and args.search in ("auto", "curvature")):
         raise ValueError("--min-gain ends the curvature search of --method hybrid --guide-star "
-                         "early: use it with those (and --search curvature, the default)")
+                         "early: use it with those (and --search curvature or auto, the "
+                         "default)")
     if args.method == "sensorless" and (args.no_uncertainty_gate
                                         or args.uncertainty_threshold != 1.0):
         raise ValueError("--uncertainty-threshold and --no-uncertainty-gate gate a network's "
@@ -477,8 +489,9 @@ def _cmd_correct(args: argparse.Namespace) -> int:
             correction = hyb.correction_rad
             out.update(stacks_used=hyb.counts.stacks, measurements=hyb.search.measurements,
                        network_modes=list(hyb.network_modes),
-                       search_modes=list(hyb.search_modes), search=args.search,
-                       metric_history=hyb.metric_history)
+                       search_modes=list(hyb.search_modes), search=hyb.search_name,
+                       metric_history=hyb.metric_history,
+                       **({} if hyb.note is None else {"search_note": hyb.note}))
             # of the network's modes, those its last update left alone (too uncertain)
             out.update(_uncertainty_record(corr))
             out.update(_refinement_record(corr))
@@ -598,7 +611,9 @@ def _cmd_correct(args: argparse.Namespace) -> int:
                   + noll_ranges(sorted(unsure)))
         if "search_modes" in out:
             print(f"  from the network: {noll_ranges(out['network_modes'])}; searched on the "
-                  f"two-photon signal: {noll_ranges(out['search_modes'])}")
+                  f"two-photon signal: {noll_ranges(out['search_modes'])} ({out['search']})")
+            if "search_note" in out:
+                print(f"  note: {out['search_note']}")
             m = out["metric_history"]  # guide stars: the loop's kept signals, then the search
             first = out["signal_history"][-1] if "signal_history" in out else m[0]
             print(f"  two-photon signal over the search: {first:.3g} -> {m[-1]:.3g} counts/px")
