@@ -88,7 +88,10 @@ def run_variants(args: argparse.Namespace, result: dict[str, Any], path: Path) -
                 row["before"] = rig.focus(None)[1]
                 for name in todo:
                     rig.mic.display(None, None)
-                    res = hybrid_correct(corr, TwoPhotonSignal(rig.mic), **VARIANTS[name])
+                    # the curvature search throughout (the default when this was measured;
+                    # search="auto" now fits the bead images too): one choice changed at a time
+                    res = hybrid_correct(corr, TwoPhotonSignal(rig.mic),
+                                         **{"search": "curvature", **VARIANTS[name]})
                     row[name] = {"two_photon": rig.focus(res.correction_rad)[1],
                                  "frames": res.counts.frames}
                 rows[key] = row

@@ -12,8 +12,10 @@ becomes the simulated bench through its ``RigProfile`` property. It is calibrate
 (:func:`napari_reflao.correction.calibrate_rig` from the typical profile: frames, rig time,
 fit time, held-out chi-square, and the errors of the fitted parameters against the truth in
 units of their stated sigmas), then every held-out sample (seeds ``9400 ..``, never used for
-tuning) is corrected by the default path -- mirror under a layer: ``hybrid+refine``; guide
-stars: ``loop_search_45+refine`` -- three ways:
+tuning) is corrected by the default path as it was when measured -- mirror under a layer:
+``hybrid+refine`` (the curvature search; since session 20 the default fits the bead images too,
+``--layer-method hybrid_curvature_diversity+refine``); guide stars: ``loop_search_45+refine``
+-- three ways:
 
 ``typical``
     the same sample on the typical rig (what the networks were trained for);
@@ -210,8 +212,10 @@ def main() -> None:
                    help="add the two-photon curvature (51 frames, what calibrate rig measures "
                         "since it does) to calibrations recorded before it did")
     p.add_argument("--layer-method", default=METHOD["layer"],
-                   help="the mirror's method (default hybrid+refine, the default path; any of "
-                        "bench_robustness.py's mirror methods, e.g. hybrid_diversity+refine)")
+                   help="the mirror's method (default hybrid+refine, the curvature search: "
+                        "the default path of the recorded runs; any of bench_robustness.py's "
+                        "mirror methods, e.g. hybrid_curvature_diversity+refine, today's "
+                        "default)")
     p.add_argument("--summary-only", action="store_true")
     args = p.parse_args()
     methods = {**METHOD, "layer": args.layer_method}

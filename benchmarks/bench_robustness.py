@@ -90,8 +90,9 @@ Methods, each from a flat SLM:
     fit in place of its blind-mode search, 45 frames at most.
 ``hybrid_curvature_diversity``
     ``hybrid_correct(search="curvature+diversity")``: one round of the hybrid's curvature search
-    of the blind modes (13 frames), then the diversity fit of every mode with what is left of
-    the 45 frames.
+    of the blind modes (13 frames), then the diversity fit of every mode, then (since session
+    20) curvature rounds with what the fit left of the 45 frames: what ``search="auto"``, the
+    default, runs on a mirror. ``hybrid`` is the curvature search alone (the default before).
 ``<method>+refine``
     ``one_shot``, ``one_shot_even``, ``closed_loop_watched``, ``loop_search``,
     ``loop_search_45``, ``hybrid`` or a diversity method with every estimate refined: the
