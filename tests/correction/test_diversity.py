@@ -238,7 +238,7 @@ def test_curvature_then_diversity_gives_the_frames_it_left_to_the_curvature_sear
     """The fit stops after two refused moves; the frames left go on in the curvature search."""
     from types import SimpleNamespace
 
-    from napari_reflao.correction._hybrid import DEFAULT_CURVATURE, _search
+    from napari_reflao.correction._hybrid_search import DEFAULT_CURVATURE, _search
 
     optimum = np.zeros(28)
     blind = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
@@ -276,7 +276,7 @@ def test_auto_gives_the_fit_s_frames_to_the_curvature_search_where_frames_cannot
     """A detector whose frames are off the model's grid: no fit, the curvature search goes on."""
     from types import SimpleNamespace
 
-    from napari_reflao.correction._hybrid import DEFAULT_CURVATURE, _search
+    from napari_reflao.correction._hybrid_search import DEFAULT_CURVATURE, _search
 
     k = np.zeros(28)
     for j, v in DEFAULT_CURVATURE.items():

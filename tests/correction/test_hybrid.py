@@ -118,7 +118,7 @@ def test_the_hybrid_reaches_the_diffraction_limit_that_the_odd_guess_would_spoil
 
 def test_the_search_steps_with_the_curvature_the_rig_profile_measured(scope, monkeypatch):
     """A rig's measured two-photon curvature replaces the typical one, mode by mode."""
-    import napari_reflao.correction._hybrid as hybrid
+    import napari_reflao.correction._hybrid_search as hybrid  # where the search runs
 
     corr = Corrector(scope, MirrorNetwork(scope), n_modes=J)
     assert rig_curvature(corr) == DEFAULT_CURVATURE  # no rig: the simulator's typical values

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from napari_reflao.correction._gate import DEFAULT_BOUNDS, CorrectionBounds
-from napari_reflao.correction._hybrid import curvature_span
+from napari_reflao.correction._hybrid_search import curvature_span
 from napari_reflao.correction._sensorless import modal_sensorless
 from napari_reflao.correction._twophoton import TwoPhotonSignal
 from napari_reflao.optics import RigProfile
