@@ -85,6 +85,10 @@ Methods, each from a flat SLM:
     ``loop_and_search(search="diversity")``: the excitation phase fitted to the two-photon
     frames of the beads themselves (Gonsalves' phase diversity with +/- 1 rad of defocus,
     ``napari_reflao.correction.diversity_search``), within 45 frames in all.
+``loop_curvature_diversity_45``
+    The watched loop, then ``loop_and_search(search="curvature+diversity")``: one curvature
+    round, the diversity fit, curvature rounds with what the fit left (the mirror's ``auto``
+    after the guide-star loop), within 45 frames in all.
 ``hybrid_diversity``
     ``hybrid_correct(search="diversity")``: the hybrid's network shots with the phase-diversity
     fit in place of its blind-mode search, 45 frames at most.
@@ -139,7 +143,8 @@ METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "clos
            "closed_loop_watched+refine", "loop_search+refine", "loop_search_45+refine",
            "hybrid+refine", "loop_diversity_45", "hybrid_diversity", "loop_diversity_45+refine",
            "hybrid_diversity+refine", "hybrid_curvature_diversity",
-           "hybrid_curvature_diversity+refine", "hybrid_z3", "hybrid_z3+refine")
+           "hybrid_curvature_diversity+refine", "hybrid_z3", "hybrid_z3+refine",
+           "loop_curvature_diversity_45", "loop_curvature_diversity_45+refine")
 REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -301,12 +306,14 @@ def run_method(rig: Rig, corrector: Any, method: str, row: dict[str, Any] | None
         res = hybrid_correct(corrector, TwoPhotonSignal(rig.mic), max_frames=HYBRID_BUDGET,
                              search=search, z_offsets_um=z)
         extra["search_frames"] = res.search.measurements
-    elif method == "loop_diversity_45":
+    elif method in ("loop_diversity_45", "loop_curvature_diversity_45"):
         from napari_reflao.correction._hybrid import loop_and_search
         from napari_reflao.correction._twophoton import TwoPhotonSignal
 
         res = loop_and_search(corrector, TwoPhotonSignal(rig.mic), loop_iterations=2,
-                              z_offsets_um=list(Z_OFFSETS_UM), search="diversity",
+                              z_offsets_um=list(Z_OFFSETS_UM),
+                              search=("diversity" if method == "loop_diversity_45"
+                                      else "curvature+diversity"),
                               max_frames=HYBRID_BUDGET)
         assert res.loop is not None
         fits = getattr(res.search, "fits", [])
