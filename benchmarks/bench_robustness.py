@@ -145,6 +145,8 @@ METHODS = ("one_shot", "one_shot_even", "closed_loop", "closed_loop_both", "clos
            "hybrid_diversity+refine", "hybrid_curvature_diversity",
            "hybrid_curvature_diversity+refine", "hybrid_z3", "hybrid_z3+refine",
            "loop_curvature_diversity_45", "loop_curvature_diversity_45+refine")
+DEFAULT_JSON = ROOT / "benchmarks" / "results" / "robustness.json"
+DEFAULT_FIGURE = ROOT / "docs" / "images" / "robustness.png"
 REFINE = "+refine"  # a method with the corrector's estimates refined (issue 25)
 TWO_PHOTON_METHODS = ("hybrid", "sensorless_same_budget", "curvature_same_budget",
                       "sensorless_converged")
@@ -679,8 +681,10 @@ def main() -> None:
                    help="loop_search: stop its search after a round that raised the measured "
                         "signal by less than F (e.g. 0.02; default: all 3 rounds)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "robustness.json"))
-    p.add_argument("--figure", default=str(ROOT / "docs" / "images" / "robustness.png"))
+    p.add_argument("--json", default=str(DEFAULT_JSON))
+    p.add_argument("--figure", default=None,
+                   help="the figure (default: docs/images/robustness.png for the default JSON, "
+                        "else beside the JSON with its name: a pilot run leaves the docs' alone)")
     p.add_argument("--summary-only", action="store_true",
                    help="only re-summarise the JSON and redraw the figure")
     p.add_argument("--baseline", default=None, metavar="JSON",
@@ -688,6 +692,9 @@ def main() -> None:
                         "the two, dashed the baseline")
     args = p.parse_args()
     path = Path(args.json)
+    if args.figure is None:
+        args.figure = str(DEFAULT_FIGURE if path.resolve() == DEFAULT_JSON.resolve()
+                          else path.with_suffix(".png"))
     result = _load(path)
     settings = {"mirror_model": args.mirror_model, "guide_model": args.guide_model,
                 "z_offsets_um": list(Z_OFFSETS_UM), "config": Path(args.config).name}
