@@ -314,10 +314,11 @@ def test_the_minimum_frames_of_each_search_are_what_one_round_takes():
     assert search_min_frames("modal", 10) == 23  # first, 20 probes, two accept frames
     assert loop_and_search_min_frames(3, 3, 18) == 1 + 10 + 21
     # the simulated rig's defaults (3 planes): the CLI's --max-frames bound is the least
-    from napari_reflao.cli._correction import LEAST_HYBRID_FRAMES
+    from napari_reflao.cli._correction import LEAST_HYBRID_FRAMES, SEARCH_CHOICES
     from napari_reflao.correction import SEARCHES
 
     assert LEAST_HYBRID_FRAMES == min(hybrid_min_frames(3, 1, 10, search=s) for s in SEARCHES)
+    assert SEARCH_CHOICES == SEARCHES  # --search offers every search, and only those
     assert search_min_frames("diversity", 25) == 4  # whatever the modes it fits
 
 

@@ -35,6 +35,10 @@ before the first frame. (Not computed here: building
 the parser imports no optics; tests/correction/test_gate.py checks the number.)"""
 
 
+SEARCH_CHOICES = ("auto", "curvature", "modal", "model", "diversity", "curvature+diversity")
+"""``--search``'s choices: :data:`~napari_reflao.correction.SEARCHES`, written out so that building
+the parser imports no optics (tests/correction/test_gate.py checks they are the same)."""
+
 def _add_config_option(p: Any) -> None:
     p.add_argument("--config", default=None, metavar="CFG",
                    help="Micro-Manager config (default mm_config/reflao_sim.cfg)")
@@ -58,8 +62,7 @@ def _demo_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="refine every network estimate by fitting the forward model to the "
                         "stacks already taken (default on; --no-refine: the network alone)")
-    p.add_argument("--search", choices=("auto", "curvature", "modal", "model", "diversity",
-                                        "curvature+diversity"), default="auto",
+    p.add_argument("--search", choices=SEARCH_CHOICES, default="auto",
                    help="the hybrid's two-photon search (default auto: curvature+diversity on "
                         "a mirror, curvature for guide stars; as reflao correct --search)")
     p.add_argument("--out", default="out/demo", metavar="DIR", type=output_dir("--out"),
@@ -185,9 +188,7 @@ def _correct_options(p: argparse.ArgumentParser) -> None:
                         "--guide-star --no-refine: no cap, about 27 camera + 65 two-photon; at "
                         f"least {LEAST_HYBRID_FRAMES}, and what the run names: 21 on a mirror, "
                         "32 for guide stars with the curvature search)")
-    p.add_argument("--search", choices=("auto", "curvature", "modal", "model", "diversity",
-                                        "curvature+diversity"),
-                   default="auto",
+    p.add_argument("--search", choices=SEARCH_CHOICES, default="auto",
                    help="--method hybrid: the search (default auto: curvature+diversity on a "
                         "mirror, curvature for guide stars; curvature: N+2 frames a round "
                         "with a calibrated curvature; diversity: the excitation phase fitted "

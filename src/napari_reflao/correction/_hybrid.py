@@ -371,31 +371,27 @@ def hybrid_correct(
     bad = [j for j in net_modes if not 2 <= j <= n]
     if bad:
         raise ValueError(f"network_modes must be Noll indices in 2..{n}, got {bad}")
-    automatic = search == "auto"
-    if automatic:
-        z_auto = _check_offsets(z_offsets_um)
-        n_auto = (len(search_modes) if search_modes is not None
-                  else len([j for j in BLIND_MODES if j <= n]) if corrector.mode == "mirror"
-                  else min(15, n) - 3)
-        search = auto_search(corrector.mode, max_frames, mic.n_planes,
-                             1 if z_auto is None else len(z_auto), n_auto, guard=guard,
-                             final_shot=final_shot)
-    if search_modes is None and search == "diversity":  # (curvature+diversity: the blind ones)
-        s_modes = tuple(range(4, n + 1))  # the bead images see every mode
-    elif search_modes is None:
+    z = _check_offsets(z_offsets_um)
+    n_stacks = 1 if z is None else len(z)
+    if search_modes is not None:
+        s_modes = tuple(int(j) for j in search_modes)
+    else:  # what the stack cannot see on a mirror; what the network leaves for guide stars
         s_modes = (tuple(j for j in BLIND_MODES if j <= n) if corrector.mode == "mirror"
                    else tuple(range(4, min(15, n) + 1)))
-    else:
-        s_modes = tuple(int(j) for j in search_modes)
+    automatic = search == "auto"
+    if automatic:
+        search = auto_search(corrector.mode, max_frames, mic.n_planes, n_stacks, len(s_modes),
+                             guard=guard, final_shot=final_shot)
+    if search_modes is None and search == "diversity":  # (curvature+diversity: the blind ones)
+        s_modes = tuple(range(4, n + 1))  # the bead images see every mode
     if curvature is None:  # the rig's measured curvature where its profile has one
         curvature = rig_curvature(corrector)
     # every argument is checked before the first frame: a refusal leaves the SLM as it was
     _check_search_args(search, s_modes, n, rounds=rounds, bias_rad=bias_rad,
                        curvature=curvature, max_frames=max_frames)
-    z = _check_offsets(z_offsets_um)
-    n_stack_frames = mic.n_planes * (1 if z is None else len(z))
+    n_stack_frames = mic.n_planes * n_stacks
     if max_frames is not None:
-        least = hybrid_min_frames(mic.n_planes, 1 if z is None else len(z), len(s_modes),
+        least = hybrid_min_frames(mic.n_planes, n_stacks, len(s_modes),
                                   search=search, guard=guard, final_shot=final_shot)
         if int(max_frames) < least:
             raise ValueError(
