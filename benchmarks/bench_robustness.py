@@ -109,6 +109,12 @@ the paper validates with) and the on-axis Strehl ratio, before and after; per ce
 and quartiles, the fraction of samples made worse (two-photon after < before) and the frames
 used (camera frames; two-photon frames once a method takes them).
 
+Noise: before each method on a sample the bench's noise generator restarts from the sample's
+seed (common random numbers), so methods compared on a sample draw the same noise, and a
+method re-run on a sample takes the same frames whatever ran before it; each result records
+its ``noise_seed``. Results without one (before 2026-12-25) drew one stream through the whole
+run, so there the same method on the same sample differed between runs by its noise draws.
+
 The run is resumable: every finished sample is written to the JSON at once (atomically), and a
 re-run skips what the file holds for the same settings. ``--summary-only`` re-reads the JSON
 and rewrites the figure and the table.
@@ -379,8 +385,13 @@ def run_sample(rig: Rig, corrector: Any, row: dict[str, Any] | None, methods: li
             for m in methods:
                 if m.removesuffix(REFINE).startswith("hybrid") and CASES[case][3] != "mirror":
                     continue  # the hybrid is mirror mode's (issue 16); guide: loop_search
+                # common random numbers: each method's frames draw the same noise on this
+                # sample, whatever ran before it (in this run or another); a result without
+                # "noise_seed" (before 2026-12-25) drew on one stream through the whole run
+                rig.bench.reseed(seed)
                 out[m] = run_method(rig, corrector, m, out, loop_iterations, search_min_gain)
                 out[m]["pupil_px"] = pupil_px
+                out[m]["noise_seed"] = seed
             return out
         except PhaseStepError:
             if pupil_px == 512:
