@@ -260,6 +260,84 @@ def test_curvature_then_diversity_gives_the_frames_it_left_to_the_curvature_sear
     np.testing.assert_allclose(res.correction_rad[:28], optimum, atol=0.06)
 
 
+class _Recording(_Gaussian):
+    """The Gaussian signal, keeping ``(frame, record)`` while ``recorded`` is a list."""
+
+    recorded = None
+
+    def __call__(self, rec: np.ndarray) -> float:
+        frame, value = self.frame(rec)
+        if self.recorded is not None:
+            self.recorded.append((frame, np.asarray(rec, dtype=float).copy()))
+        return value
+
+
+class _Spy:
+    """A fitter that proposes no move and keeps what each fit was given."""
+
+    n_modes = 28
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def fit(self, frames, exc_slm_rad, *, start_rad, dark_counts_per_px, modes):
+        from napari_reflao.correction import DiversityFit
+
+        self.calls.append((np.asarray(frames), np.asarray(exc_slm_rad)))
+        a = np.asarray(start_rad, dtype=float).copy()
+        return DiversityFit(exc_rad=a, start_rad=a, fitted_modes=(7,), cost=0.0,
+                            start_cost=0.0, iterations=1, frames=len(frames))
+
+
+def test_every_fit_reads_the_prior_frames_which_cost_no_frame():
+    signal = _Gaussian(np.zeros(28), np.full(28, 0.5))
+    prior = []
+    for j in (7, 8):
+        p = np.zeros(28)
+        p[j - 1] = 0.7
+        prior.append((np.full(FRAME, 0.1 * j), p))
+    spy = _Spy()
+    res = diversity_search(signal, lambda shape: spy, np.zeros(28), max_measurements=8,
+                           prior_frames=prior, to_slm=np.eye(28))
+    assert res.measurements == signal.frames  # the prior frames are not counted
+    assert len(spy.calls) == 3
+    for frames, patterns in spy.calls:
+        np.testing.assert_array_equal(frames[0], prior[0][0])  # first, in order
+        np.testing.assert_array_equal(frames[1], prior[1][0])
+        np.testing.assert_array_equal(patterns[:2], [prior[0][1], prior[1][1]])
+    assert [len(f) for f, _ in spy.calls] == [2 + 3, 2 + 5, 2 + 7]  # beside its own frames
+    before = signal.frames
+    with pytest.raises(ValueError, match="prior_frames must be frames of this detector"):
+        diversity_search(signal, lambda shape: spy, np.zeros(28), max_measurements=8,
+                         prior_frames=[(np.zeros((64, 64)), np.zeros(28))], to_slm=np.eye(28))
+    assert signal.frames == before + 1  # refused after the start's frame, nothing displayed
+
+
+def test_curvature_then_diversity_fits_the_curvature_round_s_probes():
+    from types import SimpleNamespace
+
+    from napari_reflao.correction._hybrid_search import DEFAULT_CURVATURE, _search
+
+    blind = (7, 8, 9, 10, 16, 17, 18, 19, 20, 21)
+    k = np.zeros(28)
+    for j, v in DEFAULT_CURVATURE.items():
+        k[j - 1] = v
+    signal = _Recording(np.zeros(28), k)
+    spy = _Spy()
+    fake = SimpleNamespace(microscope=SimpleNamespace(), slm_maps={"exc": np.eye(28)},
+                           diversity_fitter=lambda shape: spy)
+    res = _search(signal, "curvature+diversity", np.zeros(28), blind,
+                  curvature=DEFAULT_CURVATURE, bias_rad=0.7, rounds=3, cap=45, corrector=fake)
+    assert res.measurements == signal.frames <= 45
+    assert signal.recorded is None  # the recording ended with the round
+    frames, patterns = spy.calls[0]
+    probes = len(frames) - 3  # the fit's own first round: centre and two diversities
+    # the round's centre, a probe a mode, one more on the mode that moved most, the accept
+    assert probes == len(blind) + 3
+    biased = [int(np.flatnonzero(np.abs(p) > 0.5)[0]) + 1 for p in patterns[1:probes - 1]]
+    assert set(biased) == set(blind) and len(biased) == len(blind) + 1
+
+
 def test_auto_fits_the_bead_images_on_a_mirror_where_the_budget_holds_it():
     from napari_reflao.correction import MIRROR_SEARCH, auto_search, hybrid_min_frames
 

@@ -74,6 +74,27 @@ def test_each_measurement_displays_the_excitation_keeps_detection_and_counts_fra
     assert signal.measurements == 2 and len(signal.history) == 2
 
 
+def test_frames_are_kept_for_a_later_fit_only_while_asked(scope) -> None:
+    scope.core.setProperty("Bench", "Noise", "Off")
+    signal = TwoPhotonSignal(scope, frames_per_measurement=2)
+    exc = np.zeros(J)
+    exc[6] = 0.3
+    value = signal(exc)
+    assert signal.recorded is None  # by default nothing is kept
+    signal.recorded = []
+    assert signal(exc) == pytest.approx(value)
+    frame, _ = signal.frame(np.zeros(J))
+    assert len(signal.recorded) == 2 and signal.measurements == 3
+    kept, shown = signal.recorded[0]
+    np.testing.assert_array_equal(shown, exc)  # the record displayed
+    assert kept.dtype == np.float64 and kept.shape == frame.shape
+    assert frame_metric(kept) == pytest.approx(value)  # the mean of the two frames
+    np.testing.assert_array_equal(signal.recorded[1][0], frame)
+    signal.recorded = None
+    signal(exc)
+    assert signal.measurements == 4
+
+
 def test_a_sample_that_does_not_fluoresce_is_refused_in_words(scope) -> None:
     scope.core.setProperty("Bench", "Reflector", "Mirror")
     with pytest.raises(DarkFrameError, match=r"dark .*Beads on mirror"):

@@ -293,18 +293,19 @@ def diversity_search(
     shown: Any = None,
     to_slm: np.ndarray | None = None,
     dark_counts_per_px: float | None = None,
+    prior_frames: Sequence[tuple[Any, Any]] | None = None,
 ) -> Any:
     """Correct the excitation from two-photon frames of beads: fit, display, measure, repeat.
 
     The first round takes a frame at the current correction ``c`` and one at each of
     ``c +/- d Z_k`` (the diversity: ``diversity_rad`` of Noll ``diversity_mode``); later rounds
     one diversity frame, alternating in sign. Each round fits the excitation phase to the last
-    ``fit_frames`` frames (:meth:`DiversityFitter.fit`, each with what the SLM showed), from the
-    estimate that gave the best correction so far, and moves ``c`` by the fitted change, drawn
-    through the excitation half's registration. The next frame measures the move: one that
-    lowered the two-photon signal (the frame's mean) is taken back -- its frames stay as data --
-    and after ``patience`` such rounds in a row the search ends. So the result is never below
-    the start by more than one frame's noise.
+    ``fit_frames`` frames and any ``prior_frames`` (:meth:`DiversityFitter.fit`, each with what
+    the SLM showed), from the estimate that gave the best correction so far, and moves ``c`` by
+    the fitted change, drawn through the excitation half's registration. The next frame
+    measures the move: one that lowered the two-photon signal (the frame's mean) is taken back
+    -- its frames stay as data -- and after ``patience`` such rounds in a row the search ends.
+    So the result is never below the start by more than one frame's noise.
 
     Parameters
     ----------
@@ -336,6 +337,13 @@ def diversity_search(
         fit speaks of the pupil, the SLM of its own coordinates).
     dark_counts_per_px
         Dark level (counts; default the signal's).
+    prior_frames
+        ``(frame, record)`` pairs taken before on the same beads (counts on the detector's
+        grid; the excitation record displayed, radians), e.g. the probes of a curvature round
+        (:attr:`TwoPhotonSignal.recorded <napari_reflao.correction.TwoPhotonSignal>`): every
+        fit reads them beside its own latest ``fit_frames``. Each probe is a known pattern,
+        so they are diversity frames in many modes at once; they cost no frame here (not
+        counted in ``max_measurements``) but lengthen every fit in proportion.
 
     Returns
     -------
@@ -370,6 +378,11 @@ def diversity_search(
     dark = signal.dark_counts_per_px if dark_counts_per_px is None else float(dark_counts_per_px)
     frames: list[np.ndarray] = []
     patterns: list[np.ndarray] = []
+    prior: list[np.ndarray] = []
+    prior_shown: list[np.ndarray] = []
+    for frame, record in prior_frames or ():
+        prior.append(np.asarray(frame, dtype=np.float64))
+        prior_shown.append(np.asarray(show(record), dtype=float))
 
     def take(rec: np.ndarray) -> float:
         frame, value = signal.frame(rec)
@@ -383,6 +396,11 @@ def diversity_search(
     if not 2 <= int(diversity_mode) <= j_max:
         signal.display_record(c)
         raise ValueError(f"diversity_mode must be a Noll index 2..{j_max}, got {diversity_mode}")
+    if any(f.shape != frames[0].shape for f in prior):
+        signal.display_record(c)
+        raise ValueError(f"prior_frames must be frames of this detector, "
+                         f"{frames[0].shape[1]} x {frames[0].shape[0]} pixels, got "
+                         f"{sorted({f.shape for f in prior} - {frames[0].shape})}")
     fitted = None if modes is None else tuple(int(j) for j in modes)
     size = max(c.size, j_max)
     c = np.concatenate([c, np.zeros(size - c.size)])
@@ -419,7 +437,8 @@ def diversity_search(
             used += 1
         implied = -(r @ pattern(np.asarray(show(c), dtype=float)))  # what c would cancel
         keep = slice(-int(fit_frames), None)
-        fit = made.fit(np.array(frames[keep]), np.array([pattern(p) for p in patterns[keep]]),
+        fit = made.fit(np.array(prior + frames[keep]),
+                       np.array([pattern(p) for p in prior_shown + patterns[keep]]),
                        start_rad=implied if best_estimate is None else best_estimate,
                        dark_counts_per_px=dark, modes=fitted)
         fits.append(fit)

@@ -225,10 +225,17 @@ def _search(
         maps = corrector.slm_maps
         first = None
         frames = 2 + 4 * rounds if cap is None else cap
+        probes: list[tuple[np.ndarray, np.ndarray]] | None = None
         if search == "curvature+diversity":  # one round brings the blind modes within reach
-            first = curvature_sensorless(signal, _curvature_vector(curvature, size), size, modes,
-                                         bias_rad=bias_rad, rounds=1, start_rad=start,
-                                         max_measurements=len(modes) + 3)
+            # its probes are known patterns, each a diversity in one mode: the fits read them
+            was = getattr(signal, "recorded", None)
+            signal.recorded = []
+            try:
+                first = curvature_sensorless(signal, _curvature_vector(curvature, size), size,
+                                             modes, bias_rad=bias_rad, rounds=1,
+                                             start_rad=start, max_measurements=len(modes) + 3)
+            finally:
+                probes, signal.recorded = signal.recorded, was
             start = first.correction_rad
             frames -= first.measurements
         make = corrector.diversity_fitter
@@ -245,7 +252,7 @@ def _search(
                 signal, make, start,
                 modes=modes if search == "diversity" else None, max_measurements=frames,
                 shown=getattr(mic, "exc_shown", None),
-                to_slm=None if maps is None else maps["exc"])
+                to_slm=None if maps is None else maps["exc"], prior_frames=probes)
         except ValueError:
             if not refused:
                 raise

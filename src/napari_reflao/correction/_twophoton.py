@@ -111,6 +111,9 @@ class TwoPhotonSignal:
         Calls so far.
     history
         ``(exc_rad, metric)`` of every call, in order.
+    recorded
+        ``None``, or (set it to ``[]``) the ``(frame, exc_rad)`` of every measurement since:
+        frames a phase-diversity fit reads later (``diversity_search(prior_frames=...)``).
 
     Raises
     ------
@@ -151,6 +154,8 @@ class TwoPhotonSignal:
         self.saturation_fraction = float(saturation_fraction)
         self.measurements = 0
         self.history: list[tuple[np.ndarray, float]] = []
+        # while a list: (frame counts float64, record displayed in radians) of each measurement
+        self.recorded: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     def snap(self) -> float:
         """The metric of what the SLM shows now (``frames_per_measurement`` frames averaged)."""
@@ -195,7 +200,10 @@ class TwoPhotonSignal:
         value = self._snap(kept)
         self.measurements += 1
         self.history.append((exc, value))
-        return np.mean(kept, axis=0), value
+        frame = np.mean(kept, axis=0)
+        if self.recorded is not None:
+            self.recorded.append((frame, exc))
+        return frame, value
 
     def display_record(self, exc_rad: Any, *,
                        cause: str = "a search result beyond the bounds") -> np.ndarray:
@@ -217,7 +225,10 @@ class TwoPhotonSignal:
         """
         exc = self.display_record(exc_rad, cause="a search probe from a start beyond the "
                                                  "bounds, or a bias in the wrong units (radians)")
-        value = self.snap()
+        kept: list[np.ndarray] | None = None if self.recorded is None else []
+        value = self._snap(kept)
         self.measurements += 1
         self.history.append((exc, value))
+        if self.recorded is not None and kept:
+            self.recorded.append((np.mean(kept, axis=0), exc))
         return value
