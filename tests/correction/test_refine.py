@@ -138,14 +138,45 @@ def test_a_fit_far_from_the_noise_starts_again_and_keeps_the_best() -> None:
     truth = sample_aberration(7, "recipe", 2.0, J)
     stacks = _stacks(fm, Sample(reflector="point", det_rad=truth), rng)
     start = -truth  # the twin of the truth: as far off as a guess can be
-    once = Refiner(PARAMS, Imperfections.typical(), J, window_px=64, restart_chi2=None).refine(
-        stacks, start, reflector="point", z_offsets_um=Z_UM)
-    again = Refiner(PARAMS, Imperfections.typical(), J, window_px=64).refine(
+    # 25 steps: the default 100 walk out of this basin unaided (slowly)
+    once = Refiner(PARAMS, Imperfections.typical(), J, window_px=64, restart_chi2=None,
+                   max_iterations=25).refine(stacks, start, reflector="point", z_offsets_um=Z_UM)
+    again = Refiner(PARAMS, Imperfections.typical(), J, window_px=64, max_iterations=25).refine(
         stacks, start, reflector="point", z_offsets_um=Z_UM)
     assert once.starts == 1 and once.reduced_chi2 > 5.0
-    assert again.starts == 3 and again.reduced_chi2 == pytest.approx(1.0, abs=0.1)
+    assert again.starts == 4 and again.reduced_chi2 == pytest.approx(1.0, abs=0.1)
     assert np.sqrt(np.mean((again.return_rad[1:] - truth[1:]) ** 2)) < 0.02
     assert np.array_equal(again.start_rad, start)
+
+
+def test_a_mode_far_off_is_found_by_the_scan_where_the_fit_s_local_steps_miss_it() -> None:
+    """1.8 rad of spherical aberration on a mirror (3.6 rad of return phase) that the
+    network's guess has not seen: Levenberg-Marquardt from the guess, and its restarts from the
+    low orders and from flat, end far above the noise; the coordinate scan puts Z11 in the
+    optimum's basin and the fit reaches the noise."""
+    rng = np.random.default_rng(5)
+    fm = ForwardModel(PARAMS, Imperfections.typical(), J)
+    s = sample_aberration(5, "recipe", 0.3, J)
+    s[10] += 1.8  # Z11
+    stacks = _stacks(fm, Sample(exc_rad=s, det_rad=s), rng)
+    expected = parity_vector(J) * s + s
+    start = expected.copy()
+    start[10] = 0.0  # the rest as a network would have it; the concentrated mode missed
+    kw = {"reflector": "mirror", "z_offsets_um": Z_UM}
+    blind = Refiner(PARAMS, Imperfections.typical(), J, window_px=64,
+                    scan_span_rad=0.0).refine(stacks, start, **kw)
+    scanned = Refiner(PARAMS, Imperfections.typical(), J, window_px=64).refine(
+        stacks, start, **kw)
+    assert blind.starts == 3 and blind.reduced_chi2 > 10.0
+    assert abs(blind.return_rad[10] - expected[10]) > 1.0
+    assert scanned.starts == 4 and scanned.reduced_chi2 == pytest.approx(1.0, abs=0.1)
+    assert np.abs(scanned.return_rad[1:] - expected[1:]).max() < 0.02
+
+
+def test_the_scan_s_reach_is_checked() -> None:
+    for bad in (-1.0, float("nan"), 7.0):
+        with pytest.raises(ValueError, match="scan_span_rad"):
+            Refiner(PARAMS, n_modes=J, window_px=64, scan_span_rad=bad)
 
 
 def test_refinement_is_a_setting_turned_on_and_off_with_its_refiner_kept() -> None:

@@ -177,6 +177,9 @@ class Corrector:
         A fit whose reduced chi-square stays above this (after its restarts) did not explain the
         stacks -- a wrong basin, or a sample the model cannot describe: the network's estimate
         is kept whole (the noise gives 1; :attr:`Estimate.refinement` still records the fit).
+        Default 4: a layer 0.5 mm above a mirror is no pupil phase, and 2 rad RMS of it in one
+        high-order mode leaves 2-3 at the truth itself (docs/benchmarks.md); the fits in wrong
+        basins measured there ended at 9-85.
     bounds
         The gate before the SLM (:class:`~napari_reflao.correction.CorrectionBounds`: per mode,
         RMS, phase step per SLM pixel; default
@@ -213,7 +216,7 @@ class Corrector:
         uncertainty_threshold: float | None = 1.0,
         refine: bool | Refiner = False,
         refine_max_sigma_rad: float = 0.1,
-        refine_max_chi2: float = 2.0,
+        refine_max_chi2: float = 4.0,
         bounds: CorrectionBounds = DEFAULT_BOUNDS,
     ) -> None:
         if not isinstance(bounds, CorrectionBounds):

@@ -76,9 +76,9 @@ class Refinement:
     elapsed_s
         Wall time of the fit (seconds).
     starts
-        Fits tried: 1, or 2–3 when the first ended far above the noise (``restart_chi2``) and
+        Fits tried: 1, or 2–4 when the first ended far above the noise (``restart_chi2``) and
         the fit started again (low orders first, where there are higher ones; from a flat
-        guess) and kept the best.
+        guess; from a coordinate scan of the start) and kept the best.
     """
 
     return_rad: np.ndarray
@@ -118,14 +118,23 @@ class Refiner:
     modes
         Noll indices to fit (default ``Z2 .. ZJ``).
     max_iterations
-        Most Levenberg–Marquardt Jacobians a fit evaluates.
+        Most Levenberg–Marquardt Jacobians a fit evaluates. Far from the optimum the residuals
+        are large and Gauss–Newton steps, all accepted, shorten: a 2 rad sample on a mirror
+        (4 rad of return phase in one high mode) took 37–85 steps to reach the noise.
     tolerance
         Converged when an accepted step lowers the cost by less than this fraction.
     restart_chi2
         A fit that ends with a reduced chi-square above this did not find the optimum's basin
-        (the noise gives 1): it is tried again from two other starts -- the low orders
-        (``Z2..Z11``) first with the rest held, then all; and from a flat guess -- and the best
-        of the three is kept (``None``: never).
+        (the noise gives 1): it is tried again from three other starts -- the low orders
+        (``Z2..Z11``) first with the rest held, then all; from a flat guess; and from a
+        coordinate scan of the start (:attr:`scan_span_rad`) -- and the best is kept (``None``:
+        never).
+    scan_span_rad
+        The scan's reach: each fitted mode from Z4 on is tried alone at the start's value
+        ``+/- scan_span_rad`` (radians of return phase, steps of 0.5 rad) and the best single
+        move kept, twice, before the fit. It finds one mode far off (an aberration concentrated
+        in one high-order mode, beyond the network's training) that the fit's local steps do
+        not reach; ``0``: no scan.
     window_px
         Side of the central camera window fitted (pixels, at most the camera's; default 96 or
         the camera's size if smaller). Most of the light of a focus aberrated by up to ~2.5 rad
@@ -144,9 +153,10 @@ class Refiner:
         *,
         camera: CameraModel | None = None,
         modes: Sequence[int] | None = None,
-        max_iterations: int = 25,
+        max_iterations: int = 100,
         tolerance: float = 1e-4,
         restart_chi2: float | None = 2.0,
+        scan_span_rad: float = 5.0,
         window_px: int | None = None,
         device: Any = None,
     ) -> None:
@@ -188,6 +198,9 @@ class Refiner:
             raise ValueError(f"restart_chi2 must be a number > 1 (the noise gives 1) or None, "
                              f"got {restart_chi2!r}")
         self.restart_chi2 = None if restart_chi2 is None else float(restart_chi2)
+        if not (math.isfinite(scan_span_rad) and 0 <= scan_span_rad <= 2 * math.pi):
+            raise ValueError(f"scan_span_rad must be in [0, 2 pi] radians, got {scan_span_rad!r}")
+        self.scan_span_rad = float(scan_span_rad)
 
     # ------------------------------------------------------------------ the known light
     def base_field(
@@ -281,6 +294,11 @@ class Refiner:
                     tries.append(fit.run(first.return_rad, self.modes))
                     tries[-1].evaluations += first.evaluations
                 tries.append(fit.run(np.zeros(self.n_modes), self.modes))
+                scanned = tuple(j for j in self.modes if j >= 4)
+                if self.scan_span_rad > 0 and scanned:
+                    moved, cost_evaluations = fit.scan(start, scanned, self.scan_span_rad)
+                    tries.append(fit.run(moved, self.modes))
+                    tries[-1].evaluations += cost_evaluations
                 best = min([out, *tries], key=lambda f: f.reduced_chi2)
                 best.starts = 1 + len(tries)
                 best.evaluations = out.evaluations + sum(f.evaluations for f in tries)
@@ -345,6 +363,61 @@ class _Fit:
             a_out.append(a)
             b_out.append(b)
         return torch.stack(a_out), torch.stack(b_out)
+
+    def _costs(self, pupils: Any) -> Any:
+        """The fit's cost of each of ``V`` return pupils ``(V, K, N, N)``, as at a start.
+
+        Per trial the nuisance (scale, pedestal per stack) is solved by weighted least squares
+        twice: with the data's weights, then with the model's (as :meth:`run` starts).
+        """
+        torch = self.torch
+        v = pupils.shape[0]
+        e = self.r._planes(pupils.reshape(v * self.k, *pupils.shape[2:]))
+        i = (e.real**2 + e.imag**2).to(torch.float64).reshape(v, self.k, *e.shape[1:])
+        w = self._weights(self.data, torch.zeros(self.k, dtype=torch.float64,
+                                                 device=self.data.device) + 2.0)[None]
+        dims = (2, 3, 4)
+        for _ in range(2):
+            s_ww, s_wx, s_wy = w.sum(dims), (w * i).sum(dims), (w * self.data).sum(dims)
+            s_wxx, s_wxy = (w * i * i).sum(dims), (w * i * self.data).sum(dims)
+            det = s_ww * s_wxx - s_wx**2
+            a = ((s_ww * s_wxy - s_wx * s_wy) / det)[..., None, None, None]
+            b = ((s_wxx * s_wy - s_wx * s_wxy) / det)[..., None, None, None]
+            mu = i * a + b
+            w = self.valid / ((mu - b).clamp(min=0.0) / self.ppc + self.read2 + 1.0 / 12.0)
+        return ((self.data - mu) ** 2 * w).sum((1, 2, 3, 4))
+
+    def scan(self, start: np.ndarray, modes: tuple[int, ...], span_rad: float,
+             step_rad: float = 0.5, rounds: int = 2) -> tuple[np.ndarray, int]:
+        """``start`` with the best single-mode moves of a coordinate scan; the evaluations made.
+
+        Each round tries every mode of ``modes`` alone at ``start``'s value ``+/- k step_rad``
+        up to ``span_rad`` (radians) and keeps the one move that lowers the cost most (none if
+        none does).
+        """
+        torch = self.torch
+        c = np.asarray(start, dtype=float).copy()
+        offsets = np.arange(step_rad, span_rad + 1e-9, step_rad)
+        offsets = np.concatenate([-offsets[::-1], offsets])
+        off = torch.as_tensor(offsets, dtype=self.zern.dtype, device=self.base.device)
+        evaluations = 0
+        for _ in range(rounds):
+            pupil = self._field(c)  # (K, N, N)
+            best = float(self._costs(pupil[None])[0])
+            move = None
+            evaluations += 1
+            for j in modes:
+                turn = torch.polar(torch.ones_like(off[:, None, None]),
+                                   off[:, None, None] * self.zern[j - 1][None])  # (V, N, N)
+                costs = self._costs(pupil[None] * turn[:, None])
+                evaluations += len(offsets)
+                k = int(torch.argmin(costs))
+                if float(costs[k]) < best:
+                    best, move = float(costs[k]), (j, c[j - 1] + offsets[k])
+            if move is None:
+                break
+            c[move[0] - 1] = move[1]
+        return c, evaluations
 
     def _cost(self, i: Any, a: Any, b: Any, w: Any) -> float:
         mu = i * a[:, None, None, None] + b[:, None, None, None]
