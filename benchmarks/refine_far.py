@@ -144,7 +144,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     path = Path(args.json)
-    result = json.loads(path.read_text()) if path.exists() else {"rows": {}}
+    result = bench._load(path)
     rig = bench.Rig(args.config)
     corrector = Corrector.from_model(rig.mic, "network2", mode="mirror", refine=True)
     result.update(machine=f"{platform.node()} {platform.processor() or platform.machine()}, "
@@ -158,9 +158,7 @@ def main() -> None:
                     continue
                 result["rows"][key] = run_sample(rig, corrector, spectrum, rms, seed)
                 result["summary"] = summarise(result["rows"])
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(result, indent=1))
-                os.replace(tmp, path)
+                bench._save(path, result)
                 print(key, {k: round(v["error_rad"], 3) for k, v in result["rows"][key].items()
                             if isinstance(v, dict)}, flush=True)
     print(json.dumps(result.get("summary", {}), indent=1))
