@@ -120,7 +120,7 @@ class Refiner:
     max_iterations
         Most Levenberg–Marquardt Jacobians a fit evaluates. Far from the optimum the residuals
         are large and Gauss–Newton steps, all accepted, shorten: a 2 rad sample on a mirror
-        (4 rad of return phase in one high mode) took 37–85 steps to reach the noise.
+        (4 rad of return phase in one high mode) took 33–81 steps to reach the noise.
     tolerance
         Converged when an accepted step lowers the cost by less than this fraction.
     restart_chi2
@@ -391,9 +391,9 @@ class _Fit:
              step_rad: float = 0.5, rounds: int = 2) -> tuple[np.ndarray, int]:
         """``start`` with the best single-mode moves of a coordinate scan; the evaluations made.
 
-        Each round tries every mode of ``modes`` alone at ``start``'s value ``+/- k step_rad``
-        up to ``span_rad`` (radians) and keeps the one move that lowers the cost most (none if
-        none does).
+        Each round tries every mode of ``modes`` alone at its current value ``+/- k step_rad``
+        up to ``span_rad`` (radians; the first round from ``start``) and keeps the one move
+        that lowers the cost most (none if none does: the scan ends).
         """
         torch = self.torch
         c = np.asarray(start, dtype=float).copy()
