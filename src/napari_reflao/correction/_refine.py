@@ -345,24 +345,43 @@ class _Fit:
         di = 2.0 * (e.real[None] * de.real + e.imag[None] * de.imag)  # Re(conj(E) dE)
         return i, di
 
+    def _mean(self, i: Any, a: Any, b: Any) -> Any:
+        """Mean counts ``(..., K, P, M, M)`` of intensities ``i`` at scale ``a``, pedestal ``b``.
+
+        ``a`` and ``b`` are ``(..., K)`` (counts per unit intensity, counts); any leading
+        batch axes broadcast.
+        """
+        return i * a[..., None, None, None] + b[..., None, None, None]
+
     def _weights(self, mu: Any, pedestal: Any) -> Any:
-        signal = (mu - pedestal[:, None, None, None]).clamp(min=0.0)
+        """Inverse variances (counts^-2) of the counts about mean ``mu`` (``(..., K, P, M, M)``).
+
+        Photon noise of the signal above ``pedestal`` (``(..., K)`` counts), read noise and the
+        8-bit rounding; saturated pixels weigh 0. Leading batch axes broadcast.
+        """
+        signal = (mu - pedestal[..., None, None, None]).clamp(min=0.0)
         return self.valid / (signal / self.ppc + self.read2 + 1.0 / 12.0)
 
     def _nuisance(self, i: Any, w: Any) -> tuple[Any, Any]:
-        """Weighted linear least squares of scale and pedestal per stack."""
+        """Weighted linear least squares of scale and pedestal per stack (``(..., K)`` each).
+
+        ``i`` the model's intensities and ``w`` the weights, ``(..., K, P, M, M)``; leading
+        batch axes broadcast (one solve per trial and stack).
+        """
+        dims = (-3, -2, -1)
+        y = self.data
+        s_ww, s_wx, s_wy = w.sum(dims), (w * i).sum(dims), (w * y).sum(dims)
+        s_wxx, s_wxy = (w * i * i).sum(dims), (w * i * y).sum(dims)
+        det = s_ww * s_wxx - s_wx**2
+        a = (s_ww * s_wxy - s_wx * s_wy) / det
+        b = (s_wxx * s_wy - s_wx * s_wxy) / det
+        return a, b
+
+    def _start_weights(self) -> Any:
+        """Weights from the data themselves (a pedestal of 2 counts): before any model."""
         torch = self.torch
-        a_out, b_out = [], []
-        for k in range(self.k):
-            x, y, ww = i[k].reshape(-1), self.data[k].reshape(-1), w[k].reshape(-1)
-            s_ww, s_wx, s_wy = ww.sum(), (ww * x).sum(), (ww * y).sum()
-            s_wxx, s_wxy = (ww * x * x).sum(), (ww * x * y).sum()
-            det = s_ww * s_wxx - s_wx**2
-            a = (s_ww * s_wxy - s_wx * s_wy) / det
-            b = (s_wxx * s_wy - s_wx * s_wxy) / det
-            a_out.append(a)
-            b_out.append(b)
-        return torch.stack(a_out), torch.stack(b_out)
+        return self._weights(self.data, torch.full((self.k,), 2.0, dtype=torch.float64,
+                                                   device=self.data.device))
 
     def _costs(self, pupils: Any) -> Any:
         """The fit's cost of each of ``V`` return pupils ``(V, K, N, N)``, as at a start.
@@ -374,18 +393,12 @@ class _Fit:
         v = pupils.shape[0]
         e = self.r._planes(pupils.reshape(v * self.k, *pupils.shape[2:]))
         i = (e.real**2 + e.imag**2).to(torch.float64).reshape(v, self.k, *e.shape[1:])
-        w = self._weights(self.data, torch.zeros(self.k, dtype=torch.float64,
-                                                 device=self.data.device) + 2.0)[None]
-        dims = (2, 3, 4)
+        w = self._start_weights()
         for _ in range(2):
-            s_ww, s_wx, s_wy = w.sum(dims), (w * i).sum(dims), (w * self.data).sum(dims)
-            s_wxx, s_wxy = (w * i * i).sum(dims), (w * i * self.data).sum(dims)
-            det = s_ww * s_wxx - s_wx**2
-            a = ((s_ww * s_wxy - s_wx * s_wy) / det)[..., None, None, None]
-            b = ((s_wxx * s_wy - s_wx * s_wxy) / det)[..., None, None, None]
-            mu = i * a + b
-            w = self.valid / ((mu - b).clamp(min=0.0) / self.ppc + self.read2 + 1.0 / 12.0)
-        return ((self.data - mu) ** 2 * w).sum((1, 2, 3, 4))
+            a, b = self._nuisance(i, w)
+            mu = self._mean(i, a, b)
+            w = self._weights(mu, b)
+        return ((self.data - mu) ** 2 * w).sum((-4, -3, -2, -1))
 
     def scan(self, start: np.ndarray, modes: tuple[int, ...], span_rad: float,
              step_rad: float = 0.5, rounds: int = 2) -> tuple[np.ndarray, int]:
@@ -420,8 +433,8 @@ class _Fit:
         return c, evaluations
 
     def _cost(self, i: Any, a: Any, b: Any, w: Any) -> float:
-        mu = i * a[:, None, None, None] + b[:, None, None, None]
-        return float(((self.data - mu) ** 2 * w).sum())
+        """Weighted squared residual (the negative log-likelihood up to constants)."""
+        return float(((self.data - self._mean(i, a, b)) ** 2 * w).sum())
 
     def run(self, start: np.ndarray, modes: tuple[int, ...]) -> Refinement:
         """Fit ``modes`` (Noll) from ``start`` (``(J,)`` radians; the others held there)."""
@@ -433,10 +446,8 @@ class _Fit:
         r = self.r
         coeffs = self.start.copy()
         i, _ = self._intensity(coeffs, False)
-        w = self._weights(self.data, torch.zeros(self.k, dtype=torch.float64,
-                                                 device=self.data.device) + 2.0)
-        a, b = self._nuisance(i, w)
-        w = self._weights(i * a[:, None, None, None] + b[:, None, None, None], b)
+        a, b = self._nuisance(i, self._start_weights())
+        w = self._weights(self._mean(i, a, b), b)
         dof = max(float(self.valid.sum()) - len(self.idx) - 2 * self.k, 1.0)
         cost = self._cost(i, a, b, w)
         start_chi2 = cost / dof
@@ -474,7 +485,7 @@ class _Fit:
             lam = max(lam / 3.0, 1e-7)
             coeffs, a, b, i = trial, a_t, b_t, i_t
             # re-weight with the new model (IRLS) and re-solve the linear nuisance exactly
-            w = self._weights(i * a[:, None, None, None] + b[:, None, None, None], b)
+            w = self._weights(self._mean(i, a, b), b)
             a, b = self._nuisance(i, w)
             new_cost = self._cost(i, a, b, w)
             drop = (cost - new_cost) / max(cost, 1e-30)
@@ -515,8 +526,7 @@ class _Fit:
         """Jacobian ``(F + 2K, pixels)`` of the mean counts and the residual ``(pixels,)``."""
         torch = self.torch
         f, k = len(self.idx), self.k
-        mu = i * a[:, None, None, None] + b[:, None, None, None]
-        resid = (self.data - mu).reshape(-1)
+        resid = (self.data - self._mean(i, a, b)).reshape(-1)
         dt = di.dtype
         cols = [(di * a.to(dt)[None, :, None, None, None]).reshape(f, -1)]
         eye = torch.eye(k, dtype=dt, device=i.device)[:, :, None, None, None]
