@@ -20,7 +20,7 @@ from napari_reflao.correction import (
     calibrate_excitation,
     excitation_min_frames,
 )
-from napari_reflao.optics import ForwardModel, RigProfile, draw_rig
+from napari_reflao.optics import ForwardModel, Imperfections, RigProfile, draw_rig
 from napari_reflao.truth import BenchTruth
 
 SIM_CFG = Path(__file__).parents[2] / "mm_config" / "reflao_sim.cfg"
@@ -246,9 +246,47 @@ def test_the_corrector_with_a_profile_shows_its_system_correction_and_models_the
         np.testing.assert_allclose(
             corr.slm_maps["exc"], pupil_to_slm_matrix(rig.imperfections.exc_registration, 28))
         assert Corrector.from_model(mic, "network2", rig=rig, register=False).slm_maps is None
-        assert Corrector.from_model(mic, "network2").slm_maps is None  # no profile: as before
+        # no profile: guide stars take the registrations the model records (the rig it was
+        # trained for); a mirror's shots are shown in the SLM's coordinates
+        typical = Imperfections.typical()
+        np.testing.assert_allclose(Corrector.from_model(mic, "network3-range").slm_maps["exc"],
+                                   pupil_to_slm_matrix(typical.exc_registration, 28))
+        assert Corrector.from_model(mic, "network2").slm_maps is None
         # and a profile without an excitation aberration shows none
         Corrector.from_model(mic, "network2", rig=RigProfile.typical())
         assert not mic.system_exc_rad.any()
+    finally:
+        mic.close()
+
+
+def test_the_sample_s_pupil_phase_is_cancelled_only_when_drawn_through_the_registration():
+    """The estimate is in pupil coordinates (the networks' labels, the refinement's unknown):
+    the truth itself, shown as an SLM pattern, misses by the half's shift and rotation."""
+    from napari_reflao.correction._estimate import Estimate
+    from napari_reflao.devices import bench_of
+
+    mic = from_config(SIM_CFG)
+    try:
+        core, bench = mic.core, mic.bench
+        for name, value in (("Reflector", "Beads in agarose"), ("AberrationParity", "All"),
+                            ("LayerDistance_um", 0.0), ("AberrationSpectrum", "Tissue"),
+                            ("AberrationSeed", 9903), ("MirrorZ_um", 0.0),
+                            ("AberrationRMS_rad", 1.5)):
+            core.setProperty(bench, name, value)
+        b = bench_of(core)
+        truth = BenchTruth(b)
+        s = _padded(np.asarray(b.sample.layer_rad, dtype=float)[:28])  # a pupil phase here
+        s[:3] = 0.0
+        after = {}
+        for register in (True, False):
+            corr = Corrector.from_model(mic, "network3-range", register=register)
+            mic.display(None, None)
+            corr.apply(Estimate(s, s.copy()))  # as if the estimate were exact
+            after[register] = truth(mic.exc_rad).two_photon
+        assert truth(None).two_photon < 0.1
+        # drawn through the typical rig's registration (the bench's): close to diffraction
+        # limited (the excitation SLM 25 mm off the conjugate plane keeps it below 1)
+        assert after[True] > 0.97
+        assert after[False] < after[True] - 0.03
     finally:
         mic.close()

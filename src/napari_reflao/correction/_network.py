@@ -83,6 +83,22 @@ __all__ = [
     "recentred",
 ]
 
+
+def _slm_maps(imperfections: Any, n_modes: int) -> dict[str, np.ndarray] | None:
+    """Per SLM half the ``(J, J)`` pupil -> SLM map of ``imperfections``' registrations.
+
+    ``None`` where nothing is known (``imperfections`` is ``None``) or both halves are
+    registered exactly: the SLM's coordinates are then the pupil's.
+    """
+    if imperfections is None or (imperfections.exc_registration.is_identity
+                                 and imperfections.det_registration.is_identity):
+        return None
+    from napari_reflao.optics.zernike import pupil_to_slm_matrix
+
+    return {"exc": pupil_to_slm_matrix(imperfections.exc_registration, n_modes),
+            "det": pupil_to_slm_matrix(imperfections.det_registration, n_modes)}
+
+
 def recentred(stacks: np.ndarray, offsets_px: Sequence[tuple[float, float]]) -> np.ndarray:
     """Each plane of ``stacks`` moved so that its light lies on the crop's centre again.
 
@@ -198,8 +214,9 @@ class Corrector:
         ``{"exc": K, "det": K}``: per half the ``(J, J)`` map from a pupil phase's
         coefficients to the SLM pattern that makes it through the rig's registration
         (:func:`~napari_reflao.optics.zernike.pupil_to_slm_matrix`; set by :meth:`from_model`
-        with a rig profile), used by :meth:`apply`; ``None``: the SLM's coordinates are taken
-        for the pupil's.
+        from a rig profile, else in guide-star mode from the registrations the model records
+        -- the rig it was trained for and the refinement models), used by :meth:`apply`;
+        ``None``: the SLM's coordinates are taken for the pupil's.
     """
 
     def __init__(
@@ -313,13 +330,21 @@ class Corrector:
         aberration, :func:`~napari_reflao.correction.calibrate_excitation`), so the refinement
         models the rig as its patterns see it (:meth:`RigProfile.as_corrected
         <napari_reflao.optics.RigProfile.as_corrected>`). With ``register`` (default) every
-        correction it displays is drawn through the profile's registration of each half
+        correction it displays is drawn through the registration of each half
         (:func:`~napari_reflao.optics.zernike.pupil_to_slm_matrix`, :attr:`slm_maps`): the
-        estimate's sample phase is in the pupil's coordinates, the pattern in the SLM's; a
-        half 0.1 pupil radii off centre would otherwise miss the aberration it cancels -- and
-        the network reads each plane re-centred on its camera's measured offset
-        (:func:`recentred`; the refinement models the stacks as taken). The other keywords go
-        to :class:`Corrector`.
+        profile's; without one, in guide-star mode, the registrations recorded in the model
+        (the rig it was trained for, which the refinement models too). The estimate's sample
+        phase is in the pupil's coordinates (the networks' labels and the refinement's
+        unknown are), the pattern in the SLM's; shown as it is, a pattern misses the
+        aberration it cancels by the half's shift and rotation -- on the typical rig (2-3 % of
+        the pupil radius, half a degree) a guide star's refined estimate at 2.5 rad RMS then
+        gave 0.79 of the two-photon signal instead of 0.91 (docs/design-notes.md). A mirror
+        without a profile shows its shots in the SLM's coordinates: they apply the even modes
+        only, and there the map gained nothing (measured, docs/design-notes.md). With a
+        profile the network
+        also reads each plane re-centred on its camera's measured offset (:func:`recentred`;
+        the refinement models the stacks as taken). ``register=False``: the SLM's coordinates
+        are taken for the pupil's. The other keywords go to :class:`Corrector`.
 
         Raises
         ------
@@ -328,6 +353,7 @@ class Corrector:
             show a system correction (no ``use_rig``).
         """
         from napari_reflao.network import load_model, predict, resolve_model_path
+        from napari_reflao.optics.parameters import optics_from_plain
 
         net, spec = load_model(resolve_model_path(model))
         outputs = tuple(k for k in ("exc", "det") if k in spec.outputs)
@@ -350,19 +376,20 @@ class Corrector:
                     "cannot show its system correction (no use_rig): use napari_reflao."
                     "acquisition.Microscope, or a profile without it")
             rig = rig.as_corrected()
-        maps = None
-        if rig is not None and register:
-            from napari_reflao.optics.zernike import pupil_to_slm_matrix
-
-            j = int(kwargs["n_modes"])
-            maps = {"exc": pupil_to_slm_matrix(rig.imperfections.exc_registration, j),
-                    "det": pupil_to_slm_matrix(rig.imperfections.det_registration, j)}
         if kwargs.get("refine") is True:
             from napari_reflao.correction._refine import refiner_for
 
             kwargs["refine"] = refiner_for(spec.optical_params, int(kwargs["n_modes"]), rig=rig)
         if "mode" not in kwargs:
             kwargs["mode"] = "mirror" if "exc" in outputs else "guide_star"
+        maps = None
+        if register and rig is not None:
+            maps = _slm_maps(rig.imperfections, int(kwargs["n_modes"]))
+        elif register and kwargs["mode"] == "guide_star":
+            # the rig the model was trained for (and the refinement models); a mirror's
+            # even-only shots gained nothing from it on the typical rig (docs/design-notes.md)
+            maps = _slm_maps(optics_from_plain(spec.optical_params).get("imperfections"),
+                             int(kwargs["n_modes"]))
         corr = cls(microscope, predictor, outputs=outputs, **kwargs)
         corr.spec = spec  # type: ignore[attr-defined]
         corr.rig = rig  # type: ignore[attr-defined]
