@@ -257,6 +257,36 @@ def test_a_correction_is_drawn_through_the_halfs_registration():
     np.testing.assert_array_equal(np.delete(drawn.exc, [3, 4, 5]), np.delete(before, [3, 4, 5]))
 
 
+def test_a_masked_estimate_drawn_through_a_map_leaves_the_other_modes_as_shown():
+    """A mirror's shot applies the even modes only; the odd ones a search set stay exactly."""
+    from napari_reflao.correction import Estimate, mask_estimate
+    from napari_reflao.optics.pupil import Registration
+    from napari_reflao.optics.zernike import parity_vector, pupil_to_slm_matrix
+
+    k = pupil_to_slm_matrix(Registration(shift_x=0.09, shift_y=0.02, scale=0.96,
+                                         rotation_deg=1.4), J)
+    par = parity_vector(J)
+    even = tuple(j for j in range(2, J + 1) if par[j - 1] > 0)
+    scope = FakeScope(aberration())
+    corr = Corrector(scope, scope.predictor, n_modes=J)
+    corr.slm_maps = {"exc": k}
+    shown = np.where(par < 0, np.linspace(0.8, -0.6, J), 0.0)  # odd modes a search left
+    shown[0] = 0.0
+    scope.display(shown, None)
+    s = aberration()
+    est = mask_estimate(Estimate(shown + s, None), even)
+    assert est.exc_modes == even
+    corr.apply(est)
+    odd = par < 0
+    np.testing.assert_array_equal(scope.exc[odd], shown[odd])
+    s_even = np.where(par > 0, s, 0.0)
+    s_even[0] = 0.0
+    want = -(k @ s_even)
+    np.testing.assert_allclose(scope.exc[par > 0][1:], want[par > 0][1:], atol=1e-12)
+    # a mask of a mask keeps what both keep
+    assert mask_estimate(est, (4, 5, 7)).exc_modes == (4, 5)
+
+
 def test_recentred_moves_each_plane_light_back_onto_the_axis():
     """A camera crop offset by (x, y) px holds the light at -(x, y): recentred undoes it."""
     from napari_reflao.correction import recentred

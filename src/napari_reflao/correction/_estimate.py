@@ -160,6 +160,11 @@ class Estimate:
         (:class:`~napari_reflao.correction.Refinement`); ``None`` otherwise.
     network_exc_rad
         With refinement: the network's own excitation estimate, before the fit.
+    exc_modes
+        The excitation modes (Noll) this estimate is for, set by
+        :func:`~napari_reflao.correction.mask_estimate`: :meth:`Corrector.apply
+        <napari_reflao.correction.Corrector.apply>` leaves every other mode as the SLM shows
+        it, drawn through a registration map too (``None``: all modes).
     """
 
     exc_rad: np.ndarray
@@ -169,6 +174,7 @@ class Estimate:
     det_sigma_rad: np.ndarray | None = None
     refinement: Refinement | None = None
     network_exc_rad: np.ndarray | None = None
+    exc_modes: tuple[int, ...] | None = None
 
     @property
     def n_stacks(self) -> int:

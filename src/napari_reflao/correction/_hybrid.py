@@ -122,7 +122,10 @@ def mask_estimate(estimate: Estimate, modes: Sequence[int]) -> Estimate:
     """A copy of ``estimate`` whose excitation part keeps only ``modes`` (Noll indices).
 
     :meth:`Corrector.apply <napari_reflao.correction.Corrector.apply>` displays
-    ``current - estimate``: a mode zeroed here is left as the SLM shows it. Its sigma is zeroed
+    ``current - estimate``: a mode zeroed here is left as the SLM shows it (the copy names the
+    modes kept, :attr:`Estimate.exc_modes`, so that a correction drawn through a registration
+    map leaves the others alone too: the map would otherwise read a zeroed mode as "cancel
+    what the SLM shows there" and move the rest by its coupling). Its sigma is zeroed
     with it (when the estimate has one): the mode is no step of this update, so the uncertainty
     gate (:meth:`Corrector.gated_modes <napari_reflao.correction.Corrector.gated_modes>`) does
     not count it among the modes it kept off.
@@ -136,7 +139,11 @@ def mask_estimate(estimate: Estimate, modes: Sequence[int]) -> Estimate:
     if sigma is not None:
         s = np.asarray(sigma, dtype=float)
         sigma = np.where(keep[: s.size], s[: keep.size], 0.0)
-    return replace(estimate, exc_rad=np.where(keep, exc, 0.0), exc_sigma_rad=sigma)
+    kept = tuple(j for j in range(1, exc.size + 1) if keep[j - 1])
+    if estimate.exc_modes is not None:  # a mask of a mask keeps what both keep
+        kept = tuple(j for j in kept if j in estimate.exc_modes)
+    return replace(estimate, exc_rad=np.where(keep, exc, 0.0), exc_sigma_rad=sigma,
+                   exc_modes=kept)
 
 
 def apply_visible(

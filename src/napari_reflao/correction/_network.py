@@ -577,7 +577,9 @@ class Corrector:
 
         The excitation half gets ``current - gain * estimate.exc_rad`` (the estimate already
         contains the current correction) in the modes :attr:`modes` names (all by default),
-        except those the uncertainty gate leaves alone (:meth:`gated_modes`); with
+        except those the uncertainty gate leaves alone (:meth:`gated_modes`) and, for an
+        estimate masked by :func:`~napari_reflao.correction.mask_estimate`, those outside its
+        :attr:`~napari_reflao.correction.Estimate.exc_modes`; with
         ``detection=True`` the detection half is corrected likewise (gated by its own sigma).
         The previous state is kept for :meth:`revert`.
 
@@ -593,8 +595,12 @@ class Corrector:
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
         gated = self.gated_modes(estimate)
         maps = self.slm_maps or {}
+        alone = gated["exc"]
+        if estimate.exc_modes is not None:  # a masked estimate (mask_estimate): the rest stay
+            alone = tuple(sorted(set(alone) | {j for j in range(2, n + 1)
+                                               if j not in estimate.exc_modes}))
         step_exc = self._applied(coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad"))
-        step_exc = self._through(maps.get("exc"), step_exc, self._applied(exc), gated["exc"])
+        step_exc = self._through(maps.get("exc"), step_exc, self._applied(exc), alone)
         new_exc = exc - gain * step_exc
         new_det = det.copy()
         if detection:
