@@ -22,7 +22,8 @@ the sample is put on the bench through its device properties (``AberrationSpectr
     mirror network.
 ``guide``
     Guide stars and beads in agarose under the same layer, guide-star network
-    (``--guide-model``, network3) with the point-scatterer mapping.
+    (``--guide-model``, network3-range: the package's default) with the point-scatterer
+    mapping.
 
 Spectra (:mod:`napari_reflao.optics.spectra`): ``recipe`` (the paper's training recipe, tip and
 tilt included), ``smooth`` (falling with radial order, no tip/tilt), ``tissue`` (spherical,
@@ -685,7 +686,9 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS),
                    help="methods to run (default: all; with --summary-only: those the JSON has)")
     p.add_argument("--mirror-model", default="network2")
-    p.add_argument("--guide-model", default="network3")
+    p.add_argument("--guide-model", default="network3-range",
+                   help="guide-star network (default: the package's, DEFAULT_MODELS; network3 "
+                        "until 2026-12-25)")
     p.add_argument("--loop-iterations", type=int, default=LOOP_ITERATIONS,
                    help="most updates of the closed loops (default 3)")
     p.add_argument("--search-min-gain", type=float, default=None, metavar="F",
