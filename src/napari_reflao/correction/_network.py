@@ -341,10 +341,10 @@ class Corrector:
         gave 0.79 of the two-photon signal instead of 0.91 (docs/design-notes.md). A mirror
         without a profile shows its shots in the SLM's coordinates: they apply the even modes
         only, and there the map gained nothing (measured, docs/design-notes.md). With a
-        profile the network
-        also reads each plane re-centred on its camera's measured offset (:func:`recentred`;
-        the refinement models the stacks as taken). ``register=False``: the SLM's coordinates
-        are taken for the pupil's. The other keywords go to :class:`Corrector`.
+        profile the network also reads each plane re-centred on its camera's measured offset
+        (:func:`recentred`; the refinement models the stacks as taken). ``register=False``:
+        the SLM's coordinates are taken for the pupil's. The other keywords go to
+        :class:`Corrector`.
 
         Raises
         ------
