@@ -115,10 +115,10 @@ from napari_reflao.correction._network import (
     StackMicroscope,
     check_stack,
     excitation_from_detection,
-    recentred,
 )
 from napari_reflao.correction._parity import deviation_from_parity
 from napari_reflao.correction._refine import Refinement, Refiner, refiner_for
+from napari_reflao.correction._registration import recentred
 from napari_reflao.correction._rig_calibration import (
     RigCalibration,
     RigCalibrationError,
