@@ -535,12 +535,9 @@ class Corrector:
         exc, det = coefficient_vector(exc, n, "exc_rad"), coefficient_vector(det, n, "det_rad")
         gated = self.gated_modes(estimate)
         maps = self.slm_maps or {}
-        alone = gated["exc"]
-        if estimate.exc_modes is not None:  # a masked estimate (mask_estimate): the rest stay
-            alone = tuple(sorted(set(alone) | {j for j in range(2, n + 1)
-                                               if j not in estimate.exc_modes}))
         step_exc = self._applied(coefficient_vector(estimate.exc_rad, n, "estimate.exc_rad"))
-        step_exc = self._through(maps.get("exc"), step_exc, self._applied(exc), alone)
+        step_exc = self._through(maps.get("exc"), step_exc, self._applied(exc),
+                                 self._kept_off(estimate, gated["exc"], n))
         new_exc = exc - gain * step_exc
         new_det = det.copy()
         if detection:
@@ -627,12 +624,26 @@ class Corrector:
     def left_alone(self, estimate: Estimate) -> tuple[int, ...]:
         """Excitation modes (Z2..ZJ) :meth:`apply` leaves as the SLM shows them.
 
-        Those outside :attr:`modes` (what a stack cannot see) and those the uncertainty gate
-        leaves alone (:meth:`gated_modes`), in Noll order.
+        Those outside :attr:`modes` (what a stack cannot see), those the uncertainty gate
+        leaves alone (:meth:`gated_modes`) and, for a masked estimate, those outside its
+        :attr:`~napari_reflao.correction.Estimate.exc_modes`, in Noll order.
         """
         n = np.asarray(estimate.exc_rad).size
         outside = set() if self.modes is None else set(range(2, n + 1)) - set(self.modes)
-        return tuple(sorted(outside | set(self.gated_modes(estimate)["exc"])))
+        kept_off = self._kept_off(estimate, self.gated_modes(estimate)["exc"], n)
+        return tuple(sorted(outside | set(kept_off)))
+
+    @staticmethod
+    def _kept_off(estimate: Estimate, gated: Sequence[int], n: int) -> tuple[int, ...]:
+        """Excitation modes (Z2..Z``n``) an update with ``estimate`` leaves as shown.
+
+        :attr:`modes` aside: the ``gated`` ones and, for a masked estimate, those outside its
+        :attr:`~Estimate.exc_modes`.
+        """
+        off = set(gated)
+        if estimate.exc_modes is not None:
+            off |= {j for j in range(2, n + 1) if j not in estimate.exc_modes}
+        return tuple(sorted(off))
 
     def revert(self) -> None:
         """Display the state before the last :meth:`apply` (no-op when there is none).
